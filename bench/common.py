@@ -1,0 +1,24 @@
+"""Helpers shared by the bench scripts: timing and peak memory."""
+
+import resource
+import time
+
+
+def peak_rss_gib() -> float:
+    """Peak resident memory of this process so far (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def timed(fn, *args, repeats: int = 3):
+    """(first-call seconds, median seconds of `repeats` further calls, last result); blocks on results."""
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, sorted(times)[len(times) // 2], out

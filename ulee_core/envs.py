@@ -1,0 +1,202 @@
+"""Environments of the paper: XLand-MiniGrid benchmarks with lifetime-fixed s0, three reward modes over one
+auto-reset mechanism, and the 14 MiniGrid transfer environments.
+
+One `LifetimeEnv` serves every method:
+- `extrinsic`: the benchmark's own goal (RL², PPO/RND from scratch, evaluation, fine-tuning, MiniGrid);
+- `no_goal`: never terminates; every episode lasts exactly max_steps (goal search, DIAYN);
+- `self_goal`: success iff f(s_{t+1}) equals a given goal vector (ULEE's Pre-trained Policy).
+Success gives 1 - 0.9 * t / max_steps and ends the episode (early termination).
+
+s0 is sampled once per lifetime: `reset` keeps the initial timestep and every auto-reset restores it exactly
+(the authors regenerate it from the stored reset key each time; keeping it is the same state and cheaper
+under vmap, where a regenerating reset would run on every step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import xminigrid
+from flax import struct
+from xminigrid.core.actions import take_action
+from xminigrid.core.observation import transparent_field_of_view
+from xminigrid.core.rules import check_rule
+from xminigrid.types import StepType, TimeStep
+
+from ulee_core import goal_mappings
+
+REWARD_MODES = ("extrinsic", "no_goal", "self_goal")
+EPISODE_MAX_STEPS = 256  # the paper's horizon for 13x13 XLand grids (xminigrid's default would be 507)
+VIEW_SIZE = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkSpec:
+    """A paper benchmark: an XLand layout plus a ruleset distribution."""
+
+    name: str
+    """Paper name, e.g. "4Rooms-Small"."""
+    env_id: str
+    """xminigrid environment id."""
+    benchmark: str
+    """Ruleset distribution (see ulee_core.benchmarks.PRESETS)."""
+
+
+BENCHMARKS: dict[str, BenchmarkSpec] = {
+    "4rooms-trivial": BenchmarkSpec("4Rooms-Trivial", "XLand-MiniGrid-R4-13x13", "trivial-1m"),
+    "4rooms-small": BenchmarkSpec("4Rooms-Small", "XLand-MiniGrid-R4-13x13", "small-1m"),
+    "6rooms-small": BenchmarkSpec("6Rooms-Small", "XLand-MiniGrid-R6-13x13", "small-1m"),
+}
+
+# The 14 MiniGrid environments of the paper's table: stable name -> xminigrid id.
+MINIGRID_ENVS: dict[str, str] = {
+    name: f"MiniGrid-{name}"
+    for name in (
+        "BlockedUnlockPickUp",
+        "DoorKey-5x5",
+        "DoorKey-8x8",
+        "DoorKey-16x16",
+        "Empty-8x8",
+        "Empty-16x16",
+        "EmptyRandom-8x8",
+        "EmptyRandom-16x16",
+        "FourRooms",
+        "LockedRoom",
+        "MemoryS8",
+        "MemoryS16",
+        "Unlock",
+        "UnlockPickUp",
+    )
+}
+MINIGRID_HORIZONS = ("default", "authors")
+
+
+def benchmark_spec(name: str) -> BenchmarkSpec:
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r}; allowed values: {sorted(BENCHMARKS)}")
+    return BENCHMARKS[name]
+
+
+class EnvState(struct.PyTreeNode):
+    """One environment inside a lifetime."""
+
+    timestep: TimeStep
+    """Current timestep: state s_t and observation o_t; reward/step_type/discount of the step that led here
+    (after an episode end, state and observation are already those of s0 again, gym-style)."""
+    initial: TimeStep
+    """The lifetime's initial timestep (s0), restored at every episode start."""
+
+
+class LifetimeEnv:
+    """Fixed-s0 auto-resetting wrapper around an xminigrid environment, with a static reward mode.
+
+    All methods act on one environment; vmap them over environments (rulesets, keys, goals batched).
+    """
+
+    def __init__(self, env, params, mode: str = "extrinsic", goal_mapping: str = "f_counts"):
+        if mode not in REWARD_MODES:
+            raise ValueError(f"unknown reward mode {mode!r}; allowed values: {list(REWARD_MODES)}")
+        goal_mappings.get(goal_mapping)
+        self.env, self.params, self.mode, self.goal_mapping = env, params, mode, goal_mapping
+        self._f = goal_mappings.get(goal_mapping)
+
+    # ---- construction --------------------------------------------------------------------------------
+    @classmethod
+    def xland(cls, benchmark: str, mode: str = "extrinsic", goal_mapping: str = "f_counts",
+              max_steps: int = EPISODE_MAX_STEPS) -> "LifetimeEnv":
+        """One of the paper benchmarks (BENCHMARKS key), 5x5 see-through view, horizon 256."""
+        spec = benchmark_spec(benchmark)
+        env, params = xminigrid.make(spec.env_id, max_steps=max_steps, view_size=VIEW_SIZE)
+        return cls(env, params, mode, goal_mapping)
+
+    @classmethod
+    def minigrid(cls, name: str, horizon: str = "default") -> "LifetimeEnv":
+        """A MiniGrid transfer environment with a 5x5 view; horizon "default" (its own max_steps, as the paper
+        says) or "authors" (256, what the released evaluation code forces)."""
+        if name not in MINIGRID_ENVS:
+            raise ValueError(f"unknown MiniGrid environment {name!r}; allowed values: {list(MINIGRID_ENVS)}")
+        if horizon not in MINIGRID_HORIZONS:
+            raise ValueError(f"unknown MiniGrid horizon {horizon!r}; allowed values: {list(MINIGRID_HORIZONS)}")
+        kwargs = {"view_size": VIEW_SIZE}
+        if horizon == "authors":
+            kwargs["max_steps"] = EPISODE_MAX_STEPS
+        env, params = xminigrid.make(MINIGRID_ENVS[name], **kwargs)
+        return cls(env, params, "extrinsic", "f_counts")
+
+    @property
+    def max_steps(self) -> int:
+        return int(self.params.max_steps)
+
+    @property
+    def goal_dim(self) -> int:
+        return goal_mappings.goal_dim(self.goal_mapping, self.params.height, self.params.width)
+
+    def _p(self, ruleset):
+        return self.params if ruleset is None else self.params.replace(ruleset=ruleset)
+
+    # ---- dynamics ------------------------------------------------------------------------------------
+    def reset(self, ruleset, key: jax.Array) -> EnvState:
+        """Start a lifetime: sample s0 from `key` (ruleset: an xminigrid RuleSet, or None for MiniGrid)."""
+        ts = self.env.reset(self._p(ruleset), key)
+        return EnvState(timestep=ts, initial=ts)
+
+    def goal_of(self, state: EnvState) -> jax.Array:
+        """f(s) of the current state: (goal_dim,) int32."""
+        s = state.timestep.state
+        return self._f(s.grid, s.agent.position)
+
+    def step(self, ruleset, state: EnvState, action: jax.Array, goal: jax.Array | None = None) -> EnvState:
+        """Apply one action. goal: (goal_dim,) int32, required in `self_goal` mode."""
+        params = self._p(ruleset)
+        ts = state.timestep
+        if self.mode == "extrinsic":
+            new = self.env.step(params, ts, action)  # the env's own step (MiniGrid Memory has a custom one)
+        else:
+            new = self._intrinsic_step(params, ts, action, goal)
+        done = new.last()
+        # Episode end: keep this step's reward/step_type/discount, swap in s0 (state and observation).
+        restored = jax.tree.map(
+            lambda init, cur: jnp.where(done, init, cur),
+            (state.initial.state, state.initial.observation),
+            (new.state, new.observation),
+        )
+        new = new.replace(state=restored[0], observation=restored[1])
+        return state.replace(timestep=new)
+
+    def _intrinsic_step(self, params, ts: TimeStep, action, goal) -> TimeStep:
+        grid, agent, changed = take_action(ts.state.grid, ts.state.agent, action)
+        grid, agent = check_rule(ts.state.rule_encoding, grid, agent, action, changed)
+        new_state = ts.state.replace(grid=grid, agent=agent, step_num=ts.state.step_num + 1)
+        obs = transparent_field_of_view(grid, agent, params.view_size, params.view_size)
+        if self.mode == "self_goal":
+            if goal is None:
+                raise ValueError("LifetimeEnv.step: mode 'self_goal' needs a goal vector")
+            terminated = jnp.all(self._f(grid, agent.position) == goal)  # checked on s_{t+1}
+        else:
+            terminated = jnp.asarray(False)
+        truncated = new_state.step_num == params.max_steps
+        reward = jnp.where(terminated, 1.0 - 0.9 * (new_state.step_num / params.max_steps), 0.0)
+        return TimeStep(
+            state=new_state,
+            step_type=jnp.where(terminated | truncated, StepType.LAST, StepType.MID),
+            reward=reward.astype(jnp.float32),
+            discount=jnp.where(terminated, 0.0, 1.0).astype(jnp.float32),
+            observation=obs,
+        )
+
+
+def success(state: EnvState) -> jax.Array:
+    """Did the step that led to `state` achieve the goal? (reward > 0 iff success, in every mode)."""
+    return state.timestep.reward > 0
+
+
+def episode_done(state: EnvState) -> jax.Array:
+    """Did the step that led to `state` end an episode (success, failure end or truncation)?"""
+    return state.timestep.last()
+
+
+def sample_rulesets(benchmark, key: jax.Array, num: int):
+    """`num` rulesets drawn uniformly with replacement (vmapped Benchmark.sample_ruleset)."""
+    return jax.vmap(benchmark.sample_ruleset)(jax.random.split(key, num))
