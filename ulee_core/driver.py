@@ -1,0 +1,150 @@
+"""The thin Python driver around the pure trainers: jitted chunks, orbax checkpoints, parquet metrics, a
+progress bar, resume after a crash or SIGKILL, and a clean stop on non-finite losses.
+
+Run directory layout (`out`):
+    config.json       the resolved TrainConfig (a different config in the same directory is refused)
+    metrics.parquet   one row per batch, rewritten atomically after each chunk
+    checkpoints/      orbax checkpoints of the TrainerState (the last two chunks)
+    done.json         written when the budget is spent
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pandas as pd
+
+from ulee_core import benchmarks, config as config_lib, io, trainers
+from ulee_core.config import TrainConfig
+
+
+def code_version() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
+    except Exception:  # noqa: BLE001 - provenance only
+        return "unknown"
+
+
+def load_splits(cfg: TrainConfig):
+    """(mu_train, mu_eval) for the run's benchmark and split seed."""
+    spec = config_lib.BENCHMARKS[cfg.benchmark]
+    bench = benchmarks.load_benchmark(spec.benchmark, num=cfg.num_rulesets, verbose=cfg.num_rulesets >= 100_000)
+    return benchmarks.split(bench, cfg.resolved_split_seed)
+
+
+def _manager(out: Path) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(
+        (out / "checkpoints").absolute(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False),
+    )
+
+
+class NonFiniteLossError(FloatingPointError):
+    pass
+
+
+def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print) -> pd.DataFrame:
+    """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    cfg_dict = cfg.to_dict()
+    if cfg_path.exists():
+        import json
+
+        saved = json.loads(cfg_path.read_text())
+        if saved != json.loads(__import__("json").dumps(cfg_dict, default=str)):
+            diff = sorted(k for k in set(saved) | set(cfg_dict) if saved.get(k) != cfg_dict.get(k))
+            raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
+    else:
+        io.write_json(cfg_dict, cfg_path)
+    metrics_path = out / "metrics.parquet"
+    if (out / "done.json").exists():
+        log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
+        return pd.read_parquet(metrics_path)
+
+    train_bench, eval_bench = load_splits(cfg)
+    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
+    mngr = _manager(out)
+    rows: list[dict] = []
+    if mngr.latest_step() is not None:
+        step = mngr.latest_step()
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+        if metrics_path.exists():
+            rows = pd.read_parquet(metrics_path).query("batch < @step").to_dict("records")
+        log(f"resuming {out} from batch {step}/{cfg.num_batches}")
+
+    chunk_fn = jax.jit(trainers.make_batch_fn(cfg))
+    done = int(state.batch)
+    total = cfg.num_batches
+    bar = _bar(total, done, progress)
+    meta = dict(config=cfg_dict, code_version=code_version(), jax=jax.__version__,
+                device=jax.devices()[0].device_kind)
+    wall0, steps0 = time.perf_counter(), done
+    kill_after = int(os.environ.get("ULEE_TEST_SIGKILL_AFTER_CHUNKS", "0"))  # test hook: simulate a crash
+    chunks_run = 0
+    while done < total:
+        t0 = time.perf_counter()
+        new_state, m = chunk_fn(state, train_bench)
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t0
+        if not all(np.all(np.isfinite(v)) for v in m.values()):
+            raise NonFiniteLossError(
+                f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
+                f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last good checkpoint "
+                f"(batch {done}) is kept in {out / 'checkpoints'}")
+        state = new_state
+        for i in range(cfg.batches_per_chunk):
+            done += 1
+            rows.append(dict(batch=done, train_steps=done * cfg.steps_per_batch, chunk_seconds=dt,
+                             **{k: float(v[i]) for k, v in m.items()}))
+        io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
+        mngr.save(done, args=ocp.args.StandardSave(state))
+        mngr.wait_until_finished()
+        chunks_run += 1
+        if bar is not None:
+            bar.update(cfg.batches_per_chunk)
+            bar.set_postfix(sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}",
+                            ret=f"{rows[-1]['episode_return']:.3f}")
+        if kill_after and chunks_run >= kill_after:
+            os.kill(os.getpid(), signal.SIGKILL)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - wall0
+    io.write_json(dict(batches=done, train_steps=done * cfg.steps_per_batch, wall_seconds=wall,
+                       batches_this_session=done - steps0), out / "done.json")
+    return pd.DataFrame(rows)
+
+
+def load_policy(out: str | os.PathLike):
+    """(config, policy TrainState) of the latest checkpoint in a run directory."""
+    out = Path(out)
+    import json
+
+    cfg = config_lib.from_dict(json.loads((out / "config.json").read_text()))
+    train_bench, eval_bench = load_splits(cfg)
+    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
+    mngr = _manager(out)
+    if mngr.latest_step() is None:
+        raise FileNotFoundError(f"no checkpoint in {out / 'checkpoints'}")
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(abstract))
+    return cfg, state
+
+
+def _bar(total, initial, enabled):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, unit="batch", desc="training", file=sys.stderr)

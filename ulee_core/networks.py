@@ -1,0 +1,356 @@
+"""Networks: tile embeddings, observation encoders, the gated Transformer-XL (GTrXL) and actor-critic heads.
+
+The transformer has two entry points that compute the same function:
+- `step`: one token per environment against a cache of already-projected keys and values (the rollout). The
+  parameters do not change during a rollout, so re-projecting the 128 cached steps at every step (what the
+  authors' code does, ~40 MFLOP per step) is wasted work; caching K/V leaves ~3 MFLOP per step.
+- `sequence`: a chunk of tokens against a window of cached per-layer *inputs* (training), re-projected with
+  the current parameters so gradients see them; the attention mask reproduces the rollout's key sets exactly.
+Both use `attention_mask` and `relative_scores` below, so their masks and position terms cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+NUM_ACTIONS = 6
+NUM_TILES, NUM_COLORS = 13, 12
+ENCODERS = ("meta", "standard", "skill")
+GATE2_ORDERS = ("gtrxl", "authors")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Architecture of every policy (paper Appendix "Architectures")."""
+
+    encoder: str = "meta"
+    """Input encoder: "meta" (obs + d_t + a_{t-1} + r_{t-1}: RL², ULEE), "standard" (obs only: PPO, goal search,
+    RND) or "skill" (obs + DIAYN skill)."""
+    num_layers: int = 2
+    """Transformer blocks."""
+    hidden: int = 192
+    """Residual width."""
+    num_heads: int = 4
+    """Attention heads (head size = hidden / num_heads = 48)."""
+    memory_len: int = 128
+    """Cached steps each layer attends to (effective horizon memory_len * num_layers = 256)."""
+    gating_bias: float = 2.0
+    """Initial bias b_g of the GRU gates' update gate (keeps blocks near the identity at init)."""
+    gate2_order: str = "gtrxl"
+    """Second gate of each block: "gtrxl" = Gate2(h, ReLU(f)) as published; "authors" = Gate2(f, ReLU(h)), the
+    swapped order of the authors' code (see docs/deviations.md)."""
+    head_hidden: Sequence[int] = (256, 256)
+    """Actor and critic MLP hidden sizes."""
+    embed_dim: int = 16
+    """Tile, colour, action and skill embedding size."""
+    num_critics: int = 1
+    """Value heads (RND uses 2: extrinsic and intrinsic)."""
+    num_skills: int = 0
+    """DIAYN skills (encoder "skill"); with skill_bias_scale > 0 a frozen per-skill logit bias is added."""
+    skill_bias_scale: float = 0.0
+    """Scale of DIAYN's frozen orthogonal per-skill logit bias (8 in the paper; 0 disables it)."""
+
+    def __post_init__(self):
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"NetworkConfig.encoder={self.encoder!r}; allowed values: {list(ENCODERS)}")
+        if self.gate2_order not in GATE2_ORDERS:
+            raise ValueError(f"NetworkConfig.gate2_order={self.gate2_order!r}; allowed values: {list(GATE2_ORDERS)}")
+        if self.hidden % self.num_heads:
+            raise ValueError(f"NetworkConfig.hidden={self.hidden} must be divisible by num_heads={self.num_heads}")
+        for name in ("num_layers", "hidden", "num_heads", "memory_len", "embed_dim", "num_critics"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.encoder == "skill" and self.num_skills < 1:
+            raise ValueError("NetworkConfig.num_skills must be >= 1 with encoder='skill'")
+        object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden // self.num_heads
+
+
+class PolicyInput(struct.PyTreeNode):
+    """Per-step policy input; leading axes are batch (and time) axes."""
+
+    obs: jax.Array  # (..., 5, 5, 2) uint8 (tile, colour)
+    prev_action: jax.Array  # (...,) int32; 0 at lifetime start
+    prev_reward: jax.Array  # (...,) float32; 0 at lifetime start
+    new_episode: jax.Array  # (...,) bool: d_t, o_t starts a new episode (False at lifetime start, as the authors)
+    skill: jax.Array  # (...,) int32 DIAYN skill (0 when unused)
+
+
+class KVCache(struct.PyTreeNode):
+    """Projected keys/values of the last memory_len steps, a ring buffer shared in time by all environments."""
+
+    keys: jax.Array  # (B, L, M, H, D)
+    values: jax.Array  # (B, L, M, H, D)
+    slot_time: jax.Array  # (M,) int32: lifetime step written into each slot, -1 = empty
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Masks and relative positions (shared by rollout and training)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def attention_mask(query_time, query_seg_start, key_time, memory_len: int):
+    """A key written at `key_time` is visible to a query at `query_time` iff it lies in the query's window of
+    memory_len past steps (or is the query itself) and in the query's segment (episode or lifetime).
+
+    Shapes broadcast: e.g. query (..., Q, 1) against keys (..., 1, K)."""
+    return (key_time <= query_time) & (key_time >= query_time - memory_len) & (key_time >= query_seg_start) & (
+        key_time >= 0)
+
+
+def sinusoid(positions: jax.Array, dim: int) -> jax.Array:
+    """Transformer-XL sinusoidal embedding: (P,) -> (P, dim), sines then cosines."""
+    inv_freq = 1.0 / (10000 ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
+    ang = positions.astype(jnp.float32)[:, None] * inv_freq[None, :]
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Modules
+# ----------------------------------------------------------------------------------------------------------
+
+orth = nn.initializers.orthogonal
+
+
+class TileEmbedding(nn.Module):
+    """(…, 2) uint8 cells -> (…, 2*embed) by separate tile and colour tables."""
+
+    embed_dim: int = 16
+
+    @nn.compact
+    def __call__(self, cells):
+        tiles = nn.Embed(NUM_TILES, self.embed_dim, name="tiles")(cells[..., 0].astype(jnp.int32))
+        colors = nn.Embed(NUM_COLORS, self.embed_dim, name="colors")(cells[..., 1].astype(jnp.int32))
+        return jnp.concatenate([tiles, colors], axis=-1)
+
+
+class Encoder(nn.Module):
+    """Observation (+ extra inputs) -> token of width `hidden`."""
+
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, x: PolicyInput):
+        cfg = self.cfg
+        lead = x.obs.shape[:-3]
+        h = TileEmbedding(cfg.embed_dim)(x.obs).reshape(-1, *x.obs.shape[-3:-1], 2 * cfg.embed_dim)
+        conv = lambda f, k: nn.Conv(f, (k, k), padding="VALID", kernel_init=orth(np.sqrt(2)))
+        if cfg.encoder == "meta":
+            for f in (16, 32, 64):
+                h = nn.relu(conv(f, 2)(h))
+        else:
+            for f in (32, 32, 64):
+                h = nn.relu(conv(f, 2)(h))
+            h = nn.relu(nn.Conv(64, (1, 1))(h))
+        h = h.reshape(*lead, -1)
+        parts = [h]
+        if cfg.encoder == "meta":
+            parts += [
+                nn.Embed(NUM_ACTIONS, cfg.embed_dim, name="action_embed")(x.prev_action),
+                x.prev_reward[..., None].astype(jnp.float32),
+                x.new_episode[..., None].astype(jnp.float32),
+            ]
+        elif cfg.encoder == "skill":
+            parts.append(nn.Embed(cfg.num_skills, cfg.embed_dim, name="skill_embed")(x.skill))
+        return nn.Dense(cfg.hidden, name="input_proj")(jnp.concatenate(parts, axis=-1))
+
+
+class Gate(nn.Module):
+    """GRU-style gate of GTrXL: x is the residual, y the update."""
+
+    bias: float = 2.0
+
+    @nn.compact
+    def __call__(self, x, y):
+        d = x.shape[-1]
+        lin = lambda name: nn.Dense(d, use_bias=False, name=name)
+        r = nn.sigmoid(lin("Wr")(y) + lin("Ur")(x))
+        bg = self.param("bg", nn.initializers.constant(self.bias), (d,))
+        z = nn.sigmoid(lin("Wz")(y) + lin("Uz")(x) - bg)
+        hh = jnp.tanh(lin("Wg")(y) + lin("Ug")(r * x))
+        return (1.0 - z) * x + z * hh
+
+
+class TransformerLayer(nn.Module):
+    cfg: NetworkConfig
+
+    def setup(self):
+        cfg = self.cfg
+        H, D = cfg.num_heads, cfg.head_dim
+        self.ln1, self.ln2 = nn.LayerNorm(), nn.LayerNorm()
+        self.q = nn.DenseGeneral((H, D))
+        self.k = nn.DenseGeneral((H, D))
+        self.v = nn.DenseGeneral((H, D))
+        self.r = nn.DenseGeneral((H, D), use_bias=False)  # W_R: projects the sinusoid
+        self.u_bias = self.param("u_bias", nn.initializers.zeros, (H, D))
+        self.v_bias = self.param("v_bias", nn.initializers.zeros, (H, D))
+        self.out = nn.DenseGeneral(cfg.hidden, axis=(-2, -1))
+        self.mlp1, self.mlp2 = nn.Dense(cfg.hidden), nn.Dense(cfg.hidden)
+        self.gate1, self.gate2 = Gate(cfg.gating_bias), Gate(cfg.gating_bias)
+
+    def project_kv(self, inputs):
+        """Per-layer inputs (…, E) -> keys, values (…, H, D); LayerNorm is per token, so this is cacheable."""
+        n = self.ln1(inputs)
+        return self.k(n), self.v(n)
+
+    def positions(self, num: int):
+        """W_R R_d for distances d = 0..num-1: (num, H, D)."""
+        return self.r(sinusoid(jnp.arange(num), self.cfg.hidden))
+
+    def attend(self, x, q, keys, values, pos_scores, mask):
+        """x: (…, Q, E) queries' layer inputs; q = self.q(ln1(x)) (…, Q, H, D); keys/values: (…, K, H, D);
+        pos_scores: (…, H, Q, K); mask: (…, Q, K) bool. Returns the block output (…, Q, E)."""
+        D = self.cfg.head_dim
+        content = jnp.einsum("...qhd,...khd->...hqk", q + self.u_bias, keys)
+        logits = (content + pos_scores) / np.sqrt(D)
+        logits = jnp.where(mask[..., None, :, :], logits, jnp.finfo(logits.dtype).min)
+        att = jax.nn.softmax(logits, axis=-1)
+        a = self.out(jnp.einsum("...hqk,...khd->...qhd", att, values))
+        h = self.gate1(x, nn.relu(a))
+        f = self.mlp2(nn.gelu(self.mlp1(self.ln2(h))))
+        if self.cfg.gate2_order == "gtrxl":
+            return self.gate2(h, nn.relu(f))
+        return self.gate2(f, nn.relu(h))  # the authors' (swapped) order
+
+    def query(self, x):
+        """Queries of the layer inputs x (…, Q, E): (…, Q, H, D)."""
+        return self.q(self.ln1(x))
+
+
+class ActorCritic(nn.Module):
+    """Encoder -> GTrXL -> separate actor and critic MLPs."""
+
+    cfg: NetworkConfig
+
+    def setup(self):
+        cfg = self.cfg
+        self.encoder = Encoder(cfg)
+        self.layers = [TransformerLayer(cfg) for _ in range(cfg.num_layers)]
+        hid = [nn.Dense(h, kernel_init=orth(np.sqrt(2)), bias_init=nn.initializers.zeros) for h in cfg.head_hidden]
+        self.actor_hidden = hid
+        self.actor_out = nn.Dense(NUM_ACTIONS, kernel_init=orth(0.01))
+        self.critic_hidden = [
+            [nn.Dense(h, kernel_init=orth(np.sqrt(2))) for h in cfg.head_hidden] for _ in range(cfg.num_critics)
+        ]
+        self.critic_out = [nn.Dense(1, kernel_init=orth(1.0)) for _ in range(cfg.num_critics)]
+        if cfg.skill_bias_scale > 0:
+            # DIAYN's frozen per-skill logit bias lives in its own collection so it never receives gradients.
+            self.skill_bias = self.variable(
+                "constants", "skill_bias",
+                lambda: orth(cfg.skill_bias_scale)(self.make_rng("params"), (cfg.num_skills, NUM_ACTIONS)))
+
+    # ---- heads -----------------------------------------------------------------------------------------
+    def heads(self, h, skill=None):
+        """h: (…, E) -> logits (…, 6), values (…, num_critics)."""
+        a = h
+        for layer in self.actor_hidden:
+            a = nn.relu(layer(a))
+        logits = self.actor_out(a)
+        if self.cfg.skill_bias_scale > 0:
+            logits = logits + self.skill_bias.value[skill]
+        values = []
+        for hidden, out in zip(self.critic_hidden, self.critic_out):
+            c = h
+            for layer in hidden:
+                c = nn.relu(layer(c))
+            values.append(out(c)[..., 0])
+        return logits, jnp.stack(values, axis=-1)
+
+    # ---- rollout ----------------------------------------------------------------------------------------
+    def position_table(self):
+        """W_R R_d for d = 0..memory_len, per layer: (L, M+1, H, D). Constant while parameters are."""
+        return jnp.stack([layer.positions(self.cfg.memory_len + 1) for layer in self.layers])
+
+    def step(self, x: PolicyInput, cache: KVCache, pos_table, t, seg_start):
+        """One step for B environments at lifetime step t (scalar int32).
+
+        x: PolicyInput with leading (B,); seg_start: (B,) int32 start of each env's current segment.
+        Returns logits (B, 6), values (B, C), memory_out (B, L, E) (each layer's input, for training) and the
+        new keys/values (B, L, H, D) of this step (written into the cache by the caller)."""
+        M = self.cfg.memory_len
+        h = self.encoder(x)  # (B, E)
+        # keys: M cached slots then the current token
+        key_time = jnp.concatenate([cache.slot_time, jnp.asarray(t, jnp.int32)[None]])  # (M+1,)
+        mask = attention_mask(t, seg_start[:, None], key_time[None, :], M)[:, None, :]  # (B, 1, M+1)
+        dist = jnp.clip(t - key_time, 0, M)  # (M+1,)
+        mems, new_k, new_v = [], [], []
+        for l, layer in enumerate(self.layers):
+            mems.append(h)
+            k_cur, v_cur = layer.project_kv(h)  # (B, H, D)
+            keys = jnp.concatenate([cache.keys[:, l], k_cur[:, None]], axis=1)  # (B, M+1, H, D)
+            vals = jnp.concatenate([cache.values[:, l], v_cur[:, None]], axis=1)
+            q = layer.query(h[:, None])  # (B, 1, H, D)
+            pos = jnp.einsum("bqhd,khd->bhqk", q + layer.v_bias, pos_table[l][dist])  # (B, H, 1, M+1)
+            h = layer.attend(h[:, None], q, keys, vals, pos, mask)[:, 0]
+            new_k.append(k_cur)
+            new_v.append(v_cur)
+        logits, values = self.heads(h, x.skill)
+        return logits, values, jnp.stack(mems, 1), jnp.stack(new_k, 1), jnp.stack(new_v, 1)
+
+    # ---- training -------------------------------------------------------------------------------------
+    def sequence(self, x: PolicyInput, memory, times, seg_start):
+        """Recompute a chunk of T steps against the M cached per-layer inputs that preceded it.
+
+        x: PolicyInput with leading (N, T); memory: (N, M, L, E) inputs of the M steps before the chunk (oldest
+        first, constants from the rollout); times: (N, T) lifetime step of each chunk token; seg_start: (N, T).
+        Returns logits (N, T, 6) and values (N, T, C)."""
+        M = self.cfg.memory_len
+        T = times.shape[1]
+        h = self.encoder(x)  # (N, T, E)
+        key_time = jnp.concatenate([times[:, :1] - M + jnp.arange(M)[None], times], axis=1)  # (N, M+T)
+        mask = attention_mask(times[:, :, None], seg_start[:, :, None], key_time[:, None, :], M)  # (N, T, M+T)
+        dist = jnp.clip(times[:, :, None] - key_time[:, None, :], 0, M)  # (N, T, M+T)
+        for l, layer in enumerate(self.layers):
+            k_mem, v_mem = layer.project_kv(memory[:, :, l])  # (N, M, H, D)
+            k_cur, v_cur = layer.project_kv(h)
+            keys = jnp.concatenate([k_mem, k_cur], axis=1)
+            vals = jnp.concatenate([v_mem, v_cur], axis=1)
+            q = layer.query(h)  # (N, T, H, D)
+            table = layer.positions(M + 1)  # (M+1, H, D)
+            scores = jnp.einsum("nqhd,phd->nhqp", q + layer.v_bias, table)  # (N, H, T, M+1)
+            idx = jnp.broadcast_to(dist[:, None], (dist.shape[0], scores.shape[1], T, M + T))
+            pos = jnp.take_along_axis(scores, idx, axis=-1)  # (N, H, T, M+T)
+            h = layer.attend(h, q, keys, vals, pos, mask)
+        return self.heads(h, x.skill)
+
+    def __call__(self, x: PolicyInput):
+        """Initialisation entry: touches every parameter. x with leading (N, T)."""
+        N, T = x.prev_action.shape
+        memory = jnp.zeros((N, self.cfg.memory_len, self.cfg.num_layers, self.cfg.hidden))
+        times = jnp.broadcast_to(jnp.arange(T), (N, T))
+        return self.sequence(x, memory, times, jnp.zeros((N, T), jnp.int32))
+
+
+def dummy_input(lead: tuple[int, ...]) -> PolicyInput:
+    return PolicyInput(
+        obs=jnp.zeros((*lead, 5, 5, 2), jnp.uint8),
+        prev_action=jnp.zeros(lead, jnp.int32),
+        prev_reward=jnp.zeros(lead, jnp.float32),
+        new_episode=jnp.zeros(lead, bool),
+        skill=jnp.zeros(lead, jnp.int32),
+    )
+
+
+def init_params(cfg: NetworkConfig, key: jax.Array):
+    """Variables {"params": ..., ["constants": ...]} of an ActorCritic."""
+    return ActorCritic(cfg).init({"params": key}, dummy_input((1, 2)))
+
+
+def empty_cache(cfg: NetworkConfig, num_envs: int) -> KVCache:
+    shape = (num_envs, cfg.num_layers, cfg.memory_len, cfg.num_heads, cfg.head_dim)
+    return KVCache(keys=jnp.zeros(shape), values=jnp.zeros(shape),
+                   slot_time=jnp.full((cfg.memory_len,), -1, jnp.int32))
+
+
+def count_params(tree) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))

@@ -1,0 +1,183 @@
+"""PPO over whole environment sequences with Transformer-XL recomputation (paper Table "Hyperparameters").
+
+One update = GAE on a time-major window, then `update_epochs` passes over `num_minibatches` minibatches of
+whole environment sequences; each sequence is recomputed in `chunk_len`-step chunks against the rollout's
+cached per-layer inputs (constants), so gradients flow through at most chunk_len steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+
+from ulee_core.networks import ActorCritic
+from ulee_core.rollout import Policy, Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's table; ent_coef differs per method)."""
+
+    lr: float = 2e-4
+    """Adam learning rate."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_eps: float = 0.2
+    """Policy ratio clip (also the value clip range)."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    ent_coef: float = 0.005
+    """Entropy bonus coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    update_epochs: int = 1
+    """Passes over each update window."""
+    num_minibatches: int = 16
+    """Minibatches over the environment axis (whole sequences)."""
+    chunk_len: int = 64
+    """Steps per recomputed chunk (gradient window)."""
+
+    def __post_init__(self):
+        for name in ("lr", "adam_eps", "clip_eps", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"PPOConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        for name in ("update_epochs", "num_minibatches", "chunk_len"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+
+
+class AgentTrainState(TrainState):
+    """Parameters + optimiser state, plus non-trainable constants (DIAYN's skill bias)."""
+
+    constants: Any = None
+
+    @property
+    def variables(self):
+        v = {"params": self.params}
+        if self.constants:
+            v["constants"] = self.constants
+        return v
+
+
+def make_optimizer(cfg: PPOConfig):
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                       optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr, eps=cfg.adam_eps))
+
+
+def create_train_state(policy: Policy, variables, cfg: PPOConfig) -> AgentTrainState:
+    return AgentTrainState.create(apply_fn=policy.model.apply, params=variables["params"], tx=make_optimizer(cfg),
+                                  constants=variables.get("constants"))
+
+
+def gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation, time-major.
+
+    rewards, dones: (T, B); values: (T, B); last_value: (B,) value of the input after the window.
+    A_t = δ_t + γλ(1-done_t)A_{t+1}, δ_t = r_t + γ V_{t+1}(1-done_t) - V_t. Returns (advantages, targets)."""
+
+    def body(carry, x):
+        adv_next, v_next = carry
+        r, v, d = x
+        nonterminal = 1.0 - d.astype(jnp.float32)
+        delta = r + gamma * v_next * nonterminal - v
+        adv = delta + gamma * lam * nonterminal * adv_next
+        return (adv, v), adv
+
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (rewards, values, dones), reverse=True)
+    return adv, adv + values
+
+
+class LossInfo(struct.PyTreeNode):
+    total: jax.Array
+    actor: jax.Array
+    value: jax.Array
+    entropy: jax.Array
+    approx_kl: jax.Array
+
+
+def ppo_loss(logits, values, actions, old_logp, old_values, advantages, targets, cfg: PPOConfig) -> LossInfo:
+    """Clipped PPO loss; advantages are normalised over the given (mini)batch.
+
+    logits: (..., 6); values, old_values, targets: (..., C); actions, old_logp, advantages: (...)."""
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, actions[..., None], axis=-1)[..., 0]
+    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    log_ratio = logp - old_logp
+    ratio = jnp.exp(log_ratio)
+    actor = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    v_clipped = old_values + jnp.clip(values - old_values, -cfg.clip_eps, cfg.clip_eps)
+    # one clipped loss per value head, summed (RND has two heads)
+    value = 0.5 * jnp.sum(jnp.mean(jnp.maximum((values - targets) ** 2, (v_clipped - targets) ** 2),
+                                   axis=tuple(range(values.ndim - 1))))
+    entropy = jnp.mean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1))
+    total = actor + cfg.vf_coef * value - cfg.ent_coef * entropy
+    return LossInfo(total=total, actor=actor, value=value, entropy=entropy,
+                    approx_kl=jnp.mean((ratio - 1) - log_ratio))
+
+
+def _chunks(x, num_chunks):
+    """(T, B, ...) -> (B * num_chunks, T / num_chunks, ...), env-major."""
+    T, B = x.shape[:2]
+    x = jnp.swapaxes(x, 0, 1)
+    return x.reshape(B * num_chunks, T // num_chunks, *x.shape[2:])
+
+
+def update(policy: Policy, state: AgentTrainState, traj: Transition, window, advantages, targets,
+           cfg: PPOConfig, key: jax.Array):
+    """PPO update on one window.
+
+    traj: Transition (T, B); window: (B, M, L, E) per-layer inputs preceding the window;
+    advantages: (T, B); targets: (T, B, C). Returns (state, LossInfo averaged over minibatches)."""
+    T, B = traj.action.shape
+    M = window.shape[1]
+    ch = min(cfg.chunk_len, T)
+    if T % ch or B % cfg.num_minibatches:
+        raise ValueError(f"window of {T} steps x {B} envs does not split into chunks of {ch} and "
+                         f"{cfg.num_minibatches} minibatches")
+    n_chunks = T // ch
+    full_mem = jnp.concatenate([window, jnp.swapaxes(traj.memory_out, 0, 1)], axis=1)  # (B, M+T, L, E)
+    # memory of chunk c: the M steps before it
+    mem = jnp.stack([full_mem[:, c * ch: c * ch + M] for c in range(n_chunks)], axis=1)  # (B, nC, M, L, E)
+    times = jnp.broadcast_to(traj.times[:, None], (T, B))
+    data = dict(inputs=traj.inputs, action=traj.action, logp=traj.logp, value=traj.value, adv=advantages,
+                target=targets, times=times, seg=traj.seg_start)
+    data = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), data)  # env-major (B, T, ...)
+    data["mem"] = mem
+
+    def loss_fn(params, mb):
+        n = mb["action"].shape[0]
+        flat = jax.tree.map(lambda x: x.reshape(n * n_chunks, ch, *x.shape[2:]), {k: v for k, v in mb.items()
+                                                                                 if k != "mem"})
+        memory = mb["mem"].reshape(n * n_chunks, *mb["mem"].shape[2:])
+        variables = {"params": params, **({"constants": state.constants} if state.constants else {})}
+        logits, values = policy.model.apply(variables, flat["inputs"], memory, flat["times"], flat["seg"],
+                                            method=ActorCritic.sequence)
+        info = ppo_loss(logits, values, flat["action"], flat["logp"], flat["value"], flat["adv"],
+                        flat["target"], cfg)
+        return info.total, info
+
+    def minibatch(state, mb):
+        grads, info = jax.grad(loss_fn, has_aux=True)(state.params, mb)
+        return state.apply_gradients(grads=grads), info
+
+    def epoch(state, k):
+        perm = jax.random.permutation(k, B)
+        mbs = jax.tree.map(lambda x: x[perm].reshape(cfg.num_minibatches, B // cfg.num_minibatches,
+                                                     *x.shape[1:]), data)
+        return jax.lax.scan(minibatch, state, mbs)
+
+    state, infos = jax.lax.scan(epoch, state, jax.random.split(key, cfg.update_epochs))
+    return state, jax.tree.map(jnp.mean, infos)

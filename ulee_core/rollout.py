@@ -1,0 +1,213 @@
+"""The one rollout mechanism: every method collects experience, and every evaluation runs, through `collect`.
+
+Memory modes:
+- `lifetime` (meta-learners: RL², ULEE's Pre-trained Policy): attention sees the last memory_len steps of the
+  lifetime, across episode boundaries; the memory is reset only by starting a new lifetime.
+- `episodic` (PPO, goal search, DIAYN, RND): a new episode sees only itself.
+Both are one rule (networks.attention_mask): a key is visible if it lies in the window and in the query's
+segment; the segment starts at the lifetime start, and additionally at each episode start in episodic mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ulee_core import envs as envs_lib
+from ulee_core.networks import ActorCritic, KVCache, NetworkConfig, PolicyInput, empty_cache
+
+MEMORY_MODES = ("lifetime", "episodic")
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A network plus how its memory is reset."""
+
+    net: NetworkConfig
+    """Architecture."""
+    memory_mode: str = "lifetime"
+    """"lifetime" or "episodic" (see module docstring)."""
+
+    def __post_init__(self):
+        if self.memory_mode not in MEMORY_MODES:
+            raise ValueError(f"Policy.memory_mode={self.memory_mode!r}; allowed values: {list(MEMORY_MODES)}")
+
+    @property
+    def model(self) -> ActorCritic:
+        return ActorCritic(self.net)
+
+
+class AgentState(struct.PyTreeNode):
+    """Policy-side state of B environments inside a lifetime."""
+
+    cache: KVCache
+    """Projected keys/values of the last memory_len steps."""
+    t: jax.Array
+    """() int32: lifetime step of the next input (all environments advance in lockstep)."""
+    seg_start: jax.Array
+    """(B,) int32: lifetime step at which each environment's attention segment began."""
+    prev_action: jax.Array
+    """(B,) int32: a_{t-1} (0 at lifetime start)."""
+    prev_reward: jax.Array
+    """(B,) float32: r_{t-1} (0 at lifetime start)."""
+    new_episode: jax.Array
+    """(B,) bool: d_t, the next observation starts a new episode (False at lifetime start)."""
+    skill: jax.Array
+    """(B,) int32: DIAYN skill (0 when unused)."""
+
+
+class Transition(struct.PyTreeNode):
+    """Experience of one step, stacked time-major: every field has leading (T, B) unless noted."""
+
+    inputs: PolicyInput
+    action: jax.Array  # (T, B) int32
+    logp: jax.Array  # (T, B) behaviour log-probability
+    value: jax.Array  # (T, B, C) behaviour values
+    reward: jax.Array  # (T, B) environment reward of the step
+    done: jax.Array  # (T, B) bool: the step ended an episode (success, failure or truncation)
+    success: jax.Array  # (T, B) bool: the step achieved the goal
+    seg_start: jax.Array  # (T, B) int32
+    times: jax.Array  # (T,) int32 lifetime step
+    memory_out: jax.Array  # (T, B, L, E) per-layer inputs (training recomputation); zeros for random policy
+    grid: jax.Array  # (T, B, H, W, 2) pre-action state s_t (only with record_states, else (T, B, 0))
+    agent_pos: jax.Array  # (T, B, 2) pre-action agent position (only with record_states, else (T, B, 0))
+
+
+def init_agent(net: NetworkConfig, num_envs: int, skill: jax.Array | None = None) -> AgentState:
+    """Fresh memory at the start of a lifetime."""
+    return AgentState(
+        cache=empty_cache(net, num_envs),
+        t=jnp.asarray(0, jnp.int32),
+        seg_start=jnp.zeros(num_envs, jnp.int32),
+        prev_action=jnp.zeros(num_envs, jnp.int32),
+        prev_reward=jnp.zeros(num_envs, jnp.float32),
+        new_episode=jnp.zeros(num_envs, bool),
+        skill=jnp.zeros(num_envs, jnp.int32) if skill is None else skill.astype(jnp.int32),
+    )
+
+
+def policy_input(env_state: envs_lib.EnvState, agent: AgentState) -> PolicyInput:
+    return PolicyInput(
+        obs=env_state.timestep.observation,
+        prev_action=agent.prev_action,
+        prev_reward=agent.prev_reward,
+        new_episode=agent.new_episode,
+        skill=agent.skill,
+    )
+
+
+def _segment(policy: Policy, agent: AgentState):
+    if policy.memory_mode == "episodic":
+        return jnp.where(agent.new_episode, agent.t, agent.seg_start)
+    return agent.seg_start
+
+
+def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=None):
+    """The policy at the current step without advancing: (logits (B,6), values (B,C), memory_out, k, v,
+    seg_start). Used for acting and for the bootstrap value at the end of an update window."""
+    if pos_table is None:
+        pos_table = policy.model.apply(variables, method=ActorCritic.position_table)
+    seg = _segment(policy, agent)
+    out = policy.model.apply(variables, policy_input(env_state, agent), agent.cache, pos_table, agent.t, seg,
+                             method=ActorCritic.step)
+    return (*out, seg)
+
+
+def _write_cache(cache: KVCache, t, k, v) -> KVCache:
+    slot = t % cache.slot_time.shape[0]
+    return KVCache(
+        keys=cache.keys.at[:, :, slot].set(k),
+        values=cache.values.at[:, :, slot].set(v),
+        slot_time=cache.slot_time.at[slot].set(t),
+    )
+
+
+def collect(
+    policy: Policy | None,
+    variables,
+    env: envs_lib.LifetimeEnv,
+    rulesets,
+    env_state: envs_lib.EnvState,
+    agent: AgentState,
+    key: jax.Array,
+    num_steps: int,
+    goals: jax.Array | None = None,
+    record_states: bool = False,
+):
+    """Run B environments for num_steps steps.
+
+    policy/variables: the acting network; policy=None acts uniformly at random (no network).
+    rulesets: batched xminigrid RuleSet (or None for MiniGrid); goals: (B, goal_dim) for self_goal mode.
+    Returns (env_state, agent, Transition with leading (num_steps, B)).
+    """
+    num_envs = agent.prev_action.shape[0]
+    net = policy.net if policy is not None else None
+    pos_table = None if policy is None else policy.model.apply(variables, method=ActorCritic.position_table)
+    step_env = jax.vmap(env.step, in_axes=(0 if rulesets is not None else None, 0, 0, 0 if goals is not None else None))
+
+    def body(carry, k):
+        env_state, agent = carry
+        s = env_state.timestep.state
+        if policy is None:
+            action = jax.random.randint(k, (num_envs,), 0, 6)
+            logp = jnp.full((num_envs,), -jnp.log(6.0))
+            value = jnp.zeros((num_envs, 1))
+            seg = agent.seg_start
+            mem = jnp.zeros((num_envs, 1, 1))
+            new_cache = agent.cache
+        else:
+            logits, value, mem, k_new, v_new, seg = forward(policy, variables, env_state, agent, pos_table)
+            action = jax.random.categorical(k, logits)
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], axis=1)[:, 0]
+            new_cache = _write_cache(agent.cache, agent.t, k_new, v_new)
+        inputs = policy_input(env_state, agent)
+        new_env = step_env(rulesets, env_state, action, goals)
+        ts = new_env.timestep
+        tr = Transition(
+            inputs=inputs,
+            action=action,
+            logp=logp,
+            value=value,
+            reward=ts.reward,
+            done=ts.last(),
+            success=ts.reward > 0,
+            seg_start=seg,
+            times=agent.t,
+            memory_out=mem,
+            grid=s.grid if record_states else jnp.zeros((num_envs, 0), jnp.uint8),
+            agent_pos=s.agent.position if record_states else jnp.zeros((num_envs, 0), jnp.int32),
+        )
+        new_agent = agent.replace(
+            cache=new_cache,
+            t=agent.t + 1,
+            seg_start=seg,
+            prev_action=action.astype(jnp.int32),
+            prev_reward=ts.reward.astype(jnp.float32),
+            new_episode=ts.last(),
+        )
+        return (new_env, new_agent), tr
+
+    del net
+    (env_state, agent), traj = jax.lax.scan(body, (env_state, agent), jax.random.split(key, num_steps))
+    return env_state, agent, traj
+
+
+def bootstrap_value(policy: Policy, variables, env_state, agent: AgentState) -> jax.Array:
+    """V of the next (not yet acted on) input: (B, C)."""
+    return forward(policy, variables, env_state, agent)[1]
+
+
+def next_window(window: jax.Array, traj_memory: jax.Array) -> jax.Array:
+    """The memory_len per-layer inputs preceding the next update window.
+
+    window: (B, M, L, E) inputs before the window just collected; traj_memory: (T, B, L, E)."""
+    M = window.shape[1]
+    full = jnp.concatenate([window, jnp.swapaxes(traj_memory, 0, 1)], axis=1)
+    return full[:, -M:]
+
+
+def empty_window(net: NetworkConfig, num_envs: int) -> jax.Array:
+    return jnp.zeros((num_envs, net.memory_len, net.num_layers, net.hidden))
