@@ -81,7 +81,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
         state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
         if metrics_path.exists():
-            rows = pd.read_parquet(metrics_path).query("batch < @step").to_dict("records")
+            rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
         log(f"resuming {out} from batch {step}/{cfg.num_batches}")
 
     chunk_fn = jax.jit(trainers.make_batch_fn(cfg))

@@ -15,6 +15,7 @@ under vmap, where a regenerating reset would run on every step).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,12 @@ from xminigrid.core.rules import check_rule
 from xminigrid.types import StepType, TimeStep
 
 from ulee_core import goal_mappings
+
+# xminigrid imports environment modules lazily inside `make`. Their module-level jnp constants would become
+# leaked tracers if that first import happened while tracing a jitted function, so import them all now.
+for _mod in ("xland", "minigrid.blockedunlockpickup", "minigrid.doorkey", "minigrid.empty", "minigrid.fourrooms",
+             "minigrid.lockedroom", "minigrid.memory", "minigrid.unlock", "minigrid.unlockpickup"):
+    importlib.import_module(f"xminigrid.envs.{_mod}")
 
 REWARD_MODES = ("extrinsic", "no_goal", "self_goal")
 EPISODE_MAX_STEPS = 256  # the paper's horizon for 13x13 XLand grids (xminigrid's default would be 507)

@@ -1,0 +1,52 @@
+"""Training throughput: policy steps/s of one full batch (collect + PPO updates), with the paper network.
+
+Also measures random-policy environment steps/s with the same number of environments in the same run, so the
+ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z>.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+import jax  # noqa: E402
+
+from common import peak_rss_gib  # noqa: E402
+from env_steps import measure  # noqa: E402
+from ulee_core import config as config_lib, driver, trainers  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--method", default="rl2", choices=list(config_lib.METHODS))
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--lifetime", type=int, default=5120)
+    ap.add_argument("--benchmark", default="4rooms-small")
+    ap.add_argument("--preset", default="cpu")
+    args = ap.parse_args()
+
+    cfg = config_lib.preset(args.method, args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
+                            lifetime=args.lifetime, benchmark=args.benchmark,
+                            total_steps=2 * args.num_envs * args.lifetime)
+    train_bench, eval_bench = driver.load_splits(cfg)
+    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
+    fn = jax.jit(trainers.make_batch_fn(cfg))
+    t0 = time.perf_counter()
+    compiled = fn.lower(state, train_bench).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = jax.block_until_ready(compiled(state, train_bench))  # warm-up batch
+    t0 = time.perf_counter()
+    state, m = jax.block_until_ready(compiled(state, train_bench))
+    dt = time.perf_counter() - t0
+    sps = cfg.steps_per_batch / dt
+    env_sps, _ = measure(args.benchmark, args.num_envs, train_bench)
+    print(f"{args.method} on {jax.devices()[0].device_kind}: {args.num_envs} envs x {args.lifetime}-step lifetimes, "
+          f"{cfg.updates_per_batch} PPO updates/batch, network hidden={cfg.network.hidden} M={cfg.network.memory_len}")
+    print(f"batch of {cfg.steps_per_batch:,} steps in {dt:.1f}s; random-policy env steps/s at {args.num_envs} envs: "
+          f"{env_sps:,.0f}; training/env ratio = {sps / env_sps:.3f}")
+    print(f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f}")
+
+
+if __name__ == "__main__":
+    main()

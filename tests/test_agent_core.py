@@ -1,0 +1,156 @@
+"""Networks, the rollout mechanism and PPO: counts, exact recomputation, GAE, the loss, a probe task."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+from xminigrid.types import TimeStep
+
+from ulee_core import envs, networks as N, ppo, rollout as R
+from ulee_core.config import TINY_NET
+
+
+def test_parameter_counts_match_the_authors():
+    # reference: ulee-authors-code.md §3.5 (flax init of the authors' networks)
+    meta = N.init_params(N.NetworkConfig(), jax.random.key(0))
+    assert N.count_params(meta["params"]) == 1_704_103
+    std = N.init_params(N.NetworkConfig(encoder="standard"), jax.random.key(0))
+    assert N.count_params(std["params"]) == 1_708_823
+    rnd = N.init_params(N.NetworkConfig(encoder="standard", num_critics=2), jax.random.key(0))
+    assert N.count_params(rnd["params"]) == 1_824_280
+    swapped = N.init_params(N.NetworkConfig(gate2_order="authors"), jax.random.key(0))
+    assert N.count_params(swapped["params"]) == 1_704_103
+
+
+def test_gate_order_switch_changes_the_function():
+    x = N.dummy_input((1, 3)).replace(obs=jnp.ones((1, 3, 5, 5, 2), jnp.uint8))
+    cfg_a, cfg_b = TINY_NET, N.NetworkConfig(**{**TINY_NET.__dict__, "gate2_order": "authors"})
+    v = N.init_params(cfg_a, jax.random.key(0))
+    la, _ = N.ActorCritic(cfg_a).apply(v, x)
+    lb, _ = N.ActorCritic(cfg_b).apply(v, x)
+    assert not np.allclose(la, lb)
+    with pytest.raises(ValueError, match="allowed values"):
+        N.NetworkConfig(gate2_order="sideways")
+
+
+def test_attention_mask_rule():
+    # query at t=5, window 3, segment from 4: keys 4 and 5 visible, 2-3 outside the segment, 6 in the future
+    key_time = jnp.arange(8)
+    m = N.attention_mask(5, 4, key_time, 3)
+    assert np.flatnonzero(np.asarray(m)).tolist() == [4, 5]
+    m = N.attention_mask(5, 0, key_time, 3)
+    assert np.flatnonzero(np.asarray(m)).tolist() == [2, 3, 4, 5]
+
+
+@pytest.mark.parametrize("mode", ["lifetime", "episodic"])
+def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
+    # episodes of 11 steps, memory 16, windows of 24 steps in chunks of 8: crosses episode and window bounds
+    env = envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
+    B, T, ch = 4, 24, 8
+    rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B)
+    pol = R.Policy(TINY_NET, mode)
+    var = N.init_params(TINY_NET, jax.random.key(1))
+    es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(2), B))
+    ag, window = R.init_agent(TINY_NET, B), R.empty_window(TINY_NET, B)
+    collect = jax.jit(lambda es, ag, k: R.collect(pol, var, env, rs, es, ag, k, T))
+    worst, ends = 0.0, 0
+    for w in range(3):
+        es, ag, tr = collect(es, ag, jax.random.key(10 + w))
+        ends += int(tr.done.sum())
+        full = jnp.concatenate([window, jnp.swapaxes(tr.memory_out, 0, 1)], 1)
+        for c in range(T // ch):
+            sl = slice(c * ch, (c + 1) * ch)
+            x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
+            times = jnp.broadcast_to(tr.times[sl][None], (B, ch))
+            logits, values = pol.model.apply(var, x, full[:, c * ch: c * ch + 16], times,
+                                             jnp.swapaxes(tr.seg_start[sl], 0, 1), method=N.ActorCritic.sequence)
+            lp = jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)
+            worst = max(worst, float(jnp.abs(lp[..., 0] - jnp.swapaxes(tr.logp[sl], 0, 1)).max()),
+                        float(jnp.abs(values - jnp.swapaxes(tr.value[sl], 0, 1)).max()))
+        window = R.next_window(window, tr.memory_out)
+    assert ends > 0 and worst < 1e-5
+    if mode == "episodic":  # each episode's first step has its own segment start
+        starts = np.asarray(tr.seg_start)
+        assert len(np.unique(starts)) > 1
+
+
+def test_gae_matches_python_loop():
+    rng = np.random.default_rng(0)
+    T, B, g, lam = 7, 3, 0.99, 0.95
+    r, v = rng.normal(size=(T, B)).astype(np.float32), rng.normal(size=(T, B)).astype(np.float32)
+    d = rng.random((T, B)) < 0.3
+    last = rng.normal(size=B).astype(np.float32)
+    adv, tgt = ppo.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), g, lam)
+    ref = np.zeros((T, B))
+    for b in range(B):
+        a_next, v_next = 0.0, last[b]
+        for t in reversed(range(T)):
+            nt = 0.0 if d[t, b] else 1.0
+            delta = r[t, b] + g * v_next * nt - v[t, b]
+            a_next = delta + g * lam * nt * a_next
+            ref[t, b] = a_next
+            v_next = v[t, b]
+    np.testing.assert_allclose(adv, ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(tgt, ref + v, rtol=1e-5, atol=1e-5)
+
+
+def test_ppo_loss_hand_computed():
+    cfg = ppo.PPOConfig(ent_coef=0.01)
+    logits = jnp.log(jnp.array([[0.5, 0.5, 1e-9, 1e-9, 1e-9, 1e-9], [0.25, 0.75, 1e-9, 1e-9, 1e-9, 1e-9]]))
+    actions = jnp.array([0, 1])
+    old_logp = jnp.log(jnp.array([0.25, 0.75]))  # ratios 2.0 and 1.0
+    adv = jnp.array([1.0, -1.0])  # normalised: [1, -1] / std -> +-1 (std of [1,-1] is 1)
+    values, old_values, targets = jnp.array([[1.0], [0.0]]), jnp.array([[0.5], [0.0]]), jnp.array([[0.0], [1.0]])
+    info = ppo.ppo_loss(logits, values, actions, old_logp, old_values, adv, targets, cfg)
+    # actor: -mean(min(2*1, 1.2*1), min(1*-1, 1*-1)) = -mean(1.2, -1) = -0.1
+    assert float(info.actor) == pytest.approx(-0.1, abs=1e-5)
+    # value: clipped v = 0.5 + clip(0.5) -> 0.7; max((1-0)^2, 0.7^2)=1; second max(1, 1)=1 -> 0.5*mean = 0.5
+    assert float(info.value) == pytest.approx(0.5, abs=1e-5)
+    ent = -(2 * 0.5 * np.log(0.5) + 0.25 * np.log(0.25) + 0.75 * np.log(0.75)) / 2
+    assert float(info.entropy) == pytest.approx(ent, abs=1e-4)
+    assert float(info.total) == pytest.approx(-0.1 + 0.5 * 0.5 - 0.01 * ent, abs=1e-4)
+
+
+# ---- a probe task: one-step episodes, a cue in the observation names the rewarded action ------------------
+class _ProbeState(struct.PyTreeNode):
+    key: jax.Array
+    cue: jax.Array
+
+
+class ProbeEnv:
+    """Reward 1 iff the action equals 1 + cue; every episode lasts one step."""
+
+    def _ts(self, key, reward, last):
+        key, k = jax.random.split(key)
+        cue = jax.random.randint(k, (), 0, 2)
+        obs = jnp.zeros((5, 5, 2), jnp.uint8).at[:, :, 0].set(jnp.where(cue == 0, 3, 4).astype(jnp.uint8))
+        return TimeStep(state=_ProbeState(key=key, cue=cue), step_type=jnp.where(last, 2, 0).astype(jnp.uint8),
+                        reward=reward, discount=jnp.asarray(1.0), observation=obs)
+
+    def reset(self, ruleset, key):
+        ts = self._ts(key, jnp.asarray(0.0), False)
+        return envs.EnvState(timestep=ts, initial=ts)
+
+    def step(self, ruleset, state, action, goal=None):
+        s = state.timestep.state
+        reward = (action == 1 + s.cue).astype(jnp.float32)
+        return state.replace(timestep=self._ts(s.key, reward, True))
+
+
+def test_ppo_learns_probe_task():
+    from ulee_core import config as C, trainers
+
+    cfg = C.preset("ppo", "tiny", fixed_tasks=16, steps_per_update=16, lifetime=16,
+                   **{"ppo.lr": 1e-3, "ppo.num_minibatches": 2})
+    env = ProbeEnv()
+    pol = trainers.policy_of(cfg)
+    ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
+    carry = trainers.LifetimeCarry(rulesets=None, env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(
+        jax.random.key(1), 16)), agent=R.init_agent(cfg.network, 16), window=R.empty_window(cfg.network, 16))
+    run = jax.jit(lambda ts, c, k: trainers.run_updates(cfg, ts, c, k, 12, env=env))
+    rewards = []
+    for i in range(3):  # 3 x 12 updates x 16 steps x 16 envs ~ 9k steps
+        ts, carry, infos, stats = run(ts, carry, jax.random.key(100 + i))
+        rewards.append(float(stats["reward"]) / (12 * 16 * 16))
+    assert rewards[0] < 0.6 and rewards[-1] > 0.9, rewards

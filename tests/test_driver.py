@@ -1,0 +1,89 @@
+"""The driver: resume after SIGKILL gives the uninterrupted result; finished runs say so; errors are clear."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from ulee_core import config as C, driver
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _train(out, extra_env=None):
+    env = {**os.environ, **(extra_env or {})}
+    return subprocess.run([sys.executable, "-m", "ulee_core.train", "--method", "rl2", "--preset", "tiny",
+                           "--seed", "3", "--out", str(out), "--no-progress"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
+    a, b = tmp_path / "uninterrupted", tmp_path / "killed"
+    r = _train(a)
+    assert r.returncode == 0, r.stderr
+    r = _train(b, {"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
+    assert r.returncode == -signal.SIGKILL
+    assert not (b / "done.json").exists() and len(pd.read_parquet(b / "metrics.parquet")) == 1
+    r = _train(b)
+    assert r.returncode == 0, r.stderr
+    ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (a, b))
+    pd.testing.assert_frame_equal(ma, mb)
+    (_, sa), (_, sb) = driver.load_policy(a), driver.load_policy(b)
+    for x, y in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    r = _train(b)
+    assert r.returncode == 0 and "already finished" in r.stdout
+
+
+def test_config_errors_name_the_field(tmp_path):
+    with pytest.raises(ValueError, match="unknown field 'lr'.*allowed values"):
+        C.preset("rl2", "tiny", lr=1e-3)
+    with pytest.raises(ValueError, match="unknown preset"):
+        C.preset("rl2", "huge")
+    with pytest.raises(ValueError, match="TrainConfig.method.*allowed values"):
+        C.TrainConfig(method="dqn")
+    with pytest.raises(ValueError, match="lifetime"):
+        C.preset("rl2", "tiny", lifetime=50)
+    assert C.preset("rl2", "tiny", **{"ppo.lr": "1e-3"}).ppo.lr == 1e-3
+
+
+def test_paper_preset_values():
+    cfg = C.preset("rl2", "paper")
+    assert (cfg.num_envs, cfg.lifetime, cfg.steps_per_update, cfg.updates_per_batch) == (2048, 5120, 256, 20)
+    assert cfg.num_batches == 477 and cfg.ppo.num_minibatches == 16 and cfg.ppo.ent_coef == 0.005
+    assert cfg.network.memory_len == 128 and cfg.ppo.chunk_len == 64
+
+
+def test_different_config_in_same_dir_is_refused(tmp_path):
+    cfg = C.preset("rl2", "tiny")
+    (tmp_path / "config.json").write_text('{"method": "ppo"}')
+    with pytest.raises(ValueError, match="different config"):
+        driver.train(cfg, tmp_path, progress=False)
+
+
+def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
+    from ulee_core import trainers
+
+    cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
+    real = trainers.make_batch_fn
+
+    def poisoned(cfg_):
+        fn = real(cfg_)
+
+        def chunk(state, bench):
+            s, m = fn(state, bench)
+            bad = state.batch >= 1  # the second batch "diverges"
+            m = dict(m, loss=jax.numpy.where(bad, jax.numpy.nan, m["loss"]))
+            return s, m
+        return chunk
+
+    monkeypatch.setattr(trainers, "make_batch_fn", poisoned)
+    with pytest.raises(driver.NonFiniteLossError, match="last good checkpoint"):
+        driver.train(cfg, tmp_path, progress=False)
+    assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()
