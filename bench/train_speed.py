@@ -28,14 +28,14 @@ def main():
 
     cfg = config_lib.preset(args.method, args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
                             lifetime=args.lifetime, benchmark=args.benchmark,
-                            total_steps=2 * args.num_envs * args.lifetime)
+                            total_steps=args.num_envs * args.lifetime)
     train_bench, eval_bench = driver.load_splits(cfg)
     state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     fn = jax.jit(trainers.make_batch_fn(cfg))
     t0 = time.perf_counter()
     compiled = fn.lower(state, train_bench).compile()
     compile_s = time.perf_counter() - t0
-    state, _ = jax.block_until_ready(compiled(state, train_bench))  # warm-up batch
+    # the executable is already compiled, so the first call measures steady-state work
     t0 = time.perf_counter()
     state, m = jax.block_until_ready(compiled(state, train_bench))
     dt = time.perf_counter() - t0

@@ -139,7 +139,7 @@ def load_policy(out: str | os.PathLike):
         raise FileNotFoundError(f"no checkpoint in {out / 'checkpoints'}")
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(abstract))
-    return cfg, state
+    return cfg, state.policy
 
 
 def _bar(total, initial, enabled):
