@@ -87,3 +87,20 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
     with pytest.raises(driver.NonFiniteLossError, match="last good checkpoint"):
         driver.train(cfg, tmp_path, progress=False)
     assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()
+
+
+def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
+    from ulee_core import benchmarks, trainers
+
+    cfg = C.preset("ppo", "tiny", total_steps=4 * 64 * 2)
+    metrics = driver.train(cfg, tmp_path, progress=False)
+    assert len(metrics) == 2 and metrics.train_steps.tolist() == [256, 512]
+    # the fixed tasks come from mu_eval of the run's split, identically for the same seed
+    train_b, eval_b = driver.load_splits(cfg)
+    s1 = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
+    s2 = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
+    g1 = np.asarray(s1.carry.rulesets.goal)
+    np.testing.assert_array_equal(g1, np.asarray(s2.carry.rulesets.goal))
+    eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}
+    tiles = np.asarray(s1.carry.rulesets.init_tiles).reshape(cfg.fixed_tasks, -1)
+    assert all(bytes(r) in eval_rows for r in tiles)
