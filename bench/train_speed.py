@@ -24,11 +24,15 @@ def main():
     ap.add_argument("--lifetime", type=int, default=5120)
     ap.add_argument("--benchmark", default="4rooms-small")
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--minibatches", type=int, default=None,
+                    help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the cpu preset)")
     args = ap.parse_args()
+    args.minibatches = args.minibatches or max(1, args.num_envs // 16)
 
     cfg = config_lib.preset(args.method, args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
                             lifetime=args.lifetime, benchmark=args.benchmark,
-                            total_steps=args.num_envs * args.lifetime)
+                            total_steps=args.num_envs * args.lifetime,
+                            **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}))
     train_bench, eval_bench = driver.load_splits(cfg)
     state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     fn = jax.jit(trainers.make_batch_fn(cfg))
