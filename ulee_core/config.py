@@ -74,9 +74,6 @@ class TrainConfig:
         if envs % self.ppo.num_minibatches:
             raise ValueError(f"{'fixed_tasks' if self.method == 'ppo' else 'num_envs'}={envs} must be a multiple "
                              f"of ppo.num_minibatches={self.ppo.num_minibatches}")
-        want = "lifetime" if self.method == "rl2" else "episodic"
-        if self.memory_mode != want:
-            raise ValueError("internal: memory mode mismatch")
 
     @property
     def memory_mode(self) -> str:

@@ -10,6 +10,7 @@ Run directory layout (`out`):
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -59,10 +60,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     cfg_path = out / "config.json"
     cfg_dict = cfg.to_dict()
     if cfg_path.exists():
-        import json
-
         saved = json.loads(cfg_path.read_text())
-        if saved != json.loads(__import__("json").dumps(cfg_dict, default=str)):
+        if saved != json.loads(json.dumps(cfg_dict, default=str)):
             diff = sorted(k for k in set(saved) | set(cfg_dict) if saved.get(k) != cfg_dict.get(k))
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
     else:
@@ -129,8 +128,6 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
 def load_policy(out: str | os.PathLike):
     """(config, policy TrainState) of the latest checkpoint in a run directory."""
     out = Path(out)
-    import json
-
     cfg = config_lib.from_dict(json.loads((out / "config.json").read_text()))
     train_bench, eval_bench = load_splits(cfg)
     state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))

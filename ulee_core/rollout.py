@@ -144,7 +144,6 @@ def collect(
     Returns (env_state, agent, Transition with leading (num_steps, B)).
     """
     num_envs = agent.prev_action.shape[0]
-    net = policy.net if policy is not None else None
     pos_table = None if policy is None else policy.model.apply(variables, method=ActorCritic.position_table)
     step_env = jax.vmap(env.step, in_axes=(0 if rulesets is not None else None, 0, 0, 0 if goals is not None else None))
 
@@ -190,7 +189,6 @@ def collect(
         )
         return (new_env, new_agent), tr
 
-    del net
     (env_state, agent), traj = jax.lax.scan(body, (env_state, agent), jax.random.split(key, num_steps))
     return env_state, agent, traj
 
