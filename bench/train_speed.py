@@ -1,5 +1,8 @@
 """Training throughput: policy steps/s of one full batch (collect + PPO updates), with the paper network.
 
+For ULEE the batch includes goal search (512 collect + 768 training steps per env), difficulty prediction and
+Difficulty Predictor training; policy steps/s counts the Pre-trained Policy's lifetime steps only, as the paper.
+
 Also measures random-policy environment steps/s with the same number of environments in the same run, so the
 ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z>.
 """
@@ -44,6 +47,9 @@ def main():
     state, m = jax.block_until_ready(compiled(state, train_bench))
     dt = time.perf_counter() - t0
     sps = cfg.steps_per_batch / dt
+    if cfg.method == "ulee":
+        print(f"ulee ({cfg.ulee.ablation}): all env steps incl. goal search {cfg.env_steps_per_batch:,} -> "
+              f"{cfg.env_steps_per_batch / dt:,.0f} env steps/s")
     env_sps, _ = measure(args.benchmark, args.num_envs, train_bench)
     print(f"{args.method} on {jax.devices()[0].device_kind}: {args.num_envs} envs x {args.lifetime}-step lifetimes, "
           f"{cfg.updates_per_batch} PPO updates/batch, network hidden={cfg.network.hidden} M={cfg.network.memory_len}")

@@ -148,9 +148,9 @@ def test_ppo_learns_probe_task():
     ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
     carry = trainers.LifetimeCarry(rulesets=None, env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(
         jax.random.key(1), 16)), agent=R.init_agent(cfg.network, 16), window=R.empty_window(cfg.network, 16))
-    run = jax.jit(lambda ts, c, k: trainers.run_updates(cfg, ts, c, k, 12, env=env))
+    run = jax.jit(lambda ts, c, k: trainers.run_updates(trainers.learner_of(cfg), ts, c, k, 12, env))
     rewards = []
     for i in range(3):  # 3 x 12 updates x 16 steps x 16 envs ~ 9k steps
-        ts, carry, infos, stats = run(ts, carry, jax.random.key(100 + i))
+        ts, carry, infos, stats, _ = run(ts, carry, jax.random.key(100 + i))
         rewards.append(float(stats["reward"]) / (12 * 16 * 16))
     assert rewards[0] < 0.6 and rewards[-1] > 0.9, rewards

@@ -1,7 +1,7 @@
 """Training configurations and the named presets.
 
 Presets:
-- `tiny`: seconds on a CPU; a toy network and 4 environments. For tests and notebook defaults.
+- `tiny`: seconds on a CPU; a toy network, 4 environments, 16-step episodes. For tests and notebook defaults.
 - `cpu`: the paper network and lifetimes on a 2-core machine: 64 environments per batch, small budgets.
 - `paper`: the paper's values unchanged (2048 environments x 5120-step lifetimes, 5e9 steps); one GPU.
 """
@@ -12,10 +12,83 @@ import dataclasses
 import typing
 
 from ulee_core.envs import BENCHMARKS
+from ulee_core.goal_mappings import MAPPINGS
 from ulee_core.networks import NetworkConfig
 from ulee_core.ppo import PPOConfig
 
-METHODS = ("rl2", "ppo")
+METHODS = ("rl2", "ppo", "ulee")
+GOAL_SEARCH = ("adversarial", "random")
+GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights")
+DIFFICULTY = ("post_adaptation", "sed")
+
+
+@dataclasses.dataclass(frozen=True)
+class ULEEConfig:
+    """ULEE's goal curriculum (paper §3, Algorithm 1, Appendix "ULEE-specific hyperparameters")."""
+
+    goal_search: str = "adversarial"
+    """"adversarial" (a Goal-search Policy trained on predicted difficulty) or "random" (uniform actions)."""
+    sampling: str = "bounded"
+    """Goal selection among candidates: "bounded" (uniform over LB <= d_hat <= UB, else over all), "uniform",
+    "gaussian" (nearest d_hat to a N(mean, std) target) or "gaussian_weights" (weights N(d_hat; mean, std))."""
+    difficulty: str = "post_adaptation"
+    """Empirical difficulty: "post_adaptation" (last K episodes of the lifetime, Eq. 2) or "sed" (K extra
+    single episodes from fresh memory after the lifetime: the ULEE (SED) ablation)."""
+    search_episodes: int = 2
+    """Goal-search episodes per environment before the lifetime (k)."""
+    subsample: int = 15
+    """Every n-th visited state from t = 0 is a candidate (n)."""
+    lower_bound: float = 0.1
+    """LB of bounded sampling (inclusive)."""
+    upper_bound: float = 0.9
+    """UB of bounded sampling (inclusive)."""
+    gaussian_mean: float = 0.6
+    """Target difficulty mean of the Gaussian schemes."""
+    gaussian_std: float = 0.2
+    """Target difficulty std of the Gaussian schemes."""
+    success_episodes: int = 5
+    """K: episodes whose success rate defines the empirical difficulty."""
+    buffer_batches: int = 5
+    """Batches of (s_g, xi_M, d_tilde) triples kept in the Difficulty Predictor's FIFO buffer."""
+    predictor_lr: float = 1e-4
+    """Difficulty Predictor Adam learning rate (eps 1e-5, no gradient clipping)."""
+    predictor_epochs: int = 2
+    """Passes over the buffer per batch."""
+    predictor_minibatch: int = 256
+    """Buffer rows per Difficulty Predictor step (must divide buffer_batches * num_envs)."""
+    predictor_chunk: int = 2240
+    """(s0, state) pairs per Difficulty Predictor forward chunk (bounds memory of scoring and rewards)."""
+    predictor_hidden: int = 256
+    """Width of the predictor's two hidden layers."""
+    signed_difference: bool = True
+    """Feed s0 - s_g as a signed difference; False = the authors' uint8 difference that wraps (1 - 3 = 254)."""
+    search_updates: int = 3
+    """Goal-search Policy PPO updates per batch, one full episode each."""
+    search_ent_coef: float = 0.01
+    """Goal-search Policy entropy coefficient."""
+    search_reward_scale: float = 1.0 / 256
+    """r_gs = scale * d_hat(f(s_t), xi_M); the authors divide by 256 (Eq. 3 has no scale)."""
+
+    def __post_init__(self):
+        for name, allowed in (("goal_search", GOAL_SEARCH), ("sampling", GOAL_SAMPLING),
+                              ("difficulty", DIFFICULTY)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ULEEConfig.{name}={getattr(self, name)!r}; allowed values: {list(allowed)}")
+        for name in ("search_episodes", "subsample", "success_episodes", "buffer_batches", "predictor_epochs",
+                     "predictor_minibatch", "predictor_chunk", "predictor_hidden", "search_updates"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ULEEConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not 0.0 <= self.lower_bound <= self.upper_bound <= 1.0:
+            raise ValueError(f"ULEEConfig bounds must satisfy 0 <= lower_bound <= upper_bound <= 1, got "
+                             f"({self.lower_bound}, {self.upper_bound})")
+        if not self.gaussian_std > 0 or not self.predictor_lr > 0:
+            raise ValueError("ULEEConfig.gaussian_std and predictor_lr must be > 0")
+
+    @property
+    def ablation(self) -> str:
+        """The paper's name of this variant: "adversarial+bounded" is ULEE itself; "sed" marks ULEE (SED)."""
+        name = f"{self.goal_search}+{self.sampling}"
+        return name + "+sed" if self.difficulty == "sed" else name
 PRESETS = ("tiny", "cpu", "paper")
 
 
@@ -24,8 +97,8 @@ class TrainConfig:
     """One training run: method, data, budget and hyperparameters."""
 
     method: str = "rl2"
-    """"rl2" (meta-learner from scratch on fresh mu_train lifetimes) or "ppo" (episodic PPO from scratch on a
-    fixed set of tasks)."""
+    """"rl2" (meta-learner from scratch on fresh mu_train lifetimes), "ppo" (episodic PPO from scratch on a
+    fixed set of tasks) or "ulee" (unsupervised meta-learning on self-imposed goals in mu_unsup)."""
     preset: str = "paper"
     """Name of the preset these values came from (recorded in results)."""
     benchmark: str = "4rooms-small"
@@ -42,6 +115,10 @@ class TrainConfig:
     """Steps per environment per batch (a lifetime for meta-learners)."""
     steps_per_update: int = 256
     """Steps per environment between PPO updates."""
+    episode_steps: int = 256
+    """Episode horizon (max_steps) of the XLand benchmark: 256 in the paper; tiny uses 16."""
+    goal_mapping: str = "f_counts"
+    """Goal mapping f of self-imposed goals (and DIAYN's discriminator): "f_counts" or "f_grid"."""
     total_steps: int = 5_000_000_000
     """Training budget in environment steps (the number of batches is rounded to the nearest integer)."""
     batches_per_chunk: int = 1
@@ -52,6 +129,8 @@ class TrainConfig:
     """Policy architecture."""
     ppo: PPOConfig = PPOConfig()
     """PPO hyperparameters."""
+    ulee: ULEEConfig = ULEEConfig()
+    """ULEE's goal curriculum (method "ulee" only)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -60,8 +139,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.preset={self.preset!r}; allowed values: {list(PRESETS)}")
         if self.benchmark not in BENCHMARKS:
             raise ValueError(f"TrainConfig.benchmark={self.benchmark!r}; allowed values: {sorted(BENCHMARKS)}")
+        if self.goal_mapping not in MAPPINGS:
+            raise ValueError(f"TrainConfig.goal_mapping={self.goal_mapping!r}; allowed values: {list(MAPPINGS)}")
         for name in ("num_envs", "lifetime", "steps_per_update", "total_steps", "batches_per_chunk",
-                     "num_rulesets", "fixed_tasks"):
+                     "num_rulesets", "fixed_tasks", "episode_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if self.lifetime % self.steps_per_update:
@@ -74,10 +155,18 @@ class TrainConfig:
         if envs % self.ppo.num_minibatches:
             raise ValueError(f"{'fixed_tasks' if self.method == 'ppo' else 'num_envs'}={envs} must be a multiple "
                              f"of ppo.num_minibatches={self.ppo.num_minibatches}")
+        if self.method == "ulee":
+            u = self.ulee
+            if (u.buffer_batches * self.num_envs) % u.predictor_minibatch:
+                raise ValueError(f"ulee.predictor_minibatch={u.predictor_minibatch} must divide the buffer "
+                                 f"capacity ulee.buffer_batches * num_envs = {u.buffer_batches * self.num_envs}")
+            if self.episode_steps % min(self.ppo.chunk_len, self.episode_steps):
+                raise ValueError(f"episode_steps={self.episode_steps} must be a multiple of ppo.chunk_len="
+                                 f"{self.ppo.chunk_len} (one goal-search update is one episode)")
 
     @property
     def memory_mode(self) -> str:
-        return "lifetime" if self.method == "rl2" else "episodic"
+        return "lifetime" if self.method in ("rl2", "ulee") else "episodic"
 
     @property
     def resolved_split_seed(self) -> int:
@@ -96,6 +185,17 @@ class TrainConfig:
         return max(1, round(self.total_steps / self.steps_per_batch))
 
     @property
+    def env_steps_per_batch(self) -> int:
+        """All environment steps of a batch, including ULEE's goal search (512 + 768 per env at paper size) but
+        not SED's extra episodes (excluded, as in the paper)."""
+        if self.method != "ulee":
+            return self.steps_per_batch
+        u = self.ulee
+        search = u.search_episodes * self.episode_steps
+        search += u.search_updates * self.episode_steps if u.goal_search == "adversarial" else 0
+        return self.num_envs * (self.lifetime + search)
+
+    @property
     def updates_per_batch(self) -> int:
         return self.lifetime // self.steps_per_update
 
@@ -110,18 +210,20 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     """A TrainConfig for a method at a named preset, with field overrides (nested: "ppo.lr", "network.hidden")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; allowed values: {list(PRESETS)}")
-    ent = {"rl2": 0.005, "ppo": 0.005}
+    ent = {"rl2": 0.005, "ppo": 0.005, "ulee": 0.005}
     if method not in ent:
         raise ValueError(f"unknown method {method!r}; allowed values: {list(METHODS)}")
     base: dict = dict(method=method, preset=name)
     if name == "tiny":
         base.update(num_rulesets=4000, num_envs=4, lifetime=64, steps_per_update=32, total_steps=4 * 64 * 3,
-                    fixed_tasks=4, network=TINY_NET,
-                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16))
+                    episode_steps=16, fixed_tasks=4, network=TINY_NET,
+                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
+                    ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64))
     elif name == "cpu":
         base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=256,
                     total_steps=64 * 5120 * 10, fixed_tasks=64,
-                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4))
+                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
+                    ulee=ULEEConfig(predictor_minibatch=64))
     else:
         base.update(ppo=PPOConfig(ent_coef=ent[method]))
     return apply_overrides(TrainConfig(**base), overrides)
@@ -165,4 +267,6 @@ def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     d["network"] = NetworkConfig(**d["network"])
     d["ppo"] = PPOConfig(**d["ppo"])
+    if "ulee" in d:
+        d["ulee"] = ULEEConfig(**d["ulee"])
     return TrainConfig(**d)

@@ -53,6 +53,17 @@ class NonFiniteLossError(FloatingPointError):
     pass
 
 
+_CHUNK_FNS: dict = {}
+
+
+def _chunk_fn(cfg: TrainConfig):
+    """The jitted chunk of a config, shared by every run of that config in this process (one compile)."""
+    key = (trainers.make_batch_fn, cfg)
+    if key not in _CHUNK_FNS:
+        _CHUNK_FNS[key] = jax.jit(trainers.make_batch_fn(cfg))
+    return _CHUNK_FNS[key]
+
+
 def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print) -> pd.DataFrame:
     """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics."""
     out = Path(out)
@@ -72,7 +83,9 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         return pd.read_parquet(metrics_path)
 
     train_bench, eval_bench = load_splits(cfg)
-    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
+    # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
+    state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
+                           jax.devices()[0])
     mngr = _manager(out)
     rows: list[dict] = []
     if mngr.latest_step() is not None:
@@ -83,7 +96,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
             rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
         log(f"resuming {out} from batch {step}/{cfg.num_batches}")
 
-    chunk_fn = jax.jit(trainers.make_batch_fn(cfg))
+    chunk_fn = _chunk_fn(cfg)
     done = int(state.batch)
     total = cfg.num_batches
     bar = _bar(total, done, progress)
@@ -105,7 +118,8 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         state = new_state
         for i in range(cfg.batches_per_chunk):
             done += 1
-            rows.append(dict(batch=done, train_steps=done * cfg.steps_per_batch, chunk_seconds=dt,
+            rows.append(dict(batch=done, train_steps=done * cfg.steps_per_batch,
+                             env_steps=done * cfg.env_steps_per_batch, chunk_seconds=dt,
                              **{k: float(v[i]) for k, v in m.items()}))
         io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
         mngr.save(done, args=ocp.args.StandardSave(state))

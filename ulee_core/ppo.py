@@ -8,6 +8,7 @@ cached per-layer inputs (constants), so gradients flow through at most chunk_len
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.struct as struct
@@ -72,14 +73,19 @@ class AgentTrainState(TrainState):
         return v
 
 
+@functools.lru_cache(maxsize=None)
 def make_optimizer(cfg: PPOConfig):
+    """One optimiser object per config: TrainStates built from equal configs then have equal pytree metadata,
+    so a jitted function compiled for one run is reused by the next (tests, notebooks)."""
     return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                        optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr, eps=cfg.adam_eps))
 
 
 def create_train_state(policy: Policy, variables, cfg: PPOConfig) -> AgentTrainState:
-    return AgentTrainState.create(apply_fn=policy.model.apply, params=variables["params"], tx=make_optimizer(cfg),
-                                  constants=variables.get("constants"))
+    # apply_fn is unused (the policy's methods are called explicitly); None keeps the metadata comparable
+    # a strong int32 step, as it comes back from a checkpoint: fresh and resumed states then hit one compile
+    return AgentTrainState.create(apply_fn=None, params=variables["params"], tx=make_optimizer(cfg),
+                                  constants=variables.get("constants")).replace(step=jnp.zeros((), jnp.int32))
 
 
 def gae(rewards, values, dones, last_value, gamma: float, lam: float):

@@ -136,11 +136,14 @@ def collect(
     num_steps: int,
     goals: jax.Array | None = None,
     record_states: bool = False,
+    record_memory: bool = True,
 ):
     """Run B environments for num_steps steps.
 
     policy/variables: the acting network; policy=None acts uniformly at random (no network).
     rulesets: batched xminigrid RuleSet (or None for MiniGrid); goals: (B, goal_dim) for self_goal mode.
+    record_states: keep the pre-action full states (goal search, DIAYN); record_memory=False drops the per-layer
+    inputs (B, L, E) per step that only training needs (1.6 GB for 512 steps x 2048 envs at paper size).
     Returns (env_state, agent, Transition with leading (num_steps, B)).
     """
     num_envs = agent.prev_action.shape[0]
@@ -175,7 +178,7 @@ def collect(
             success=ts.reward > 0,
             seg_start=seg,
             times=agent.t,
-            memory_out=mem,
+            memory_out=mem if record_memory else jnp.zeros((num_envs, 0, 0)),
             grid=s.grid if record_states else jnp.zeros((num_envs, 0), jnp.uint8),
             agent_pos=s.agent.position if record_states else jnp.zeros((num_envs, 0), jnp.int32),
         )

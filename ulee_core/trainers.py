@@ -10,15 +10,18 @@ Both go through rollout.collect and ppo.update.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from ulee_core import envs as envs_lib
 from ulee_core import networks, ppo, rollout
+from ulee_core.networks import NetworkConfig
 from ulee_core.config import TrainConfig
 from ulee_core.envs import EnvState
-from ulee_core.ppo import AgentTrainState
+from ulee_core.ppo import AgentTrainState, PPOConfig
 from ulee_core.rollout import AgentState
 
 
@@ -44,19 +47,25 @@ def policy_of(cfg: TrainConfig) -> rollout.Policy:
     return rollout.Policy(cfg.network, cfg.memory_mode)
 
 
-def env_of(cfg: TrainConfig) -> envs_lib.LifetimeEnv:
-    return envs_lib.LifetimeEnv.xland(cfg.benchmark, "extrinsic")
+def env_of(cfg: TrainConfig, mode: str = "extrinsic") -> envs_lib.LifetimeEnv:
+    """The run's benchmark environment in a reward mode (goal mapping and horizon from the config)."""
+    return envs_lib.LifetimeEnv.xland(cfg.benchmark, mode, cfg.goal_mapping, max_steps=cfg.episode_steps)
+
+
+def new_lifetimes(net: NetworkConfig, env: envs_lib.LifetimeEnv, rulesets, reset_keys) -> LifetimeCarry:
+    """Fresh lifetimes: s0 from one key per environment (reset_keys (B,)), zero memory."""
+    n = reset_keys.shape[0]
+    return LifetimeCarry(
+        rulesets=rulesets,
+        env=jax.vmap(env.reset)(rulesets, reset_keys),
+        agent=rollout.init_agent(net, n),
+        window=rollout.empty_window(net, n),
+    )
 
 
 def start_lifetimes(cfg: TrainConfig, rulesets, key) -> LifetimeCarry:
-    env = env_of(cfg)
     n = jax.tree.leaves(rulesets)[0].shape[0]
-    return LifetimeCarry(
-        rulesets=rulesets,
-        env=jax.vmap(env.reset)(rulesets, jax.random.split(key, n)),
-        agent=rollout.init_agent(cfg.network, n),
-        window=rollout.empty_window(cfg.network, n),
-    )
+    return new_lifetimes(cfg.network, env_of(cfg), rulesets, jax.random.split(key, n))
 
 
 def fixed_tasks(cfg: TrainConfig, eval_bench, key):
@@ -64,7 +73,12 @@ def fixed_tasks(cfg: TrainConfig, eval_bench, key):
     return envs_lib.sample_rulesets(eval_bench, key, cfg.fixed_tasks)
 
 
-def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array) -> TrainerState:
+def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array):
+    """The initial state of any method's run (a TrainerState, or ulee.ULEEState)."""
+    if cfg.method == "ulee":
+        from ulee_core import ulee
+
+        return ulee.init_state(cfg, key)
     k_net, k_tasks, k_reset, k_run = jax.random.split(key, 4)
     policy = policy_of(cfg)
     ts = ppo.create_train_state(policy, networks.init_params(cfg.network, k_net), cfg.ppo)
@@ -75,32 +89,67 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array) -> Tra
     return TrainerState(policy=ts, rng=jax.random.key_data(k_run), batch=jnp.asarray(0, jnp.int32), carry=carry)
 
 
-def run_updates(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, key, num_updates: int,
-                env=None, goals=None):
-    """num_updates x (collect steps_per_update steps, then one PPO update). Shared by every trainer."""
-    policy = policy_of(cfg)
-    env = env or env_of(cfg)
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """What a PPO loop trains: the policy (with its memory mode), its PPO hyperparameters and update window."""
+
+    policy: rollout.Policy
+    """Network and memory mode."""
+    ppo: PPOConfig
+    """PPO hyperparameters."""
+    steps_per_update: int
+    """Steps per environment collected before each update."""
+
+
+def learner_of(cfg: TrainConfig) -> Learner:
+    return Learner(policy_of(cfg), cfg.ppo, cfg.steps_per_update)
+
+
+def run_updates(learner: Learner, ts: AgentTrainState, carry: LifetimeCarry, key, num_updates: int,
+                env: envs_lib.LifetimeEnv, goals=None, reward_fn=None, observe=None, aux=None):
+    """num_updates x (collect steps_per_update steps, then one PPO update). Shared by every trainer.
+
+    goals: (B, goal_dim) for self_goal environments. reward_fn(Transition) -> (T, B) replaces the environment
+    reward (goal search: predicted difficulty of the pre-action states, which are then recorded).
+    observe(aux, Transition) -> aux folds each window into a carried value (ULEE's success ring buffer).
+    Returns (ts, carry, per-update LossInfo, summed stats, aux)."""
+    policy = learner.policy
+    cfg = learner.ppo
 
     def body(c, k):
-        ts, carry = c
+        ts, carry, aux = c
         k_col, k_upd = jax.random.split(k)
         es, ag, tr = rollout.collect(policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k_col,
-                                     cfg.steps_per_update, goals=goals)
+                                     learner.steps_per_update, goals=goals, record_states=reward_fn is not None)
+        if reward_fn is not None:
+            tr = tr.replace(reward=reward_fn(tr))
+        if observe is not None:
+            aux = observe(aux, tr)
         last_v = rollout.bootstrap_value(policy, ts.variables, es, ag)
         # meta-learners optimise the lifetime return: no episode cut inside the lifetime
         dones = jnp.zeros_like(tr.done) if policy.memory_mode == "lifetime" else tr.done
-        adv, tgt = ppo.gae(tr.reward, tr.value[..., 0], dones, last_v[:, 0], cfg.ppo.gamma, cfg.ppo.gae_lambda)
-        ts, info = ppo.update(policy, ts, tr, carry.window, adv, tgt[..., None], cfg.ppo, k_upd)
+        adv, tgt = ppo.gae(tr.reward, tr.value[..., 0], dones, last_v[:, 0], cfg.gamma, cfg.gae_lambda)
+        ts, info = ppo.update(policy, ts, tr, carry.window, adv, tgt[..., None], cfg, k_upd)
         carry = carry.replace(env=es, agent=ag, window=rollout.next_window(carry.window, tr.memory_out))
         stats = dict(reward=tr.reward.sum(), episodes=tr.done.sum(), successes=tr.success.sum())
-        return (ts, carry), (info, stats)
+        return (ts, carry, aux), (info, stats)
 
-    (ts, carry), (infos, stats) = jax.lax.scan(body, (ts, carry), jax.random.split(key, num_updates))
-    return ts, carry, infos, jax.tree.map(jnp.sum, stats)
+    (ts, carry, aux), (infos, stats) = jax.lax.scan(body, (ts, carry, aux), jax.random.split(key, num_updates))
+    return ts, carry, infos, jax.tree.map(jnp.sum, stats), aux
+
+
+def loss_metrics(infos) -> dict:
+    """Mean PPO diagnostics over the updates of a batch."""
+    return dict(loss=infos.total.mean(), actor_loss=infos.actor.mean(), value_loss=infos.value.mean(),
+                entropy=infos.entropy.mean(), approx_kl=infos.approx_kl.mean())
 
 
 def make_batch_fn(cfg: TrainConfig):
     """(state, train_bench) -> (state, metrics of each batch), running cfg.batches_per_chunk batches."""
+    if cfg.method == "ulee":
+        from ulee_core import ulee  # ulee builds on this module
+
+        return ulee.make_batch_fn(cfg)
 
     def one_batch(state: TrainerState, train_bench):
         key = jax.random.wrap_key_data(state.rng)
@@ -108,11 +157,11 @@ def make_batch_fn(cfg: TrainConfig):
         carry = state.carry
         if cfg.method == "rl2":
             carry = start_lifetimes(cfg, envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs), k_reset)
-        ts, carry, infos, stats = run_updates(cfg, state.policy, carry, k_upd, cfg.updates_per_batch)
+        ts, carry, infos, stats, _ = run_updates(learner_of(cfg), state.policy, carry, k_upd,
+                                                 cfg.updates_per_batch, env_of(cfg))
         episodes = jnp.maximum(stats["episodes"], 1)
         metrics = dict(
-            loss=infos.total.mean(), actor_loss=infos.actor.mean(), value_loss=infos.value.mean(),
-            entropy=infos.entropy.mean(), approx_kl=infos.approx_kl.mean(),
+            **loss_metrics(infos),
             episode_return=stats["reward"] / episodes, success_rate=stats["successes"] / episodes,
             episodes_per_env=stats["episodes"] / cfg.batch_envs,
         )

@@ -1,0 +1,255 @@
+"""ULEE's curriculum against independent expectations: hand-built sequences, plain-Python references and the
+paper's invariants; then one full batch per ablation at the tiny preset."""
+
+import collections
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from ulee_core import config as C, curriculum, difficulty_predictor as DP, driver, networks as N, rollout as R
+from ulee_core import trainers, ulee
+from ulee_core.curriculum import FullState
+
+
+# ---- candidates -------------------------------------------------------------------------------------------
+
+
+def test_candidates_35_per_env_and_include_s0(small_benchmark):
+    # the paper's sizes: 2 episodes x 256 steps, every 15th state from t = 0 -> t = 0, 15, ..., 510
+    cfg = C.preset("ulee", "tiny", episode_steps=256, num_envs=2, **{"ulee.subsample": 15,
+                                                                      "ulee.goal_search": "random",
+                                                                      "ulee.predictor_minibatch": 2})
+    envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(0))
+    cands = jax.jit(lambda e, k: ulee.search_goals(cfg, None, e, k))(envs, jax.random.key(1))
+    xi = ulee.initial_states(cfg, envs)
+    assert cands.grid.shape == (2, 35, 13, 13, 2) and cands.pos.shape == (2, 35, 2)
+    assert curriculum.num_candidates(512, 15) == 35 == len([t for t in range(512) if t % 15 == 0])
+    np.testing.assert_array_equal(cands.grid[:, 0], xi.grid)
+    np.testing.assert_array_equal(cands.pos[:, 0], xi.pos)
+    # candidate 2 is the state after 30 random actions: replay them by hand
+    env = trainers.env_of(cfg, "no_goal")
+    start = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(1), 512,
+                         record_states=True, record_memory=False)
+    np.testing.assert_array_equal(cands.grid[:, 2], tr.grid[30])
+    np.testing.assert_array_equal(cands.pos[:, 34], tr.agent_pos[510])
+
+
+# ---- goal selection ------------------------------------------------------------------------------------------
+
+
+def _draws(cfg, d_hat, n=4000):
+    keys = jax.random.split(jax.random.key(7), n)
+    return np.asarray(jax.jit(jax.vmap(lambda k: curriculum.sample_goals(cfg, d_hat, k)))(keys))  # (n, B)
+
+
+def test_bounded_sampling_stays_in_bounds_and_is_uniform():
+    cfg = C.ULEEConfig()
+    d_hat = jnp.asarray([[0.05, 0.1, 0.5, 0.9, 0.95, 0.99],  # valid: 1, 2, 3 (bounds inclusive)
+                         [0.0, 0.01, 0.95, 0.97, 0.99, 1.0]], jnp.float32)  # none valid -> uniform over all 6
+    picks = _draws(cfg, d_hat)
+    assert set(np.unique(picks[:, 0])) == {1, 2, 3}
+    n = len(picks)
+    for row, support in ((0, [1, 2, 3]), (1, range(6))):
+        freq = np.bincount(picks[:, row], minlength=6)[list(support)] / n
+        p = 1 / len(support)
+        # 5 standard errors of a binomial proportion
+        assert np.all(np.abs(freq - p) < 5 * np.sqrt(p * (1 - p) / n)), (row, freq)
+
+
+def test_uniform_and_gaussian_schemes():
+    d_hat = jnp.asarray([[0.0, 0.2, 0.6, 1.0]], jnp.float32)
+    uni = _draws(C.ULEEConfig(sampling="uniform"), d_hat)[:, 0]
+    assert np.all(np.abs(np.bincount(uni, minlength=4) / len(uni) - 0.25) < 0.04)
+    w = np.exp(-((np.asarray(d_hat[0]) - 0.6) ** 2) / (2 * 0.2 ** 2))
+    gw = _draws(C.ULEEConfig(sampling="gaussian_weights"), d_hat)[:, 0]
+    np.testing.assert_allclose(np.bincount(gw, minlength=4) / len(gw), w / w.sum(), atol=0.03)
+    # nearest to a N(0.6, 0.2) target: the midpoints 0.1, 0.4, 0.8 split the real line between candidates
+    import math
+
+    cdf = lambda x: 0.5 * (1 + math.erf((x - 0.6) / (0.2 * math.sqrt(2))))
+    expect = np.diff([0.0, cdf(0.1), cdf(0.4), cdf(0.8), 1.0])  # 0.006, 0.153, 0.683, 0.159
+    ga = _draws(C.ULEEConfig(sampling="gaussian"), d_hat)[:, 0]
+    np.testing.assert_allclose(np.bincount(ga, minlength=4) / len(ga), expect, atol=0.025)
+
+
+def test_take_picks_the_chosen_candidate():
+    states = FullState(grid=jnp.arange(2 * 3 * 2 * 2 * 2, dtype=jnp.uint8).reshape(2, 3, 2, 2, 2),
+                       pos=jnp.arange(12).reshape(2, 3, 2))
+    got = curriculum.take(states, jnp.asarray([2, 0]))
+    np.testing.assert_array_equal(got.grid, np.stack([states.grid[0, 2], states.grid[1, 0]]))
+    np.testing.assert_array_equal(got.pos, [[4, 5], [6, 7]])
+
+
+# ---- empirical difficulty ----------------------------------------------------------------------------------
+
+
+def test_success_ring_holds_last_k_completed_episodes():
+    rng = np.random.default_rng(0)
+    T, B, K = 40, 4, 5
+    done = rng.random((T, B)) < 0.3
+    done[:, 3] = False  # an env that never finishes an episode
+    done[:3, 2], done[3:, 2] = True, False  # fewer than K episodes
+    success = done & (rng.random((T, B)) < 0.5)
+    ring = curriculum.empty_ring(B, K)
+    # two windows folded in sequence equal one
+    ring = curriculum.record_episodes(ring, jnp.asarray(done[:17]), jnp.asarray(success[:17]))
+    ring = curriculum.record_episodes(ring, jnp.asarray(done[17:]), jnp.asarray(success[17:]))
+    d = np.asarray(curriculum.ring_difficulty(ring))
+    for b in range(B):
+        last = collections.deque(maxlen=K)
+        for t in range(T):
+            if done[t, b]:
+                last.append(float(success[t, b]))
+        expect = 1.0 - (np.mean(last) if last else 0.0)
+        assert d[b] == pytest.approx(expect), b
+        assert int(ring.count[b]) == done[:, b].sum()
+
+
+def test_first_episode_success():
+    #            env0: success at t=2   env1: truncation at t=3, then success   env2: nothing
+    done = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], bool)
+    success = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 1, 0]], bool)
+    np.testing.assert_array_equal(curriculum.first_episode_success(jnp.asarray(done), jnp.asarray(success)),
+                                  [True, False, False])
+
+
+# ---- Difficulty Predictor --------------------------------------------------------------------------------
+
+
+def test_predictor_size_and_difference_channel():
+    st = DP.create_state(DP.make_predictor(), jax.random.key(0), 1e-4)
+    assert N.count_params(st.params) == 503_393  # the authors' judge
+    a, b = jnp.asarray([[1, 5]], jnp.uint8), jnp.asarray([[3, 5]], jnp.uint8)
+    np.testing.assert_array_equal(DP.difference(a, b, signed=True), [[-2.0, 0.0]])
+    np.testing.assert_array_equal(DP.difference(a, b, signed=False), [[254.0, 0.0]])  # the authors' wrap
+
+
+def _states(n, fill):
+    return FullState(grid=jnp.full((n, 13, 13, 2), fill, jnp.uint8), pos=jnp.full((n, 2), fill % 13, jnp.int32))
+
+
+def test_goal_buffer_fifo_over_batches():
+    buf = DP.empty_buffer(6)  # capacity 3 batches of 2
+    for b in range(4):
+        buf = DP.push(buf, _states(2, b), _states(2, 10 + b), jnp.full(2, b, jnp.float32))
+        assert int(buf.size) == min(2 * (b + 1), 6)
+    np.testing.assert_array_equal(buf.target, [3, 3, 2, 2, 1, 1])  # newest first, batch 0 dropped
+    np.testing.assert_array_equal(buf.goal.grid[:, 0, 0, 0], [13, 13, 12, 12, 11, 11])
+    np.testing.assert_array_equal(buf.s0.pos[:, 0], [3, 3, 2, 2, 1, 1])
+
+
+def test_masked_loss_ignores_empty_rows():
+    pred = jnp.asarray([0.5, 0.2, 0.9, 0.1])
+    target = jnp.asarray([1.0, 0.0, 123.0, -7.0])
+    mask = jnp.asarray([True, True, False, False])
+    assert float(DP.masked_loss(pred, target, mask)) == pytest.approx((0.25 + 0.04) / 2)
+    assert float(DP.masked_loss(pred, target, jnp.zeros(4, bool))) == 0.0
+    # training on a half-empty buffer: whatever sits in the empty rows changes nothing
+    model = DP.make_predictor(hidden=16)
+    st = DP.create_state(model, jax.random.key(0), 1e-3)
+    buf = DP.push(DP.empty_buffer(8), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0]))
+    junk = buf.replace(target=buf.target.at[4:].set(99.0), goal=buf.goal.replace(grid=buf.goal.grid.at[4:].set(7)))
+    train = jax.jit(lambda s, b: DP.train(model, s, b, jax.random.key(1), 2, 4))
+    (s1, l1), (s2, l2) = train(st, buf), train(st, junk)
+    assert float(l1) == float(l2)
+    for x, y in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_predictor_chunked_equals_direct():
+    model = DP.make_predictor(hidden=16)
+    st = DP.create_state(model, jax.random.key(0), 1e-3)
+    rng = np.random.default_rng(1)
+    s0 = FullState(grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
+                   pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32))
+    g = FullState(grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
+                  pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32))
+    direct = model.apply({"params": st.params}, s0, g)
+    np.testing.assert_allclose(DP.predict(model, st.params, s0, g, chunk=3), direct, rtol=1e-5, atol=1e-6)
+
+
+def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
+    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
+    state = ulee.init_state(cfg, jax.random.key(0))
+    envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
+    xi = ulee.initial_states(cfg, envs)
+    env = trainers.env_of(cfg, "no_goal")
+    start = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(2), 16,
+                         record_states=True, record_memory=False)
+    r = ulee.search_rewards(cfg, state.predictor, xi, tr)
+    model = ulee.predictor_model(cfg)
+    assert r.shape == (16, 2)
+    for t in (0, 5, 15):
+        for b in range(2):
+            one = lambda x: x[None]
+            d = model.apply({"params": state.predictor.params}, jax.tree.map(one, FullState(xi.grid[b], xi.pos[b])),
+                            FullState(tr.grid[t, b][None], tr.agent_pos[t, b][None]))[0]
+            assert float(r[t, b]) == pytest.approx(float(d) / 256, rel=1e-5)
+
+
+def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
+    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.difficulty": "sed", "ulee.goal_search": "random",
+                                                  "ulee.predictor_minibatch": 2})
+    state = ulee.init_state(cfg, jax.random.key(0))
+    envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
+    xi = ulee.initial_states(cfg, envs)
+    trivial = jax.vmap(curriculum_goal(cfg))(xi.grid, xi.pos)  # f(s0): met on step 1 by a count-keeping action
+    impossible = jnp.zeros_like(trivial)  # no grid has zero cells
+    goals = jnp.stack([trivial[0], impossible[1]])
+    d = ulee.single_episode_difficulty(cfg, state.policy, envs, goals, jax.random.key(3))
+    # env 0: the goal can only fail if the first action changes the counts (pick-up/toggle) and the episode then
+    # never restores them; env 1 always fails -> difficulty exactly 1
+    assert float(d[1]) == 1.0
+    assert float(d[0]) <= 0.6
+
+
+def curriculum_goal(cfg):
+    from ulee_core import goal_mappings
+
+    return goal_mappings.get(cfg.goal_mapping)
+
+
+# ---- one batch per ablation, through the driver ---------------------------------------------------------------
+
+ABLATIONS = {
+    # every value of every switch appears at least once
+    "ulee": {},
+    "random+uniform+sed+f_grid": {"ulee.goal_search": "random", "ulee.sampling": "uniform",
+                                  "ulee.difficulty": "sed", "goal_mapping": "f_grid"},
+    "adversarial+gaussian+sed": {"ulee.sampling": "gaussian", "ulee.difficulty": "sed"},
+    "random+gaussian_weights+f_grid": {"ulee.goal_search": "random", "ulee.sampling": "gaussian_weights",
+                                       "goal_mapping": "f_grid"},
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_one_tiny_batch_per_ablation(name, tmp_path):
+    cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2, **ABLATIONS[name])
+    m = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
+    assert len(m) == 2 and np.all(np.isfinite(m.drop(columns=["chunk_seconds"]).to_numpy()))
+    assert list(m.train_steps) == [4 * 64, 2 * 4 * 64]
+    assert m.env_steps.iloc[0] == cfg.env_steps_per_batch
+    assert ((m.frac_goals_in_bounds >= 0) & (m.frac_goals_in_bounds <= 1)).all()
+    assert ("search_loss" in m) == (cfg.ulee.goal_search == "adversarial")
+    _, policy = driver.load_policy(tmp_path / name)
+    assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
+
+
+def test_ulee_resumes_from_checkpoint(tmp_path):
+    cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2)
+    a, b = tmp_path / "a", tmp_path / "b"
+    ma = driver.train(cfg, a, progress=False, log=lambda *_: None)
+    driver.train(cfg, b, progress=False, log=lambda *_: None)
+    # simulate a crash after batch 1: drop the last checkpoint and the done marker
+    import shutil
+
+    shutil.rmtree(b / "checkpoints" / "2")
+    (b / "done.json").unlink()
+    mb = driver.train(cfg, b, progress=False, log=lambda *_: None)
+    cols = [c for c in ma.columns if c != "chunk_seconds"]
+    pd.testing.assert_frame_equal(ma[cols], mb[cols])

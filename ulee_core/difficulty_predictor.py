@@ -1,0 +1,153 @@
+"""ULEE's Difficulty Predictor d_hat_phi(g, xi_M) (paper §3.2.3, Eq. 5) and its FIFO goal buffer B_g.
+
+Input: the full initial state s0 (= xi_M) and the goal state s_g, whatever the goal mapping (as the authors).
+Encoder (authors' layout, 68 channels on the 13x13 grid): one-hot agent-position planes of s0 and s_g, the
+difference s0.grid - s_g.grid (2 channels), and a shared tile/colour embedding of each state (2 x 32). A CNN
+(1x1 64, 2x2 32, 2x2 32, 2x2 64, 1x1 16) is flattened (1,600) and the raw agent positions appended (1,604);
+an MLP (256, 256, 1) with a sigmoid gives d_hat in (0, 1). 503,393 parameters at the default size.
+
+The authors compute the difference in uint8, which wraps (1 - 3 = 254); `signed` (default) uses a signed
+difference instead (docs/deviations.md).
+"""
+
+from __future__ import annotations
+
+import functools
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from flax.training.train_state import TrainState
+
+from ulee_core.curriculum import FullState
+from ulee_core.networks import TileEmbedding
+
+
+class DifficultyPredictor(nn.Module):
+    """(s0, s_g) -> predicted difficulty d_hat = 1 - predicted post-adaptation success rate."""
+
+    hidden: int = 256
+    embed_dim: int = 16
+    signed: bool = True
+
+    @nn.compact
+    def __call__(self, s0: FullState, goal: FullState) -> jax.Array:
+        """s0, goal: FullState with leading (N,) -> (N,) in (0, 1)."""
+        H, W = s0.grid.shape[-3:-1]
+
+        def plane(pos):  # one-hot agent position (N, H, W, 1)
+            return (jax.nn.one_hot(pos[..., 0], H)[..., :, None] * jax.nn.one_hot(pos[..., 1], W)[..., None, :]
+                    )[..., None]
+
+        diff = difference(s0.grid, goal.grid, self.signed)
+        embed = TileEmbedding(self.embed_dim)  # shared by both states
+        h = jnp.concatenate([plane(s0.pos), plane(goal.pos), diff, embed(s0.grid), embed(goal.grid)], axis=-1)
+        for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"),
+                             (16, 1, "SAME")):
+            h = nn.relu(nn.Conv(feat, (k, k), padding=pad)(h))
+        h = jnp.concatenate([h.reshape(h.shape[0], -1), s0.pos.astype(jnp.float32), goal.pos.astype(jnp.float32)],
+                            axis=-1)
+        for _ in range(2):
+            h = nn.relu(nn.Dense(self.hidden)(h))
+        # small last layer: initial predictions ~0.5 everywhere, so bounded sampling starts out uniform
+        out = nn.Dense(1, kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "truncated_normal"))(h)
+        return jax.nn.sigmoid(out[..., 0])
+
+
+def difference(s0_grid: jax.Array, goal_grid: jax.Array, signed: bool = True) -> jax.Array:
+    """The difference channels s0 - s_g as floats. grids: (..., H, W, 2) uint8.
+    signed=False reproduces the authors' uint8 arithmetic, where a negative difference wraps to 256 - |d|."""
+    if signed:
+        return s0_grid.astype(jnp.float32) - goal_grid.astype(jnp.float32)
+    return (s0_grid.astype(jnp.uint8) - goal_grid.astype(jnp.uint8)).astype(jnp.float32)
+
+
+def make_predictor(hidden: int = 256, signed: bool = True) -> DifficultyPredictor:
+    return DifficultyPredictor(hidden=hidden, signed=signed)
+
+
+def _dummy(n: int = 1, size: int = 13) -> FullState:
+    return FullState(grid=jnp.zeros((n, size, size, 2), jnp.uint8), pos=jnp.zeros((n, 2), jnp.int32))
+
+
+def create_state(model: DifficultyPredictor, key: jax.Array, lr: float, size: int = 13) -> TrainState:
+    """Parameters and Adam (eps 1e-5, no gradient clipping, as the authors)."""
+    params = model.init(key, _dummy(1, size), _dummy(1, size))["params"]
+    return TrainState.create(apply_fn=None, params=params, tx=_adam(lr)).replace(step=jnp.zeros((), jnp.int32))
+
+
+@functools.lru_cache(maxsize=None)
+def _adam(lr: float):
+    return optax.adam(lr, eps=1e-5)  # one object per lr: equal pytree metadata across runs, one compile
+
+
+def predict(model: DifficultyPredictor, params, s0: FullState, goal: FullState, chunk: int) -> jax.Array:
+    """d_hat of N (s0, goal) pairs in chunks of `chunk` pairs (the first activation is N x 13 x 13 x 68 floats).
+
+    s0, goal: FullState with leading (N,) -> (N,)."""
+    one = lambda pair: model.apply({"params": params}, *jax.tree.map(lambda x: x[None], pair))[0]
+    return jax.lax.map(one, (s0, goal), batch_size=chunk)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Buffer B_g and training (Eq. 5)
+# ------------------------------------------------------------------------------------------------------------
+
+
+class GoalBuffer(struct.PyTreeNode):
+    """FIFO over whole batches of (s_g, xi_M, d_tilde): the newest batch at the front, the oldest dropped."""
+
+    s0: FullState  # (capacity, ...)
+    goal: FullState  # (capacity, ...)
+    target: jax.Array  # (capacity,) float32 empirical difficulty d_tilde
+    size: jax.Array  # () int32 filled rows (the first `size` rows)
+
+
+def empty_buffer(capacity: int, size: int = 13) -> GoalBuffer:
+    return GoalBuffer(s0=_dummy(capacity, size), goal=_dummy(capacity, size),
+                      target=jnp.zeros(capacity, jnp.float32), size=jnp.asarray(0, jnp.int32))
+
+
+def push(buffer: GoalBuffer, s0: FullState, goal: FullState, target: jax.Array) -> GoalBuffer:
+    """Insert one batch (leading (N,)): roll every array by N and write the batch at the front."""
+    n = target.shape[0]
+    cap = buffer.target.shape[0]
+
+    def put(old, new):
+        return jnp.roll(old, n, axis=0).at[:n].set(new.astype(old.dtype))
+
+    return GoalBuffer(s0=jax.tree.map(put, buffer.s0, s0), goal=jax.tree.map(put, buffer.goal, goal),
+                      target=put(buffer.target, target), size=jnp.minimum(buffer.size + n, cap))
+
+
+def masked_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Eq. 5 over the filled rows only: sum(mask (d_hat - d_tilde)^2) / max(sum(mask), 1)."""
+    mask = mask.astype(jnp.float32)
+    return jnp.sum(mask * (pred - target) ** 2) / jnp.maximum(mask.sum(), 1.0)
+
+
+def train(model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key: jax.Array, epochs: int,
+          minibatch: int):
+    """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors).
+    Returns (state, mean minibatch loss)."""
+    cap = buffer.target.shape[0]
+    mask = jnp.arange(cap) < buffer.size
+
+    def loss_fn(params, idx):
+        rows = jax.tree.map(lambda x: x[idx], (buffer.s0, buffer.goal))
+        pred = model.apply({"params": params}, *rows)
+        return masked_loss(pred, buffer.target[idx], mask[idx])
+
+    grad_fn = jax.value_and_grad(loss_fn)
+
+    def one_step(st, idx):
+        loss, grads = grad_fn(st.params, idx)
+        return st.apply_gradients(grads=grads), loss
+
+    def epoch(st, k):
+        perm = jax.random.permutation(k, cap).reshape(cap // minibatch, minibatch)
+        return jax.lax.scan(one_step, st, perm)
+
+    state, losses = jax.lax.scan(epoch, state, jax.random.split(key, epochs))
+    return state, losses.mean()

@@ -1,0 +1,264 @@
+"""ULEE: one batch of environments, top to bottom as Algorithm 1 of the paper.
+
+    sample_environments      N environments from mu_unsup; one reset key each, shared by every phase (same s0)
+    search_goals             Goal-search Policy (or random actions) for k episodes; every n-th state a candidate
+    predict_difficulties     d_hat(g, xi_M) for every candidate (chunked)
+    select_goals             bounded / uniform / Gaussian sampling
+    live_lifetimes           the Pre-trained Policy lives `lifetime` steps under its goal, PPO every 256 steps,
+                             recording the outcome of every completed episode
+    empirical_difficulty     d_tilde: last K episodes (post-adaptation) or K memory-reset episodes (SED)
+    train_difficulty_predictor   push (s_g, xi_M, d_tilde) into B_g, 2 epochs of Eq. 5
+    train_goal_search        3 episodic PPO updates rewarded by the just-updated d_hat(f(s_t), xi_M) / 256
+
+Every rollout goes through rollout.collect and every policy update through trainers.run_updates.
+Reported training steps count the Pre-trained Policy's lifetime steps only (5120 per environment and batch);
+`TrainConfig.env_steps_per_batch` adds the goal search (512 + 768).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from flax.training.train_state import TrainState
+
+from ulee_core import curriculum, difficulty_predictor as dp_lib, envs as envs_lib, goal_mappings, networks, ppo
+from ulee_core import rollout, trainers
+from ulee_core.config import TrainConfig
+from ulee_core.curriculum import FullState
+from ulee_core.difficulty_predictor import GoalBuffer
+from ulee_core.ppo import AgentTrainState
+
+
+class ULEEState(struct.PyTreeNode):
+    """Everything a ULEE run carries between batches (checkpointed after every chunk)."""
+
+    policy: AgentTrainState
+    """Pre-trained Policy pi (meta-learner, lifetime memory): the only component evaluated."""
+    goal_search: AgentTrainState | None
+    """Goal-search Policy pi_gs (episodic memory); None with random goal search."""
+    predictor: TrainState
+    """Difficulty Predictor d_hat_phi."""
+    buffer: GoalBuffer
+    """B_g: the last buffer_batches batches of (s_g, xi_M, d_tilde)."""
+    rng: jax.Array  # (2,) uint32 raw key data
+    batch: jax.Array  # () int32 batches completed
+
+
+class EnvBatch(struct.PyTreeNode):
+    """A batch of training environments: rulesets and the reset key that fixes each one's s0."""
+
+    rulesets: object  # batched xminigrid RuleSet (B, ...)
+    reset_keys: jax.Array  # (B,) typed keys
+
+
+# ---- the parts of a ULEE run ---------------------------------------------------------------------------------
+
+
+def search_network(cfg: TrainConfig) -> networks.NetworkConfig:
+    """pi_gs: the standard (observation-only) encoder on the policy's architecture."""
+    return dataclasses.replace(cfg.network, encoder="standard")
+
+
+def pretrained_learner(cfg: TrainConfig) -> trainers.Learner:
+    return trainers.Learner(rollout.Policy(cfg.network, "lifetime"), cfg.ppo, cfg.steps_per_update)
+
+
+def search_learner(cfg: TrainConfig) -> trainers.Learner:
+    # one update = one full episode from a reset (256 steps), GAE cut at the truncation
+    return trainers.Learner(rollout.Policy(search_network(cfg), "episodic"),
+                            dataclasses.replace(cfg.ppo, ent_coef=cfg.ulee.search_ent_coef), cfg.episode_steps)
+
+
+def predictor_model(cfg: TrainConfig) -> dp_lib.DifficultyPredictor:
+    return dp_lib.make_predictor(cfg.ulee.predictor_hidden, cfg.ulee.signed_difference)
+
+
+def grid_size(cfg: TrainConfig) -> int:
+    return int(trainers.env_of(cfg).params.height)
+
+
+def init_state(cfg: TrainConfig, key: jax.Array) -> ULEEState:
+    k_pi, k_gs, k_dp, k_run = jax.random.split(key, 4)
+    pi = ppo.create_train_state(pretrained_learner(cfg).policy, networks.init_params(cfg.network, k_pi), cfg.ppo)
+    gs = None
+    if cfg.ulee.goal_search == "adversarial":
+        sl = search_learner(cfg)
+        gs = ppo.create_train_state(sl.policy, networks.init_params(sl.policy.net, k_gs), sl.ppo)
+    size = grid_size(cfg)
+    return ULEEState(
+        policy=pi,
+        goal_search=gs,
+        predictor=dp_lib.create_state(predictor_model(cfg), k_dp, cfg.ulee.predictor_lr, size),
+        buffer=dp_lib.empty_buffer(cfg.ulee.buffer_batches * cfg.num_envs, size),
+        rng=jax.random.key_data(k_run),
+        batch=jnp.asarray(0, jnp.int32),
+    )
+
+
+# ---- Algorithm 1, phase by phase --------------------------------------------------------------------------------
+
+
+def sample_environments(cfg: TrainConfig, train_bench, key) -> EnvBatch:
+    k_rs, k_reset = jax.random.split(key)
+    return EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
+                    reset_keys=jax.random.split(k_reset, cfg.num_envs))
+
+
+def initial_states(cfg: TrainConfig, envs: EnvBatch) -> FullState:
+    """xi_M = s0 of each environment: (B, ...)."""
+    s = jax.vmap(trainers.env_of(cfg, "no_goal").reset)(envs.rulesets, envs.reset_keys).timestep.state
+    return FullState(grid=s.grid, pos=s.agent.position)
+
+
+def search_goals(cfg: TrainConfig, goal_search: AgentTrainState | None, envs: EnvBatch, key) -> FullState:
+    """Candidate goal states GC_M (B, C, ...): k no-goal episodes from s0 with fresh memory, every n-th
+    pre-action state from t = 0 (C = 35 at paper size; candidate 0 is s0)."""
+    env = trainers.env_of(cfg, "no_goal")
+    learner = search_learner(cfg)
+    start = trainers.new_lifetimes(learner.policy.net, env, envs.rulesets, envs.reset_keys)
+    policy, variables = (None, None) if goal_search is None else (learner.policy, goal_search.variables)
+    _, _, tr = rollout.collect(policy, variables, env, envs.rulesets, start.env, start.agent, key,
+                               cfg.ulee.search_episodes * cfg.episode_steps, record_states=True,
+                               record_memory=False)
+    return curriculum.subsample_candidates(tr.grid, tr.agent_pos, cfg.ulee.subsample)
+
+
+def predict_difficulties(cfg: TrainConfig, predictor: TrainState, xi: FullState, states: FullState) -> jax.Array:
+    """d_hat(f(s), xi_M) for states with leading (B, C) (or (T, B) transposed by the caller) against xi (B,):
+    (B, C)."""
+    B, C = states.pos.shape[:2]
+    s0 = jax.tree.map(lambda x: jnp.repeat(x, C, axis=0), xi)  # pairs in (env, candidate) order
+    flat = jax.tree.map(lambda x: x.reshape(B * C, *x.shape[2:]), states)
+    d = dp_lib.predict(predictor_model(cfg), predictor.params, s0, flat, cfg.ulee.predictor_chunk)
+    return d.reshape(B, C)
+
+
+def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key):
+    """(goal states (B,), goal vectors f(s_g) (B, goal_dim), chosen index (B,))."""
+    idx = curriculum.sample_goals(cfg.ulee, d_hat, key)
+    chosen = curriculum.take(candidates, idx)
+    f = jax.vmap(goal_mappings.get(cfg.goal_mapping))
+    return chosen, f(chosen.grid, chosen.pos), idx
+
+
+def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
+    """The Pre-trained Policy's lifetime under fixed goals, with a PPO update every steps_per_update steps.
+    Returns (policy, LossInfo per update, summed stats, SuccessRing of the last K completed episodes)."""
+    env = trainers.env_of(cfg, "self_goal")
+    learner = pretrained_learner(cfg)
+    carry = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    ring = curriculum.empty_ring(cfg.num_envs, cfg.ulee.success_episodes)
+    observe = lambda r, tr: curriculum.record_episodes(r, tr.done, tr.success)
+    policy, _, infos, stats, ring = trainers.run_updates(learner, policy, carry, key, cfg.updates_per_batch, env,
+                                                         goals=goals, observe=observe, aux=ring)
+    return policy, infos, stats, ring
+
+
+def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
+    """ULEE (SED): K extra episodes per environment, each from s0 with fresh memory (as if a first episode),
+    after the lifetime's updates. These steps are not counted as training steps. Returns d_tilde (B,)."""
+    K, B = cfg.ulee.success_episodes, cfg.num_envs
+    env = trainers.env_of(cfg, "self_goal")
+    tile = lambda x: jnp.concatenate([x] * K, axis=0)  # (K * B, ...), copy j of env i at j * B + i
+    rulesets, keys, g = jax.tree.map(tile, envs.rulesets), tile(envs.reset_keys), tile(goals)
+    start = trainers.new_lifetimes(cfg.network, env, rulesets, keys)
+    _, _, tr = rollout.collect(pretrained_learner(cfg).policy, policy.variables, env, rulesets, start.env,
+                               start.agent, key, cfg.episode_steps, goals=g, record_memory=False)
+    succ = curriculum.first_episode_success(tr.done, tr.success).reshape(K, B)
+    return 1.0 - succ.mean(axis=0)
+
+
+def train_difficulty_predictor(cfg: TrainConfig, predictor: TrainState, buffer: GoalBuffer, xi: FullState,
+                               goal_states: FullState, d_tilde: jax.Array, key):
+    """Push this batch's triples into B_g and fit Eq. 5. Returns (predictor, buffer, mean loss)."""
+    buffer = dp_lib.push(buffer, xi, goal_states, d_tilde)
+    predictor, loss = dp_lib.train(predictor_model(cfg), predictor, buffer, key, cfg.ulee.predictor_epochs,
+                                   cfg.ulee.predictor_minibatch)
+    return predictor, buffer, loss
+
+
+def search_rewards(cfg: TrainConfig, predictor: TrainState, xi: FullState, tr: rollout.Transition) -> jax.Array:
+    """r_gs_t = scale * d_hat(f(s_t), xi_M) for the recorded pre-action states of a window: (T, B)."""
+    states = FullState(grid=jnp.swapaxes(tr.grid, 0, 1), pos=jnp.swapaxes(tr.agent_pos, 0, 1))  # (B, T, ...)
+    return cfg.ulee.search_reward_scale * predict_difficulties(cfg, predictor, xi, states).T
+
+
+def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor: TrainState, envs: EnvBatch,
+                      xi: FullState, key):
+    """search_updates episodic PPO updates of pi_gs, each transition rewarded with
+    scale * d_hat(f(s_t), xi_M) of its pre-action state (Eq. 3). Returns (goal_search, LossInfo, stats)."""
+    env = trainers.env_of(cfg, "no_goal")
+    learner = search_learner(cfg)
+    carry = trainers.new_lifetimes(learner.policy.net, env, envs.rulesets, envs.reset_keys)
+    reward_fn = lambda tr: search_rewards(cfg, predictor, xi, tr)
+    goal_search, _, infos, stats, _ = trainers.run_updates(learner, goal_search, carry, key,
+                                                           cfg.ulee.search_updates, env, reward_fn=reward_fn)
+    return goal_search, infos, stats
+
+
+# ---- one batch and a chunk of batches ---------------------------------------------------------------------------
+
+
+def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
+    """One iteration of Algorithm 1. Returns (state, metrics)."""
+    u = cfg.ulee
+    key = jax.random.wrap_key_data(state.rng)
+    key, k_env, k_search, k_select, k_life, k_sed, k_dp, k_gs = jax.random.split(key, 8)
+
+    envs = sample_environments(cfg, train_bench, k_env)
+    xi = initial_states(cfg, envs)
+    candidates = search_goals(cfg, state.goal_search, envs, k_search)
+    d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
+    goal_states, goals, idx = select_goals(cfg, candidates, d_hat, k_select)
+
+    policy, infos, stats, ring = live_lifetimes(cfg, state.policy, envs, goals, k_life)
+    if u.difficulty == "sed":
+        d_tilde = single_episode_difficulty(cfg, policy, envs, goals, k_sed)
+    else:
+        d_tilde = curriculum.ring_difficulty(ring)
+
+    # held-out check: predictions made before the predictor saw these goals, against the best constant
+    d_hat_goal = jnp.take_along_axis(d_hat, idx[:, None], axis=1)[:, 0]
+    prior_mean = jnp.sum(state.buffer.target * (jnp.arange(state.buffer.target.shape[0]) < state.buffer.size)) / (
+        jnp.maximum(state.buffer.size, 1))
+    predictor, buffer, dp_loss = train_difficulty_predictor(cfg, state.predictor, state.buffer, xi, goal_states,
+                                                            d_tilde, k_dp)
+
+    goal_search, gs_metrics = state.goal_search, {}
+    if goal_search is not None:
+        goal_search, gs_infos, gs_stats = train_goal_search(cfg, goal_search, predictor, envs, xi, k_gs)
+        gs_metrics = dict(search_reward=gs_stats["reward"] / (u.search_updates * cfg.episode_steps * cfg.num_envs),
+                          search_loss=gs_infos.total.mean(), search_entropy=gs_infos.entropy.mean())
+
+    episodes = jnp.maximum(stats["episodes"], 1)
+    in_range = (d_tilde >= u.lower_bound) & (d_tilde <= u.upper_bound)
+    metrics = dict(
+        **trainers.loss_metrics(infos),
+        episode_return=stats["reward"] / episodes,
+        success_rate=stats["successes"] / episodes,
+        episodes_per_env=stats["episodes"] / cfg.num_envs,
+        difficulty_mean=d_tilde.mean(),
+        frac_goals_in_bounds=in_range.mean(),
+        frac_envs_with_valid_candidate=curriculum.valid_candidates(u, d_hat).any(axis=1).mean(),
+        candidate_difficulty_mean=d_hat.mean(),
+        dp_loss=dp_loss,
+        dp_heldout_mse=jnp.mean((d_hat_goal - d_tilde) ** 2),
+        dp_batch_constant_mse=jnp.var(d_tilde),
+        dp_prior_constant_mse=jnp.mean((prior_mean - d_tilde) ** 2),
+        **gs_metrics,
+    )
+    new = ULEEState(policy=policy, goal_search=goal_search, predictor=predictor, buffer=buffer,
+                    rng=jax.random.key_data(key), batch=state.batch + 1)
+    return new, metrics
+
+
+def make_batch_fn(cfg: TrainConfig):
+    """(state, train_bench) -> (state, metrics of each batch) over cfg.batches_per_chunk batches."""
+
+    def chunk(state, train_bench):
+        return jax.lax.scan(lambda s, _: ulee_batch(cfg, s, train_bench), state, None, length=cfg.batches_per_chunk)
+
+    return chunk
