@@ -42,10 +42,12 @@ def load_splits(cfg: TrainConfig):
     return benchmarks.split(bench, cfg.resolved_split_seed)
 
 
-def _manager(out: Path) -> ocp.CheckpointManager:
+def _manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
+    """The last two checkpoints, plus every `keep_every`-th batch for evaluation points (Fig. 3c, 4, 5)."""
     return ocp.CheckpointManager(
         (out / "checkpoints").absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, keep_period=keep_every or None, create=True,
+                                             enable_async_checkpointing=False),
     )
 
 
@@ -64,8 +66,10 @@ def _chunk_fn(cfg: TrainConfig):
     return _CHUNK_FNS[key]
 
 
-def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print) -> pd.DataFrame:
-    """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics."""
+def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print,
+          keep_every: int = 0) -> pd.DataFrame:
+    """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics.
+    keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
@@ -86,7 +90,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
     state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
                            jax.devices()[0])
-    mngr = _manager(out)
+    mngr = _manager(out, keep_every)
     rows: list[dict] = []
     if mngr.latest_step() is not None:
         step = mngr.latest_step()
@@ -139,18 +143,29 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     return pd.DataFrame(rows)
 
 
-def load_policy(out: str | os.PathLike):
-    """(config, policy TrainState) of the latest checkpoint in a run directory."""
+def checkpoint_steps(out) -> list[int]:
+    """Batches with a kept checkpoint in a run directory, ascending."""
+    return sorted(_manager(Path(out)).all_steps())
+
+
+def load_policy(out: str | os.PathLike, step: int | None = None, with_step: bool = False):
+    """(config, policy TrainState[, batch]) of the latest checkpoint (or batch `step`) in a run directory."""
     out = Path(out)
+    if not (out / "config.json").exists():
+        raise FileNotFoundError(f"{out} is not a training run directory (no config.json)")
     cfg = config_lib.from_dict(json.loads((out / "config.json").read_text()))
     train_bench, eval_bench = load_splits(cfg)
     state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
     mngr = _manager(out)
-    if mngr.latest_step() is None:
+    steps = sorted(mngr.all_steps())
+    if not steps:
         raise FileNotFoundError(f"no checkpoint in {out / 'checkpoints'}")
+    step = steps[-1] if step is None else step
+    if step not in steps:
+        raise ValueError(f"no checkpoint for batch {step} in {out}; allowed values: {steps}")
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(abstract))
-    return cfg, state.policy
+    state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    return (cfg, state.policy, step) if with_step else (cfg, state.policy)
 
 
 def _bar(total, initial, enabled):

@@ -57,6 +57,8 @@ class AgentState(struct.PyTreeNode):
     """(B,) bool: d_t, the next observation starts a new episode (False at lifetime start)."""
     skill: jax.Array
     """(B,) int32: DIAYN skill (0 when unused)."""
+    episode: jax.Array
+    """(B,) int32: episodes completed in this lifetime (indexes a per-episode skill schedule)."""
 
 
 class Transition(struct.PyTreeNode):
@@ -86,6 +88,7 @@ def init_agent(net: NetworkConfig, num_envs: int, skill: jax.Array | None = None
         prev_reward=jnp.zeros(num_envs, jnp.float32),
         new_episode=jnp.zeros(num_envs, bool),
         skill=jnp.zeros(num_envs, jnp.int32) if skill is None else skill.astype(jnp.int32),
+        episode=jnp.zeros(num_envs, jnp.int32),
     )
 
 
@@ -137,6 +140,7 @@ def collect(
     goals: jax.Array | None = None,
     record_states: bool = False,
     record_memory: bool = True,
+    skill_schedule: jax.Array | None = None,
 ):
     """Run B environments for num_steps steps.
 
@@ -144,6 +148,7 @@ def collect(
     rulesets: batched xminigrid RuleSet (or None for MiniGrid); goals: (B, goal_dim) for self_goal mode.
     record_states: keep the pre-action full states (goal search, DIAYN); record_memory=False drops the per-layer
     inputs (B, L, E) per step that only training needs (1.6 GB for 512 steps x 2048 envs at paper size).
+    skill_schedule: (B, E) int32, the skill of each episode (DIAYN evaluation); the agent's skill follows it.
     Returns (env_state, agent, Transition with leading (num_steps, B)).
     """
     num_envs = agent.prev_action.shape[0]
@@ -182,6 +187,11 @@ def collect(
             grid=s.grid if record_states else jnp.zeros((num_envs, 0), jnp.uint8),
             agent_pos=s.agent.position if record_states else jnp.zeros((num_envs, 0), jnp.int32),
         )
+        episode = agent.episode + ts.last().astype(jnp.int32)
+        skill = agent.skill
+        if skill_schedule is not None:
+            last = skill_schedule.shape[1] - 1
+            skill = jnp.take_along_axis(skill_schedule, jnp.minimum(episode, last)[:, None], axis=1)[:, 0]
         new_agent = agent.replace(
             cache=new_cache,
             t=agent.t + 1,
@@ -189,6 +199,8 @@ def collect(
             prev_action=action.astype(jnp.int32),
             prev_reward=ts.reward.astype(jnp.float32),
             new_episode=ts.last(),
+            skill=skill.astype(jnp.int32),
+            episode=episode,
         )
         return (new_env, new_agent), tr
 

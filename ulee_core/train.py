@@ -21,6 +21,8 @@ def parse(argv=None):
     ap.add_argument("--out", required=True, help="run directory (checkpoints, metrics.parquet)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a config field, e.g. --set total_steps=1e6 --set ppo.lr=1e-4")
+    ap.add_argument("--keep-every", type=int, default=0,
+                    help="also keep the checkpoint of every N-th batch (evaluation points); 0 keeps the last two")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -42,7 +44,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    metrics = driver.train(cfg, args.out, progress=not args.no_progress)
+    metrics = driver.train(cfg, args.out, progress=not args.no_progress, keep_every=args.keep_every)
     if len(metrics):
         last = metrics.iloc[-1]
         print(f"{cfg.method} {cfg.preset} seed={cfg.seed}: batch {int(last.batch)}/{cfg.num_batches}, "

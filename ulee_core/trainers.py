@@ -68,9 +68,18 @@ def start_lifetimes(cfg: TrainConfig, rulesets, key) -> LifetimeCarry:
     return new_lifetimes(cfg.network, env_of(cfg), rulesets, jax.random.split(key, n))
 
 
-def fixed_tasks(cfg: TrainConfig, eval_bench, key):
-    """The fixed task set of a seed: fixed_tasks rulesets drawn from mu_eval only."""
-    return envs_lib.sample_rulesets(eval_bench, key, cfg.fixed_tasks)
+FINETUNE_SEED_OFFSET = 200  # the paper draws a separate fine-tuning seed per training seed
+
+
+def fixed_task_set(eval_bench, seed: int, num: int):
+    """The fixed fine-tuning task set of a training seed: `num` rulesets drawn from mu_eval only, from the seed's
+    fine-tuning key. The same set for every method of that seed (the authors' PPO/RND drew theirs from the
+    whole benchmark: docs/deviations.md #8)."""
+    return envs_lib.sample_rulesets(eval_bench, jax.random.key(FINETUNE_SEED_OFFSET + seed), num)
+
+
+def fixed_tasks(cfg: TrainConfig, eval_bench):
+    return fixed_task_set(eval_bench, cfg.seed, cfg.fixed_tasks)
 
 
 def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array):
@@ -79,11 +88,11 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array):
         from ulee_core import ulee
 
         return ulee.init_state(cfg, key)
-    k_net, k_tasks, k_reset, k_run = jax.random.split(key, 4)
+    k_net, _, k_reset, k_run = jax.random.split(key, 4)  # (the second key once drew the fixed tasks)
     policy = policy_of(cfg)
     ts = ppo.create_train_state(policy, networks.init_params(cfg.network, k_net), cfg.ppo)
     if cfg.method == "ppo":
-        carry = start_lifetimes(cfg, fixed_tasks(cfg, eval_bench, k_tasks), k_reset)
+        carry = start_lifetimes(cfg, fixed_tasks(cfg, eval_bench), k_reset)
     else:  # every RL² batch starts fresh lifetimes: nothing to carry (or checkpoint) between batches
         carry = None
     return TrainerState(policy=ts, rng=jax.random.key_data(k_run), batch=jnp.asarray(0, jnp.int32), carry=carry)

@@ -1,0 +1,48 @@
+"""Evaluation throughput: episodes/s of the adaptation protocol (sequential episodes in fresh lifetimes), for
+the random policy and for a paper-size meta-learner (randomly initialised: speed does not depend on the
+weights), on the same machine in one run. Last line: random_eps=<x> policy_eps=<y> policy_sps=<z>.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+import jax  # noqa: E402
+
+from common import peak_rss_gib  # noqa: E402
+from ulee_core import evaluate as E, networks, rollout  # noqa: E402
+
+
+def timed(who, args):
+    kw = dict(benchmark=args.benchmark, episodes=args.episodes, env_chunk=args.num_envs, progress=False,
+              num_rulesets=args.num_rulesets, log=lambda *_: None)
+    E.evaluate("adaptation", who, runs=args.num_envs, **kw)  # compile
+    t0 = time.perf_counter()
+    df = E.evaluate("adaptation", who, runs=args.num_envs, **kw)
+    dt = time.perf_counter() - t0
+    return len(df) / dt, int(df.length.sum()) / dt
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--num-envs", type=int, default=256)
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--benchmark", default="4rooms-small")
+    ap.add_argument("--num-rulesets", type=int, default=1_000_000)
+    args = ap.parse_args()
+    r_eps, r_sps = timed(E.random_policy(0), args)
+    net = networks.NetworkConfig()
+    who = E.Evaluated(rollout.Policy(net, "lifetime"), networks.init_params(net, jax.random.key(0)),
+                      dict(method="ulee", ablation="", benchmark=args.benchmark, goal_mapping="f_counts", seed=0,
+                           preset="paper", train_steps=0))
+    p_eps, p_sps = timed(who, args)
+    print(f"adaptation protocol on {jax.devices()[0].device_kind}, {args.num_envs} envs x {args.episodes} episodes "
+          f"of {args.benchmark}: random {r_eps:,.0f} episodes/s ({r_sps:,.0f} steps/s); paper-size meta-learner "
+          f"{p_eps:,.1f} episodes/s ({p_sps:,.0f} steps/s); peak RSS {peak_rss_gib():.2f} GiB")
+    print(f"random_eps={r_eps:.0f} policy_eps={p_eps:.1f} policy_sps={p_sps:.0f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,218 @@
+"""Evaluation protocols and the results schema against hand-computed values, numpy, plain-Python loops and an
+exact Markov-chain computation for a random walk in MiniGrid Empty-8x8."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from ulee_core import evaluate as E, results as RS, rollout as R
+from ulee_core.config import TINY_NET
+
+
+# ---- aggregations --------------------------------------------------------------------------------------------
+
+
+def test_reached_curve_hand_made():
+    success = np.array([[0, 0, 1, 0],
+                        [1, 0, 0, 0],
+                        [0, 0, 0, 0],
+                        [0, 0, 0, 1]], bool)
+    # reached by episode j: env1 from 1, env0 from 3, env3 from 4, env2 never
+    np.testing.assert_allclose(RS.reached_curve(success), [0.25, 0.25, 0.5, 0.75])
+
+
+def test_last_k_and_percentiles_against_numpy():
+    returns = np.arange(24, dtype=float).reshape(4, 6) / 10  # rows 0.0..0.5, 0.6..1.1, ...
+    np.testing.assert_allclose(RS.last_k_mean(returns, 2), [0.45, 1.05, 1.65, 2.25])
+    np.testing.assert_allclose(RS.last_k_mean(returns, 6), returns.mean(1))
+    vals = np.array([0.1, 0.4, 0.2, 0.9, 0.5])
+    p = RS.percentiles(vals, (20, 40, 50))
+    # numpy linear interpolation on the sorted 0.1 0.2 0.4 0.5 0.9: positions 0.8, 1.6, 2.0
+    assert p[20] == pytest.approx(0.18) and p[40] == pytest.approx(0.32) and p[50] == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="k=7"):
+        RS.last_k_mean(returns, 7)
+
+
+def test_fold_episodes_against_python_loop():
+    rng = np.random.default_rng(0)
+    T, B, Ep = 60, 5, 4
+    done = rng.random((T, B)) < 0.15
+    reward = np.where(done & (rng.random((T, B)) < 0.5), rng.random((T, B)), 0.0).astype(np.float32)
+    log = E.empty_log(B, Ep)
+    log = E.fold_episodes(log, jnp.asarray(reward[:25]), jnp.asarray(done[:25]))  # two windows = one
+    log = E.fold_episodes(log, jnp.asarray(reward[25:]), jnp.asarray(done[25:]))
+    for b in range(B):
+        ret, length, succ, ep = np.zeros(Ep), np.zeros(Ep, int), np.zeros(Ep, bool), 0
+        for t in range(T):
+            if ep >= Ep:
+                break
+            ret[ep] += reward[t, b]
+            length[ep] += 1
+            succ[ep] |= reward[t, b] > 0
+            ep += int(done[t, b])
+        np.testing.assert_allclose(log.returns[b], ret, rtol=1e-6)
+        np.testing.assert_array_equal(log.lengths[b], length)
+        np.testing.assert_array_equal(log.success[b], succ)
+        assert int(log.count[b]) == ep
+
+
+# ---- DIAYN schedules -------------------------------------------------------------------------------------------
+
+
+def test_diayn_schedule_each_skill_once_before_any_repeat():
+    S = 10
+    a = E.exploration_skills(jax.random.key(0), 16, S)
+    b = E.exploration_skills(jax.random.key(1), 16, S)
+    assert a.shape == (16, 20)
+    for row in a:
+        assert sorted(row[:S]) == list(range(S)) and sorted(row[S:]) == list(range(S))
+    assert len({tuple(r) for r in a}) > 1  # environments get different orders
+    assert not np.array_equal(a, b)  # different keys, different orders
+    assert not all(np.array_equal(r[:S], np.repeat(np.arange(5), 2)) for r in a)  # not the authors' fixed order
+
+
+def test_best_skill_argmax_ties_lowest():
+    skills = np.array([[2, 0, 1, 1, 0, 2], [0, 1, 2, 0, 1, 2]])
+    returns = np.array([[0.5, 0.2, 0.0, 0.0, 0.2, 0.5], [0.3, 0.3, 0.0, 0.3, 0.3, 0.0]])
+    np.testing.assert_array_equal(E.best_skill(skills, returns, 3), [2, 0])
+
+
+def test_collect_follows_skill_schedule():
+    from ulee_core import networks as N
+    from tests.test_agent_core import ProbeEnv
+
+    net = TINY_NET.__class__(**{**TINY_NET.__dict__, "encoder": "skill", "num_skills": 3})
+    pol = R.Policy(net, "episodic")
+    env = ProbeEnv()
+    B, T = 4, 24
+    sched = jnp.asarray([[0, 1, 2, 0, 1, 2, 0, 1]] * B)
+    es = jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(0), B))
+    ag = R.init_agent(net, B).replace(skill=sched[:, 0])
+    _, _, tr = R.collect(pol, N.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T,
+                         skill_schedule=sched)
+    done = np.asarray(tr.done)
+    before = np.cumsum(done, 0) - done
+    np.testing.assert_array_equal(np.asarray(tr.inputs.skill), np.asarray(sched)[0][np.minimum(before, 7)])
+
+
+# ---- a random policy on MiniGrid Empty-8x8, against the exact Markov chain ------------------------------------------
+
+
+def empty8x8_random_walk_expectation(max_steps=256):
+    """Exact expected return and success probability of one uniform-random episode in Empty-8x8: interior
+    cells 1..6, start (1, 1) facing right, goal (6, 6); forward / turn right / turn left each 1/6, the other
+    three actions change nothing here. Success at step t pays 1 - 0.9 t / max_steps."""
+    dirs = [(-1, 0), (0, 1), (1, 0), (0, -1)]
+    p = np.zeros((8, 8, 4))
+    p[1, 1, 1] = 1.0
+    exp_return, p_success = 0.0, 0.0
+    for t in range(1, max_steps + 1):
+        q = np.zeros_like(p)
+        q += 0.5 * p  # pick up / put down / toggle: no effect in an empty room
+        for d in range(4):
+            q[:, :, (d + 1) % 4] += p[:, :, d] / 6
+            q[:, :, (d - 1) % 4] += p[:, :, d] / 6
+        hit = 0.0
+        for r, c, d in itertools.product(range(1, 7), range(1, 7), range(4)):
+            mass = p[r, c, d] / 6
+            nr, nc = r + dirs[d][0], c + dirs[d][1]
+            if not (1 <= nr <= 6 and 1 <= nc <= 6):
+                nr, nc = r, c  # walls
+            if (nr, nc) == (6, 6):
+                hit += mass  # success ends the episode: the mass leaves the chain
+            else:
+                q[nr, nc, d] += mass
+        exp_return += hit * (1 - 0.9 * t / max_steps)
+        p_success += hit
+        p = q
+    return exp_return, p_success
+
+
+def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
+    exp_ret, p_succ = empty8x8_random_walk_expectation()
+    ep = E.run_lifetimes(None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0),
+                         num_envs=1024, episodes=4)
+    n = ep["returns"].size
+    assert ep["returns"].shape == (1024, 4)
+    se_ret = ep["returns"].std() / np.sqrt(n)
+    assert abs(ep["returns"].mean() - exp_ret) < 4 * se_ret, (ep["returns"].mean(), exp_ret)
+    assert abs(ep["success"].mean() - p_succ) < 4 * np.sqrt(p_succ * (1 - p_succ) / n)
+    # per-episode invariants: success <=> positive return = 1 - 0.9 len/256; failures last 256 steps
+    s, r, L = ep["success"], ep["returns"], ep["lengths"]
+    np.testing.assert_allclose(r[s], 1 - 0.9 * L[s] / 256, rtol=1e-5)
+    assert np.all(r[~s] == 0) and np.all(L[~s] == 256)
+
+
+# ---- results schema ----------------------------------------------------------------------------------------------
+
+
+def _frame(method="ulee"):
+    ep = dict(returns=np.array([[0.0, 0.5], [1.0, 0.25]]), success=np.array([[0, 1], [1, 1]], bool),
+              lengths=np.array([[256, 10], [1, 20]]))
+    return RS.frame(ep, method=method, ablation="adversarial+bounded", benchmark="4rooms-small",
+                    goal_mapping="f_counts", seed=3, preset="tiny", train_steps=1024, protocol="adaptation",
+                    eval_benchmark="4rooms-small")
+
+
+def test_schema_round_trip(tmp_path):
+    df = _frame()
+    assert list(df.columns) == list(RS.COLUMNS) and len(df) == 4
+    path = tmp_path / RS.file_name("adaptation", "ulee", "4rooms-small", "f_counts", 3, "adversarial+bounded", 1024)
+    RS.write(df, path, code_version="abc", config={"x": 1}, wall_seconds=1.5)
+    back = RS.read(path)
+    pd.testing.assert_frame_equal(back, df)
+    meta = RS.metadata(path)
+    assert meta["code_version"] == "abc" and meta["config"] == {"x": 1} and meta["wall_seconds"] == 1.5
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left behind
+    sel = RS.load(tmp_path, protocol="adaptation", seed=3)
+    assert len(sel) == 4 and RS.load(tmp_path, seed=4).empty
+    np.testing.assert_allclose(RS.episodes_matrix(sel), [[0.0, 0.5], [1.0, 0.25]])
+    with pytest.raises(ValueError, match="unknown selection.*allowed values"):
+        RS.load(tmp_path, colour="red")
+
+
+def test_schema_violations_name_the_problem(tmp_path):
+    df = _frame()
+    with pytest.raises(RS.SchemaError, match=r"missing column\(s\) \['length'\]"):
+        RS.validate(df.drop(columns="length"))
+    with pytest.raises(RS.SchemaError, match="column 'seed' has dtype float64, expected int64"):
+        RS.validate(df.astype({"seed": float}))
+    with pytest.raises(RS.SchemaError, match=r"unknown method value\(s\) \['dqn'\]; allowed values"):
+        RS.validate(df.assign(method="dqn"))
+    with pytest.raises(RS.SchemaError, match="unknown column"):
+        RS.validate(df.assign(extra=1))
+    # a bad file on disk fails on read, naming the file and the column
+    bad = tmp_path / "adaptation" / "bad.parquet"
+    bad.parent.mkdir()
+    df.drop(columns="success").to_parquet(bad)
+    with pytest.raises(RS.SchemaError, match=r"bad.parquet: missing column\(s\) \['success'\]"):
+        RS.read(bad)
+    with pytest.raises(RS.SchemaError):
+        RS.write(df.assign(protocol="zero-shot"), tmp_path / "x.parquet", code_version="a", config={},
+                 wall_seconds=0)
+    assert not (tmp_path / "x.parquet").exists()
+
+
+def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
+    out = tmp_path / "r.parquet"
+    E.main(["minigrid", "--policy", "random", "--runs", "8", "--episodes", "3", "--seed", "0",
+            "--minigrid-envs", "Empty-8x8", "DoorKey-5x5", "--out", str(out), "--no-progress"])
+    text = capsys.readouterr().out
+    assert "Empty-8x8" in text and "DoorKey-5x5" in text and "episodes/s" in text
+    df = RS.read(out)
+    assert set(df.eval_benchmark) == {"Empty-8x8", "DoorKey-5x5"} and len(df) == 2 * 8 * 3
+    assert (df.method == "random").all()
+    with pytest.raises(SystemExit):
+        E.main(["minigrid", "--policy", "random", "--runs", "0", "--out", str(out)])
+
+
+def test_eval_environments_paired_across_methods_independent_across_seeds(small_benchmark):
+    env, a = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, b = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, c = E.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
+    np.testing.assert_array_equal(a.goal, b.goal)
+    assert not np.array_equal(a.goal, c.goal)

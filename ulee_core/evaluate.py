@@ -1,0 +1,366 @@
+"""Evaluation protocols of the paper (§4.3, Appendix "Experimental Procedures"), as functions of a policy, a
+benchmark, a seed and a size, plus the command line.
+
+Every protocol runs fresh lifetimes: n environments, each for E sequential episodes from one fixed s0, memory
+starting empty; actions are sampled. Rollouts go through rollout.collect, vmapped over environments, in
+chunks of `env_chunk` environments and `step_chunk` steps (a jitted function shared by all chunks), until every
+environment has completed E episodes. The result is a per-(environment, episode) table in the results schema.
+
+| protocol      | paper         | environments                         | episodes | summary              |
+|---------------|---------------|--------------------------------------|----------|----------------------|
+| exploration   | Fig. 2        | 16,384 fresh mu_eval                 | 20       | reached by episode j |
+| adaptation    | Fig. 3a/b     | 16,384 fresh mu_eval                 | 30       | mean of last 10      |
+| pretrain      | Fig. 3c       | 1,024 fresh mu_eval                  | 25       | mean of last 5       |
+| finetune      | Fig. 4        | the seed's fixed set of 2,048 tasks  | 30       | mean of last 10      |
+| meta_finetune | Fig. 5        | 1,024 fresh mu_eval                  | 25       | mean of last 5       |
+| minigrid      | Table         | 2,048 runs of each MiniGrid env      | 30       | mean of last 10      |
+
+DIAYN (skill-conditioned policies): exploration runs 2 episodes per skill, the skills in a random order with
+each used once before any repeat; adaptation runs those 20 episodes, then 10 with the best skill (highest mean
+return in its episodes, ties to the lowest id).
+
+Evaluation environments come from a key derived from the training seed and the protocol only, so for one seed
+every method sees the same environments (paired comparisons) and different seeds see independent ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ulee_core import benchmarks, envs as envs_lib, results, rollout
+
+EVAL_SEED_OFFSET = 10_000  # evaluation keys: key(EVAL_SEED_OFFSET + seed), folded with the protocol
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolSpec:
+    """Sizes of a protocol in the paper preset."""
+
+    episodes: int
+    """Sequential episodes per lifetime."""
+    runs: int
+    """Environments (lifetimes)."""
+    last_k: int
+    """Episodes averaged for the protocol's summary number."""
+    source: str
+    """"mu_eval" (fresh environments), "fixed" (the seed's fine-tuning task set) or "minigrid"."""
+
+
+PROTOCOLS: dict[str, ProtocolSpec] = {
+    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval"),
+    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval"),
+    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval"),
+    "finetune": ProtocolSpec(30, 2_048, 10, "fixed"),
+    "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval"),
+    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid"),
+}
+assert set(PROTOCOLS) == set(results.PROTOCOLS)
+
+
+def protocol_spec(name: str) -> ProtocolSpec:
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {name!r}; allowed values: {list(PROTOCOLS)}")
+    return PROTOCOLS[name]
+
+
+def eval_key(seed: int, protocol: str) -> jax.Array:
+    """The evaluation key of a (training seed, protocol): independent of the method."""
+    return jax.random.fold_in(jax.random.key(EVAL_SEED_OFFSET + seed), list(PROTOCOLS).index(protocol))
+
+
+# ---- the one evaluation rollout -------------------------------------------------------------------------------
+
+
+class EpisodeLog(struct.PyTreeNode):
+    """Per-environment outcomes of the first E episodes of a lifetime."""
+
+    returns: jax.Array  # (B, E) float32
+    success: jax.Array  # (B, E) bool
+    lengths: jax.Array  # (B, E) int32
+    count: jax.Array  # (B,) int32 completed episodes
+
+
+def empty_log(num_envs: int, episodes: int) -> EpisodeLog:
+    return EpisodeLog(returns=jnp.zeros((num_envs, episodes)), success=jnp.zeros((num_envs, episodes), bool),
+                      lengths=jnp.zeros((num_envs, episodes), jnp.int32), count=jnp.zeros(num_envs, jnp.int32))
+
+
+def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array) -> EpisodeLog:
+    """Add a window of steps (reward, done: (T, B)) to the log; steps after the E-th episode are ignored."""
+    E = log.returns.shape[1]
+    rows = jnp.arange(log.returns.shape[0])
+
+    def step(lg: EpisodeLog, x):
+        r, d = x
+        live = lg.count < E
+        i = jnp.minimum(lg.count, E - 1)
+        return EpisodeLog(
+            returns=lg.returns.at[rows, i].add(jnp.where(live, r, 0.0)),
+            success=lg.success.at[rows, i].max(live & (r > 0)),
+            lengths=lg.lengths.at[rows, i].add(live.astype(jnp.int32)),
+            count=lg.count + (live & d).astype(jnp.int32),
+        ), None
+
+    return jax.lax.scan(step, log, (reward, done))[0]
+
+
+@functools.lru_cache(maxsize=None)
+def _advance_fn(policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool):
+    """A jitted step_chunk of evaluation, one per (policy, env, sizes): shared by all env chunks and calls."""
+
+    def advance(variables, rulesets, env_state, agent, log, key, schedule):
+        env_state, agent, tr = rollout.collect(policy, variables, env, rulesets, env_state, agent, key, steps,
+                                               record_memory=False,
+                                               skill_schedule=schedule if with_skills else None)
+        return env_state, agent, fold_episodes(log, tr.reward, tr.done)
+
+    return jax.jit(advance)
+
+
+@functools.lru_cache(maxsize=None)
+def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool):
+    return jax.jit(jax.vmap(env.reset, in_axes=(0 if batched_rulesets else None, 0)))
+
+
+def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.LifetimeEnv, rulesets, key: jax.Array,
+                  num_envs: int, episodes: int, skills: np.ndarray | None = None, env_chunk: int = 2048,
+                  step_chunk: int = 256, progress: bool = False, desc: str = "evaluating") -> dict[str, np.ndarray]:
+    """num_envs fresh lifetimes of `episodes` episodes each.
+
+    policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
+    MiniGrid environment (one layout, s0 drawn per lifetime). skills: (num_envs, episodes) skill of each
+    episode (DIAYN). Returns numpy arrays returns/success/lengths of shape (num_envs, episodes)."""
+    out = {k: [] for k in ("returns", "success", "lengths")}
+    net = policy.net if policy is not None else None
+    max_steps = episodes * env.max_steps  # every episode ends by max_steps
+    reset = _reset_fn(env, rulesets is not None)
+    bar = _bar(num_envs * episodes, progress, desc)
+    keys = jax.random.split(key, num_envs + 1)
+    for start in range(0, num_envs, env_chunk):
+        n = min(env_chunk, num_envs - start)
+        sl = slice(start, start + n)
+        rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
+        env_state = reset(rs, keys[sl])
+        agent = rollout.init_agent(net, n) if net is not None else _random_agent(n)
+        sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
+        if sched is not None:
+            agent = agent.replace(skill=sched[:, 0])
+        log = empty_log(n, episodes)
+        fn = _advance_fn(policy, env, min(step_chunk, max_steps), sched is not None)
+        k = jax.random.fold_in(keys[-1], start)
+        done_before, t = 0, 0
+        while t < max_steps:
+            k, sub = jax.random.split(k)
+            env_state, agent, log = fn(variables, rs, env_state, agent, log, sub,
+                                       sched if sched is not None else jnp.zeros((n, 1), jnp.int32))
+            t += min(step_chunk, max_steps)
+            finished = int(jnp.minimum(log.count, episodes).sum())
+            if bar is not None:
+                bar.update(finished - done_before)
+            done_before = finished
+            if finished == n * episodes:
+                break
+        for name in out:
+            out[name].append(np.asarray(getattr(log, name)))
+    if bar is not None:
+        bar.close()
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _random_agent(n: int) -> rollout.AgentState:
+    # the random policy has no network: a minimal memory that collect carries untouched
+    from ulee_core.networks import NetworkConfig
+
+    return rollout.init_agent(NetworkConfig(hidden=4, num_heads=1, memory_len=1, num_layers=1), n)
+
+
+# ---- DIAYN skill schedules --------------------------------------------------------------------------------------
+
+
+def exploration_skills(key: jax.Array, num_envs: int, num_skills: int, episodes_per_skill: int = 2) -> np.ndarray:
+    """(num_envs, num_skills * episodes_per_skill): passes of independent random permutations, so each skill
+    is used once before any skill repeats (the paper; the authors' code runs 0, 0, 1, 1, ... in order)."""
+    keys = jax.random.split(key, num_envs * episodes_per_skill)
+    perms = jax.vmap(lambda k: jax.random.permutation(k, num_skills))(keys)
+    return np.asarray(perms).reshape(num_envs, episodes_per_skill * num_skills)
+
+
+def best_skill(skills: np.ndarray, returns: np.ndarray, num_skills: int) -> np.ndarray:
+    """Per environment, the skill with the highest mean return over its episodes (ties: lowest id).
+    skills, returns: (N, E) -> (N,)."""
+    one_hot = skills[..., None] == np.arange(num_skills)  # (N, E, S)
+    total = (returns[..., None] * one_hot).sum(1)
+    count = one_hot.sum(1)
+    mean = np.where(count > 0, total / np.maximum(count, 1), -np.inf)
+    return np.argmax(mean, axis=1)  # argmax returns the first maximum: the lowest id
+
+
+# ---- protocols ---------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Evaluated:
+    """A policy to evaluate: network + variables (None for random) and its identity in the results."""
+
+    policy: rollout.Policy | None
+    variables: object
+    ident: dict
+    num_skills: int = 0
+    """> 0 for DIAYN: skill-conditioned evaluation."""
+
+
+def random_policy(seed: int, preset: str = "cpu") -> Evaluated:
+    return Evaluated(None, None, dict(method="random", ablation="", benchmark="", goal_mapping="", seed=seed,
+                                      preset=preset, train_steps=0))
+
+
+def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
+    """The policy of a training run directory (latest checkpoint, or `step`)."""
+    from ulee_core import driver
+
+    cfg, ts, batch = driver.load_policy(run_dir, step=step, with_step=True)
+    method = cfg.method
+    ident = dict(method=method, ablation=cfg.ulee.ablation if method == "ulee" else "",
+                 benchmark=cfg.benchmark, goal_mapping=cfg.goal_mapping if method == "ulee" else "",
+                 seed=cfg.seed, preset=cfg.preset, train_steps=batch * cfg.steps_per_batch)
+    return Evaluated(rollout.Policy(cfg.network, cfg.memory_mode), ts.variables, ident,
+                     num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0)
+
+
+def evaluation_environments(protocol: str, benchmark: str, seed: int, runs: int, num_rulesets: int = 1_000_000,
+                            split_seed: int | None = None, episode_steps: int = 256):
+    """(env, rulesets (runs, ...)) of an XLand protocol: fresh mu_eval draws, or the seed's fixed task set."""
+    from ulee_core import trainers
+
+    spec = envs_lib.benchmark_spec(benchmark)
+    bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
+    _, mu_eval = benchmarks.split(bench, seed + 100 if split_seed is None else split_seed)
+    if protocol_spec(protocol).source == "fixed":
+        rulesets = trainers.fixed_task_set(mu_eval, seed, runs)
+    else:
+        rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol), 1), runs)
+    return _xland_env(benchmark, episode_steps), rulesets
+
+
+@functools.lru_cache(maxsize=None)
+def _xland_env(benchmark: str, episode_steps: int) -> envs_lib.LifetimeEnv:
+    return envs_lib.LifetimeEnv.xland(benchmark, "extrinsic", max_steps=episode_steps)
+
+
+def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: int | None = None,
+             episodes: int | None = None, env_chunk: int = 2048, progress: bool = True, num_rulesets: int = 1_000_000,
+             minigrid_envs=None, minigrid_horizon: str = "default", episode_steps: int = 256, log=print):
+    """Run a protocol; returns the results frame (schema of ulee_core.results)."""
+    spec = protocol_spec(protocol)
+    runs = runs or spec.runs
+    episodes = episodes or spec.episodes
+    seed = who.ident["seed"]
+    key = eval_key(seed, protocol)
+    frames = []
+    if spec.source == "minigrid":
+        names = list(minigrid_envs or envs_lib.MINIGRID_ENVS)
+        for i, name in enumerate(names):
+            env = _minigrid_env(name, minigrid_horizon)
+            ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name)
+            frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=name))
+            k = min(spec.last_k, episodes)
+            log(f"{name:22s} mean return over the last {k} of {episodes} episodes: "
+                f"{results.last_k_mean(ep['returns'], k).mean():.4f}")
+    else:
+        bench = benchmark or who.ident["benchmark"]
+        if not bench:
+            raise ValueError(f"protocol {protocol!r} needs --benchmark (allowed values: {sorted(envs_lib.BENCHMARKS)})")
+        env, rulesets = evaluation_environments(protocol, bench, seed, runs, num_rulesets,
+                                                episode_steps=episode_steps)
+        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol)
+        frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
+        log(f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
+            f"episodes {results.last_k_mean(ep['returns'], min(spec.last_k, episodes)).mean():.4f}")
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True)
+
+
+def _run(who: Evaluated, env, rulesets, key, runs, episodes, env_chunk, progress, desc):
+    k_roll, k_skill = jax.random.split(key)
+    if not who.num_skills:
+        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, env_chunk=env_chunk,
+                             progress=progress, desc=desc)
+    # DIAYN: 2 episodes per skill in a random order, then (if more episodes are asked) the best skill
+    S = who.num_skills
+    explore = min(episodes, 2 * S)
+    sched = exploration_skills(k_skill, runs, S)[:, :explore]
+    first = run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, explore, skills=sched,
+                          env_chunk=env_chunk, progress=progress, desc=desc)
+    if episodes == explore:
+        return first
+    best = best_skill(sched, first["returns"], S)
+    rest = run_lifetimes(who.policy, who.variables, env, rulesets, jax.random.fold_in(k_roll, 1), runs,
+                         episodes - explore, skills=np.repeat(best[:, None], episodes - explore, 1),
+                         env_chunk=env_chunk, progress=progress, desc=desc)
+    return {k: np.concatenate([first[k], rest[k]], axis=1) for k in first}
+
+
+@functools.lru_cache(maxsize=None)
+def _minigrid_env(name: str, horizon: str) -> envs_lib.LifetimeEnv:
+    return envs_lib.LifetimeEnv.minigrid(name, horizon)
+
+
+def _bar(total, enabled, desc):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="episode", desc=desc, file=sys.stderr)
+
+
+# ---- command line --------------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m ulee_core.evaluate", description="Run an evaluation protocol of "
+                                 "the paper and write its results parquet (docs/results-schema.md).")
+    ap.add_argument("protocol", choices=list(PROTOCOLS))
+    who = ap.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
+    who.add_argument("--policy", choices=["random"], help="evaluate the uniform random policy")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint batch to load (default: the latest)")
+    ap.add_argument("--benchmark", default=None, help=f"XLand benchmark, one of {sorted(envs_lib.BENCHMARKS)}")
+    ap.add_argument("--runs", type=int, default=None, help="environments (default: the protocol's paper size)")
+    ap.add_argument("--episodes", type=int, default=None, help="episodes per environment (default: the protocol's)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed the evaluation belongs to (random policy)")
+    ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="preset label (random policy)")
+    ap.add_argument("--num-rulesets", type=int, default=1_000_000)
+    ap.add_argument("--env-chunk", type=int, default=2048, help="environments per compiled chunk (memory bound)")
+    ap.add_argument("--minigrid-envs", nargs="*", default=None, help="subset of MiniGrid environments")
+    ap.add_argument("--minigrid-horizon", choices=list(envs_lib.MINIGRID_HORIZONS), default="default")
+    ap.add_argument("--out", required=True, help="output parquet file")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    for name in ("runs", "episodes", "env_chunk"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    who = random_policy(args.seed, args.preset) if args.policy else from_checkpoint(args.checkpoint, args.step)
+    t0 = time.perf_counter()
+    df = evaluate(args.protocol, who, args.benchmark, args.runs, args.episodes, args.env_chunk,
+                  not args.no_progress, args.num_rulesets, args.minigrid_envs, args.minigrid_horizon)
+    wall = time.perf_counter() - t0
+    from ulee_core import driver
+
+    results.write(df, args.out, code_version=driver.code_version(), config=dict(vars(args)), wall_seconds=wall,
+                  runs=int(df.env_index.nunique()), episodes=int(df.episode.max()))
+    print(f"wrote {len(df):,} rows to {args.out} in {wall:.1f}s ({len(df) / wall:,.0f} episodes/s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+"""The results schema: tidy parquet files, one per (protocol, method, ablation, benchmark, goal mapping, seed
+[, train steps]), validated on write and on read, and a loader for any selection (docs/results-schema.md).
+
+One row = one episode of one evaluation lifetime.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ulee_core import io
+
+METHODS = ("random", "ulee", "rl2", "ppo", "rnd", "diayn")
+PROTOCOLS = ("exploration", "adaptation", "pretrain", "finetune", "meta_finetune", "minigrid")
+PRESETS = ("tiny", "cpu", "paper")
+
+# column -> (pandas dtype, meaning)
+COLUMNS: dict[str, tuple[str, str]] = {
+    "method": ("object", f"(string) training method, one of {METHODS}"),
+    "ablation": ("object", "variant within the method, e.g. 'adversarial+bounded' for ULEE; '' when none"),
+    "benchmark": ("object", "training benchmark (ulee_core.envs.BENCHMARKS key); '' for the random policy"),
+    "goal_mapping": ("object", "goal mapping of the method ('f_counts' / 'f_grid'); '' when unused"),
+    "seed": ("int64", "training seed (the evaluation seed is derived from it, identical across methods)"),
+    "preset": ("object", f"preset of the evaluated run, one of {PRESETS}"),
+    "train_steps": ("int64", "training steps of the evaluated checkpoint (0 for random)"),
+    "protocol": ("object", f"evaluation protocol, one of {PROTOCOLS}"),
+    "eval_benchmark": ("object", "benchmark or MiniGrid environment the evaluation ran on"),
+    "env_index": ("int64", "index of the evaluation environment (lifetime) within the file"),
+    "episode": ("int64", "episode number within the lifetime, 1-based"),
+    "return": ("float64", "episode return (1 - 0.9 t/max_steps on success, else 0)"),
+    "success": ("bool", "the episode reached its goal"),
+    "length": ("int64", "steps in the episode"),
+}
+CATEGORICAL = {"method": METHODS, "protocol": PROTOCOLS, "preset": PRESETS}
+REQUIRED_METADATA = ("code_version", "config", "wall_seconds", "created")
+
+
+class SchemaError(ValueError):
+    """A results frame or file does not follow docs/results-schema.md."""
+
+
+def validate(df: pd.DataFrame, where: str = "results") -> pd.DataFrame:
+    """Check columns, dtypes and categorical values; returns the frame with the schema's column order."""
+    missing = [c for c in COLUMNS if c not in df.columns]
+    if missing:
+        raise SchemaError(f"{where}: missing column(s) {missing}; the schema's columns are {list(COLUMNS)}")
+    extra = [c for c in df.columns if c not in COLUMNS]
+    if extra:
+        raise SchemaError(f"{where}: unknown column(s) {extra}; the schema's columns are {list(COLUMNS)}")
+    for col, (dtype, _) in COLUMNS.items():
+        got = df[col].dtype
+        ok = (pd.api.types.is_string_dtype(got) or got == object) if dtype == "object" else str(got) == dtype
+        if not ok:
+            raise SchemaError(f"{where}: column {col!r} has dtype {got}, expected {dtype}")
+    for col, allowed in CATEGORICAL.items():
+        bad = sorted(set(df[col].unique()) - set(allowed))
+        if bad:
+            raise SchemaError(f"{where}: unknown {col} value(s) {bad}; allowed values: {list(allowed)}")
+    if len(df) and (df["episode"] < 1).any():
+        raise SchemaError(f"{where}: column 'episode' is 1-based; found values < 1")
+    df = df[list(COLUMNS)].copy()
+    for col, (dtype, _) in COLUMNS.items():  # one string dtype in memory, whatever parquet gave back
+        if dtype == "object":
+            df[col] = df[col].astype("str")
+    return df
+
+
+def frame(episodes: dict[str, np.ndarray], **ident) -> pd.DataFrame:
+    """Build a schema frame from per-(env, episode) arrays returns/success/lengths (N, E) and identifying
+    values (scalars: method, ablation, benchmark, goal_mapping, seed, preset, train_steps, protocol;
+    eval_benchmark a name or (N,) names)."""
+    ret = np.asarray(episodes["returns"], np.float64)
+    N, E = ret.shape
+    eb = ident["eval_benchmark"]  # one name, or one per environment (MiniGrid)
+    eb = np.repeat(np.asarray(eb, object), E) if np.ndim(eb) else np.full(N * E, eb, object)
+    df = pd.DataFrame({
+        "method": ident["method"], "ablation": ident.get("ablation", ""), "benchmark": ident.get("benchmark", ""),
+        "goal_mapping": ident.get("goal_mapping", ""), "seed": np.int64(ident["seed"]),
+        "preset": ident["preset"], "train_steps": np.int64(ident.get("train_steps", 0)),
+        "protocol": ident["protocol"],
+        "eval_benchmark": eb,
+        "env_index": np.repeat(np.arange(N, dtype=np.int64), E),
+        "episode": np.tile(np.arange(1, E + 1, dtype=np.int64), N),
+        "return": ret.reshape(-1),
+        "success": np.asarray(episodes["success"], bool).reshape(-1),
+        "length": np.asarray(episodes["lengths"], np.int64).reshape(-1),
+    })
+    return validate(df, "new results")
+
+
+def file_name(protocol: str, method: str, benchmark: str, goal_mapping: str, seed: int, ablation: str = "",
+              train_steps: int | None = None) -> str:
+    """results/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>_seed<seed>[_step<steps>].parquet"""
+    name = method + (f"-{ablation}" if ablation else "")
+    parts = [name, benchmark or "none", goal_mapping or "none", f"seed{seed}"]
+    if train_steps is not None:
+        parts.append(f"step{train_steps}")
+    return f"{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
+
+
+def write(df: pd.DataFrame, path, *, code_version: str, config: dict | None, wall_seconds: float,
+          **extra) -> Path:
+    """Validate and write atomically, with provenance metadata (code version, config, wall time, budget)."""
+    validate(df, str(path))
+    meta = dict(code_version=code_version, config=config or {}, wall_seconds=float(wall_seconds),
+                created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra)
+    return io.write_parquet(df.reset_index(drop=True), path, metadata=meta)
+
+
+def read(path) -> pd.DataFrame:
+    """Read one results file, validating columns, dtypes, values and metadata."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no results file {path}")
+    df = validate(pd.read_parquet(path), str(path))
+    meta = io.read_parquet_metadata(path)
+    missing = [k for k in REQUIRED_METADATA if k not in meta]
+    if missing:
+        raise SchemaError(f"{path}: missing metadata {missing}")
+    return df
+
+
+def metadata(path) -> dict:
+    return io.read_parquet_metadata(path)
+
+
+def load(root="results", **select) -> pd.DataFrame:
+    """All results under `root` (recursively) as one tidy frame, filtered by column values, e.g.
+    load(protocol="exploration", method=["ulee", "random"], seed=0). Unknown selection keys are errors."""
+    bad = [k for k in select if k not in COLUMNS]
+    if bad:
+        raise ValueError(f"unknown selection {bad}; allowed values: {list(COLUMNS)}")
+    files = sorted(Path(root).rglob("*.parquet"))
+    frames = []
+    for f in files:
+        if "protocol" in select and f.parent.name not in np.atleast_1d(select["protocol"]):
+            continue  # files are grouped by protocol: skip whole folders cheaply
+        if f.parent.name not in PROTOCOLS:
+            continue  # not a results file (e.g. training metrics or learning checks)
+        df = read(f)
+        for k, v in select.items():
+            df = df[df[k].isin(np.atleast_1d(v))]
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame({c: pd.Series(dtype=d) for c, (d, _) in COLUMNS.items()})
+    return pd.concat(frames, ignore_index=True)
+
+
+# ---- aggregations used by every figure ----------------------------------------------------------------------
+
+
+def reached_curve(success: np.ndarray) -> np.ndarray:
+    """Exploration (Fig. 2): goal reached by episode j = success in any episode <= j. success: (N, E) ->
+    fraction of environments per episode (E,)."""
+    return np.maximum.accumulate(np.asarray(success, bool), axis=1).mean(axis=0)
+
+
+def last_k_mean(returns: np.ndarray, k: int) -> np.ndarray:
+    """Mean over the last k episodes per environment: (N, E) -> (N,)."""
+    returns = np.asarray(returns, np.float64)
+    if not 1 <= k <= returns.shape[1]:
+        raise ValueError(f"k={k} must lie in [1, {returns.shape[1]}]")
+    return returns[:, -k:].mean(axis=1)
+
+
+def percentiles(values: np.ndarray, qs=(20, 40, 50)) -> dict[int, float]:
+    """Percentiles across environments (numpy's linear interpolation)."""
+    return {int(q): float(np.percentile(values, q)) for q in qs}
+
+
+def episodes_matrix(df: pd.DataFrame, column: str = "return") -> np.ndarray:
+    """Rows of one evaluation -> (N, E) array ordered by env_index and episode."""
+    p = df.pivot(index="env_index", columns="episode", values=column).sort_index(axis=0).sort_index(axis=1)
+    return p.to_numpy()
