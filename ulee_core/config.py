@@ -16,10 +16,70 @@ from ulee_core.goal_mappings import MAPPINGS
 from ulee_core.networks import NetworkConfig
 from ulee_core.ppo import PPOConfig
 
-METHODS = ("rl2", "ppo", "ulee")
+METHODS = ("rl2", "ppo", "ulee", "diayn", "rnd", "finetune_meta", "finetune_diayn")
+# methods that train on the seed's fixed task set from mu_eval (paper Fig. 4), carrying envs across batches
+FIXED_TASK_METHODS = ("ppo", "rnd", "finetune_meta", "finetune_diayn")
+LIFETIME_METHODS = ("rl2", "ulee", "finetune_meta")
 GOAL_SEARCH = ("adversarial", "random")
 GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights")
 DIFFICULTY = ("post_adaptation", "sed")
+
+
+@dataclasses.dataclass(frozen=True)
+class DIAYNConfig:
+    """DIAYN pre-training (paper Appendix "DIAYN skills", authors' DIAYN config)."""
+
+    num_skills: int = 10
+    """Latent skills z (uniform prior); a new skill is drawn at every episode start."""
+    discriminator_lr: float = 3e-4
+    """Adam learning rate of q(z | f(s)) (eps 1e-5, no clipping)."""
+    discriminator_epochs: int = 1
+    """Passes over each update window's transitions."""
+    discriminator_minibatches: int = 64
+    """Minibatches per pass (must divide steps_per_update * num_envs)."""
+    discriminator_hidden: int = 256
+    """Width of the discriminator's two hidden layers."""
+    reward_scale: float = 1.0 / 256
+    """r = scale * (log q(z | f(s_t)) + log num_skills); the authors divide by 256."""
+    skill_episodes: int = 10
+    """Fine-tuning: episodes per skill and environment used to pick the best skill (not counted)."""
+
+    def __post_init__(self):
+        for name in ("num_skills", "discriminator_epochs", "discriminator_minibatches", "discriminator_hidden",
+                     "skill_episodes"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DIAYNConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not self.discriminator_lr > 0:
+            raise ValueError(f"DIAYNConfig.discriminator_lr must be > 0, got {self.discriminator_lr!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RNDConfig:
+    """Random network distillation from scratch (paper Appendix "RND target and predictor", authors' RND)."""
+
+    output_dim: int = 256
+    """Target/predictor output size: 256 with f_counts; the paper uses 64 with f_grid."""
+    hidden: int = 256
+    """Width of the two hidden layers."""
+    predictor_lr: float = 1e-4
+    """Predictor Adam learning rate; the paper uses 1e-5 with f_grid."""
+    predictor_epochs: int = 1
+    """Passes over each update window."""
+    predictor_minibatches: int = 64
+    """Minibatches per pass (must divide steps_per_update * fixed_tasks)."""
+    gamma_int: float = 0.99
+    """Discount of the intrinsic return (also of the running return that normalises it)."""
+    ext_coef: float = 1.0
+    """Weight of the extrinsic advantage."""
+    int_coef: float = 0.1
+    """Weight of the intrinsic advantage."""
+
+    def __post_init__(self):
+        for name in ("output_dim", "hidden", "predictor_epochs", "predictor_minibatches"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"RNDConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not self.predictor_lr > 0 or not 0 <= self.gamma_int <= 1:
+            raise ValueError("RNDConfig.predictor_lr must be > 0 and gamma_int in [0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,8 +157,11 @@ class TrainConfig:
     """One training run: method, data, budget and hyperparameters."""
 
     method: str = "rl2"
-    """"rl2" (meta-learner from scratch on fresh mu_train lifetimes), "ppo" (episodic PPO from scratch on a
-    fixed set of tasks) or "ulee" (unsupervised meta-learning on self-imposed goals in mu_unsup)."""
+    """"rl2" (meta-learner on fresh mu_train lifetimes; from scratch, or from `init_from` for meta fine-tuning),
+    "ppo" / "rnd" (episodic PPO / PPO + RND from scratch on the seed's fixed tasks), "ulee" (unsupervised
+    meta-learning on self-imposed goals in mu_unsup), "diayn" (unsupervised skills in mu_unsup),
+    "finetune_meta" (a ULEE meta-learner continuing one lifetime on the fixed tasks) or "finetune_diayn"
+    (a DIAYN policy with its best skill per task, fine-tuned on the fixed tasks)."""
     preset: str = "paper"
     """Name of the preset these values came from (recorded in results)."""
     benchmark: str = "4rooms-small"
@@ -131,6 +194,13 @@ class TrainConfig:
     """PPO hyperparameters."""
     ulee: ULEEConfig = ULEEConfig()
     """ULEE's goal curriculum (method "ulee" only)."""
+    diayn: DIAYNConfig = DIAYNConfig()
+    """DIAYN (methods "diayn", "finetune_diayn")."""
+    rnd: RNDConfig = RNDConfig()
+    """RND (method "rnd")."""
+    init_from: str = ""
+    """Run directory whose latest checkpoint initialises the policy (fresh optimiser): required by the
+    finetune_* methods, optional for rl2 (meta fine-tuning from ULEE)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -151,10 +221,23 @@ class TrainConfig:
         if self.steps_per_update % min(self.ppo.chunk_len, self.steps_per_update):
             raise ValueError(f"TrainConfig.steps_per_update={self.steps_per_update} must be a multiple of "
                              f"ppo.chunk_len={self.ppo.chunk_len}")
-        envs = self.fixed_tasks if self.method == "ppo" else self.num_envs
+        envs = self.batch_envs
+        fixed = self.method in FIXED_TASK_METHODS
         if envs % self.ppo.num_minibatches:
-            raise ValueError(f"{'fixed_tasks' if self.method == 'ppo' else 'num_envs'}={envs} must be a multiple "
+            raise ValueError(f"{'fixed_tasks' if fixed else 'num_envs'}={envs} must be a multiple "
                              f"of ppo.num_minibatches={self.ppo.num_minibatches}")
+        if self.method.startswith("finetune_") and not self.init_from:
+            raise ValueError(f"TrainConfig.init_from is required by method {self.method!r}: the run directory of "
+                             f"the pre-trained {'ULEE' if self.method == 'finetune_meta' else 'DIAYN'} policy")
+        if self.init_from and self.method not in ("rl2", "finetune_meta", "finetune_diayn"):
+            raise ValueError(f"TrainConfig.init_from is only used by rl2 and the finetune_* methods, not "
+                             f"{self.method!r}")
+        if self.method == "diayn" and (self.steps_per_update * envs) % self.diayn.discriminator_minibatches:
+            raise ValueError(f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "
+                             f"steps_per_update * num_envs = {self.steps_per_update * envs}")
+        if self.method == "rnd" and (self.steps_per_update * envs) % self.rnd.predictor_minibatches:
+            raise ValueError(f"rnd.predictor_minibatches={self.rnd.predictor_minibatches} must divide "
+                             f"steps_per_update * fixed_tasks = {self.steps_per_update * envs}")
         if self.method == "ulee":
             u = self.ulee
             if (u.buffer_batches * self.num_envs) % u.predictor_minibatch:
@@ -166,7 +249,12 @@ class TrainConfig:
 
     @property
     def memory_mode(self) -> str:
-        return "lifetime" if self.method in ("rl2", "ulee") else "episodic"
+        return "lifetime" if self.method in LIFETIME_METHODS else "episodic"
+
+    @property
+    def fixed_task_run(self) -> bool:
+        """Trains on the seed's fixed task set, environments and memory carried across batches."""
+        return self.method in FIXED_TASK_METHODS
 
     @property
     def resolved_split_seed(self) -> int:
@@ -174,7 +262,7 @@ class TrainConfig:
 
     @property
     def batch_envs(self) -> int:
-        return self.fixed_tasks if self.method == "ppo" else self.num_envs
+        return self.fixed_tasks if self.method in FIXED_TASK_METHODS else self.num_envs
 
     @property
     def steps_per_batch(self) -> int:
@@ -210,22 +298,36 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     """A TrainConfig for a method at a named preset, with field overrides (nested: "ppo.lr", "network.hidden")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; allowed values: {list(PRESETS)}")
-    ent = {"rl2": 0.005, "ppo": 0.005, "ulee": 0.005}
+    # entropy coefficients of the paper's table; DIAYN fine-tuning uses 0.01 as the paper says
+    ent = {"rl2": 0.005, "ppo": 0.005, "ulee": 0.005, "diayn": 0.03, "rnd": 0.005, "finetune_meta": 0.005,
+           "finetune_diayn": 0.01}
     if method not in ent:
         raise ValueError(f"unknown method {method!r}; allowed values: {list(METHODS)}")
     base: dict = dict(method=method, preset=name)
+    net = TINY_NET if name == "tiny" else NetworkConfig()
+    if method in ("ppo", "rnd"):
+        net = dataclasses.replace(net, encoder="standard", num_critics=2 if method == "rnd" else 1)
+    elif method in ("diayn", "finetune_diayn"):
+        net = dataclasses.replace(net, encoder="skill", num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0)
+    spu = 512 if method == "diayn" else 256  # DIAYN updates every 512 steps
     if name == "tiny":
         base.update(num_rulesets=4000, num_envs=4, lifetime=64, steps_per_update=32, total_steps=4 * 64 * 3,
-                    episode_steps=16, fixed_tasks=4, network=TINY_NET,
+                    episode_steps=16, fixed_tasks=4, network=net,
                     ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
-                    ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64))
+                    ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64),
+                    diayn=DIAYNConfig(discriminator_minibatches=2, skill_episodes=2),
+                    rnd=RNDConfig(predictor_minibatches=2))
     elif name == "cpu":
-        base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=256,
-                    total_steps=64 * 5120 * 10, fixed_tasks=64,
+        base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=spu,
+                    total_steps=64 * 5120 * 10, fixed_tasks=64, network=net,
                     ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
                     ulee=ULEEConfig(predictor_minibatch=64))
     else:
-        base.update(ppo=PPOConfig(ent_coef=ent[method]))
+        base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
+                    total_steps=1_000_000_000 if method in FIXED_TASK_METHODS else 5_000_000_000)
+    overrides = dict(overrides)
+    if "init_from" in overrides:  # validated together with the method
+        base["init_from"] = str(overrides.pop("init_from"))
     return apply_overrides(TrainConfig(**base), overrides)
 
 
@@ -267,6 +369,7 @@ def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     d["network"] = NetworkConfig(**d["network"])
     d["ppo"] = PPOConfig(**d["ppo"])
-    if "ulee" in d:
-        d["ulee"] = ULEEConfig(**d["ulee"])
+    for name, cls in (("ulee", ULEEConfig), ("diayn", DIAYNConfig), ("rnd", RNDConfig)):
+        if name in d:
+            d[name] = cls(**d[name])
     return TrainConfig(**d)

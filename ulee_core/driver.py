@@ -87,18 +87,18 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         return pd.read_parquet(metrics_path)
 
     train_bench, eval_bench = load_splits(cfg)
-    # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
-    state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
-                           jax.devices()[0])
     mngr = _manager(out, keep_every)
     rows: list[dict] = []
     if mngr.latest_step() is not None:
         step = mngr.latest_step()
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-        state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+        state = mngr.restore(step, args=ocp.args.StandardRestore(_abstract_state(cfg, train_bench, eval_bench)))
         if metrics_path.exists():
             rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
         log(f"resuming {out} from batch {step}/{cfg.num_batches}")
+    else:
+        # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
+        state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
+                               jax.devices()[0])
 
     chunk_fn = _chunk_fn(cfg)
     done = int(state.batch)
@@ -148,14 +148,18 @@ def checkpoint_steps(out) -> list[int]:
     return sorted(_manager(Path(out)).all_steps())
 
 
-def load_policy(out: str | os.PathLike, step: int | None = None, with_step: bool = False):
-    """(config, policy TrainState[, batch]) of the latest checkpoint (or batch `step`) in a run directory."""
+def load_config(out: str | os.PathLike) -> TrainConfig:
     out = Path(out)
     if not (out / "config.json").exists():
         raise FileNotFoundError(f"{out} is not a training run directory (no config.json)")
-    cfg = config_lib.from_dict(json.loads((out / "config.json").read_text()))
+    return config_lib.from_dict(json.loads((out / "config.json").read_text()))
+
+
+def load_state(out: str | os.PathLike, step: int | None = None):
+    """(config, full trainer state, batch) of the latest checkpoint (or batch `step`) in a run directory."""
+    out = Path(out)
+    cfg = load_config(out)
     train_bench, eval_bench = load_splits(cfg)
-    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
     mngr = _manager(out)
     steps = sorted(mngr.all_steps())
     if not steps:
@@ -163,8 +167,19 @@ def load_policy(out: str | os.PathLike, step: int | None = None, with_step: bool
     step = steps[-1] if step is None else step
     if step not in steps:
         raise ValueError(f"no checkpoint for batch {step} in {out}; allowed values: {steps}")
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    state = _abstract_state(cfg, train_bench, eval_bench)
+    return cfg, mngr.restore(step, args=ocp.args.StandardRestore(state)), step
+
+
+def _abstract_state(cfg, train_bench, eval_bench):
+    """The state's shapes without running init (no pre-trained load, no DIAYN skill selection)."""
+    init = lambda: trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed), abstract=True)
+    return jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.eval_shape(init))
+
+
+def load_policy(out: str | os.PathLike, step: int | None = None, with_step: bool = False):
+    """(config, policy TrainState[, batch]) of the latest checkpoint (or batch `step`) in a run directory."""
+    cfg, state, step = load_state(out, step)
     return (cfg, state.policy, step) if with_step else (cfg, state.policy)
 
 

@@ -63,7 +63,8 @@ PROTOCOLS: dict[str, ProtocolSpec] = {
     "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval"),
     "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid"),
 }
-assert set(PROTOCOLS) == set(results.PROTOCOLS)
+if set(PROTOCOLS) != set(results.PROTOCOLS):  # one list of protocols for runs and results
+    raise RuntimeError("evaluate.PROTOCOLS and results.PROTOCOLS disagree")
 
 
 def protocol_spec(name: str) -> ProtocolSpec:
@@ -133,23 +134,28 @@ def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool):
 
 def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.LifetimeEnv, rulesets, key: jax.Array,
                   num_envs: int, episodes: int, skills: np.ndarray | None = None, env_chunk: int = 2048,
-                  step_chunk: int = 256, progress: bool = False, desc: str = "evaluating") -> dict[str, np.ndarray]:
+                  step_chunk: int = 256, progress: bool = False, desc: str = "evaluating", reset_keys=None,
+                  initial: envs_lib.EnvState | None = None) -> dict[str, np.ndarray]:
     """num_envs fresh lifetimes of `episodes` episodes each.
 
     policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
     MiniGrid environment (one layout, s0 drawn per lifetime). skills: (num_envs, episodes) skill of each
-    episode (DIAYN). Returns numpy arrays returns/success/lengths of shape (num_envs, episodes)."""
+    episode (DIAYN). s0 comes from `reset_keys` (num_envs,) when given (the fixed tasks' own keys), else from
+    `key`; `initial` (batched EnvState) starts from given states instead.
+    Returns numpy arrays returns/success/lengths of shape (num_envs, episodes)."""
     out = {k: [] for k in ("returns", "success", "lengths")}
     net = policy.net if policy is not None else None
     max_steps = episodes * env.max_steps  # every episode ends by max_steps
     reset = _reset_fn(env, rulesets is not None)
     bar = _bar(num_envs * episodes, progress, desc)
     keys = jax.random.split(key, num_envs + 1)
+    if reset_keys is not None:
+        keys = jnp.concatenate([reset_keys, keys[-1:]])
     for start in range(0, num_envs, env_chunk):
         n = min(env_chunk, num_envs - start)
         sl = slice(start, start + n)
         rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
-        env_state = reset(rs, keys[sl])
+        env_state = reset(rs, keys[sl]) if initial is None else jax.tree.map(lambda x: x[sl], initial)
         agent = rollout.init_agent(net, n) if net is not None else _random_agent(n)
         sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
         if sched is not None:
@@ -216,6 +222,12 @@ class Evaluated:
     ident: dict
     num_skills: int = 0
     """> 0 for DIAYN: skill-conditioned evaluation."""
+    fixed_skills: np.ndarray | None = None
+    """(tasks,) the skill a fine-tuned DIAYN policy uses on each fixed task."""
+    episode_steps: int = 256
+    """XLand episode horizon of the run (256 in the paper; tiny runs use 16)."""
+    num_rulesets: int = 1_000_000
+    """Size of the benchmark the run's split came from."""
 
 
 def random_policy(seed: int, preset: str = "cpu") -> Evaluated:
@@ -223,32 +235,46 @@ def random_policy(seed: int, preset: str = "cpu") -> Evaluated:
                                       preset=preset, train_steps=0))
 
 
+PRETRAINED_METHOD = {"finetune_meta": "ulee", "finetune_diayn": "diayn"}
+
+
 def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
-    """The policy of a training run directory (latest checkpoint, or `step`)."""
+    """The policy of a training run directory (latest checkpoint, or `step`). Fine-tuning runs are labelled
+    with the pre-training method (ULEE / DIAYN; RL² initialised from ULEE is "ulee")."""
     from ulee_core import driver
 
-    cfg, ts, batch = driver.load_policy(run_dir, step=step, with_step=True)
-    method = cfg.method
-    ident = dict(method=method, ablation=cfg.ulee.ablation if method == "ulee" else "",
-                 benchmark=cfg.benchmark, goal_mapping=cfg.goal_mapping if method == "ulee" else "",
+    cfg, state, batch = driver.load_state(run_dir, step=step)
+    method = PRETRAINED_METHOD.get(cfg.method, cfg.method)
+    src = cfg
+    if cfg.init_from:
+        src = driver.load_config(cfg.init_from)
+        method = src.method
+    ident = dict(method=method, ablation=src.ulee.ablation if src.method == "ulee" else "",
+                 benchmark=cfg.benchmark, goal_mapping=src.goal_mapping if src.method in ("ulee", "diayn") else "",
                  seed=cfg.seed, preset=cfg.preset, train_steps=batch * cfg.steps_per_batch)
-    return Evaluated(rollout.Policy(cfg.network, cfg.memory_mode), ts.variables, ident,
-                     num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0)
+    fixed = None
+    if cfg.method == "finetune_diayn":
+        fixed = np.asarray(state.carry.agent.skill)
+    return Evaluated(rollout.Policy(cfg.network, cfg.memory_mode), state.policy.variables, ident,
+                     num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0, fixed_skills=fixed,
+                     episode_steps=cfg.episode_steps, num_rulesets=cfg.num_rulesets)
 
 
 def evaluation_environments(protocol: str, benchmark: str, seed: int, runs: int, num_rulesets: int = 1_000_000,
                             split_seed: int | None = None, episode_steps: int = 256):
-    """(env, rulesets (runs, ...)) of an XLand protocol: fresh mu_eval draws, or the seed's fixed task set."""
+    """(env, rulesets (runs, ...), reset keys (runs,) or None) of an XLand protocol: fresh mu_eval draws, or the
+    seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on)."""
     from ulee_core import trainers
 
     spec = envs_lib.benchmark_spec(benchmark)
     bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
     _, mu_eval = benchmarks.split(bench, seed + 100 if split_seed is None else split_seed)
+    keys = None
     if protocol_spec(protocol).source == "fixed":
-        rulesets = trainers.fixed_task_set(mu_eval, seed, runs)
+        rulesets, keys = trainers.fixed_task_set(mu_eval, seed, runs)
     else:
         rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol), 1), runs)
-    return _xland_env(benchmark, episode_steps), rulesets
+    return _xland_env(benchmark, episode_steps), rulesets, keys
 
 
 @functools.lru_cache(maxsize=None)
@@ -257,9 +283,12 @@ def _xland_env(benchmark: str, episode_steps: int) -> envs_lib.LifetimeEnv:
 
 
 def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: int | None = None,
-             episodes: int | None = None, env_chunk: int = 2048, progress: bool = True, num_rulesets: int = 1_000_000,
-             minigrid_envs=None, minigrid_horizon: str = "default", episode_steps: int = 256, log=print):
-    """Run a protocol; returns the results frame (schema of ulee_core.results)."""
+             episodes: int | None = None, env_chunk: int = 2048, progress: bool = True, num_rulesets: int | None = None,
+             minigrid_envs=None, minigrid_horizon: str = "default", episode_steps: int | None = None, log=print):
+    """Run a protocol; returns the results frame (schema of ulee_core.results). num_rulesets and episode_steps
+    default to the evaluated run's own."""
+    num_rulesets = num_rulesets or who.num_rulesets
+    episode_steps = episode_steps or who.episode_steps
     spec = protocol_spec(protocol)
     runs = runs or spec.runs
     episodes = episodes or spec.episodes
@@ -279,9 +308,9 @@ def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: 
         bench = benchmark or who.ident["benchmark"]
         if not bench:
             raise ValueError(f"protocol {protocol!r} needs --benchmark (allowed values: {sorted(envs_lib.BENCHMARKS)})")
-        env, rulesets = evaluation_environments(protocol, bench, seed, runs, num_rulesets,
-                                                episode_steps=episode_steps)
-        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol)
+        env, rulesets, reset_keys = evaluation_environments(protocol, bench, seed, runs, num_rulesets,
+                                                            episode_steps=episode_steps)
+        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol, reset_keys)
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
         log(f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
             f"episodes {results.last_k_mean(ep['returns'], min(spec.last_k, episodes)).mean():.4f}")
@@ -290,23 +319,27 @@ def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: 
     return pd.concat(frames, ignore_index=True)
 
 
-def _run(who: Evaluated, env, rulesets, key, runs, episodes, env_chunk, progress, desc):
+def _run(who: Evaluated, env, rulesets, key, runs, episodes, env_chunk, progress, desc, reset_keys=None):
     k_roll, k_skill = jax.random.split(key)
+    kw = dict(env_chunk=env_chunk, progress=progress, desc=desc, reset_keys=reset_keys)
+    if who.fixed_skills is not None:  # a fine-tuned DIAYN policy keeps each task's selected skill
+        if len(who.fixed_skills) != runs:
+            raise ValueError(f"the checkpoint fine-tuned {len(who.fixed_skills)} tasks; evaluate it with --runs "
+                             f"{len(who.fixed_skills)}")
+        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes,
+                             skills=np.repeat(who.fixed_skills[:, None], episodes, 1), **kw)
     if not who.num_skills:
-        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, env_chunk=env_chunk,
-                             progress=progress, desc=desc)
+        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, **kw)
     # DIAYN: 2 episodes per skill in a random order, then (if more episodes are asked) the best skill
     S = who.num_skills
     explore = min(episodes, 2 * S)
     sched = exploration_skills(k_skill, runs, S)[:, :explore]
-    first = run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, explore, skills=sched,
-                          env_chunk=env_chunk, progress=progress, desc=desc)
+    first = run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, explore, skills=sched, **kw)
     if episodes == explore:
         return first
     best = best_skill(sched, first["returns"], S)
     rest = run_lifetimes(who.policy, who.variables, env, rulesets, jax.random.fold_in(k_roll, 1), runs,
-                         episodes - explore, skills=np.repeat(best[:, None], episodes - explore, 1),
-                         env_chunk=env_chunk, progress=progress, desc=desc)
+                         episodes - explore, skills=np.repeat(best[:, None], episodes - explore, 1), **kw)
     return {k: np.concatenate([first[k], rest[k]], axis=1) for k in first}
 
 
@@ -339,7 +372,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=None, help="episodes per environment (default: the protocol's)")
     ap.add_argument("--seed", type=int, default=0, help="training seed the evaluation belongs to (random policy)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="preset label (random policy)")
-    ap.add_argument("--num-rulesets", type=int, default=1_000_000)
+    ap.add_argument("--num-rulesets", type=int, default=None, help="benchmark size (default: the run's, or 1M)")
     ap.add_argument("--env-chunk", type=int, default=2048, help="environments per compiled chunk (memory bound)")
     ap.add_argument("--minigrid-envs", nargs="*", default=None, help="subset of MiniGrid environments")
     ap.add_argument("--minigrid-horizon", choices=list(envs_lib.MINIGRID_HORIZONS), default="default")

@@ -20,7 +20,7 @@ PRESETS = ("tiny", "cpu", "paper")
 
 # column -> (pandas dtype, meaning)
 COLUMNS: dict[str, tuple[str, str]] = {
-    "method": ("object", f"(string) training method, one of {METHODS}"),
+    "method": ("object", f"training method, one of {METHODS}"),
     "ablation": ("object", "variant within the method, e.g. 'adversarial+bounded' for ULEE; '' when none"),
     "benchmark": ("object", "training benchmark (ulee_core.envs.BENCHMARKS key); '' for the random policy"),
     "goal_mapping": ("object", "goal mapping of the method ('f_counts' / 'f_grid'); '' when unused"),

@@ -151,7 +151,7 @@ def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, go
     learner = pretrained_learner(cfg)
     carry = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
     ring = curriculum.empty_ring(cfg.num_envs, cfg.ulee.success_episodes)
-    observe = lambda r, tr: curriculum.record_episodes(r, tr.done, tr.success)
+    observe = lambda r, tr, _: curriculum.record_episodes(r, tr.done, tr.success)
     policy, _, infos, stats, ring = trainers.run_updates(learner, policy, carry, key, cfg.updates_per_batch, env,
                                                          goals=goals, observe=observe, aux=ring)
     return policy, infos, stats, ring
@@ -193,9 +193,10 @@ def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor:
     env = trainers.env_of(cfg, "no_goal")
     learner = search_learner(cfg)
     carry = trainers.new_lifetimes(learner.policy.net, env, envs.rulesets, envs.reset_keys)
-    reward_fn = lambda tr: search_rewards(cfg, predictor, xi, tr)
+    reward_fn = lambda aux, tr, _: (aux, search_rewards(cfg, predictor, xi, tr)[..., None])
     goal_search, _, infos, stats, _ = trainers.run_updates(learner, goal_search, carry, key,
-                                                           cfg.ulee.search_updates, env, reward_fn=reward_fn)
+                                                           cfg.ulee.search_updates, env, reward_fn=reward_fn,
+                                                           record_states=True)
     return goal_search, infos, stats
 
 

@@ -1,0 +1,147 @@
+"""Baselines and fine-tuning: DIAYN, RND, the fixed-task set and initialisation from a ULEE checkpoint."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ulee_core import config as C, diayn, driver, evaluate as E, rnd, trainers
+
+TINY = dict(total_steps=4 * 64 * 2)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Tiny ULEE and DIAYN pre-training runs shared by the tests below (compiled once)."""
+    d = tmp_path_factory.mktemp("pretrained")
+    for method in ("ulee", "diayn"):
+        driver.train(C.preset(method, "tiny", **TINY), d / method, progress=False, log=lambda *_: None)
+    return d
+
+
+def test_skill_bias_is_constant_and_distinct_per_skill(runs):
+    cfg = driver.load_config(runs / "diayn")
+    train_b, eval_b = driver.load_splits(cfg)
+    start = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed)).policy
+    _, trained = driver.load_policy(runs / "diayn")
+    b0, b1 = np.asarray(start.constants["skill_bias"]), np.asarray(trained.constants["skill_bias"])
+    np.testing.assert_array_equal(b0, b1)  # never trained
+    assert b0.shape == (10, 6) and len({tuple(r) for r in b0.round(6)}) == 10
+    assert np.abs(b0).max() > 1.0  # scaled by 8
+    # the actor's own weights did change
+    assert not np.array_equal(np.asarray(start.params["actor_out"]["kernel"]),
+                              np.asarray(trained.params["actor_out"]["kernel"]))
+
+
+def test_discriminator_reward_is_log_q_plus_log_z():
+    probs = np.array([[0.5, 0.25, 0.25], [0.1, 0.1, 0.8], [1 / 3, 1 / 3, 1 / 3]])
+    skill = np.array([0, 2, 1])
+    r = diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), scale=1.0)
+    np.testing.assert_allclose(r, np.log(probs[np.arange(3), skill]) + np.log(3), rtol=1e-5)
+    assert abs(float(r[2])) < 1e-6  # a uniform discriminator pays nothing
+    np.testing.assert_allclose(diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), 1 / 256),
+                               np.asarray(r) / 256, rtol=1e-5)
+
+
+def test_rnd_normaliser_matches_numpy_running_variance():
+    rng = np.random.default_rng(0)
+    B, gamma = 3, 0.99
+    carry = rnd.RNDCarry(predictor=None, target_params=None, returns=jnp.zeros(B), rms=rnd.init_rms(),
+                         key=jax.random.key_data(jax.random.key(0)))
+    ret, seen = np.zeros(B), []
+    for _ in range(4):
+        bonus = rng.random((16, B)).astype(np.float32)
+        carry, normed = rnd.normalise(carry, jnp.asarray(bonus), gamma)
+        for t in range(16):  # plain running discounted returns, never reset
+            ret = bonus[t] + gamma * ret
+            seen.append(ret.copy())
+        var = np.var(np.concatenate(seen))
+        np.testing.assert_allclose(float(carry.rms.var), var, rtol=1e-3)
+        np.testing.assert_allclose(normed, bonus / np.sqrt(var + 1e-8), rtol=1e-3)
+    np.testing.assert_allclose(carry.returns, ret, rtol=1e-5)
+
+
+def test_rnd_bonus_falls_where_the_predictor_trained():
+    cfg = C.preset("rnd", "tiny")
+    carry = rnd.init_rnd(cfg, jax.random.key(0), 4)
+    obs = jnp.asarray(np.random.default_rng(0).integers(0, 10, (64, 5, 5, 2)), jnp.uint8)
+    before = rnd.novelty(cfg, carry.predictor.params, carry.target_params, obs).mean()
+    step = jax.jit(lambda c: rnd.train_predictor(cfg, c, obs))
+    for _ in range(20):  # 40 Adam steps at lr 1e-4
+        carry = step(carry)
+    after = rnd.novelty(cfg, carry.predictor.params, carry.target_params, obs).mean()
+    assert float(after) < 0.75 * float(before)
+
+
+def test_fixed_task_set_shared_by_methods_and_from_mu_eval(small_benchmark):
+    cfgs = [C.preset(m, "tiny", **TINY) for m in ("ppo", "rnd")]
+    train_b, eval_b = driver.load_splits(cfgs[0])
+    states = [trainers.init_state(c, train_b, eval_b, jax.random.key(c.seed)) for c in cfgs]
+    _, eval_rs, eval_keys = E.evaluation_environments("finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000,
+                                                      episode_steps=16)
+    for st in states:
+        np.testing.assert_array_equal(st.carry.rulesets.init_tiles, eval_rs.init_tiles)
+        np.testing.assert_array_equal(st.carry.env.initial.state.grid,
+                                      jax.vmap(trainers.env_of(cfgs[0]).reset)(eval_rs, eval_keys).initial.state.grid)
+    eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}
+    train_rows = {bytes(r) for r in np.asarray(train_b.init_tiles).reshape(train_b.num_rulesets(), -1)}
+    tiles = np.asarray(eval_rs.init_tiles).reshape(4, -1)
+    assert all(bytes(r) in eval_rows for r in tiles)
+    assert not any(bytes(r) in train_rows - eval_rows for r in tiles)
+    other, _ = trainers.fixed_task_set(eval_b, 1, 4)
+    assert not np.array_equal(np.asarray(other.init_tiles), np.asarray(eval_rs.init_tiles))
+
+
+def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
+    cfg = C.preset("rl2", "tiny", init_from=str(runs / "ulee"), **TINY)
+    train_b, eval_b = driver.load_splits(cfg)
+    st = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
+    _, ulee_policy = driver.load_policy(runs / "ulee")
+    for a, b in zip(jax.tree.leaves(st.policy.params), jax.tree.leaves(ulee_policy.params)):
+        np.testing.assert_array_equal(a, b)
+    assert int(st.policy.step) == 0  # a fresh optimiser
+    # the first evaluation of the meta fine-tuning run equals the checkpoint's own
+    ulee_who = E.from_checkpoint(runs / "ulee")
+    rl2_who = E.Evaluated(trainers.policy_of(cfg), st.policy.variables, dict(ulee_who.ident),
+                          episode_steps=16, num_rulesets=4000)
+    kw = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
+    a = E.evaluate("meta_finetune", ulee_who, **kw)
+    b = E.evaluate("meta_finetune", rl2_who, **kw)
+    np.testing.assert_array_equal(a["return"], b["return"])
+    # a wrong source method or network is refused with the reason
+    with pytest.raises(ValueError, match="holds a 'diayn' run"):
+        trainers.init_state(C.preset("rl2", "tiny", init_from=str(runs / "diayn"), **TINY), train_b, eval_b,
+                            jax.random.key(0))
+    with pytest.raises(ValueError, match="init_from is required"):
+        C.preset("finetune_meta", "tiny")
+
+
+def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
+    m = driver.train(C.preset("finetune_diayn", "tiny", init_from=str(runs / "diayn"), **TINY), tmp_path / "fd",
+                     progress=False, log=lambda *_: None)
+    assert len(m) == 2
+    who = E.from_checkpoint(tmp_path / "fd")
+    assert who.ident["method"] == "diayn" and who.fixed_skills.shape == (4,)
+    # the fine-tuned skill is the argmax of the selection episodes (recomputed here from the same rollouts)
+    cfg = driver.load_config(tmp_path / "fd")
+    train_b, eval_b = driver.load_splits(cfg)
+    k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
+    carry = trainers.fixed_tasks(cfg, eval_b)
+    src = trainers.ppo.create_train_state(trainers.policy_of(cfg), trainers.pretrained_variables(cfg), cfg.ppo)
+    S, k = 10, cfg.diayn.skill_episodes
+    sched = np.repeat(np.arange(S), k)[None].repeat(4, 0)
+    ep = E.run_lifetimes(trainers.policy_of(cfg), src.variables, trainers.env_of(cfg), carry.rulesets, k_aux, 4,
+                         S * k, skills=sched, initial=carry.env)
+    per_skill = ep["returns"].reshape(4, S, k).mean(-1)
+    expect = np.array([int(np.flatnonzero(row == row.max())[0]) for row in per_skill])
+    np.testing.assert_array_equal(who.fixed_skills, expect)
+    m = driver.train(C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), **TINY), tmp_path / "fm",
+                     progress=False, log=lambda *_: None)
+    assert len(m) == 2 and E.from_checkpoint(tmp_path / "fm").ident["method"] == "ulee"
+
+
+@pytest.mark.parametrize("method", ["rnd", "diayn"])
+def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
+    m = driver.train(C.preset(method, "tiny", goal_mapping="f_grid", **TINY), tmp_path / method, progress=False,
+                     log=lambda *_: None)
+    assert len(m) == 2 and np.isfinite(m.loss).all()
