@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PRESET ?= cpu
 export PYTHONHASHSEED := 0
 
-.PHONY: venv test reproduce figures bench lock clean-venv
+.PHONY: venv test reproduce figures notebooks lab bench lock clean-venv
 
 venv: $(VENV)/.installed
 
@@ -21,13 +21,29 @@ $(VENV)/.installed: environment.lock
 test: venv
 	$(PY) -m pytest
 
-# Main job. Until the reproduction pipeline lands (step 6) it renders the benchmark summary.
+# Main job: every run of the preset as papermill notebooks (skipping finished ones), then every figure.
+# JOBS=2 runs independent notebooks in parallel; FORCE=1 reruns finished tasks.
+JOBS ?= 1
 reproduce: venv
-	$(PY) -m ulee_core.benchmarks summary
+	$(PY) -m ulee_core.pipeline --preset $(PRESET) --jobs $(JOBS) $(if $(FORCE),--force,)
+
+# Re-render figures/ from results/ alone.
+figures: venv
+	$(PY) -m ulee_core.figures --results results --out figures
+
+# Build notebooks/*.ipynb (outputs-free) from their jupytext py:percent sources, to open in JupyterLab.
+notebooks: venv
+	$(VENV)/bin/jupytext --to notebook --set-kernel python3 notebooks/*.py
+
+lab: notebooks
+	$(VENV)/bin/jupyter lab
 
 bench: venv
 	$(PY) bench/generate_benchmarks.py
 	$(PY) bench/env_steps.py
+	$(PY) bench/train_speed.py --method rl2 --num-envs 64 --lifetime 5120
+	$(PY) bench/train_speed.py --method ulee --num-envs 64 --lifetime 5120
+	$(PY) bench/eval_speed.py
 
 # Regenerate environment.lock from requirements.in (needs `pip install uv`).
 lock:

@@ -99,6 +99,9 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
         state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
                                jax.devices()[0])
+        if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
+            mngr.save(0, args=ocp.args.StandardSave(state))
+            mngr.wait_until_finished()
 
     chunk_fn = _chunk_fn(cfg)
     done = int(state.batch)

@@ -30,6 +30,7 @@ import dataclasses
 import functools
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -231,8 +232,14 @@ class Evaluated:
 
 
 def random_policy(seed: int, preset: str = "cpu") -> Evaluated:
+    """The uniform random policy, evaluated in the environments of `preset` (tiny: 16-step episodes, 4k
+    rulesets; otherwise the paper's 256 and 1M) so that it pairs with the trained runs of that preset."""
+    from ulee_core import config
+
+    sized = config.preset("rl2", preset)
     return Evaluated(None, None, dict(method="random", ablation="", benchmark="", goal_mapping="", seed=seed,
-                                      preset=preset, train_steps=0))
+                                      preset=preset, train_steps=0),
+                     episode_steps=sized.episode_steps, num_rulesets=sized.num_rulesets)
 
 
 PRETRAINED_METHOD = {"finetune_meta": "ulee", "finetune_diayn": "diayn"}
@@ -354,6 +361,22 @@ def _bar(total, enabled, desc):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, unit="episode", desc=desc, file=sys.stderr)
+
+
+def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, config: dict | None = None,
+         with_step: bool | None = None):
+    """Write one evaluation under results_dir with the schema's file name; returns the path.
+    with_step (default: protocols evaluated along training) adds the checkpoint's steps to the name."""
+    from ulee_core import driver
+
+    i = who.ident
+    if with_step is None:
+        with_step = protocol in ("pretrain", "finetune", "meta_finetune")
+    name = results.file_name(protocol, i["method"], i["benchmark"], i["goal_mapping"], i["seed"], i["ablation"],
+                             i["train_steps"] if with_step else None)
+    return results.write(df[df.protocol == protocol], Path(results_dir) / name, code_version=driver.code_version(),
+                         config=config or {}, wall_seconds=wall_seconds, runs=int(df.env_index.nunique()),
+                         episodes=int(df.episode.max()))
 
 
 # ---- command line --------------------------------------------------------------------------------------------------

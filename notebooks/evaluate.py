@@ -1,0 +1,52 @@
+# %% [markdown]
+# # Evaluation
+# Runs evaluation protocols of the paper (exploration, fast adaptation, MiniGrid) for one checkpoint or for the
+# random policy, writes their results through `ulee_core.results`, and plots them.
+
+# %% tags=["parameters"]
+checkpoint = "random"  # a training run directory, or "random"
+seed = 0  # (random policy) the training seed whose evaluation environments are used
+preset = "tiny"  # (random policy) preset label
+benchmark = "4rooms-small"  # evaluation benchmark for the XLand protocols
+protocols = ["exploration", "adaptation", "minigrid"]
+sizes = {"exploration": [16, 20], "adaptation": [16, 30], "minigrid": [4, 3]}  # protocol -> [runs, episodes]
+minigrid_envs = ["Empty-8x8", "DoorKey-5x5"]  # [] for all 14
+num_rulesets = 0  # 0: the run's (random: 1M unless set)
+results_dir = "results"
+progress = True
+
+# %%
+import time
+
+import matplotlib.pyplot as plt
+
+from ulee_core import evaluate, results
+
+who = evaluate.random_policy(seed, preset) if checkpoint == "random" else evaluate.from_checkpoint(checkpoint)
+print(who.ident)
+written, frames = [], {}
+for protocol in protocols:
+    runs, episodes = sizes[protocol]
+    t0 = time.perf_counter()
+    df = evaluate.evaluate(protocol, who, benchmark=benchmark, runs=runs, episodes=episodes, progress=progress,
+                           minigrid_envs=minigrid_envs or None, num_rulesets=num_rulesets or None)
+    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0,
+                                 dict(checkpoint=checkpoint, runs=runs, episodes=episodes)))
+    frames[protocol] = df
+written
+
+# %%
+fig, axes = plt.subplots(1, len(frames), figsize=(4 * len(frames), 3), squeeze=False)
+for ax, (protocol, df) in zip(axes[0], frames.items()):
+    if protocol == "exploration":
+        ax.plot(range(1, df.episode.max() + 1), results.reached_curve(results.episodes_matrix(df, "success")))
+        ax.set(ylabel="fraction reached")
+    elif protocol == "adaptation":
+        ax.plot(df.groupby("episode")["return"].mean())
+        ax.set(ylabel="mean return")
+    else:
+        df.groupby("eval_benchmark")["return"].mean().plot.barh(ax=ax)
+    ax.set(title=protocol, xlabel="episode" if protocol != "minigrid" else "mean return")
+fig.suptitle(f"{who.ident['method']} ({who.ident['preset']}, seed {who.ident['seed']})")
+fig.tight_layout()
+plt.show()

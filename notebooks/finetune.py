@@ -1,0 +1,63 @@
+# %% [markdown]
+# # Fine-tuning
+# Fig. 4 (`kind="fixed"`): PPO / RND from scratch, or ULEE / DIAYN initialisations, trained on the seed's fixed
+# task set from mu_eval. Fig. 5 (`kind="meta"`): RL² from scratch or from a ULEE checkpoint on fresh mu_train
+# lifetimes. Every kept checkpoint (from batch 0) is evaluated and written through `ulee_core.results`.
+
+# %% tags=["parameters"]
+kind = "fixed"  # fixed | meta
+method = "ppo"  # fixed: ppo | rnd | finetune_meta | finetune_diayn; meta: rl2
+init_from = ""  # pre-trained run directory (finetune_*; rl2 for meta fine-tuning from ULEE)
+benchmark = "4rooms-small"
+seed = 0
+preset = "tiny"
+overrides = {}
+total_steps = 0  # 0: the preset's budget
+keep_every = 1
+runs_dir = "runs"
+results_dir = "results"
+eval_runs = 4  # fixed: the task-set size (= fixed_tasks); meta: fresh mu_eval environments
+eval_episodes = 30  # fixed 30 (last 10); meta 25 (last 5)
+progress = True
+
+# %%
+import time
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+
+from ulee_core import config, driver, evaluate, results
+
+sets = dict(overrides)
+if total_steps:
+    sets["total_steps"] = total_steps
+if init_from:
+    sets["init_from"] = init_from
+if kind == "fixed":
+    sets["fixed_tasks"] = eval_runs
+cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
+tag = Path(init_from).name if init_from else "scratch"
+run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-seed{seed}"
+metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
+
+# %%
+protocol = "finetune" if kind == "fixed" else "meta_finetune"
+written = []
+for step in driver.checkpoint_steps(run_dir):
+    who = evaluate.from_checkpoint(run_dir, step)
+    t0 = time.perf_counter()
+    df = evaluate.evaluate(protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress)
+    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0,
+                                 dict(run_dir=str(run_dir), step=step)))
+written
+
+# %%
+sel = results.load(results_dir, protocol=protocol, method=who.ident["method"], seed=seed)
+sel = sel[sel.benchmark == benchmark]
+k = min(evaluate.PROTOCOLS[protocol].last_k, eval_episodes)
+last = sel[sel.episode > sel.episode.max() - k].groupby(["train_steps", "env_index"])["return"].mean()
+curve = last.groupby("train_steps").agg(["mean", lambda x: x.quantile(0.4), lambda x: x.quantile(0.2)])
+curve.columns = ["mean", "p40", "p20"]
+curve.plot(marker="o", title=f"{protocol}: {who.ident['method']} ({preset}, seed {seed})")
+plt.show()
+curve

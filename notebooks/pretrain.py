@@ -1,0 +1,61 @@
+# %% [markdown]
+# # Pre-training
+# Trains one method on one benchmark and seed at a preset (resuming from the run directory if it exists),
+# plots its per-batch metrics and, for ULEE, evaluates the pre-training curve (paper Fig. 3c) at every kept
+# checkpoint.
+
+# %% tags=["parameters"]
+method = "ulee"  # ulee | diayn | rl2
+benchmark = "4rooms-small"
+goal_mapping = "f_counts"
+seed = 0
+preset = "tiny"  # tiny | cpu | paper
+overrides = {}  # e.g. {"ulee.sampling": "uniform"}
+total_steps = 0  # 0: the preset's budget
+keep_every = 1  # keep every n-th batch's checkpoint (evaluation points)
+runs_dir = "runs"
+results_dir = "results"
+curve_runs = 16  # Fig. 3c: fresh mu_eval environments per evaluation point (paper 1024)
+curve_episodes = 25  # episodes per environment (paper 25, mean of the last 5)
+progress = True
+
+# %%
+import time
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+
+from ulee_core import config, driver, evaluate, results
+
+sets = dict(overrides)
+if total_steps:
+    sets["total_steps"] = total_steps
+if method in ("ulee", "diayn"):
+    sets["goal_mapping"] = goal_mapping
+cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
+run_dir = Path(runs_dir) / preset / f"{method}-{cfg.ulee.ablation if method == 'ulee' else 'base'}-{goal_mapping}-{benchmark}-seed{seed}".replace("+", "-")
+print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
+metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
+
+# %%
+cols = [c for c in ("episode_return", "success_rate", "frac_goals_in_bounds", "dp_heldout_mse", "skill_reward",
+                    "discriminator_loss", "entropy") if c in metrics]
+fig, axes = plt.subplots(1, len(cols), figsize=(3.2 * len(cols), 2.8), squeeze=False)
+for ax, c in zip(axes[0], cols):
+    ax.plot(metrics.train_steps, metrics[c], marker="o")
+    ax.set(title=c, xlabel="training steps")
+fig.suptitle(f"{method} on {benchmark}, preset {preset}, seed {seed}")
+fig.tight_layout()
+plt.show()
+
+# %%
+written = []
+if method == "ulee":  # Fig. 3c: fresh mu_eval environments at every kept checkpoint
+    for step in driver.checkpoint_steps(run_dir):
+        who = evaluate.from_checkpoint(run_dir, step)
+        t0 = time.perf_counter()
+        df = evaluate.evaluate("pretrain", who, runs=curve_runs, episodes=curve_episodes, progress=progress)
+        written.append(evaluate.save(df, results_dir, who, "pretrain", time.perf_counter() - t0,
+                                     dict(run_dir=str(run_dir), step=step)))
+curve = results.load(results_dir, protocol="pretrain", method=method, seed=seed) if written else None
+written

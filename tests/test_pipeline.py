@@ -1,0 +1,159 @@
+"""Notebooks under papermill, the batch driver's skip/resume, and deterministic figures from fixture results."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ulee_core import figures, pipeline, results as RS
+
+# ---- figures from a fixture results set ----------------------------------------------------------------------
+
+
+def _write(root, protocol, method, seed, mapping="f_counts", steps=0, env_names=None, N=6, E=20, rng=None):
+    rng = rng or np.random.default_rng(seed)
+    success = rng.random((N, E)) < 0.3
+    ret = np.where(success, rng.uniform(0.2, 1.0, (N, E)), 0.0)
+    ep = dict(returns=ret, success=success, lengths=np.where(success, 50, 256))
+    ident = dict(method=method, ablation="adversarial+bounded" if method == "ulee" else "",
+                 benchmark="" if method == "random" else "4rooms-small",
+                 goal_mapping="" if method in ("random", "ppo") else mapping, seed=seed, preset="tiny",
+                 train_steps=steps, protocol=protocol)
+    df = RS.frame(ep, **ident, eval_benchmark="4rooms-small" if env_names is None else np.asarray(env_names))
+    name = RS.file_name(protocol, method, ident["benchmark"], ident["goal_mapping"], seed, ident["ablation"],
+                        steps if protocol in ("pretrain", "finetune", "meta_finetune") else None)
+    RS.write(df, Path(root) / name, code_version="test", config={}, wall_seconds=0.0)
+
+
+@pytest.fixture(scope="module")
+def fixture_results(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results")
+    for seed in (0, 1):
+        for m in ("random", "ulee", "diayn"):
+            _write(root, "exploration", m, seed)
+            _write(root, "adaptation", m, seed, E=30)
+            names = ["Empty-8x8", "DoorKey-5x5"] * 3
+            _write(root, "minigrid", m, seed, env_names=names, E=30)
+        _write(root, "minigrid", "ulee", seed, mapping="f_grid", env_names=["Empty-8x8", "DoorKey-5x5"] * 3, E=30)
+        for steps in (0, 1000, 2000):
+            _write(root, "pretrain", "ulee", seed, steps=steps, E=25)
+            for m in ("ppo", "ulee", "diayn"):
+                _write(root, "finetune", m, seed, steps=steps, E=30)
+            for m in ("rl2", "ulee"):
+                _write(root, "meta_finetune", m, seed, steps=steps, E=25)
+    return root
+
+
+def _digest(paths):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+
+def test_figures_render_every_figure_deterministically(fixture_results, tmp_path):
+    a = figures.render_all(fixture_results, tmp_path / "a", log=lambda *_: None)
+    b = figures.render_all(fixture_results, tmp_path / "b", log=lambda *_: None)
+    assert sorted(p.name for p in a) == sorted([f"{n}.png" for n in figures.FIGURES] + ["minigrid_table.md",
+                                                                                        "minigrid_table.tex"])
+    assert _digest(a) == _digest(b)  # same data, same bytes
+    md = (tmp_path / "a" / "minigrid_table.md").read_text()
+    assert "preset tiny" in md and "ULEE (f_grid)" in md and "**" in md and "Empty-8x8" in md
+    # the table's numbers are the per-seed means of the last-10 returns, averaged over seeds
+    df = RS.load(fixture_results, protocol="minigrid", method="random")
+    df = df[df.eval_benchmark == "DoorKey-5x5"]
+    per_seed = [RS.last_k_mean(RS.episodes_matrix(g.assign(env_index=g.env_index.rank(method="dense")
+                                                           .astype("int64"))), 10).mean()
+                for _, g in df.groupby("seed")]
+    assert f"{np.mean(per_seed):.2f} ± {np.std(per_seed, ddof=1):.2f}" in md
+
+
+def test_missing_data_is_said_not_dropped(tmp_path):
+    paths = figures.render_all(tmp_path / "empty", tmp_path / "figs", log=lambda *_: None)
+    assert len(paths) == len(figures.FIGURES) + 2
+    assert "make reproduce" in (tmp_path / "figs" / "minigrid_table.md").read_text()
+
+
+# ---- the batch driver ------------------------------------------------------------------------------------------
+
+
+def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_execute(task, records, built, cwd):
+        calls.append(task.name)
+        if task.name == "finetune-ppo-seed0" and calls.count(task.name) == 1:
+            raise RuntimeError("simulated crash")
+        marker = dict(task=task.name, seconds=0.0)
+        (records / f"{task.name}.done.json").write_text(json.dumps(marker))
+        return marker
+
+    monkeypatch.setattr(pipeline, "execute", fake_execute)
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    (tmp_path / "results" / "records" / "tiny").mkdir(parents=True)
+    names = [t.name for t in pipeline.tasks_for(pipeline.PLANS["tiny"])]
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
+    first = list(calls)
+    assert "figures" not in first  # the figures wait for every run
+    calls.clear()
+    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
+    assert "finetune-ppo-seed0" in calls and "figures" in calls
+    done_before = set(first) - {"finetune-ppo-seed0"}
+    assert not done_before & set(calls)  # finished tasks are skipped
+    assert set(first) | set(calls) == set(names)
+    calls.clear()
+    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
+    assert calls == []
+    pipeline.run("tiny", cwd=tmp_path, force=True, only=["figures"], log=lambda *_: None)
+    assert calls == ["figures"]
+    with pytest.raises(ValueError, match="unknown preset"):
+        pipeline.run("huge", cwd=tmp_path)
+
+
+def test_dependencies_point_at_pretraining_runs():
+    tasks = {t.name: t for t in pipeline.tasks_for(pipeline.PLANS["cpu"])}
+    ft = tasks["finetune-finetune_meta-seed0"]
+    assert ft.after == ("pretrain-ulee-f_counts-seed0",)
+    assert ft.params["init_from"] == pipeline.run_dir_of(pipeline.PLANS["cpu"], "runs", "ulee", "f_counts", 0)
+    assert set(tasks["figures"].after) == set(tasks) - {"figures"}
+
+
+# ---- every notebook under papermill at tiny parameters -----------------------------------------------------------
+
+# one task per notebook (benchmark inspection below): pretrain, evaluate, finetune, figures
+NOTEBOOK_TASKS = ["evaluate-random-seed0", "pretrain-ulee-f_counts-seed0", "finetune-ppo-seed0"]
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("sweep")
+    pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
+    return cwd
+
+
+def test_notebooks_execute_and_write_valid_results(tiny_sweep):
+    import nbformat
+
+    records = tiny_sweep / "results" / "records" / "tiny"
+    for name in NOTEBOOK_TASKS + ["figures"]:
+        nb = nbformat.read(records / f"{name}.ipynb", as_version=4)
+        pm = nb.metadata["papermill"]
+        assert pm["exception"] is False and pm["parameters"]  # papermill recorded the run's parameters
+        assert json.loads((records / f"{name}.done.json").read_text())["task"] == name
+    df = RS.load(tiny_sweep / "results")
+    assert set(df.protocol) == {"exploration", "adaptation", "minigrid", "pretrain", "finetune"}
+    assert set(df.method) == {"random", "ulee", "ppo"}
+    assert (tiny_sweep / "figures" / "fig2_exploration.png").exists()
+
+
+def test_benchmark_inspection_notebook(tmp_path):
+    import papermill as pm
+
+    built = pipeline.build_notebook("benchmark_inspection", tmp_path)
+    out = tmp_path / "out.ipynb"
+    pm.execute_notebook(built, out, parameters=dict(num_show=2), kernel_name=pipeline.KERNEL, cwd=str(tmp_path),
+                        progress_bar=False)
+    import nbformat
+
+    nb = nbformat.read(out, as_version=4)
+    assert any(o.get("output_type") == "display_data" for c in nb.cells for o in c.get("outputs", []))

@@ -1,0 +1,259 @@
+"""Every paper figure and the MiniGrid table, rendered from results/ only (`python -m ulee_core.figures`).
+
+Deterministic: fixed rcParams, a fixed method -> colour map, PNG files without a timestamp (metadata
+Software=None), sorted inputs; the same results give the same bytes. Each figure states the preset and budget
+it shows; a figure whose data are missing is drawn as a panel that says so and names the command to run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from ulee_core import results  # noqa: E402
+from ulee_core.evaluate import PROTOCOLS  # noqa: E402
+
+MAKE_HINT = "make reproduce PRESET=cpu"
+COLORS = {  # colourblind palette, fixed per method label
+    "ULEE": "#0173b2", "ULEE (f_grid)": "#56b4e9", "DIAYN": "#de8f05", "DIAYN (f_grid)": "#ece133",
+    "RL2": "#029e73", "PPO": "#cc78bc", "RND": "#ca9161", "Random": "#949494",
+}
+FIGURES = ("fig2_exploration", "fig3a_adaptation", "fig3b_percentiles", "fig3c_pretraining", "fig4_finetuning",
+           "fig5_meta_finetuning")
+
+
+def _style():
+    plt.rcParams.update({"figure.dpi": 100, "savefig.dpi": 110, "font.size": 9, "axes.titlesize": 9,
+                         "legend.fontsize": 7, "axes.spines.top": False, "axes.spines.right": False,
+                         "svg.hashsalt": "ulee", "path.simplify": False})
+
+
+def label(method: str, goal_mapping: str, ablation: str = "") -> str:
+    name = {"ulee": "ULEE", "diayn": "DIAYN", "rl2": "RL2", "ppo": "PPO", "rnd": "RND", "random": "Random"}[method]
+    if goal_mapping == "f_grid":
+        name += " (f_grid)"
+    if ablation and ablation != "adversarial+bounded":
+        name += f" ({ablation})"
+    return name
+
+
+def _labelled(df: pd.DataFrame) -> pd.DataFrame:
+    return df.assign(label=[label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)])
+
+
+def _provenance(df: pd.DataFrame) -> str:
+    presets = ",".join(sorted(df.preset.unique()))
+    runs = df.groupby(["label", "seed", "train_steps", "eval_benchmark"]).env_index.nunique()
+    eps = int(df.episode.max())
+    steps = int(df.train_steps.max())
+    scale = " (CPU-scale results)" if "paper" not in presets else ""
+    return (f"preset {presets}{scale}; {int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
+            f"up to {steps:,} training steps; seeds {sorted(df.seed.unique().tolist())}")
+
+
+def _missing(ax, what: str):
+    ax.text(0.5, 0.5, f"no results for {what}\nrun: {MAKE_HINT}", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _save(fig, path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, metadata={"Software": None})
+    os.replace(tmp, path)
+    plt.close(fig)
+
+
+def _last_k(protocol: str, df: pd.DataFrame) -> int:
+    return min(PROTOCOLS[protocol].last_k, int(df.episode.max()))
+
+
+def _per_env_last_k(df: pd.DataFrame, k: int, keys) -> pd.DataFrame:
+    """Mean return over each lifetime's last k episodes: one row per (keys..., env_index)."""
+    E = df.groupby(list(keys) + ["env_index"]).episode.transform("max")
+    tail = df[df.episode > E - k]
+    return tail.groupby(list(keys) + ["env_index"], as_index=False)["return"].mean()
+
+
+def _curves(ax, data: pd.DataFrame, x: str, y: str):
+    """Mean over seeds (thick) with each seed as a thin line."""
+    for lab in sorted(data.label.unique()):
+        d = data[data.label == lab]
+        c = COLORS.get(lab.split(" (")[0] if lab not in COLORS else lab, "#333333")
+        for _, s in d.groupby("seed"):
+            s = s.sort_values(x)
+            ax.plot(s[x], s[y], color=c, lw=0.6, alpha=0.5)
+        m = d.groupby(x, as_index=False)[y].mean().sort_values(x)
+        ax.plot(m[x], m[y], color=c, lw=2, label=lab, marker="o", ms=3)
+    ax.legend()
+
+
+def fig2_exploration(root) -> plt.Figure:
+    df = _labelled(results.load(root, protocol="exploration"))
+    benches = sorted(df.eval_benchmark.unique()) or ["(none)"]
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.3), squeeze=False)
+    for ax, b in zip(axes[0], benches):
+        d = df[df.eval_benchmark == b]
+        if d.empty:
+            _missing(ax, "the exploration protocol (Fig. 2)")
+            continue
+        rows = []
+        for (lab, seed), g in d.groupby(["label", "seed"]):
+            curve = results.reached_curve(results.episodes_matrix(g, "success"))
+            rows += [dict(label=lab, seed=seed, episode=j + 1, reached=v) for j, v in enumerate(curve)]
+        _curves(ax, pd.DataFrame(rows), "episode", "reached")
+        ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="fraction of goals reached")
+    fig.suptitle("Fig. 2 — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig3a_adaptation(root) -> plt.Figure:
+    df = _labelled(results.load(root, protocol="adaptation"))
+    fig, ax = plt.subplots(figsize=(4.8, 3.3))
+    if df.empty:
+        _missing(ax, "the fast-adaptation protocol (Fig. 3a)")
+    else:
+        per = df.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
+        _curves(ax, per, "episode", "return")
+        ax.set(title="Fast adaptation: return per episode", xlabel="episode", ylabel="mean return")
+    fig.suptitle("Fig. 3a — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig3b_percentiles(root) -> plt.Figure:
+    df = _labelled(results.load(root, protocol="adaptation"))
+    fig, ax = plt.subplots(figsize=(4.8, 3.3))
+    if df.empty:
+        _missing(ax, "the fast-adaptation protocol (Fig. 3b)")
+    else:
+        k = _last_k("adaptation", df)
+        per_env = _per_env_last_k(df, k, ["label", "seed"])
+        qs = np.arange(0, 101, 5)
+        rows = [dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
+                for (lab, seed), g in per_env.groupby(["label", "seed"]) for q in qs]
+        _curves(ax, pd.DataFrame(rows), "percentile", "ret")
+        ax.set(title=f"Return over the last {k} episodes by task percentile", xlabel="task percentile",
+               ylabel="mean return")
+    fig.suptitle("Fig. 3b — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th pct.", 40), ("20th pct.", 20))):
+    df = _labelled(results.load(root, protocol=protocol))
+    fig, axes = plt.subplots(1, len(stats), figsize=(4.0 * len(stats), 3.3), squeeze=False)
+    if df.empty:
+        for ax in axes[0]:
+            _missing(ax, f"the {protocol} protocol ({fig_name})")
+    else:
+        k = _last_k(protocol, df)
+        per_env = _per_env_last_k(df, k, ["label", "seed", "train_steps"])
+        for ax, (name, q) in zip(axes[0], stats):
+            agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
+            s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
+            _curves(ax, s, "train_steps", "value")
+            ax.set(title=f"{title}: {name} of last-{k} return", xlabel="training steps", ylabel="return")
+    fig.suptitle(f"{fig_name} — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig3c_pretraining(root):
+    return _stat_curves(root, "pretrain", "Pre-training", "Fig. 3c", stats=(("mean", None),))
+
+
+def fig4_finetuning(root):
+    return _stat_curves(root, "finetune", "Fine-tuning on fixed tasks", "Fig. 4")
+
+
+def fig5_meta_finetuning(root):
+    return _stat_curves(root, "meta_finetune", "Meta fine-tuning", "Fig. 5")
+
+
+TABLE_METHODS = ("Random", "DIAYN", "DIAYN (f_grid)", "ULEE", "ULEE (f_grid)")
+
+
+def minigrid_table(root) -> tuple[str, str]:
+    """(markdown, latex): mean +- std over seeds of the mean last-10 return per MiniGrid env, best in bold."""
+    df = _labelled(results.load(root, protocol="minigrid"))
+    if df.empty:
+        msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
+        return msg + "\n", "% " + msg + "\n"
+    k = _last_k("minigrid", df)
+    per_env = _per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
+    per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
+    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
+    cols = [m for m in TABLE_METHODS if m in set(stats.label)]
+    envs = sorted(stats.eval_benchmark.unique())
+    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df)}", "",
+          "| environment | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    tex = [r"\begin{tabular}{l" + "c" * len(cols) + "}", r"\toprule",
+           "Environment & " + " & ".join(c.replace("_", r"\_") for c in cols) + r" \\", r"\midrule"]
+    for env in envs:
+        row = stats[stats.eval_benchmark == env].set_index("label")
+        best = row["mean"].max()
+        cells_md, cells_tex = [], []
+        for c in cols:
+            if c not in row.index:
+                cells_md.append("–")
+                cells_tex.append("--")
+                continue
+            m, s = row.loc[c, "mean"], row.loc[c, "std"]
+            txt = f"{m:.2f} ± {0.0 if np.isnan(s) else s:.2f}"
+            ttx = f"{m:.2f} $\\pm$ {0.0 if np.isnan(s) else s:.2f}"
+            bold = np.isclose(m, best)
+            cells_md.append(f"**{txt}**" if bold else txt)
+            cells_tex.append(f"\\textbf{{{ttx}}}" if bold else ttx)
+        md.append(f"| {env} | " + " | ".join(cells_md) + " |")
+        tex.append(env + " & " + " & ".join(cells_tex) + r" \\")
+    tex += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(md) + "\n", "\n".join(tex) + "\n"
+
+
+def render_all(root="results", out="figures", log=print) -> list[Path]:
+    """Render every figure and the table; returns the written paths."""
+    _style()
+    out = Path(out)
+    written = []
+    for name in FIGURES:
+        t0 = time.perf_counter()
+        fig = globals()[name](root)
+        path = out / f"{name}.png"
+        _save(fig, path)
+        written.append(path)
+        log(f"{path} ({time.perf_counter() - t0:.1f}s)")
+    md, tex = minigrid_table(root)
+    from ulee_core import io
+
+    for ext, text in (("md", md), ("tex", tex)):
+        path = out / f"minigrid_table.{ext}"
+        io._atomic(path, lambda tmp, text=text: Path(tmp).write_text(text))
+        written.append(path)
+        log(str(path))
+    return written
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m ulee_core.figures", description=__doc__.split("\n")[0])
+    ap.add_argument("--results", default="results")
+    ap.add_argument("--out", default="figures")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    render_all(args.results, args.out)
+    print(f"rendered in {time.perf_counter() - t0:.1f}s")
+
+
+if __name__ == "__main__":
+    main()
