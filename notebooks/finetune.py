@@ -16,7 +16,7 @@ total_steps = 0  # 0: the preset's budget
 keep_every = 1
 runs_dir = "runs"
 results_dir = "results"
-eval_runs = 4  # fixed: the task-set size (= fixed_tasks); meta: fresh mu_eval environments
+eval_runs = 4  # fixed: the task-set size, i.e. fixed_tasks; meta: fresh mu_eval environments
 eval_episodes = 30  # fixed 30 (last 10); meta 25 (last 5)
 progress = True
 
