@@ -15,7 +15,7 @@ import jax
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from xminigrid.rendering.rgb_render import rgb_render
+from xminigrid.rendering.rgb_render import render as rgb_render
 
 from ulee_core import benchmarks, envs
 

@@ -211,8 +211,9 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
 
 
 def test_eval_environments_paired_across_methods_independent_across_seeds(small_benchmark):
-    env, a = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, b = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, c = E.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
+    env, a, keys = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, b, _ = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, c, _ = E.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
+    assert keys is None  # fresh environments: s0 comes from the evaluation key
     np.testing.assert_array_equal(a.goal, b.goal)
     assert not np.array_equal(a.goal, c.goal)

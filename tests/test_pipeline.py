@@ -77,11 +77,12 @@ def test_missing_data_is_said_not_dropped(tmp_path):
 
 
 def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
-    calls = []
+    calls, crashed = [], []
 
     def fake_execute(task, records, built, cwd):
         calls.append(task.name)
-        if task.name == "finetune-ppo-seed0" and calls.count(task.name) == 1:
+        if task.name == "finetune-ppo-seed0" and not crashed:
+            crashed.append(task.name)
             raise RuntimeError("simulated crash")
         marker = dict(task=task.name, seconds=0.0)
         (records / f"{task.name}.done.json").write_text(json.dumps(marker))
@@ -138,7 +139,7 @@ def test_notebooks_execute_and_write_valid_results(tiny_sweep):
     for name in NOTEBOOK_TASKS + ["figures"]:
         nb = nbformat.read(records / f"{name}.ipynb", as_version=4)
         pm = nb.metadata["papermill"]
-        assert pm["exception"] is False and pm["parameters"]  # papermill recorded the run's parameters
+        assert not pm["exception"] and pm["parameters"]  # no error; papermill recorded the parameters
         assert json.loads((records / f"{name}.done.json").read_text())["task"] == name
     df = RS.load(tiny_sweep / "results")
     assert set(df.protocol) == {"exploration", "adaptation", "minigrid", "pretrain", "finetune"}
