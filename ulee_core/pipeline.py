@@ -54,6 +54,7 @@ class Plan:
     sizes: dict  # protocol -> [runs, episodes]
     minigrid_envs: tuple[str, ...] = ()  # () = all 14
     meta_steps: int = 0  # per meta fine-tuning run (0: = finetune_steps)
+    diayn_mappings: tuple[str, ...] = ("f_counts", "f_grid")  # DIAYN pre-training runs (table columns)
     keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
 
 
@@ -65,7 +66,10 @@ PLANS = {
     # every figure and the table at a reduced budget on a 2-core CPU (README states the measured time)
     "cpu": Plan("cpu", "4rooms-small", (0,), 64 * 5120, 64 * 5120, 64,
                 {"exploration": [64, 20], "adaptation": [64, 30], "minigrid": [8, 6], "pretrain": [32, 25],
-                 "finetune": [64, 30], "meta_finetune": [32, 25]}),
+                 "finetune": [64, 30], "meta_finetune": [32, 25]},
+                # DIAYN (f_grid)'s discriminator CNN over 32,768 full states per update took > 28 min for one
+                # batch on 2 cores (measured, interrupted): left to the paper preset; its table column says "–"
+                diayn_mappings=("f_counts",)),
     # the paper's configuration unchanged (one GPU)
     "paper": Plan("paper", "4rooms-small", (0, 1, 2, 3), 0, 1_000_000_000, 2048,
                   {"exploration": [16_384, 20], "adaptation": [16_384, 30], "minigrid": [2048, 30],
@@ -89,7 +93,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
         s = f"seed{seed}"
         pre = {}
         for method in ("ulee", "diayn"):
-            for mapping in ("f_counts", "f_grid"):
+            for mapping in (("f_counts", "f_grid") if method == "ulee" else plan.diayn_mappings):
                 name = f"pretrain-{method}-{mapping}-{s}"
                 runs, eps = plan.sizes["pretrain"]
                 tasks.append(Task(name, "pretrain", dict(common, method=method, goal_mapping=mapping, seed=seed,
