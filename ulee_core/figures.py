@@ -56,7 +56,7 @@ def _provenance(df: pd.DataFrame) -> str:
     eps = int(df.episode.max())
     steps = int(df.train_steps.max())
     scale = " (CPU-scale results)" if "paper" not in presets else ""
-    return (f"preset {presets}{scale}; {int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
+    return (f"preset {presets}{scale};\n{int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
             f"up to {steps:,} training steps; seeds {sorted(df.seed.unique().tolist())}")
 
 
@@ -197,7 +197,7 @@ def minigrid_table(root) -> tuple[str, str]:
     stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
     envs = sorted(stats.eval_benchmark.unique())
-    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df)}", "",
+    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df).replace(chr(10), ' ')}", "",
           "| environment | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     tex = [r"\begin{tabular}{l" + "c" * len(cols) + "}", r"\toprule",
            "Environment & " + " & ".join(c.replace("_", r"\_") for c in cols) + r" \\", r"\midrule"]
