@@ -273,15 +273,21 @@ def evaluation_environments(protocol: str, benchmark: str, seed: int, runs: int,
     seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on)."""
     from ulee_core import trainers
 
-    spec = envs_lib.benchmark_spec(benchmark)
-    bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
-    _, mu_eval = benchmarks.split(bench, seed + 100 if split_seed is None else split_seed)
+    mu_eval = _mu_eval(benchmark, num_rulesets, seed + 100 if split_seed is None else split_seed)
     keys = None
     if protocol_spec(protocol).source == "fixed":
         rulesets, keys = trainers.fixed_task_set(mu_eval, seed, runs)
     else:
         rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol), 1), runs)
     return _xland_env(benchmark, episode_steps), rulesets, keys
+
+
+@functools.lru_cache(maxsize=4)
+def _mu_eval(benchmark: str, num_rulesets: int, split_seed: int):
+    """mu_eval of a benchmark split, loaded once per process (decompressing 1M rulesets takes seconds)."""
+    spec = envs_lib.benchmark_spec(benchmark)
+    bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
+    return benchmarks.split(bench, split_seed)[1]
 
 
 @functools.lru_cache(maxsize=None)
