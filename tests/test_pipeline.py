@@ -141,6 +141,8 @@ def test_notebooks_execute_and_write_valid_results(tiny_sweep):
         pm = nb.metadata["papermill"]
         assert not pm["exception"] and pm["parameters"]  # no error; papermill recorded the parameters
         assert json.loads((records / f"{name}.done.json").read_text())["task"] == name
+        for f in (records / f"{name}.ipynb", records / f"{name}.done.json"):  # no machine paths in records
+            assert str(tiny_sweep.resolve()) not in f.read_text() and str(pipeline.ROOT) not in f.read_text()
     df = RS.load(tiny_sweep / "results")
     assert set(df.protocol) == {"exploration", "adaptation", "minigrid", "pretrain", "finetune"}
     assert set(df.method) == {"random", "ulee", "ppo"}

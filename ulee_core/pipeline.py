@@ -138,6 +138,15 @@ def build_notebook(stem: str, out_dir: Path) -> Path:
     return path
 
 
+def relativize_record(path: Path, cwd: Path) -> None:
+    """Rewrite absolute machine paths in a record (papermill's input/output paths, warnings' file paths) as
+    paths relative to the run's working directory (the repository), so records carry no machine paths."""
+    text = Path(path).read_text()
+    for prefix in sorted({str(Path(cwd).resolve()), str(ROOT)}, key=len, reverse=True):
+        text = text.replace(prefix + "/", "").replace(prefix, ".")
+    io._atomic(path, lambda tmp: Path(tmp).write_text(text))
+
+
 def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
     """Run one task's notebook; returns its marker (raises on failure, leaving no marker)."""
     import papermill as pm
@@ -147,8 +156,10 @@ def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
     t0 = time.perf_counter()
     pm.execute_notebook(built / f"{task.notebook}.ipynb", out, parameters=task.params, kernel_name=KERNEL,
                         cwd=str(cwd), progress_bar=False, log_output=False)
+    relativize_record(out, cwd)
     marker = dict(task=task.name, notebook=task.notebook, params=task.params, seconds=time.perf_counter() - t0,
-                  record=str(out))
+                  record=str(out.resolve().relative_to(Path(cwd).resolve())) if out.resolve().is_relative_to(
+                      Path(cwd).resolve()) else out.name)
     io.write_json(marker, records / f"{task.name}.done.json")
     return marker
 
