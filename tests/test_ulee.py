@@ -117,6 +117,19 @@ def test_first_episode_success():
                                   [True, False, False])
 
 
+def test_nontrivial_goal_stats_by_hand():
+    # four envs: goals 0 and 2 differ from f(s0) in one entry; d_tilde 0.4 and 1.0 on them, 0 and 0.2 elsewhere
+    start = jnp.zeros((4, 3), jnp.int32)
+    goals = start.at[0, 1].set(2).at[2, 0].set(1)
+    d = jnp.asarray([0.4, 0.0, 1.0, 0.2])
+    s = curriculum.nontrivial_goal_stats(goals, start, d, 0.1, 0.9)
+    assert float(s["frac_nontrivial_goals"]) == pytest.approx(0.5)
+    assert float(s["nontrivial_success"]) == pytest.approx(((1 - 0.4) + (1 - 1.0)) / 2)
+    assert float(s["nontrivial_frac_in_bounds"]) == pytest.approx(0.5)  # 0.4 in range, 1.0 not; 0.2 is trivial
+    none = curriculum.nontrivial_goal_stats(start, start, d, 0.1, 0.9)
+    assert float(none["frac_nontrivial_goals"]) == 0 and float(none["nontrivial_success"]) == 0
+
+
 # ---- Difficulty Predictor --------------------------------------------------------------------------------
 
 

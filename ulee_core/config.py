@@ -321,7 +321,9 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
         base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=spu,
                     total_steps=64 * 5120 * 10, fixed_tasks=64, network=net,
                     ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
-                    ulee=ULEEConfig(predictor_minibatch=64))
+                    # the paper's 80 predictor steps per batch (2 epochs x 10,240 rows / 256): the minibatch
+                    # shrinks with the 32x smaller batch (2 epochs x 320 rows / 8), docs/deviations.md
+                    ulee=ULEEConfig(predictor_minibatch=8))
     else:
         base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
                     total_steps=1_000_000_000 if method in FIXED_TASK_METHODS else 5_000_000_000)

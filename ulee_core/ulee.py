@@ -236,6 +236,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
 
     episodes = jnp.maximum(stats["episodes"], 1)
     in_range = (d_tilde >= u.lower_bound) & (d_tilde <= u.upper_bound)
+    start_goals = jax.vmap(goal_mappings.get(cfg.goal_mapping))(xi.grid, xi.pos)  # f(s0)
     metrics = dict(
         **trainers.loss_metrics(infos),
         episode_return=stats["reward"] / episodes,
@@ -243,6 +244,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         episodes_per_env=stats["episodes"] / cfg.num_envs,
         difficulty_mean=d_tilde.mean(),
         frac_goals_in_bounds=in_range.mean(),
+        **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, u.lower_bound, u.upper_bound),
         frac_envs_with_valid_candidate=curriculum.valid_candidates(u, d_hat).any(axis=1).mean(),
         candidate_difficulty_mean=d_hat.mean(),
         dp_loss=dp_loss,
