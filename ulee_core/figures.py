@@ -113,31 +113,40 @@ def fig2_exploration(root) -> plt.Figure:
             rows += [dict(label=lab, seed=seed, episode=j + 1, reached=v) for j, v in enumerate(curve)]
         _curves(ax, pd.DataFrame(rows), "episode", "reached")
         ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="fraction of goals reached")
-    fig.suptitle("Fig. 2 — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    return _titled(fig, "Fig. 2", df)
+
+
+def _single_panel(df: pd.DataFrame, fig_name: str, what: str, draw) -> plt.Figure:
+    """One-axis figure: draw(ax) on the data, or a panel naming the missing protocol."""
+    fig, ax = plt.subplots(figsize=(4.8, 3.3))
+    if df.empty:
+        _missing(ax, what)
+    else:
+        draw(ax)
+    return _titled(fig, fig_name, df)
+
+
+def _titled(fig, fig_name: str, df: pd.DataFrame) -> plt.Figure:
+    fig.suptitle(f"{fig_name} — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
     fig.tight_layout()
     return fig
 
 
 def fig3a_adaptation(root) -> plt.Figure:
     df = _labelled(results.load(root, protocol="adaptation"))
-    fig, ax = plt.subplots(figsize=(4.8, 3.3))
-    if df.empty:
-        _missing(ax, "the fast-adaptation protocol (Fig. 3a)")
-    else:
+
+    def draw(ax):
         per = df.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
         _curves(ax, per, "episode", "return")
         ax.set(title="Fast adaptation: return per episode", xlabel="episode", ylabel="mean return")
-    fig.suptitle("Fig. 3a — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
-    fig.tight_layout()
-    return fig
+
+    return _single_panel(df, "Fig. 3a", "the fast-adaptation protocol (Fig. 3a)", draw)
 
 
 def fig3b_percentiles(root) -> plt.Figure:
     df = _labelled(results.load(root, protocol="adaptation"))
-    fig, ax = plt.subplots(figsize=(4.8, 3.3))
-    if df.empty:
-        _missing(ax, "the fast-adaptation protocol (Fig. 3b)")
-    else:
+
+    def draw(ax):
         k = _last_k("adaptation", df)
         per_env = _per_env_last_k(df, k, ["label", "seed"])
         qs = np.arange(0, 101, 5)
@@ -146,9 +155,8 @@ def fig3b_percentiles(root) -> plt.Figure:
         _curves(ax, pd.DataFrame(rows), "percentile", "ret")
         ax.set(title=f"Return over the last {k} episodes by task percentile", xlabel="task percentile",
                ylabel="mean return")
-    fig.suptitle("Fig. 3b — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
-    fig.tight_layout()
-    return fig
+
+    return _single_panel(df, "Fig. 3b", "the fast-adaptation protocol (Fig. 3b)", draw)
 
 
 def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th pct.", 40), ("20th pct.", 20))):
@@ -165,9 +173,7 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
             s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
             _curves(ax, s, "train_steps", "value")
             ax.set(title=f"{title}: {name} of last-{k} return", xlabel="training steps", ylabel="return")
-    fig.suptitle(f"{fig_name} — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
-    fig.tight_layout()
-    return fig
+    return _titled(fig, fig_name, df)
 
 
 def fig3c_pretraining(root):
