@@ -321,9 +321,10 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
         base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=spu,
                     total_steps=64 * 5120 * 10, fixed_tasks=64, network=net,
                     ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
-                    # the paper's 80 predictor steps per batch (2 epochs x 10,240 rows / 256): the minibatch
-                    # shrinks with the 32x smaller batch (2 epochs x 320 rows / 8), docs/deviations.md
-                    ulee=ULEEConfig(predictor_minibatch=8))
+                    # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
+                    # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
+                    # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
+                    ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10))
     else:
         base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
                     total_steps=1_000_000_000 if method in FIXED_TASK_METHODS else 5_000_000_000)
