@@ -29,13 +29,19 @@ def main():
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--minibatches", type=int, default=None,
                     help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the cpu preset)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a config field, e.g. --set ulee.predictor_minibatch=64")
     args = ap.parse_args()
+    bad = [item for item in args.set if "=" not in item]
+    if bad:
+        ap.error(f"--set expects FIELD=VALUE, got {bad}")
+    overrides = dict(item.split("=", 1) for item in args.set)
     args.minibatches = args.minibatches or max(1, args.num_envs // 16)
 
     cfg = config_lib.preset(args.method, args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
                             lifetime=args.lifetime, benchmark=args.benchmark,
                             total_steps=args.num_envs * args.lifetime,
-                            **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}))
+                            **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}), **overrides)
     train_bench, eval_bench = driver.load_splits(cfg)
     state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     fn = jax.jit(trainers.make_batch_fn(cfg))
