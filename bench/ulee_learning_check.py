@@ -131,7 +131,8 @@ def plot(df, path, args, batches):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--batches", type=int, default=30, help="training budget of each run, in batches")
+    ap.add_argument("--batches", type=int, default=40,
+                    help="training budget of each run, in batches (it names the run directories)")
     ap.add_argument("--benchmark", default="4rooms-trivial")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),

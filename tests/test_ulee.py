@@ -122,11 +122,13 @@ def test_nontrivial_goal_stats_by_hand():
     start = jnp.zeros((4, 3), jnp.int32)
     goals = start.at[0, 1].set(2).at[2, 0].set(1)
     d = jnp.asarray([0.4, 0.0, 1.0, 0.2])
-    s = curriculum.nontrivial_goal_stats(goals, start, d, 0.1, 0.9)
+    in_bounds = curriculum.valid_candidates(C.ULEEConfig(), d)  # [0.1, 0.9]: 0.4 and 0.2
+    np.testing.assert_array_equal(in_bounds, [True, False, False, True])
+    s = curriculum.nontrivial_goal_stats(goals, start, d, in_bounds)
     assert float(s["frac_nontrivial_goals"]) == pytest.approx(0.5)
     assert float(s["nontrivial_success"]) == pytest.approx(((1 - 0.4) + (1 - 1.0)) / 2)
     assert float(s["nontrivial_frac_in_bounds"]) == pytest.approx(0.5)  # 0.4 in range, 1.0 not; 0.2 is trivial
-    none = curriculum.nontrivial_goal_stats(start, start, d, 0.1, 0.9)
+    none = curriculum.nontrivial_goal_stats(start, start, d, in_bounds)
     assert float(none["frac_nontrivial_goals"]) == 0 and float(none["nontrivial_success"]) == 0
 
 

@@ -36,7 +36,7 @@ def num_candidates(steps: int, every: int) -> int:
 
 
 def valid_candidates(cfg: ULEEConfig, d_hat: jax.Array) -> jax.Array:
-    """LB <= d_hat <= UB, both inclusive. d_hat: (B, C) -> (B, C) bool."""
+    """LB <= d <= UB, both inclusive, elementwise (d_hat (B, C) of candidates, or d_tilde (B,) of goals)."""
     return (d_hat >= cfg.lower_bound) & (d_hat <= cfg.upper_bound)
 
 
@@ -114,17 +114,16 @@ def first_episode_success(done: jax.Array, success: jax.Array) -> jax.Array:
     return jnp.any(success & (before == 0), axis=0)
 
 
-def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax.Array, lower: float,
-                          upper: float) -> dict:
+def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax.Array,
+                          in_bounds: jax.Array) -> dict:
     """Outcomes on goals the agent must change something to meet: f(s_g) != f(s0). The others are met by
     almost any first step, and their one-step episodes dominate the pooled lifetime success rate.
 
-    goals, start_goals: (B, goal_dim) f(s_g) and f(s0); d_tilde: (B,). Returns the share of non-trivial goals,
-    the post-adaptation success 1 - d_tilde averaged over them and their share with d_tilde in [lower, upper]
-    (0 where there are none)."""
+    goals, start_goals: (B, goal_dim) f(s_g) and f(s0); d_tilde: (B,); in_bounds: (B,) bool, LB <= d_tilde <= UB.
+    Returns the share of non-trivial goals, the post-adaptation success 1 - d_tilde averaged over them and their
+    share with d_tilde in bounds (0 where there are none)."""
     nontrivial = jnp.any(goals != start_goals, axis=-1)
     n = jnp.maximum(nontrivial.sum(), 1)
-    in_range = (d_tilde >= lower) & (d_tilde <= upper)
     return dict(frac_nontrivial_goals=nontrivial.mean(),
                 nontrivial_success=jnp.sum((1.0 - d_tilde) * nontrivial) / n,
-                nontrivial_frac_in_bounds=jnp.sum(in_range * nontrivial) / n)
+                nontrivial_frac_in_bounds=jnp.sum(in_bounds * nontrivial) / n)

@@ -235,7 +235,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
                           search_loss=gs_infos.total.mean(), search_entropy=gs_infos.entropy.mean())
 
     episodes = jnp.maximum(stats["episodes"], 1)
-    in_range = (d_tilde >= u.lower_bound) & (d_tilde <= u.upper_bound)
+    in_range = curriculum.valid_candidates(u, d_tilde)  # (B,) goals with LB <= d_tilde <= UB
     start_goals = jax.vmap(goal_mappings.get(cfg.goal_mapping))(xi.grid, xi.pos)  # f(s0)
     metrics = dict(
         **trainers.loss_metrics(infos),
@@ -244,7 +244,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         episodes_per_env=stats["episodes"] / cfg.num_envs,
         difficulty_mean=d_tilde.mean(),
         frac_goals_in_bounds=in_range.mean(),
-        **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, u.lower_bound, u.upper_bound),
+        **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, in_range),
         frac_envs_with_valid_candidate=curriculum.valid_candidates(u, d_hat).any(axis=1).mean(),
         candidate_difficulty_mean=d_hat.mean(),
         dp_loss=dp_loss,
