@@ -23,6 +23,30 @@ def test_parameter_counts_match_the_authors():
     assert N.count_params(swapped["params"]) == 1_704_103
 
 
+@pytest.mark.parametrize("k,padding", [(1, "SAME"), (2, "VALID"), (3, "VALID")])
+def test_patch_conv_equals_flax_conv(k, padding):
+    """networks.Conv (one matmul over patches) against flax's lax.conv: same parameters, same outputs and
+    gradients, also inside a scan (where XLA:CPU's conv gradient is slow and ours must still be right)."""
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), (6, 7, 5, 3))
+    ours, ref = N.Conv(4, (k, k), padding=padding), nn.Conv(4, (k, k), padding=padding)
+    p_ours, p_ref = ours.init(jax.random.key(1), x), ref.init(jax.random.key(1), x)
+    assert jax.tree.structure(p_ours) == jax.tree.structure(p_ref)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_ours), jax.tree.leaves(p_ref)))
+    p = jax.tree.map(lambda a: a + 0.1, p_ref)  # non-zero bias too
+    np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), rtol=1e-5, atol=1e-5)
+    grad = lambda m: jax.grad(lambda q, xs: jax.lax.scan(
+        lambda c, xi: (c + jnp.sum(jnp.sin(m.apply(q, xi))), None), 0.0, xs)[0])(p, x.reshape(2, 3, 7, 5, 3))
+    for a, b in zip(jax.tree.leaves(grad(ours)), jax.tree.leaves(grad(ref))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_patch_conv_rejects_same_padding_beyond_1x1():
+    with pytest.raises(ValueError, match="padding"):
+        N.Conv(4, (2, 2), padding="SAME").init(jax.random.key(0), jnp.zeros((1, 5, 5, 3)))
+
+
 def test_gate_order_switch_changes_the_function():
     x = N.dummy_input((1, 3)).replace(obs=jnp.ones((1, 3, 5, 5, 2), jnp.uint8))
     cfg_a, cfg_b = TINY_NET, N.NetworkConfig(**{**TINY_NET.__dict__, "gate2_order": "authors"})

@@ -223,6 +223,36 @@ def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
     assert float(d[0]) <= 0.6
 
 
+def test_probe_tasks_pick_nontrivial_candidates_and_goals_reach_the_env(small_benchmark):
+    from ulee_core import evaluate as E
+
+    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
+    key, n = jax.random.key(5), 6
+    envs, goals, valid = ulee.probe_tasks(cfg, small_benchmark, key, n)
+    assert goals.shape == (n, 156) and valid.shape == (n,)
+    # replay the draws by hand: the same environments and random-action candidates
+    k_env, k_search, _ = jax.random.split(key, 3)
+    again = ulee.sample_environments(cfg, small_benchmark, k_env, n)
+    np.testing.assert_array_equal(jax.random.key_data(again.reset_keys), jax.random.key_data(envs.reset_keys))
+    xi = ulee.initial_states(cfg, again)
+    cands = ulee.search_goals(cfg, None, again, k_search)
+    f = curriculum_goal(cfg)
+    for b in range(n):
+        start = np.asarray(f(xi.grid[b], xi.pos[b]))
+        options = [np.asarray(f(cands.grid[b, c], cands.pos[b, c])) for c in range(cands.pos.shape[1])]
+        nontrivial = [o for o in options if not np.array_equal(o, start)]
+        assert bool(valid[b]) == bool(nontrivial)
+        if nontrivial:
+            assert any(np.array_equal(np.asarray(goals[b]), o) for o in nontrivial)
+        else:
+            np.testing.assert_array_equal(goals[b], start)
+    # the frozen policy's success under given goals: an impossible goal never, f(s0) mostly on step 1
+    never = E.self_goal_success(None, None, cfg, envs, jnp.zeros_like(goals), jax.random.key(1), episodes=3)
+    assert never.shape == (n, 3) and not never.any()
+    trivial = jax.vmap(f)(xi.grid, xi.pos)
+    assert E.self_goal_success(None, None, cfg, envs, trivial, jax.random.key(1), episodes=3).mean() > 0.4
+
+
 def curriculum_goal(cfg):
     from ulee_core import goal_mappings
 

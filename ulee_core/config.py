@@ -117,7 +117,8 @@ class ULEEConfig:
     predictor_minibatch: int = 256
     """Buffer rows per Difficulty Predictor step (must divide buffer_batches * num_envs)."""
     predictor_chunk: int = 2240
-    """(s0, state) pairs per Difficulty Predictor forward chunk (bounds memory of scoring and rewards)."""
+    """(s0, state) pairs per Difficulty Predictor forward chunk (bounds memory of scoring and rewards; the cpu
+    preset uses 256, which is fastest on CPU: 16,384 goal-search states in 0.90 s against 1.37 s at 2,240)."""
     predictor_hidden: int = 256
     """Width of the predictor's two hidden layers."""
     signed_difference: bool = True
@@ -324,7 +325,8 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
                     # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
                     # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
                     # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
-                    ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10))
+                    ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10,
+                                    predictor_chunk=256))
     else:
         base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
                     total_steps=1_000_000_000 if method in FIXED_TASK_METHODS else 5_000_000_000)

@@ -43,7 +43,7 @@ class Discriminator(nn.Module):
             h = jnp.concatenate([plane, networks.TileEmbedding(self.embed_dim)(grid)], axis=-1)
             for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"),
                                  (16, 1, "SAME")):
-                h = nn.relu(nn.Conv(feat, (k, k), padding=pad)(h))
+                h = nn.relu(networks.Conv(feat, (k, k), padding=pad)(h))
             h = jnp.concatenate([h.reshape(h.shape[0], -1), pos.astype(jnp.float32)], axis=-1)
         for _ in range(2):
             h = nn.relu(nn.Dense(self.hidden)(h))

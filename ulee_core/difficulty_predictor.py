@@ -21,7 +21,7 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from ulee_core.curriculum import FullState
-from ulee_core.networks import TileEmbedding
+from ulee_core.networks import Conv, TileEmbedding
 
 
 class DifficultyPredictor(nn.Module):
@@ -45,7 +45,7 @@ class DifficultyPredictor(nn.Module):
         h = jnp.concatenate([plane(s0.pos), plane(goal.pos), diff, embed(s0.grid), embed(goal.grid)], axis=-1)
         for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"),
                              (16, 1, "SAME")):
-            h = nn.relu(nn.Conv(feat, (k, k), padding=pad)(h))
+            h = nn.relu(Conv(feat, (k, k), padding=pad)(h))
         h = jnp.concatenate([h.reshape(h.shape[0], -1), s0.pos.astype(jnp.float32), goal.pos.astype(jnp.float32)],
                             axis=-1)
         for _ in range(2):

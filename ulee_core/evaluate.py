@@ -119,9 +119,9 @@ def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array) -> Episod
 def _advance_fn(policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool):
     """A jitted step_chunk of evaluation, one per (policy, env, sizes): shared by all env chunks and calls."""
 
-    def advance(variables, rulesets, env_state, agent, log, key, schedule):
+    def advance(variables, rulesets, env_state, agent, log, key, schedule, goals):
         env_state, agent, tr = rollout.collect(policy, variables, env, rulesets, env_state, agent, key, steps,
-                                               record_memory=False,
+                                               goals=goals, record_memory=False,
                                                skill_schedule=schedule if with_skills else None)
         return env_state, agent, fold_episodes(log, tr.reward, tr.done)
 
@@ -136,13 +136,14 @@ def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool):
 def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.LifetimeEnv, rulesets, key: jax.Array,
                   num_envs: int, episodes: int, skills: np.ndarray | None = None, env_chunk: int = 2048,
                   step_chunk: int = 256, progress: bool = False, desc: str = "evaluating", reset_keys=None,
-                  initial: envs_lib.EnvState | None = None) -> dict[str, np.ndarray]:
+                  initial: envs_lib.EnvState | None = None, goals=None) -> dict[str, np.ndarray]:
     """num_envs fresh lifetimes of `episodes` episodes each.
 
     policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
     MiniGrid environment (one layout, s0 drawn per lifetime). skills: (num_envs, episodes) skill of each
     episode (DIAYN). s0 comes from `reset_keys` (num_envs,) when given (the fixed tasks' own keys), else from
-    `key`; `initial` (batched EnvState) starts from given states instead.
+    `key`; `initial` (batched EnvState) starts from given states instead. goals: (num_envs, goal_dim) for a
+    self_goal environment (ULEE's intrinsic-success probe).
     Returns numpy arrays returns/success/lengths of shape (num_envs, episodes)."""
     out = {k: [] for k in ("returns", "success", "lengths")}
     net = policy.net if policy is not None else None
@@ -168,7 +169,8 @@ def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.Lifeti
         while t < max_steps:
             k, sub = jax.random.split(k)
             env_state, agent, log = fn(variables, rs, env_state, agent, log, sub,
-                                       sched if sched is not None else jnp.zeros((n, 1), jnp.int32))
+                                       sched if sched is not None else jnp.zeros((n, 1), jnp.int32),
+                                       None if goals is None else goals[sl])
             t += min(step_chunk, max_steps)
             finished = int(jnp.minimum(log.count, episodes).sum())
             if bar is not None:
@@ -181,6 +183,20 @@ def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.Lifeti
     if bar is not None:
         bar.close()
     return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def self_goal_success(policy: rollout.Policy | None, variables, cfg, envs, goals: jax.Array, key: jax.Array,
+                      episodes: int = 5) -> np.ndarray:
+    """Intrinsic success of a frozen policy (no updates) under given goals: fresh lifetimes of `episodes`
+    self_goal episodes from each environment's own s0 (ULEE's probe tasks, `ulee.probe_tasks`).
+    cfg: the run's TrainConfig (episode length, goal mapping); envs: ulee.EnvBatch (B,); goals: (B, goal_dim).
+    Returns success (B, episodes) bool."""
+    from ulee_core import trainers
+
+    n = int(goals.shape[0])
+    out = run_lifetimes(policy, variables, trainers.env_of(cfg, "self_goal"), envs.rulesets, key, n, episodes,
+                        reset_keys=envs.reset_keys, goals=goals)
+    return out["success"]
 
 
 def _random_agent(n: int) -> rollout.AgentState:

@@ -122,6 +122,36 @@ def sinusoid(positions: jax.Array, dim: int) -> jax.Array:
 orth = nn.initializers.orthogonal
 
 
+class Conv(nn.Module):
+    """A stride-1 2-D convolution (NHWC) computed as one matmul over its k x k patches.
+
+    XLA:CPU runs the gradient of lax.conv inside loops (PPO's and the predictor's minibatch scans) 10-30x
+    slower than the same gradient outside a loop; a matmul has no such slow path (bench/conv_grad.py). The
+    parameters are nn.Conv's (same names "Conv_i"/kernel/bias, shapes and initialisers), so checkpoints and
+    initial values are the same and the outputs equal nn.Conv's up to float summation order."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    padding: str = "VALID"
+    """"VALID", or "SAME" for 1x1 kernels (where the two agree)."""
+    kernel_init: object = nn.initializers.lecun_normal()
+    bias_init: object = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: (..., H, W, C) -> (..., H - kh + 1, W - kw + 1, features)."""
+        kh, kw = self.kernel_size
+        if self.padding not in ("VALID", "SAME") or (self.padding == "SAME" and (kh, kw) != (1, 1)):
+            raise ValueError(f"Conv.padding={self.padding!r} with kernel {self.kernel_size}; allowed values: "
+                             "'VALID', or 'SAME' for 1x1 kernels")
+        kernel = self.param("kernel", self.kernel_init, (kh, kw, x.shape[-1], self.features))
+        bias = self.param("bias", self.bias_init, (self.features,))
+        H, W = x.shape[-3] - kh + 1, x.shape[-2] - kw + 1
+        # patch channels in the kernel's (i, j, c) row-major order
+        patches = jnp.concatenate([x[..., i:i + H, j:j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
+        return patches @ kernel.reshape(kh * kw * x.shape[-1], self.features) + bias
+
+
 class TileEmbedding(nn.Module):
     """(…, 2) uint8 cells -> (…, 2*embed) by separate tile and colour tables."""
 
@@ -144,14 +174,14 @@ class Encoder(nn.Module):
         cfg = self.cfg
         lead = x.obs.shape[:-3]
         h = TileEmbedding(cfg.embed_dim)(x.obs).reshape(-1, *x.obs.shape[-3:-1], 2 * cfg.embed_dim)
-        conv = lambda f, k: nn.Conv(f, (k, k), padding="VALID", kernel_init=orth(np.sqrt(2)))
+        conv = lambda f, k: Conv(f, (k, k), padding="VALID", kernel_init=orth(np.sqrt(2)))
         if cfg.encoder == "meta":
             for f in (16, 32, 64):
                 h = nn.relu(conv(f, 2)(h))
         else:
             for f in (32, 32, 64):
                 h = nn.relu(conv(f, 2)(h))
-            h = nn.relu(nn.Conv(64, (1, 1))(h))
+            h = nn.relu(Conv(64, (1, 1))(h))
         h = h.reshape(*lead, -1)
         parts = [h]
         if cfg.encoder == "meta":

@@ -101,10 +101,11 @@ def init_state(cfg: TrainConfig, key: jax.Array) -> ULEEState:
 # ---- Algorithm 1, phase by phase --------------------------------------------------------------------------------
 
 
-def sample_environments(cfg: TrainConfig, train_bench, key) -> EnvBatch:
+def sample_environments(cfg: TrainConfig, train_bench, key, num_envs: int | None = None) -> EnvBatch:
+    """num_envs (default cfg.num_envs) environments from mu_unsup, each with the reset key of its s0."""
+    n = cfg.num_envs if num_envs is None else num_envs
     k_rs, k_reset = jax.random.split(key)
-    return EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
-                    reset_keys=jax.random.split(k_reset, cfg.num_envs))
+    return EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, n), reset_keys=jax.random.split(k_reset, n))
 
 
 def initial_states(cfg: TrainConfig, envs: EnvBatch) -> FullState:
@@ -198,6 +199,31 @@ def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor:
                                                            cfg.ulee.search_updates, env, reward_fn=reward_fn,
                                                            record_states=True)
     return goal_search, infos, stats
+
+
+# ---- the learning check's fixed probe ----------------------------------------------------------------------------
+
+
+def probe_tasks(cfg: TrainConfig, train_bench, key, num_envs: int):
+    """A fixed set of self-imposed goals on which to follow the Pre-trained Policy's intrinsic success across
+    checkpoints (the batches' own goals move with the curriculum). num_envs environments from mu_unsup; for
+    each, one goal f(s_g) != f(s0) drawn uniformly among the candidates of a random-action goal search (a
+    trained Goal-search Policy would itself change from checkpoint to checkpoint).
+    Returns (EnvBatch (num_envs,), goals (num_envs, goal_dim), valid (num_envs,) bool: a non-trivial candidate
+    existed; where not, the goal is f(s0))."""
+    k_env, k_search, k_pick = jax.random.split(key, 3)
+    envs = sample_environments(cfg, train_bench, k_env, num_envs)
+    xi = initial_states(cfg, envs)
+    candidates = search_goals(cfg, None, envs, k_search)
+    f = goal_mappings.get(cfg.goal_mapping)
+    cand_goals = jax.vmap(jax.vmap(f))(candidates.grid, candidates.pos)  # (B, C, goal_dim)
+    start = jax.vmap(f)(xi.grid, xi.pos)  # (B, goal_dim)
+    nontrivial = jnp.any(cand_goals != start[:, None], axis=-1)  # (B, C)
+    valid = nontrivial.any(axis=1)
+    logits = jnp.where(nontrivial | ~valid[:, None], 0.0, -jnp.inf)  # none non-trivial: candidate 0 = s0 below
+    idx = jnp.where(valid, jax.random.categorical(k_pick, logits, axis=1), 0)
+    goals = jnp.take_along_axis(cand_goals, idx[:, None, None], axis=1)[:, 0]
+    return envs, goals, valid
 
 
 # ---- one batch and a chunk of batches ---------------------------------------------------------------------------
