@@ -82,7 +82,9 @@ def report(args, cfgs):
                      metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
                                    benchmark=args.benchmark, predictor_minibatch=cfg.ulee.predictor_minibatch,
                                    note="CPU-scale learning check (64 envs x 5120 steps per batch)",
-                                   code_version=driver.code_version()))
+                                   code_version=driver.code_version(),
+                                   train_code_version={s: io.read_parquet_metadata(run_dir(args, s) / "metrics.parquet")
+                                                       .get("code_version") for s in cfgs}))
     probe_df = probe(args, cfgs, common)
     io.write_parquet(probe_df, out / f"{stem}_probe.parquet",
                      metadata=dict(preset="cpu", batches=common, seed=args.seed, benchmark=args.benchmark,

@@ -35,7 +35,7 @@ def main():
     ap.add_argument("--benchmark", default="4rooms-small")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--skip", action="append", default=[], choices=PHASES,
-                    help="phases not to time (live_lifetimes alone is ~70%% of the batch); skipped phases' "
+                    help="phases not to time (live_lifetimes is ~80%% of the batch); skipped phases' "
                          "outputs are replaced by their inputs (the predictor, policy) or uniform goals")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = ap.parse_args()
