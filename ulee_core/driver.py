@@ -28,14 +28,17 @@ from ulee_core.config import TrainConfig
 
 
 def code_version() -> str:
-    """The commit of the code (short hash), with "-dirty" when tracked files differ from it."""
+    """The commit of the code (short hash), with "-dirty" when tracked files other than outputs (results/,
+    figures/) differ from it: rewriting a committed result must not mark the code that wrote it as modified."""
     try:
         git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
                                         timeout=5).stdout.strip()
         head = git("rev-parse", "--short", "HEAD")
         if not head:
             return "unknown"
-        return head + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results",
+                      ":(exclude)figures")
+        return head + ("-dirty" if changed else "")
     except Exception:  # noqa: BLE001 - provenance only
         return "unknown"
 
