@@ -36,8 +36,8 @@ def code_version() -> str:
         head = git("rev-parse", "--short", "HEAD")
         if not head:
             return "unknown"
-        changed = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results",
-                      ":(exclude)figures")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results",
+                      ":(top,exclude)figures")
         return head + ("-dirty" if changed else "")
     except Exception:  # noqa: BLE001 - provenance only
         return "unknown"
