@@ -43,6 +43,7 @@ bench: venv
 	$(PY) bench/env_steps.py
 	$(PY) bench/train_speed.py --method rl2 --num-envs 64 --lifetime 5120
 	$(PY) bench/train_speed.py --method ulee --num-envs 64 --lifetime 5120
+	$(PY) bench/conv_grad.py
 	$(PY) bench/eval_speed.py
 
 # Regenerate environment.lock from requirements.in (needs `pip install uv`).

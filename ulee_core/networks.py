@@ -125,7 +125,7 @@ orth = nn.initializers.orthogonal
 class Conv(nn.Module):
     """A stride-1 2-D convolution (NHWC) computed as one matmul over its k x k patches.
 
-    XLA:CPU runs the gradient of lax.conv inside loops (PPO's and the predictor's minibatch scans) 10-30x
+    XLA:CPU runs the gradient of lax.conv inside loops (PPO's and the predictor's minibatch scans) 15-38x
     slower than the same gradient outside a loop; a matmul has no such slow path (bench/conv_grad.py). The
     parameters are nn.Conv's (same names "Conv_i"/kernel/bias, shapes and initialisers), so checkpoints and
     initial values are the same and the outputs equal nn.Conv's up to float summation order."""
