@@ -87,8 +87,8 @@ def report(args, cfgs):
                                                        .get("code_version") for s in cfgs}))
     probe_df = probe(args, cfgs, common)
     io.write_parquet(probe_df, out / f"{stem}_probe.parquet",
-                     metadata=dict(preset="cpu", batches=common, seed=args.seed, benchmark=args.benchmark,
-                                   probe_tasks=args.probe_tasks, probe_episodes=args.probe_episodes,
+                     metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
+                                   benchmark=args.benchmark, probe_tasks=args.probe_tasks, probe_episodes=args.probe_episodes,
                                    note="CPU-scale learning check: frozen policies on fixed non-trivial goals",
                                    code_version=driver.code_version()))
     plot(df, out / f"{stem}.png", args, common, probe_df)
@@ -104,9 +104,9 @@ def probe(args, cfgs, batches):
     policy) on the fixed probe tasks, per episode of a fresh lifetime. Cached per checkpoint in the run dir."""
     cfg = cfgs["bounded"]  # the probe tasks depend on the benchmark, mapping and horizon only: shared
     train_bench, eval_bench = driver.load_splits(cfg)
-    envs, goals, valid = jax.jit(lambda k: ulee.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
+    tasks = jax.jit(lambda k: ulee.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
         jax.random.key(args.seed + PROBE_KEY_OFFSET))
-    valid = np.asarray(valid)
+    valid = np.asarray(tasks.valid)
     key = jax.random.key(args.seed + PROBE_KEY_OFFSET + 1)  # the same rollout key for every policy
 
     def rows(success, **ident):
@@ -114,7 +114,7 @@ def probe(args, cfgs, batches):
         return [dict(**ident, episode=e + 1, success=float(s[:, e].mean()), tasks=int(valid.sum()),
                      probe_tasks=args.probe_tasks) for e in range(s.shape[1])]
 
-    out = rows(evaluate.self_goal_success(None, None, cfg, envs, goals, key, args.probe_episodes),
+    out = rows(evaluate.self_goal_success(None, None, cfg, tasks.envs, tasks.goals, key, args.probe_episodes),
                policy="random", sampling="", batch=0, train_steps=0)
     for s, cfg_s in cfgs.items():
         rd = run_dir(args, s)
@@ -134,8 +134,8 @@ def probe(args, cfgs, batches):
                 variables = trainers.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
             else:
                 variables = driver.load_policy(rd, step=b)[1].variables
-            success = evaluate.self_goal_success(ulee.pretrained_learner(cfg_s).policy, variables, cfg_s, envs,
-                                                 goals, key, args.probe_episodes)
+            success = evaluate.self_goal_success(ulee.pretrained_learner(cfg_s).policy, variables, cfg_s,
+                                                 tasks.envs, tasks.goals, key, args.probe_episodes)
             new += rows(success, policy="pretrained", sampling=s, batch=b, train_steps=b * cfg_s.steps_per_batch)
             print(f"probe {s} batch {b}: success per episode "
                   f"{np.round(success[valid].mean(0), 3).tolist()}", flush=True)
@@ -143,7 +143,9 @@ def probe(args, cfgs, batches):
             cache = pd.concat([cache, pd.DataFrame(new)], ignore_index=True) if len(cache) else pd.DataFrame(new)
             io.write_parquet(cache, cache_path)
         out += cache[cache.batch.isin(steps)].to_dict("records")
-    return pd.DataFrame(out).sort_values(["policy", "sampling", "batch", "episode"], ignore_index=True)
+    # the run's identity in every row, as the per-batch file (the cache holds only what varies)
+    return (pd.DataFrame(out).assign(preset=cfg.preset, benchmark=cfg.benchmark, seed=cfg.seed)
+            .sort_values(["policy", "sampling", "batch", "episode"], ignore_index=True))
 
 
 def summarize_probe(df):

@@ -228,7 +228,8 @@ def test_probe_tasks_pick_nontrivial_candidates_and_goals_reach_the_env(small_be
 
     cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
     key, n = jax.random.key(5), 6
-    envs, goals, valid = ulee.probe_tasks(cfg, small_benchmark, key, n)
+    tasks = ulee.probe_tasks(cfg, small_benchmark, key, n)
+    envs, goals, valid = tasks.envs, tasks.goals, tasks.valid
     assert goals.shape == (n, 156) and valid.shape == (n,)
     # replay the draws by hand: the same environments and random-action candidates
     k_env, k_search, _ = jax.random.split(key, 3)

@@ -114,6 +114,11 @@ def first_episode_success(done: jax.Array, success: jax.Array) -> jax.Array:
     return jnp.any(success & (before == 0), axis=0)
 
 
+def nontrivial(goals: jax.Array, start_goals: jax.Array) -> jax.Array:
+    """Goals the agent must change something to meet: f(s_g) != f(s0). (..., goal_dim) x2 -> (...) bool."""
+    return jnp.any(goals != start_goals, axis=-1)
+
+
 def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax.Array,
                           in_bounds: jax.Array) -> dict:
     """Outcomes on goals the agent must change something to meet: f(s_g) != f(s0). The others are met by
@@ -122,8 +127,8 @@ def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax
     goals, start_goals: (B, goal_dim) f(s_g) and f(s0); d_tilde: (B,); in_bounds: (B,) bool, LB <= d_tilde <= UB.
     Returns the share of non-trivial goals, the post-adaptation success 1 - d_tilde averaged over them and their
     share with d_tilde in bounds (0 where there are none)."""
-    nontrivial = jnp.any(goals != start_goals, axis=-1)
-    n = jnp.maximum(nontrivial.sum(), 1)
-    return dict(frac_nontrivial_goals=nontrivial.mean(),
-                nontrivial_success=jnp.sum((1.0 - d_tilde) * nontrivial) / n,
-                nontrivial_frac_in_bounds=jnp.sum(in_bounds * nontrivial) / n)
+    changed = nontrivial(goals, start_goals)
+    n = jnp.maximum(changed.sum(), 1)
+    return dict(frac_nontrivial_goals=changed.mean(),
+                nontrivial_success=jnp.sum((1.0 - d_tilde) * changed) / n,
+                nontrivial_frac_in_bounds=jnp.sum(in_bounds * changed) / n)

@@ -204,13 +204,20 @@ def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor:
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
 
 
-def probe_tasks(cfg: TrainConfig, train_bench, key, num_envs: int):
+class ProbeTasks(struct.PyTreeNode):
+    """Fixed environments with one self-imposed goal each (the learning check's probe)."""
+
+    envs: EnvBatch  # (B,)
+    goals: jax.Array  # (B, goal_dim) f(s_g)
+    valid: jax.Array  # (B,) bool: a non-trivial candidate existed (else the goal is f(s0))
+
+
+def probe_tasks(cfg: TrainConfig, train_bench, key, num_envs: int) -> ProbeTasks:
     """A fixed set of self-imposed goals on which to follow the Pre-trained Policy's intrinsic success across
     checkpoints (the batches' own goals move with the curriculum). num_envs environments from mu_unsup; for
     each, one goal f(s_g) != f(s0) drawn uniformly among the candidates of a random-action goal search (a
     trained Goal-search Policy would itself change from checkpoint to checkpoint).
-    Returns (EnvBatch (num_envs,), goals (num_envs, goal_dim), valid (num_envs,) bool: a non-trivial candidate
-    existed; where not, the goal is f(s0))."""
+    Returns ProbeTasks with num_envs rows."""
     k_env, k_search, k_pick = jax.random.split(key, 3)
     envs = sample_environments(cfg, train_bench, k_env, num_envs)
     xi = initial_states(cfg, envs)
@@ -218,12 +225,12 @@ def probe_tasks(cfg: TrainConfig, train_bench, key, num_envs: int):
     f = goal_mappings.get(cfg.goal_mapping)
     cand_goals = jax.vmap(jax.vmap(f))(candidates.grid, candidates.pos)  # (B, C, goal_dim)
     start = jax.vmap(f)(xi.grid, xi.pos)  # (B, goal_dim)
-    nontrivial = jnp.any(cand_goals != start[:, None], axis=-1)  # (B, C)
+    nontrivial = curriculum.nontrivial(cand_goals, start[:, None])  # (B, C)
     valid = nontrivial.any(axis=1)
     logits = jnp.where(nontrivial | ~valid[:, None], 0.0, -jnp.inf)  # none non-trivial: candidate 0 = s0 below
     idx = jnp.where(valid, jax.random.categorical(k_pick, logits, axis=1), 0)
     goals = jnp.take_along_axis(cand_goals, idx[:, None, None], axis=1)[:, 0]
-    return envs, goals, valid
+    return ProbeTasks(envs=envs, goals=goals, valid=valid)
 
 
 # ---- one batch and a chunk of batches ---------------------------------------------------------------------------
