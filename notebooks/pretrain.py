@@ -1,8 +1,8 @@
 # %% [markdown]
 # # Pre-training
 # Trains one method on one benchmark and seed at a preset (resuming from the run directory if it exists),
-# plots its per-batch metrics and, for ULEE, evaluates the pre-training curve (paper Fig. 3c) at every kept
-# checkpoint.
+# plots its per-batch metrics and, for the pre-training methods (ULEE, DIAYN), evaluates the pre-training curve
+# (paper Fig. 3c) at every kept checkpoint.
 
 # %% tags=["parameters"]
 method = "ulee"  # ulee | diayn | rl2
@@ -20,7 +20,6 @@ curve_episodes = 25  # episodes per environment (paper 25, mean of the last 5)
 progress = True
 
 # %%
-import time
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -50,12 +49,8 @@ plt.show()
 
 # %%
 written = []
-if method == "ulee":  # Fig. 3c: fresh mu_eval environments at every kept checkpoint
-    for step in driver.checkpoint_steps(run_dir):
-        who = evaluate.from_checkpoint(run_dir, step)
-        t0 = time.perf_counter()
-        df = evaluate.evaluate("pretrain", who, runs=curve_runs, episodes=curve_episodes, progress=progress)
-        written.append(evaluate.save(df, results_dir, who, "pretrain", time.perf_counter() - t0,
-                                     dict(run_dir=str(run_dir), step=step)))
+if cfg.method in config.PRETRAINING_METHODS:  # Fig. 3c (ULEE and DIAYN): a fresh mu_eval set per kept checkpoint
+    written = evaluate.pretraining_curve(run_dir, results_dir, runs=curve_runs, episodes=curve_episodes,
+                                         progress=progress)
 curve = results.load(results_dir, protocol="pretrain", method=method, seed=seed) if written else None
 written

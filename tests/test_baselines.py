@@ -1,5 +1,7 @@
 """Baselines and fine-tuning: DIAYN, RND, the fixed-task set and initialisation from a ULEE checkpoint."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,6 +18,9 @@ def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("pretrained")
     for method in ("ulee", "diayn"):
         driver.train(C.preset(method, "tiny", **TINY), d / method, progress=False, log=lambda *_: None)
+    # a run directory of a non-pre-training method (only its config is read)
+    (d / "rl2").mkdir()
+    (d / "rl2" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
     return d
 
 
@@ -145,3 +150,27 @@ def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
     m = driver.train(C.preset(method, "tiny", goal_mapping="f_grid", **TINY), tmp_path / method, progress=False,
                      log=lambda *_: None)
     assert len(m) == 2 and np.isfinite(m.loss).all()
+
+
+def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_path):
+    """Fig. 3c: DIAYN as well as ULEE, one results file per kept checkpoint, each point on its own environments."""
+    from ulee_core import pipeline, results as RS
+
+    pre = {t.params["method"] for t in pipeline.tasks_for(pipeline.PLANS["paper"]) if t.notebook == "pretrain"}
+    assert pre == {"ulee", "diayn"} and pre <= set(C.PRETRAINING_METHODS)
+    for method in ("ulee", "diayn"):
+        paths = E.pretraining_curve(runs / method, tmp_path, runs=4, episodes=25, log=lambda *_: None)
+        assert len(paths) == len(driver.checkpoint_steps(runs / method)) >= 2
+        df = RS.load(tmp_path, protocol="pretrain", method=method)
+        assert sorted(df.train_steps.unique()) == [b * 4 * 64 for b in driver.checkpoint_steps(runs / method)]
+        assert (df.groupby("train_steps").env_index.nunique() == 4).all() and df.episode.max() == 25
+    with pytest.raises(ValueError, match="pre-training curve is for methods"):
+        E.pretraining_curve(runs / "rl2", tmp_path)
+
+
+def test_finetuning_refuses_a_pretraining_run_with_another_split(runs):
+    cfg = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), split_seed=7, **TINY)
+    with pytest.raises(ValueError, match="split seed 100.*split seed 7"):
+        trainers.pretrained_variables(cfg)
+    same = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), split_seed=100, **TINY)
+    assert trainers.pretrained_variables(same)["params"]  # the default split (seed + 100) is the same split

@@ -20,6 +20,8 @@ METHODS = ("rl2", "ppo", "ulee", "diayn", "rnd", "finetune_meta", "finetune_diay
 # methods that train on the seed's fixed task set from mu_eval (paper Fig. 4), carrying envs across batches
 FIXED_TASK_METHODS = ("ppo", "rnd", "finetune_meta", "finetune_diayn")
 LIFETIME_METHODS = ("rl2", "ulee", "finetune_meta")
+# unsupervised pre-training methods: their pre-training curve is evaluated (paper Fig. 3c: ULEE and DIAYN)
+PRETRAINING_METHODS = ("ulee", "diayn")
 GOAL_SEARCH = ("adversarial", "random")
 GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights")
 DIFFICULTY = ("post_adaptation", "sed")
@@ -309,7 +311,8 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     if method in ("ppo", "rnd"):
         net = dataclasses.replace(net, encoder="standard", num_critics=2 if method == "rnd" else 1)
     elif method in ("diayn", "finetune_diayn"):
-        net = dataclasses.replace(net, encoder="skill", num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0)
+        net = dataclasses.replace(net, encoder="skill", num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0,
+                                  output_init="fan_in_uniform")
     spu = 512 if method == "diayn" else 256  # DIAYN updates every 512 steps
     if name == "tiny":
         base.update(num_rulesets=4000, num_envs=4, lifetime=64, steps_per_update=32, total_steps=4 * 64 * 3,

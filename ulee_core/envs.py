@@ -7,9 +7,12 @@ One `LifetimeEnv` serves every method:
 - `self_goal`: success iff f(s_{t+1}) equals a given goal vector (ULEE's Pre-trained Policy).
 Success gives 1 - 0.9 * t / max_steps and ends the episode (early termination).
 
-s0 is sampled once per lifetime: `reset` keeps the initial timestep and every auto-reset restores it exactly
-(the authors regenerate it from the stored reset key each time; keeping it is the same state and cheaper
-under vmap, where a regenerating reset would run on every step).
+s0 is sampled once per lifetime (`s0="fixed"`, the paper's benchmarks): `reset` keeps the initial timestep and
+every auto-reset restores it exactly (the authors regenerate it from the stored reset key each time; keeping it
+is the same state and cheaper under vmap, where a regenerating reset would run on every step).
+`s0="per_episode"` is XLand-MiniGrid's default configuration, used for the MiniGrid table (paper Appendix
+"Environments"): every episode end draws a fresh s0 from the key chain of xminigrid's own auto-reset wrapper
+(reset with split(state.key)[0]), so episode j of a lifetime always starts from the same j-th state.
 """
 
 from __future__ import annotations
@@ -78,6 +81,7 @@ MINIGRID_ENVS: dict[str, str] = {
     )
 }
 MINIGRID_HORIZONS = ("default", "authors")
+S0_MODES = ("fixed", "per_episode")
 
 
 def benchmark_spec(name: str) -> BenchmarkSpec:
@@ -102,11 +106,13 @@ class LifetimeEnv:
     All methods act on one environment; vmap them over environments (rulesets, keys, goals batched).
     """
 
-    def __init__(self, env, params, mode: str = "extrinsic", goal_mapping: str = "f_counts"):
+    def __init__(self, env, params, mode: str = "extrinsic", goal_mapping: str = "f_counts", s0: str = "fixed"):
         if mode not in REWARD_MODES:
             raise ValueError(f"unknown reward mode {mode!r}; allowed values: {list(REWARD_MODES)}")
+        if s0 not in S0_MODES:
+            raise ValueError(f"unknown s0 mode {s0!r}; allowed values: {list(S0_MODES)}")
         goal_mappings.get(goal_mapping)
-        self.env, self.params, self.mode, self.goal_mapping = env, params, mode, goal_mapping
+        self.env, self.params, self.mode, self.goal_mapping, self.s0 = env, params, mode, goal_mapping, s0
         self._f = goal_mappings.get(goal_mapping)
 
     # ---- construction --------------------------------------------------------------------------------
@@ -119,9 +125,10 @@ class LifetimeEnv:
         return cls(env, params, mode, goal_mapping)
 
     @classmethod
-    def minigrid(cls, name: str, horizon: str = "default") -> "LifetimeEnv":
+    def minigrid(cls, name: str, horizon: str = "default", s0: str = "per_episode") -> "LifetimeEnv":
         """A MiniGrid transfer environment with a 5x5 view; horizon "default" (its own max_steps, as the paper
-        says) or "authors" (256, what the released evaluation code forces)."""
+        says) or "authors" (256, what the released evaluation code forces); s0 "per_episode" (xminigrid's
+        default, as the paper says) or "fixed" (one s0 per lifetime, what the released evaluation code does)."""
         if name not in MINIGRID_ENVS:
             raise ValueError(f"unknown MiniGrid environment {name!r}; allowed values: {list(MINIGRID_ENVS)}")
         if horizon not in MINIGRID_HORIZONS:
@@ -130,7 +137,7 @@ class LifetimeEnv:
         if horizon == "authors":
             kwargs["max_steps"] = EPISODE_MAX_STEPS
         env, params = xminigrid.make(MINIGRID_ENVS[name], **kwargs)
-        return cls(env, params, "extrinsic", "f_counts")
+        return cls(env, params, "extrinsic", "f_counts", s0)
 
     @property
     def max_steps(self) -> int:
@@ -144,10 +151,19 @@ class LifetimeEnv:
         return self.params if ruleset is None else self.params.replace(ruleset=ruleset)
 
     # ---- dynamics ------------------------------------------------------------------------------------
-    def reset(self, ruleset, key: jax.Array) -> EnvState:
-        """Start a lifetime: sample s0 from `key` (ruleset: an xminigrid RuleSet, or None for MiniGrid)."""
-        ts = self.env.reset(self._p(ruleset), key)
+    def reset(self, ruleset, key: jax.Array, episode: int = 0) -> EnvState:
+        """Start a lifetime: sample s0 from `key` (ruleset: an xminigrid RuleSet, or None for MiniGrid).
+        episode > 0 starts at that episode of the lifetime instead: the same state in "fixed" mode, the
+        episode-th state of the auto-reset key chain in "per_episode" mode (a lifetime resumed in phases)."""
+        params = self._p(ruleset)
+        ts = self.env.reset(params, key)
+        if self.s0 == "per_episode" and episode:
+            ts = jax.lax.fori_loop(0, episode, lambda _, t: self._next_s0(params, t), ts)
         return EnvState(timestep=ts, initial=ts)
+
+    def _next_s0(self, params, ts: TimeStep) -> TimeStep:
+        # xminigrid's GymAutoResetWrapper: the next episode resets with the first half of the state's key
+        return self.env.reset(params, jax.random.split(ts.state.key)[0])
 
     def goal_of(self, state: EnvState) -> jax.Array:
         """f(s) of the current state: (goal_dim,) int32."""
@@ -163,10 +179,12 @@ class LifetimeEnv:
         else:
             new = self._intrinsic_step(params, ts, action, goal)
         done = new.last()
-        # Episode end: keep this step's reward/step_type/discount, swap in s0 (state and observation).
+        # Episode end: keep this step's reward/step_type/discount, swap in s0 (state and observation): the
+        # lifetime's own (fixed) or the next one of the key chain (per_episode; computed every step under vmap).
+        start = state.initial if self.s0 == "fixed" else self._next_s0(params, ts)
         restored = jax.tree.map(
             lambda init, cur: jnp.where(done, init, cur),
-            (state.initial.state, state.initial.observation),
+            (start.state, start.observation),
             (new.state, new.observation),
         )
         new = new.replace(state=restored[0], observation=restored[1])

@@ -191,6 +191,18 @@ def fig5_meta_finetuning(root):
 TABLE_METHODS = ("Random", "DIAYN", "DIAYN (f_grid)", "ULEE", "ULEE (f_grid)")
 
 
+S0_CAPTION = {"per_episode": "a fresh s0 every episode (XLand-MiniGrid's default)",
+              "fixed": "s0 fixed per lifetime"}
+
+
+def _minigrid_s0(root) -> str:
+    """How the table's MiniGrid results drew s0, from the files' metadata (files written before the field
+    existed kept s0 fixed)."""
+    modes = sorted({results.metadata(f).get("s0", "fixed") for f in sorted(Path(root).rglob("*.parquet"))
+             if f.parent.name == "minigrid"})
+    return "s0: " + " / ".join(S0_CAPTION.get(m, m) for m in modes)
+
+
 def minigrid_table(root) -> tuple[str, str]:
     """(markdown, latex): mean +- std over seeds of the mean last-10 return per MiniGrid env, best in bold."""
     df = _labelled(results.load(root, protocol="minigrid"))
@@ -203,7 +215,8 @@ def minigrid_table(root) -> tuple[str, str]:
     stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
     envs = sorted(stats.eval_benchmark.unique())
-    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df).replace(chr(10), ' ')}", "",
+    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df).replace(chr(10), ' ')}; "
+          f"{_minigrid_s0(root)}", "",
           "| environment | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     tex = [r"\begin{tabular}{l" + "c" * len(cols) + "}", r"\toprule",
            "Environment & " + " & ".join(c.replace("_", r"\_") for c in cols) + r" \\", r"\midrule"]

@@ -3,7 +3,9 @@
 The transformer has two entry points that compute the same function:
 - `step`: one token per environment against a cache of already-projected keys and values (the rollout). The
   parameters do not change during a rollout, so re-projecting the 128 cached steps at every step (what the
-  authors' code does, ~40 MFLOP per step) is wasted work; caching K/V leaves ~3 MFLOP per step.
+  authors' code does, ~40 MFLOP per step) is wasted work; caching K/V leaves ~3 MFLOP per step. After each
+  update the cache is re-projected once from the cached per-layer inputs (`project_memory`), so acting always
+  uses the current parameters, as the authors' per-step re-projection does.
 - `sequence`: a chunk of tokens against a window of cached per-layer *inputs* (training), re-projected with
   the current parameters so gradients see them; the attention mask reproduces the rollout's key sets exactly.
 Both use `attention_mask` and `relative_scores` below, so their masks and position terms cannot drift apart.
@@ -24,6 +26,7 @@ NUM_ACTIONS = 6
 NUM_TILES, NUM_COLORS = 13, 12
 ENCODERS = ("meta", "standard", "skill")
 GATE2_ORDERS = ("gtrxl", "authors")
+OUTPUT_INITS = ("orthogonal", "fan_in_uniform")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +59,16 @@ class NetworkConfig:
     """DIAYN skills (encoder "skill"); with skill_bias_scale > 0 a frozen per-skill logit bias is added."""
     skill_bias_scale: float = 0.0
     """Scale of DIAYN's frozen orthogonal per-skill logit bias (8 in the paper; 0 disables it)."""
+    output_init: str = "orthogonal"
+    """Initialiser of the actor and critic output layers: "orthogonal" (actor 0.01, critic 1.0: every policy
+    of the authors but DIAYN's) or "fan_in_uniform" (variance_scaling(1.0, fan_in, uniform): the authors' DIAYN
+    policy, which sets the logits' scale against the frozen x8 skill bias)."""
 
     def __post_init__(self):
         if self.encoder not in ENCODERS:
             raise ValueError(f"NetworkConfig.encoder={self.encoder!r}; allowed values: {list(ENCODERS)}")
+        if self.output_init not in OUTPUT_INITS:
+            raise ValueError(f"NetworkConfig.output_init={self.output_init!r}; allowed values: {list(OUTPUT_INITS)}")
         if self.gate2_order not in GATE2_ORDERS:
             raise ValueError(f"NetworkConfig.gate2_order={self.gate2_order!r}; allowed values: {list(GATE2_ORDERS)}")
         if self.hidden % self.num_heads:
@@ -268,11 +277,13 @@ class ActorCritic(nn.Module):
         self.layers = [TransformerLayer(cfg) for _ in range(cfg.num_layers)]
         hid = [nn.Dense(h, kernel_init=orth(np.sqrt(2)), bias_init=nn.initializers.zeros) for h in cfg.head_hidden]
         self.actor_hidden = hid
-        self.actor_out = nn.Dense(NUM_ACTIONS, kernel_init=orth(0.01))
+        fan_in = nn.initializers.variance_scaling(1.0, "fan_in", "uniform")
+        diayn = cfg.output_init == "fan_in_uniform"
+        self.actor_out = nn.Dense(NUM_ACTIONS, kernel_init=fan_in if diayn else orth(0.01))
         self.critic_hidden = [
             [nn.Dense(h, kernel_init=orth(np.sqrt(2))) for h in cfg.head_hidden] for _ in range(cfg.num_critics)
         ]
-        self.critic_out = [nn.Dense(1, kernel_init=orth(1.0)) for _ in range(cfg.num_critics)]
+        self.critic_out = [nn.Dense(1, kernel_init=fan_in if diayn else orth(1.0)) for _ in range(cfg.num_critics)]
         if cfg.skill_bias_scale > 0:
             # DIAYN's frozen per-skill logit bias lives in its own collection so it never receives gradients.
             self.skill_bias = self.variable(
@@ -326,6 +337,13 @@ class ActorCritic(nn.Module):
             new_v.append(v_cur)
         logits, values = self.heads(h, x.skill)
         return logits, values, jnp.stack(mems, 1), jnp.stack(new_k, 1), jnp.stack(new_v, 1)
+
+    def project_memory(self, memory):
+        """Keys and values of cached per-layer inputs under the current parameters.
+
+        memory: (B, M, L, E) -> keys, values (B, L, M, H, D), in memory order."""
+        ks, vs = zip(*(layer.project_kv(memory[:, :, l]) for l, layer in enumerate(self.layers)))
+        return jnp.stack(ks, 1), jnp.stack(vs, 1)
 
     # ---- training -------------------------------------------------------------------------------------
     def sequence(self, x: PolicyInput, memory, times, seg_start):

@@ -41,6 +41,7 @@ class RNDNetwork(nn.Module):
             h = networks.TileEmbedding(16)(obs)
             for feat in (32, 32, 64):
                 h = nn.relu(networks.Conv(feat, (2, 2), padding="VALID", kernel_init=orth)(h))
+            h = nn.relu(networks.Conv(64, (1, 1))(h))  # the standard encoder's 1x1 layer (default init), as the authors
             h = h.reshape(h.shape[0], -1)
         for _ in range(2):
             h = nn.relu(nn.Dense(self.hidden, kernel_init=orth)(h))

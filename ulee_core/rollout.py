@@ -76,6 +76,7 @@ class Transition(struct.PyTreeNode):
     memory_out: jax.Array  # (T, B, L, E) per-layer inputs (training recomputation); zeros for random policy
     grid: jax.Array  # (T, B, H, W, 2) pre-action state s_t (only with record_states, else (T, B, 0))
     agent_pos: jax.Array  # (T, B, 2) pre-action agent position (only with record_states, else (T, B, 0))
+    agent_dir: jax.Array  # (T, B) pre-action agent direction (only with record_states, else (T, B, 0))
 
 
 def init_agent(net: NetworkConfig, num_envs: int, skill: jax.Array | None = None) -> AgentState:
@@ -186,6 +187,7 @@ def collect(
             memory_out=mem if record_memory else jnp.zeros((num_envs, 0, 0)),
             grid=s.grid if record_states else jnp.zeros((num_envs, 0), jnp.uint8),
             agent_pos=s.agent.position if record_states else jnp.zeros((num_envs, 0), jnp.int32),
+            agent_dir=s.agent.direction if record_states else jnp.zeros((num_envs, 0), jnp.int32),
         )
         episode = agent.episode + ts.last().astype(jnp.int32)
         skill = agent.skill
@@ -206,6 +208,21 @@ def collect(
 
     (env_state, agent), traj = jax.lax.scan(body, (env_state, agent), jax.random.split(key, num_steps))
     return env_state, agent, traj
+
+
+def refresh_cache(policy: Policy, variables, agent: AgentState, window: jax.Array) -> AgentState:
+    """Re-project the K/V cache from the cached per-layer inputs with (new) parameters, after an update.
+
+    window: (B, M, L, E) inputs of lifetime steps t-M .. t-1 (t = agent.t), oldest first, as next_window keeps
+    them. Step tau lives in ring slot tau % M; steps before the lifetime start stay empty (slot_time -1)."""
+    keys, values = policy.model.apply(variables, window, method=ActorCritic.project_memory)  # (B, L, M, H, D)
+    M = window.shape[1]
+    times = agent.t - M + jnp.arange(M)  # (M,) lifetime step of each window entry
+    slots = times % M
+    cache = KVCache(keys=agent.cache.keys.at[:, :, slots].set(keys),
+                    values=agent.cache.values.at[:, :, slots].set(values),
+                    slot_time=agent.cache.slot_time.at[slots].set(jnp.where(times >= 0, times, -1)))
+    return agent.replace(cache=cache)
 
 
 def bootstrap_value(policy: Policy, variables, env_state, agent: AgentState) -> jax.Array:

@@ -128,6 +128,14 @@ def pretrained_variables(cfg: TrainConfig):
     if src_cfg.method not in PRETRAINED[cfg.method]:
         raise ValueError(f"init_from={cfg.init_from!r} holds a {src_cfg.method!r} run; method {cfg.method!r} "
                          f"starts from one of {list(PRETRAINED[cfg.method])}")
+    split = lambda c: (envs_lib.benchmark_spec(c.benchmark).benchmark, c.num_rulesets, c.resolved_split_seed)
+    if split(src_cfg) != split(cfg):
+        # fine-tuning tasks come from mu_eval: another split could hold tasks the policy pre-trained on
+        (src_rs, src_n, src_seed), (rs, n, seed) = split(src_cfg), split(cfg)
+        raise ValueError(f"init_from={cfg.init_from!r} was split with split seed {src_seed} ({src_rs}, {src_n:,} "
+                         f"rulesets); this run uses split seed {seed} ({rs}, {n:,} rulesets): set "
+                         f"split_seed={src_seed} (and the same ruleset benchmark) so that mu_eval holds no task "
+                         f"of the pre-training run's mu_train")
     if src_cfg.network != cfg.network:
         diff = [f for f in dataclasses.asdict(cfg.network)
                 if getattr(src_cfg.network, f) != getattr(cfg.network, f)]
@@ -210,7 +218,9 @@ def run_updates(learner: Learner, ts: AgentTrainState, carry: LifetimeCarry, key
             advs.append(learner.critic_coefs[h] * adv)
             tgts.append(tgt)
         ts, info = ppo.update(policy, ts, tr, carry.window, sum(advs), jnp.stack(tgts, -1), cfg, k_upd)
-        carry = carry.replace(env=es, agent=ag, window=rollout.next_window(carry.window, tr.memory_out))
+        window = rollout.next_window(carry.window, tr.memory_out)
+        # the next window acts with the new parameters from its first step (the cache held the old K/V)
+        carry = carry.replace(env=es, agent=rollout.refresh_cache(policy, ts.variables, ag, window), window=window)
         stats = dict(reward=rewards[..., 0].sum(), episodes=tr.done.sum(), successes=tr.success.sum())
         return (ts, carry, aux), (info, stats)
 
