@@ -258,7 +258,7 @@ def render_all(root="results", out="figures", log=print) -> list[Path]:
 
     for ext, text in (("md", md), ("tex", tex)):
         path = out / f"minigrid_table.{ext}"
-        io._atomic(path, lambda tmp, text=text: Path(tmp).write_text(text))
+        io.write_text(path, text)
         written.append(path)
         log(str(path))
     return written

@@ -43,3 +43,7 @@ def read_parquet_metadata(path) -> dict:
 
 def write_json(obj, path) -> Path:
     return _atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2, default=str)))
+
+
+def write_text(path, text: str) -> Path:
+    return _atomic(path, lambda tmp: Path(tmp).write_text(text))

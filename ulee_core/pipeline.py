@@ -134,7 +134,7 @@ def build_notebook(stem: str, out_dir: Path) -> Path:
     nb.metadata["kernelspec"] = {"name": KERNEL, "display_name": "Python 3", "language": "python"}
     path = out_dir / f"{stem}.ipynb"
     text = jupytext.writes(nb, fmt="ipynb")
-    io._atomic(path, lambda tmp: Path(tmp).write_text(text))
+    io.write_text(path, text)
     return path
 
 
@@ -144,7 +144,7 @@ def relativize_record(path: Path, cwd: Path) -> None:
     text = Path(path).read_text()
     for prefix in sorted({str(Path(cwd).resolve()), str(ROOT)}, key=len, reverse=True):
         text = text.replace(prefix + "/", "").replace(prefix, ".")
-    io._atomic(path, lambda tmp: Path(tmp).write_text(text))
+    io.write_text(path, text)
 
 
 def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
