@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PRESET ?= cpu
 export PYTHONHASHSEED := 0
 
-.PHONY: venv test reproduce figures notebooks lab bench lock clean-venv
+.PHONY: venv test lint reproduce figures notebooks lab bench lock clean-venv
 
 venv: $(VENV)/.installed
 
@@ -18,8 +18,15 @@ $(VENV)/.installed: environment.lock
 	$(PY) -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (ulee-repro)" >/dev/null
 	touch $@
 
+# The layering contracts (import-linter, pyproject.toml) first: a back-import fails the suite in seconds.
 test: venv
-	$(PY) -m pytest
+	$(VENV)/bin/lint-imports
+	$(PY) -m pytest --durations=10
+
+lint: venv
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 # Main job: every run of the preset as papermill notebooks (skipping finished ones), then every figure.
 # JOBS=2 runs independent notebooks in parallel; FORCE=1 reruns finished tasks.

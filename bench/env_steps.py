@@ -11,8 +11,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
-
 from common import timed  # noqa: E402
+
 from ulee_core import benchmarks, envs  # noqa: E402
 
 
@@ -52,7 +52,8 @@ def main():
         for n in args.num_envs:
             sps, first = measure(benchmark, n, bench)
             results[(benchmark, n)] = sps
-            print(f"{envs.BENCHMARKS[benchmark].env_id:26s} envs={n:5d}  {sps:10,.0f} steps/s  (first call {first:.1f}s)")
+            env_id = envs.BENCHMARKS[benchmark].env_id
+            print(f"{env_id:26s} envs={n:5d}  {sps:10,.0f} steps/s  (first call {first:.1f}s)")
     key = ("4rooms-small", 1024) if ("4rooms-small", 1024) in results else next(iter(results))
     print(f"env_sps={results[key]:.0f}")
 

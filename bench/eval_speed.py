@@ -10,9 +10,10 @@ import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
-
 from common import peak_rss_gib  # noqa: E402
-from ulee_core import evaluate as E, networks, rollout  # noqa: E402
+
+from ulee_core import evaluate as E  # noqa: E402
+from ulee_core import networks, rollout
 
 
 def timed(who, args):

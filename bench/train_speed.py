@@ -14,10 +14,11 @@ import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
-
 from common import peak_rss_gib  # noqa: E402
 from env_steps import measure  # noqa: E402
-from ulee_core import config as config_lib, driver, trainers  # noqa: E402
+
+from ulee_core import config as config_lib  # noqa: E402
+from ulee_core import registry, runs
 
 
 def main():
@@ -28,7 +29,8 @@ def main():
     ap.add_argument("--benchmark", default="4rooms-small")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--minibatches", type=int, default=None,
-                    help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the cpu preset)")
+                    help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the "
+                    "cpu preset)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a config field, e.g. --set ulee.predictor_minibatch=64")
     args = ap.parse_args()
@@ -42,9 +44,10 @@ def main():
                             lifetime=args.lifetime, benchmark=args.benchmark,
                             total_steps=args.num_envs * args.lifetime,
                             **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}), **overrides)
-    train_bench, eval_bench = driver.load_splits(cfg)
-    state = trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
-    fn = jax.jit(trainers.make_batch_fn(cfg))
+    train_bench, eval_bench = runs.load_splits(cfg)
+    impl = registry.implementation(cfg.method)
+    state = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
+    fn = jax.jit(impl.make_batch_fn(cfg))
     t0 = time.perf_counter()
     compiled = fn.lower(state, train_bench).compile()
     compile_s = time.perf_counter() - t0

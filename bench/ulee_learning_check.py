@@ -30,7 +30,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from ulee_core import config as C, driver, evaluate, io, trainers, ulee  # noqa: E402
+from ulee_core import config as C  # noqa: E402
+from ulee_core import driver, evaluate, io, runs
+from ulee_core.methods import ulee  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLINGS = ("bounded", "uniform")
@@ -82,15 +84,16 @@ def report(args, cfgs):
                      metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
                                    benchmark=args.benchmark, predictor_minibatch=cfg.ulee.predictor_minibatch,
                                    note="CPU-scale learning check (64 envs x 5120 steps per batch)",
-                                   code_version=driver.code_version(),
+                                   code_version=io.code_version(),
                                    train_code_version={s: io.read_parquet_metadata(run_dir(args, s) / "metrics.parquet")
                                                        .get("code_version") for s in cfgs}))
     probe_df = probe(args, cfgs, common)
     io.write_parquet(probe_df, out / f"{stem}_probe.parquet",
                      metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
-                                   benchmark=args.benchmark, probe_tasks=args.probe_tasks, probe_episodes=args.probe_episodes,
+                                   benchmark=args.benchmark, probe_tasks=args.probe_tasks,
+                                   probe_episodes=args.probe_episodes,
                                    note="CPU-scale learning check: frozen policies on fixed non-trivial goals",
-                                   code_version=driver.code_version()))
+                                   code_version=io.code_version()))
     plot(df, out / f"{stem}.png", args, common, probe_df)
     summarize(df)
     summarize_probe(probe_df)
@@ -103,7 +106,7 @@ def probe(args, cfgs, batches):
     """Intrinsic success of each kept checkpoint's frozen Pre-trained Policy (and batch 0, and the random
     policy) on the fixed probe tasks, per episode of a fresh lifetime. Cached per checkpoint in the run dir."""
     cfg = cfgs["bounded"]  # the probe tasks depend on the benchmark, mapping and horizon only: shared
-    train_bench, eval_bench = driver.load_splits(cfg)
+    train_bench, eval_bench = runs.load_splits(cfg)
     tasks = jax.jit(lambda k: ulee.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
         jax.random.key(args.seed + PROBE_KEY_OFFSET))
     valid = np.asarray(tasks.valid)
@@ -124,16 +127,16 @@ def probe(args, cfgs, batches):
             same = (cache.probe_tasks == args.probe_tasks) & (cache.groupby("batch").episode.transform("max")
                                                                == args.probe_episodes)
             cache = cache[same]
-        steps = [0] + [b for b in driver.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches)
+        steps = [0] + [b for b in runs.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches)
                        and b <= batches]
         new = []
         for b in steps:
             if (cache.batch == b).any():
                 continue
             if b == 0:  # the run's initial parameters, as driver.train creates them
-                variables = trainers.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
+                variables = ulee.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
             else:
-                variables = driver.load_policy(rd, step=b)[1].variables
+                variables = runs.load_state(rd, step=b).state.policy.variables
             success = evaluate.self_goal_success(ulee.pretrained_learner(cfg_s).policy, variables, cfg_s,
                                                  tasks.envs, tasks.goals, key, args.probe_episodes)
             new += rows(success, policy="pretrained", sampling=s, batch=b, train_steps=b * cfg_s.steps_per_batch)

@@ -13,7 +13,9 @@ import time
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 
-from ulee_core import config as config_lib, curriculum, driver, ulee  # noqa: E402
+from ulee_core import config as config_lib  # noqa: E402
+from ulee_core import curriculum, runs
+from ulee_core.methods import ulee  # noqa: E402
 
 PHASES = ("search_goals", "predict_difficulties", "live_lifetimes", "train_difficulty_predictor",
           "train_goal_search")
@@ -44,8 +46,8 @@ def main():
                             lifetime=args.lifetime, benchmark=args.benchmark,
                             total_steps=args.num_envs * args.lifetime,
                             **{"ppo.num_minibatches": max(1, args.num_envs // 16)}, **overrides)
-    train_bench, _ = driver.load_splits(cfg)
-    state = ulee.init_state(cfg, jax.random.key(0))
+    train_bench, eval_bench = runs.load_splits(cfg)
+    state = ulee.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     keys = jax.random.split(jax.random.key(1), 8)
     times = {}
 
@@ -70,7 +72,7 @@ def main():
     goal_states, goals, _ = jax.jit(lambda c, d, k: ulee.select_goals(cfg, c, d, k))(candidates, d_hat, keys[2])
     life = run("live_lifetimes", lambda p, e, g, k: ulee.live_lifetimes(cfg, p, e, g, k), state.policy, envs, goals,
                keys[3])
-    d_tilde = jax.numpy.full((cfg.num_envs,), 0.5) if life is None else curriculum.ring_difficulty(life[3])
+    d_tilde = jax.numpy.full((cfg.num_envs,), 0.5) if life is None else curriculum.ring_difficulty(life.aux)
     dp = run("train_difficulty_predictor",
              lambda p, b, x, g, d, k: ulee.train_difficulty_predictor(cfg, p, b, x, g, d, k),
              state.predictor, state.buffer, xi, goal_states, d_tilde, keys[4])

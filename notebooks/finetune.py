@@ -26,7 +26,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from ulee_core import config, driver, evaluate, results
+from ulee_core import config, driver, evaluate, results, runs
 
 sets = dict(overrides)
 if total_steps:
@@ -43,7 +43,7 @@ metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
 # %%
 protocol = "finetune" if kind == "fixed" else "meta_finetune"
 written = []
-for step in driver.checkpoint_steps(run_dir):
+for step in runs.checkpoint_steps(run_dir):
     who = evaluate.from_checkpoint(run_dir, step)
     t0 = time.perf_counter()
     df = evaluate.evaluate(protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress)
@@ -55,8 +55,8 @@ written
 sel = results.load(results_dir, protocol=protocol, method=who.ident["method"], seed=seed)
 sel = sel[sel.benchmark == benchmark]
 k = min(evaluate.PROTOCOLS[protocol].last_k, eval_episodes)
-last = sel[sel.episode > sel.episode.max() - k].groupby(["train_steps", "env_index"])["return"].mean()
-curve = last.groupby("train_steps").agg(["mean", lambda x: x.quantile(0.4), lambda x: x.quantile(0.2)])
+last = results.per_env_last_k(sel, k, ["train_steps"]).groupby("train_steps")["return"]
+curve = last.agg(["mean", lambda x: x.quantile(0.4), lambda x: x.quantile(0.2)])
 curve.columns = ["mean", "p40", "p20"]
 curve.plot(marker="o", title=f"{protocol}: {who.ident['method']} ({preset}, seed {seed})")
 plt.show()

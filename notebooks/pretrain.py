@@ -24,7 +24,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from ulee_core import config, driver, evaluate, results
+from ulee_core import config, driver, evaluate, registry, results
 
 sets = dict(overrides)
 if total_steps:
@@ -32,7 +32,8 @@ if total_steps:
 if method in ("ulee", "diayn"):
     sets["goal_mapping"] = goal_mapping
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-run_dir = Path(runs_dir) / preset / f"{method}-{cfg.ulee.ablation if method == 'ulee' else 'base'}-{goal_mapping}-{benchmark}-seed{seed}".replace("+", "-")
+run_dir = Path(runs_dir) / preset / registry.run_dir_name(method, cfg.ulee.ablation if method == "ulee" else "",
+                                                         goal_mapping, benchmark, seed)
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
 

@@ -6,7 +6,14 @@ import os
 import pytest
 
 # Keep generated benchmark caches out of the user's home during tests.
-os.environ.setdefault("ULEE_DATA_DIR", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "data"))
+_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".pytest_cache")
+os.environ.setdefault("ULEE_DATA_DIR", os.path.join(_CACHE, "data"))
+# JAX's persistent compilation cache for the whole session, set before JAX is imported: the notebooks'
+# kernels and the resume test's subprocesses inherit it and load what this process (or an earlier one)
+# compiled instead of compiling the same functions again.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_CACHE, "jax"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,9 @@ import pytest
 from flax import struct
 from xminigrid.types import TimeStep
 
-from ulee_core import envs, networks as N, ppo, rollout as R
+from ulee_core import envs, ppo
+from ulee_core import networks as N
+from ulee_core import rollout as R
 from ulee_core.config import TINY_NET
 
 
@@ -163,18 +165,20 @@ class ProbeEnv:
 
 
 def test_ppo_learns_probe_task():
-    from ulee_core import config as C, trainers
+    from ulee_core import config as C
+    from ulee_core import learner
 
     cfg = C.preset("ppo", "tiny", fixed_tasks=16, steps_per_update=16, lifetime=16,
                    **{"ppo.lr": 1e-3, "ppo.num_minibatches": 2})
     env = ProbeEnv()
-    pol = trainers.policy_of(cfg)
+    pol = learner.policy_of(cfg)
     ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
-    carry = trainers.LifetimeCarry(rulesets=None, env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(
+    carry = learner.LifetimeCarry(rulesets=None, env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(
         jax.random.key(1), 16)), agent=R.init_agent(cfg.network, 16), window=R.empty_window(cfg.network, 16))
-    run = jax.jit(lambda ts, c, k: trainers.run_updates(trainers.learner_of(cfg), ts, c, k, 12, env))
+    run = jax.jit(lambda ts, c, k: learner.run_updates(learner.learner_of(cfg), ts, c, k, 12, env))
     rewards = []
     for i in range(3):  # 3 x 12 updates x 16 steps x 16 envs ~ 9k steps
-        ts, carry, infos, stats, _ = run(ts, carry, jax.random.key(100 + i))
-        rewards.append(float(stats["reward"]) / (12 * 16 * 16))
+        out = run(ts, carry, jax.random.key(100 + i))
+        ts, carry = out.state, out.carry
+        rewards.append(float(out.stats.reward) / (12 * 16 * 16))
     assert rewards[0] < 0.6 and rewards[-1] > 0.9, rewards

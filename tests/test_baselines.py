@@ -7,7 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ulee_core import config as C, diayn, driver, evaluate as E, rnd, trainers
+from ulee_core import config as C
+from ulee_core import driver, learner, ppo
+from ulee_core import episodes as EP
+from ulee_core import evaluate as E
+from ulee_core import runs as run_dirs
+from ulee_core.methods import diayn, rnd
 
 TINY = dict(total_steps=4 * 64 * 2)
 
@@ -25,10 +30,10 @@ def runs(tmp_path_factory):
 
 
 def test_skill_bias_is_constant_and_distinct_per_skill(runs):
-    cfg = driver.load_config(runs / "diayn")
-    train_b, eval_b = driver.load_splits(cfg)
-    start = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed)).policy
-    _, trained = driver.load_policy(runs / "diayn")
+    cfg = run_dirs.load_config(runs / "diayn")
+    train_b, eval_b = run_dirs.load_splits(cfg)
+    start = driver.initial_state(cfg, train_b, eval_b).policy
+    trained = run_dirs.load_state(runs / "diayn").state.policy
     b0, b1 = np.asarray(start.constants["skill_bias"]), np.asarray(trained.constants["skill_bias"])
     np.testing.assert_array_equal(b0, b1)  # never trained
     assert b0.shape == (10, 6) and len({tuple(r) for r in b0.round(6)}) == 10
@@ -80,34 +85,34 @@ def test_rnd_bonus_falls_where_the_predictor_trained():
 
 def test_fixed_task_set_shared_by_methods_and_from_mu_eval(small_benchmark):
     cfgs = [C.preset(m, "tiny", **TINY) for m in ("ppo", "rnd")]
-    train_b, eval_b = driver.load_splits(cfgs[0])
-    states = [trainers.init_state(c, train_b, eval_b, jax.random.key(c.seed)) for c in cfgs]
+    train_b, eval_b = run_dirs.load_splits(cfgs[0])
+    states = [driver.initial_state(c, train_b, eval_b) for c in cfgs]
     _, eval_rs, eval_keys = E.evaluation_environments("finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000,
                                                       episode_steps=16)
     for st in states:
         np.testing.assert_array_equal(st.carry.rulesets.init_tiles, eval_rs.init_tiles)
         np.testing.assert_array_equal(st.carry.env.initial.state.grid,
-                                      jax.vmap(trainers.env_of(cfgs[0]).reset)(eval_rs, eval_keys).initial.state.grid)
+                                      jax.vmap(learner.env_of(cfgs[0]).reset)(eval_rs, eval_keys).initial.state.grid)
     eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}
     train_rows = {bytes(r) for r in np.asarray(train_b.init_tiles).reshape(train_b.num_rulesets(), -1)}
     tiles = np.asarray(eval_rs.init_tiles).reshape(4, -1)
     assert all(bytes(r) in eval_rows for r in tiles)
     assert not any(bytes(r) in train_rows - eval_rows for r in tiles)
-    other, _ = trainers.fixed_task_set(eval_b, 1, 4)
+    other = learner.fixed_task_set(eval_b, 1, 4).rulesets
     assert not np.array_equal(np.asarray(other.init_tiles), np.asarray(eval_rs.init_tiles))
 
 
 def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
     cfg = C.preset("rl2", "tiny", init_from=str(runs / "ulee"), **TINY)
-    train_b, eval_b = driver.load_splits(cfg)
-    st = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
-    _, ulee_policy = driver.load_policy(runs / "ulee")
+    train_b, eval_b = run_dirs.load_splits(cfg)
+    st = driver.initial_state(cfg, train_b, eval_b)
+    ulee_policy = run_dirs.load_state(runs / "ulee").state.policy
     for a, b in zip(jax.tree.leaves(st.policy.params), jax.tree.leaves(ulee_policy.params)):
         np.testing.assert_array_equal(a, b)
     assert int(st.policy.step) == 0  # a fresh optimiser
     # the first evaluation of the meta fine-tuning run equals the checkpoint's own
     ulee_who = E.from_checkpoint(runs / "ulee")
-    rl2_who = E.Evaluated(trainers.policy_of(cfg), st.policy.variables, dict(ulee_who.ident),
+    rl2_who = E.Evaluated(learner.policy_of(cfg), st.policy.variables, dict(ulee_who.ident),
                           episode_steps=16, num_rulesets=4000)
     kw = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
     a = E.evaluate("meta_finetune", ulee_who, **kw)
@@ -115,8 +120,7 @@ def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
     np.testing.assert_array_equal(a["return"], b["return"])
     # a wrong source method or network is refused with the reason
     with pytest.raises(ValueError, match="holds a 'diayn' run"):
-        trainers.init_state(C.preset("rl2", "tiny", init_from=str(runs / "diayn"), **TINY), train_b, eval_b,
-                            jax.random.key(0))
+        driver.initial_state(C.preset("rl2", "tiny", init_from=str(runs / "diayn"), **TINY), train_b, eval_b)
     with pytest.raises(ValueError, match="init_from is required"):
         C.preset("finetune_meta", "tiny")
 
@@ -128,16 +132,16 @@ def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
     who = E.from_checkpoint(tmp_path / "fd")
     assert who.ident["method"] == "diayn" and who.fixed_skills.shape == (4,)
     # the fine-tuned skill is the argmax of the selection episodes (recomputed here from the same rollouts)
-    cfg = driver.load_config(tmp_path / "fd")
-    train_b, eval_b = driver.load_splits(cfg)
+    cfg = run_dirs.load_config(tmp_path / "fd")
+    train_b, eval_b = run_dirs.load_splits(cfg)
     k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
-    carry = trainers.fixed_tasks(cfg, eval_b)
-    src = trainers.ppo.create_train_state(trainers.policy_of(cfg), trainers.pretrained_variables(cfg), cfg.ppo)
+    carry = learner.fixed_tasks(cfg, eval_b)
+    src = ppo.create_train_state(learner.policy_of(cfg), run_dirs.pretrained_variables(cfg), cfg.ppo)
     S, k = 10, cfg.diayn.skill_episodes
     sched = np.repeat(np.arange(S), k)[None].repeat(4, 0)
-    ep = E.run_lifetimes(trainers.policy_of(cfg), src.variables, trainers.env_of(cfg), carry.rulesets, k_aux, 4,
+    ep = EP.run_lifetimes(learner.policy_of(cfg), src.variables, learner.env_of(cfg), carry.rulesets, k_aux, 4,
                          S * k, skills=sched, initial=carry.env)
-    per_skill = ep["returns"].reshape(4, S, k).mean(-1)
+    per_skill = ep.returns.reshape(4, S, k).mean(-1)
     expect = np.array([int(np.flatnonzero(row == row.max())[0]) for row in per_skill])
     np.testing.assert_array_equal(who.fixed_skills, expect)
     m = driver.train(C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), **TINY), tmp_path / "fm",
@@ -154,15 +158,16 @@ def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
 
 def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_path):
     """Fig. 3c: DIAYN as well as ULEE, one results file per kept checkpoint, each point on its own environments."""
-    from ulee_core import pipeline, results as RS
+    from ulee_core import pipeline
+    from ulee_core import results as RS
 
     pre = {t.params["method"] for t in pipeline.tasks_for(pipeline.PLANS["paper"]) if t.notebook == "pretrain"}
     assert pre == {"ulee", "diayn"} and pre <= set(C.PRETRAINING_METHODS)
     for method in ("ulee", "diayn"):
         paths = E.pretraining_curve(runs / method, tmp_path, runs=4, episodes=25, log=lambda *_: None)
-        assert len(paths) == len(driver.checkpoint_steps(runs / method)) >= 2
+        assert len(paths) == len(run_dirs.checkpoint_steps(runs / method)) >= 2
         df = RS.load(tmp_path, protocol="pretrain", method=method)
-        assert sorted(df.train_steps.unique()) == [b * 4 * 64 for b in driver.checkpoint_steps(runs / method)]
+        assert sorted(df.train_steps.unique()) == [b * 4 * 64 for b in run_dirs.checkpoint_steps(runs / method)]
         assert (df.groupby("train_steps").env_index.nunique() == 4).all() and df.episode.max() == 25
     with pytest.raises(ValueError, match="pre-training curve is for methods"):
         E.pretraining_curve(runs / "rl2", tmp_path)
@@ -171,6 +176,6 @@ def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_p
 def test_finetuning_refuses_a_pretraining_run_with_another_split(runs):
     cfg = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), split_seed=7, **TINY)
     with pytest.raises(ValueError, match="split seed 100.*split seed 7"):
-        trainers.pretrained_variables(cfg)
+        run_dirs.pretrained_variables(cfg)
     same = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), split_seed=100, **TINY)
-    assert trainers.pretrained_variables(same)["params"]  # the default split (seed + 100) is the same split
+    assert run_dirs.pretrained_variables(same)["params"]  # the default split (seed + 100) is the same split

@@ -10,7 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import config as C, driver
+from ulee_core import config as C
+from ulee_core import driver
+from ulee_core import runs as run_dirs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -34,7 +36,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert r.returncode == 0, r.stderr
     ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (a, b))
     pd.testing.assert_frame_equal(ma, mb)
-    (_, sa), (_, sb) = driver.load_policy(a), driver.load_policy(b)
+    sa, sb = run_dirs.load_state(a).state.policy, run_dirs.load_state(b).state.policy
     for x, y in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     r = _train(b)
@@ -68,10 +70,10 @@ def test_different_config_in_same_dir_is_refused(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
-    from ulee_core import trainers
+    from ulee_core.methods import rl2
 
     cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
-    real = trainers.make_batch_fn
+    real = rl2.make_batch_fn
 
     def poisoned(cfg_):
         fn = real(cfg_)
@@ -83,22 +85,21 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
             return s, m
         return chunk
 
-    monkeypatch.setattr(trainers, "make_batch_fn", poisoned)
+    monkeypatch.setattr(rl2, "make_batch_fn", poisoned)
     with pytest.raises(driver.NonFiniteLossError, match="last good checkpoint"):
         driver.train(cfg, tmp_path, progress=False)
     assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()
 
 
 def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
-    from ulee_core import benchmarks, trainers
 
     cfg = C.preset("ppo", "tiny", total_steps=4 * 64 * 2)
     metrics = driver.train(cfg, tmp_path, progress=False)
     assert len(metrics) == 2 and metrics.train_steps.tolist() == [256, 512]
     # the fixed tasks come from mu_eval of the run's split, identically for the same seed
-    train_b, eval_b = driver.load_splits(cfg)
-    s1 = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
-    s2 = trainers.init_state(cfg, train_b, eval_b, jax.random.key(cfg.seed))
+    train_b, eval_b = run_dirs.load_splits(cfg)
+    s1 = driver.initial_state(cfg, train_b, eval_b)
+    s2 = driver.initial_state(cfg, train_b, eval_b)
     g1 = np.asarray(s1.carry.rulesets.goal)
     np.testing.assert_array_equal(g1, np.asarray(s2.carry.rulesets.goal))
     eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}

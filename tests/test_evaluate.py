@@ -9,9 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import evaluate as E, results as RS, rollout as R
+from ulee_core import episodes as EP
+from ulee_core import evaluate as E
+from ulee_core import results as RS
+from ulee_core import rollout as R
 from ulee_core.config import TINY_NET
-
 
 # ---- aggregations --------------------------------------------------------------------------------------------
 
@@ -42,9 +44,9 @@ def test_fold_episodes_against_python_loop():
     T, B, Ep = 60, 5, 4
     done = rng.random((T, B)) < 0.15
     reward = np.where(done & (rng.random((T, B)) < 0.5), rng.random((T, B)), 0.0).astype(np.float32)
-    log = E.empty_log(B, Ep)
-    log = E.fold_episodes(log, jnp.asarray(reward[:25]), jnp.asarray(done[:25]))  # two windows = one
-    log = E.fold_episodes(log, jnp.asarray(reward[25:]), jnp.asarray(done[25:]))
+    log = EP.empty_log(B, Ep)
+    log = EP.fold_episodes(log, jnp.asarray(reward[:25]), jnp.asarray(done[:25]))  # two windows = one
+    log = EP.fold_episodes(log, jnp.asarray(reward[25:]), jnp.asarray(done[25:]))
     for b in range(B):
         ret, length, succ, ep = np.zeros(Ep), np.zeros(Ep, int), np.zeros(Ep, bool), 0
         for t in range(T):
@@ -65,8 +67,8 @@ def test_fold_episodes_against_python_loop():
 
 def test_diayn_schedule_each_skill_once_before_any_repeat():
     S = 10
-    a = E.exploration_skills(jax.random.key(0), 16, S)
-    b = E.exploration_skills(jax.random.key(1), 16, S)
+    a = EP.exploration_skills(jax.random.key(0), 16, S)
+    b = EP.exploration_skills(jax.random.key(1), 16, S)
     assert a.shape == (16, 20)
     for row in a:
         assert sorted(row[:S]) == list(range(S)) and sorted(row[S:]) == list(range(S))
@@ -78,12 +80,12 @@ def test_diayn_schedule_each_skill_once_before_any_repeat():
 def test_best_skill_argmax_ties_lowest():
     skills = np.array([[2, 0, 1, 1, 0, 2], [0, 1, 2, 0, 1, 2]])
     returns = np.array([[0.5, 0.2, 0.0, 0.0, 0.2, 0.5], [0.3, 0.3, 0.0, 0.3, 0.3, 0.0]])
-    np.testing.assert_array_equal(E.best_skill(skills, returns, 3), [2, 0])
+    np.testing.assert_array_equal(EP.best_skill(skills, returns, 3), [2, 0])
 
 
 def test_collect_follows_skill_schedule():
-    from ulee_core import networks as N
     from tests.test_agent_core import ProbeEnv
+    from ulee_core import networks as N
 
     net = TINY_NET.__class__(**{**TINY_NET.__dict__, "encoder": "skill", "num_skills": 3})
     pol = R.Policy(net, "episodic")
@@ -134,15 +136,15 @@ def empty8x8_random_walk_expectation(max_steps=256):
 
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
-    ep = E.run_lifetimes(None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0),
+    ep = EP.run_lifetimes(None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0),
                          num_envs=1024, episodes=4)
-    n = ep["returns"].size
-    assert ep["returns"].shape == (1024, 4)
-    se_ret = ep["returns"].std() / np.sqrt(n)
-    assert abs(ep["returns"].mean() - exp_ret) < 4 * se_ret, (ep["returns"].mean(), exp_ret)
-    assert abs(ep["success"].mean() - p_succ) < 4 * np.sqrt(p_succ * (1 - p_succ) / n)
+    n = ep.returns.size
+    assert ep.returns.shape == (1024, 4)
+    se_ret = ep.returns.std() / np.sqrt(n)
+    assert abs(ep.returns.mean() - exp_ret) < 4 * se_ret, (ep.returns.mean(), exp_ret)
+    assert abs(ep.success.mean() - p_succ) < 4 * np.sqrt(p_succ * (1 - p_succ) / n)
     # per-episode invariants: success <=> positive return = 1 - 0.9 len/256; failures last 256 steps
-    s, r, L = ep["success"], ep["returns"], ep["lengths"]
+    s, r, L = ep.success, ep.returns, ep.lengths
     np.testing.assert_allclose(r[s], 1 - 0.9 * L[s] / 256, rtol=1e-5)
     assert np.all(r[~s] == 0) and np.all(L[~s] == 256)
 

@@ -9,8 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ulee_core import config as C, envs, evaluate as E, networks as N, ppo, rnd, rollout as R, trainers
+from ulee_core import config as C
+from ulee_core import envs, learner, ppo
+from ulee_core import episodes as EP
+from ulee_core import evaluate as E
+from ulee_core import networks as N
+from ulee_core import rollout as R
+from ulee_core import runs as run_dirs
 from ulee_core.config import TINY_NET
+from ulee_core.methods import rnd
 
 # ---- 1. DIAYN's best-skill phase continues the lifetime from the same s0 ---------------------------------------
 
@@ -33,9 +40,9 @@ def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
     grid0 = np.asarray(s0.timestep.state.grid)
     pos0, dir0 = np.asarray(s0.timestep.state.agent.position), np.asarray(s0.timestep.state.agent.direction)
     for j in range(10):  # every episode of both phases starts from the same full state
-        np.testing.assert_array_equal(ep["start_grid"][:, j], grid0)
-        np.testing.assert_array_equal(ep["start_pos"][:, j], pos0)
-        np.testing.assert_array_equal(ep["start_dir"][:, j], dir0)
+        np.testing.assert_array_equal(ep.starts.grid[:, j], grid0)
+        np.testing.assert_array_equal(ep.starts.pos[:, j], pos0)
+        np.testing.assert_array_equal(ep.starts.direction[:, j], dir0)
     assert len({tuple(p) for p in pos0}) > 1  # environments differ: the check is not vacuous
 
 
@@ -45,9 +52,9 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
     env = E._minigrid_env("EmptyRandom-8x8", "authors")
     key = jax.random.key(5)
     ep = E._run(who, env, None, key, 6, 10, 2048, False, "test", record_starts=True)
-    one = E.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
-    np.testing.assert_array_equal(ep["start_pos"], one["start_pos"])
-    np.testing.assert_array_equal(ep["start_dir"], one["start_dir"])
+    one = EP.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
+    np.testing.assert_array_equal(ep.starts.pos, one.starts.pos)
+    np.testing.assert_array_equal(ep.starts.direction, one.starts.direction)
 
 
 # ---- 2. MiniGrid: XLand-MiniGrid's default configuration (a fresh s0 every episode) ----------------------------
@@ -55,13 +62,13 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
 
 def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
     kw = dict(num_envs=16, episodes=4, record_starts=True)
-    default = E.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
-    fixed = E.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default", "fixed"), None,
+    default = EP.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
+    fixed = EP.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default", "fixed"), None,
                             jax.random.key(0), **kw)
-    same = lambda ep: np.all(ep["start_pos"][:, 1:] == ep["start_pos"][:, :1], axis=-1)  # (16, 3)
+    same = lambda ep: np.all(ep.starts.pos[:, 1:] == ep.starts.pos[:, :1], axis=-1)  # (16, 3)
     assert same(fixed).all()
     assert same(default).mean() < 0.2  # 36 interior cells: a repeat has probability 1/36
-    np.testing.assert_array_equal(default["start_pos"][:, 0], fixed["start_pos"][:, 0])  # the same first s0
+    np.testing.assert_array_equal(default.starts.pos[:, 0], fixed.starts.pos[:, 0])  # the same first s0
     assert E.evaluate("minigrid", E.random_policy(0, "tiny"), runs=2, episodes=1, minigrid_envs=["Empty-8x8"],
                       progress=False, log=lambda *_: None).attrs["s0"] == "per_episode"
     with pytest.raises(ValueError, match="allowed values"):
@@ -123,15 +130,16 @@ def recompute_logp_values(pol, variables, tr, window, chunk):
 
 def test_rollout_after_an_update_matches_the_recomputation_under_new_parameters(small_benchmark):
     cfg = C.preset("rl2", "tiny", steps_per_update=32, **{"ppo.lr": 1e-3})
-    pol, env = trainers.policy_of(cfg), envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
+    pol, env = learner.policy_of(cfg), envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
     B = cfg.num_envs
     rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B)
     ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(1)), cfg.ppo)
-    carry = trainers.new_lifetimes(cfg.network, env, rs, jax.random.split(jax.random.key(2), B))
+    batch = envs.EnvBatch(rulesets=rs, reset_keys=jax.random.split(jax.random.key(2), B))
+    carry = learner.new_lifetimes(cfg.network, env, batch)
     # a reward so that the update moves the parameters: the step's action id, scaled
     reward_fn = lambda aux, tr, es: (aux, (tr.action.astype(jnp.float32) / 5.0)[..., None])
-    ts1, carry1, *_ = trainers.run_updates(trainers.learner_of(cfg), ts, carry, jax.random.key(3), 1, env,
-                                           reward_fn=reward_fn)
+    out = learner.run_updates(learner.learner_of(cfg), ts, carry, jax.random.key(3), 1, env, reward_fn=reward_fn)
+    ts1, carry1 = out.state, out.carry
     moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(ts.params), jax.tree.leaves(ts1.params)))
     assert moved > 1e-4
     _, _, tr = R.collect(pol, ts1.variables, env, rs, carry1.env, carry1.agent, jax.random.key(4), 32)
@@ -191,10 +199,9 @@ def _rows(rulesets):
 
 
 def test_evaluation_uses_the_runs_split_seed(small_benchmark):
-    from ulee_core import driver
 
     cfg = C.preset("rl2", "tiny", split_seed=7)
-    mu_train, mu_eval = driver.load_splits(cfg)
+    mu_train, mu_eval = run_dirs.load_splits(cfg)
     train_rows = _rows(jax.vmap(mu_train.get_ruleset)(jnp.arange(mu_train.num_rulesets())))
     eval_rows = set(_rows(jax.vmap(mu_eval.get_ruleset)(jnp.arange(mu_eval.num_rulesets()))))
     train_only = set(train_rows) - eval_rows  # duplicates in both halves tell nothing

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ulee_core import figures, pipeline, results as RS
+from ulee_core import figures, pipeline
+from ulee_core import results as RS
 
 # ---- figures from a fixture results set ----------------------------------------------------------------------
 

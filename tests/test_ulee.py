@@ -9,10 +9,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import config as C, curriculum, difficulty_predictor as DP, driver, networks as N, rollout as R
-from ulee_core import trainers, ulee
+from ulee_core import config as C
+from ulee_core import curriculum, driver, learner
+from ulee_core import difficulty_predictor as DP
+from ulee_core import networks as N
+from ulee_core import rollout as R
+from ulee_core import runs as run_dirs
 from ulee_core.curriculum import FullState
-
+from ulee_core.methods import ulee
 
 # ---- candidates -------------------------------------------------------------------------------------------
 
@@ -30,8 +34,8 @@ def test_candidates_35_per_env_and_include_s0(small_benchmark):
     np.testing.assert_array_equal(cands.grid[:, 0], xi.grid)
     np.testing.assert_array_equal(cands.pos[:, 0], xi.pos)
     # candidate 2 is the state after 30 random actions: replay them by hand
-    env = trainers.env_of(cfg, "no_goal")
-    start = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    env = learner.env_of(cfg, "no_goal")
+    start = learner.new_lifetimes(cfg.network, env, envs)
     _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(1), 512,
                          record_states=True, record_memory=False)
     np.testing.assert_array_equal(cands.grid[:, 2], tr.grid[30])
@@ -189,11 +193,11 @@ def test_predictor_chunked_equals_direct():
 
 def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
     cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
-    state = ulee.init_state(cfg, jax.random.key(0))
+    state = ulee.init_state(cfg, None, None, jax.random.key(0))
     envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
-    env = trainers.env_of(cfg, "no_goal")
-    start = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    env = learner.env_of(cfg, "no_goal")
+    start = learner.new_lifetimes(cfg.network, env, envs)
     _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(2), 16,
                          record_states=True, record_memory=False)
     r = ulee.search_rewards(cfg, state.predictor, xi, tr)
@@ -210,7 +214,7 @@ def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
 def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
     cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.difficulty": "sed", "ulee.goal_search": "random",
                                                   "ulee.predictor_minibatch": 2})
-    state = ulee.init_state(cfg, jax.random.key(0))
+    state = ulee.init_state(cfg, None, None, jax.random.key(0))
     envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
     trivial = jax.vmap(curriculum_goal(cfg))(xi.grid, xi.pos)  # f(s0): met on step 1 by a count-keeping action
@@ -282,7 +286,7 @@ def test_one_tiny_batch_per_ablation(name, tmp_path):
     assert m.env_steps.iloc[0] == cfg.env_steps_per_batch
     assert ((m.frac_goals_in_bounds >= 0) & (m.frac_goals_in_bounds <= 1)).all()
     assert ("search_loss" in m) == (cfg.ulee.goal_search == "adversarial")
-    _, policy = driver.load_policy(tmp_path / name)
+    policy = run_dirs.load_state(tmp_path / name).state.policy
     assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
 
 

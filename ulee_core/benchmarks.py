@@ -22,13 +22,14 @@ import os
 import pickle
 import random
 import sys
-import tempfile
 import time
+from collections.abc import Iterable
 from itertools import product
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
+
+from ulee_core import io
 
 # Tile and colour ids of xminigrid.core.constants (kept literal so that generation needs no jax import).
 EMPTY, FLOOR, WALL, BALL, SQUARE, PYRAMID, GOAL, KEY = 0, 1, 2, 3, 4, 5, 6, 7
@@ -54,7 +55,6 @@ RULE_IDS = (1, 2, 8, 10, 11, 9, 3, 4, 6, 7, 5)
 # Goal ids whose upstream `encode()` does not force uint8 (jnp default int32): their presence makes the
 # stacked `goals` array int32, as in every real upstream file.
 INT32_GOAL_IDS = frozenset(range(7, 15))
-GOAL_ENCODING_LEN = 5
 RULE_ENCODING_LEN = 7
 
 # Cached sets: `list(set(a) - set(b))` below must see a set built exactly like upstream's `set(a)`, so that
@@ -312,16 +312,12 @@ def save(arrays: dict, path: str | os.PathLike, generation_config: dict | None =
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {k: np.asarray(arrays[k]) for k in ("goals", "rules", "init_tiles", "num_rules")}
     payload["generation_config"] = dict(generation_config or {})
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+
+    def write(tmp):
         with bz2.open(tmp, "wb") as f:
             pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return io.atomic(path, write)
 
 
 def data_dir() -> Path:

@@ -11,17 +11,15 @@ from __future__ import annotations
 import dataclasses
 import typing
 
+from ulee_core import registry
 from ulee_core.envs import BENCHMARKS
 from ulee_core.goal_mappings import MAPPINGS
 from ulee_core.networks import NetworkConfig
 from ulee_core.ppo import PPOConfig
 
-METHODS = ("rl2", "ppo", "ulee", "diayn", "rnd", "finetune_meta", "finetune_diayn")
-# methods that train on the seed's fixed task set from mu_eval (paper Fig. 4), carrying envs across batches
-FIXED_TASK_METHODS = ("ppo", "rnd", "finetune_meta", "finetune_diayn")
-LIFETIME_METHODS = ("rl2", "ulee", "finetune_meta")
+METHODS = tuple(registry.METHODS)
 # unsupervised pre-training methods: their pre-training curve is evaluated (paper Fig. 3c: ULEE and DIAYN)
-PRETRAINING_METHODS = ("ulee", "diayn")
+PRETRAINING_METHODS = registry.pretraining_methods()
 GOAL_SEARCH = ("adversarial", "random")
 GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights")
 DIFFICULTY = ("post_adaptation", "sed")
@@ -225,16 +223,17 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.steps_per_update={self.steps_per_update} must be a multiple of "
                              f"ppo.chunk_len={self.ppo.chunk_len}")
         envs = self.batch_envs
-        fixed = self.method in FIXED_TASK_METHODS
+        spec = registry.method(self.method)
+        fixed = spec.fixed_tasks
         if envs % self.ppo.num_minibatches:
             raise ValueError(f"{'fixed_tasks' if fixed else 'num_envs'}={envs} must be a multiple "
                              f"of ppo.num_minibatches={self.ppo.num_minibatches}")
-        if self.method.startswith("finetune_") and not self.init_from:
+        if spec.requires_init and not self.init_from:
             raise ValueError(f"TrainConfig.init_from is required by method {self.method!r}: the run directory of "
-                             f"the pre-trained {'ULEE' if self.method == 'finetune_meta' else 'DIAYN'} policy")
-        if self.init_from and self.method not in ("rl2", "finetune_meta", "finetune_diayn"):
-            raise ValueError(f"TrainConfig.init_from is only used by rl2 and the finetune_* methods, not "
-                             f"{self.method!r}")
+                             f"the pre-trained {registry.method(spec.init_from[0]).label} policy")
+        if self.init_from and not spec.init_from:
+            users = [n for n, m in registry.METHODS.items() if m.init_from]
+            raise ValueError(f"TrainConfig.init_from is only used by methods {users}, not {self.method!r}")
         if self.method == "diayn" and (self.steps_per_update * envs) % self.diayn.discriminator_minibatches:
             raise ValueError(f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "
                              f"steps_per_update * num_envs = {self.steps_per_update * envs}")
@@ -252,12 +251,12 @@ class TrainConfig:
 
     @property
     def memory_mode(self) -> str:
-        return "lifetime" if self.method in LIFETIME_METHODS else "episodic"
+        return registry.method(self.method).memory
 
     @property
     def fixed_task_run(self) -> bool:
         """Trains on the seed's fixed task set, environments and memory carried across batches."""
-        return self.method in FIXED_TASK_METHODS
+        return registry.method(self.method).fixed_tasks
 
     @property
     def resolved_split_seed(self) -> int:
@@ -265,7 +264,7 @@ class TrainConfig:
 
     @property
     def batch_envs(self) -> int:
-        return self.fixed_tasks if self.method in FIXED_TASK_METHODS else self.num_envs
+        return self.fixed_tasks if self.fixed_task_run else self.num_envs
 
     @property
     def steps_per_batch(self) -> int:
@@ -301,19 +300,16 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     """A TrainConfig for a method at a named preset, with field overrides (nested: "ppo.lr", "network.hidden")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; allowed values: {list(PRESETS)}")
-    # entropy coefficients of the paper's table; DIAYN fine-tuning uses 0.01 as the paper says
-    ent = {"rl2": 0.005, "ppo": 0.005, "ulee": 0.005, "diayn": 0.03, "rnd": 0.005, "finetune_meta": 0.005,
-           "finetune_diayn": 0.01}
-    if method not in ent:
-        raise ValueError(f"unknown method {method!r}; allowed values: {list(METHODS)}")
+    spec = registry.method(method)
+    # entropy coefficients of the paper's table (DIAYN fine-tuning uses 0.01 as the paper says)
+    ent = {method: spec.ent_coef}
     base: dict = dict(method=method, preset=name)
     net = TINY_NET if name == "tiny" else NetworkConfig()
-    if method in ("ppo", "rnd"):
-        net = dataclasses.replace(net, encoder="standard", num_critics=2 if method == "rnd" else 1)
-    elif method in ("diayn", "finetune_diayn"):
-        net = dataclasses.replace(net, encoder="skill", num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0,
+    net = dataclasses.replace(net, encoder=spec.encoder, num_critics=spec.num_critics)
+    if spec.skill_policy:
+        net = dataclasses.replace(net, num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0,
                                   output_init="fan_in_uniform")
-    spu = 512 if method == "diayn" else 256  # DIAYN updates every 512 steps
+    spu = spec.steps_per_update  # DIAYN updates every 512 steps
     if name == "tiny":
         base.update(num_rulesets=4000, num_envs=4, lifetime=64, steps_per_update=32, total_steps=4 * 64 * 3,
                     episode_steps=16, fixed_tasks=4, network=net,
@@ -332,7 +328,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
                                     predictor_chunk=256))
     else:
         base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
-                    total_steps=1_000_000_000 if method in FIXED_TASK_METHODS else 5_000_000_000)
+                    total_steps=1_000_000_000 if spec.fixed_tasks else 5_000_000_000)
     overrides = dict(overrides)
     if "init_from" in overrides:  # validated together with the method
         base["init_from"] = str(overrides.pop("init_from"))

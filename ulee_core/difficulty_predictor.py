@@ -12,14 +12,13 @@ difference instead (docs/deviations.md).
 
 from __future__ import annotations
 
-import functools
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
+from ulee_core import optim
 from ulee_core.curriculum import FullState
 from ulee_core.networks import Conv, TileEmbedding
 
@@ -74,12 +73,7 @@ def _dummy(n: int = 1, size: int = 13) -> FullState:
 def create_state(model: DifficultyPredictor, key: jax.Array, lr: float, size: int = 13) -> TrainState:
     """Parameters and Adam (eps 1e-5, no gradient clipping, as the authors)."""
     params = model.init(key, _dummy(1, size), _dummy(1, size))["params"]
-    return TrainState.create(apply_fn=None, params=params, tx=_adam(lr)).replace(step=jnp.zeros((), jnp.int32))
-
-
-@functools.lru_cache(maxsize=None)
-def _adam(lr: float):
-    return optax.adam(lr, eps=1e-5)  # one object per lr: equal pytree metadata across runs, one compile
+    return TrainState.create(apply_fn=None, params=params, tx=optim.adam(lr)).replace(step=jnp.zeros((), jnp.int32))
 
 
 def predict(model: DifficultyPredictor, params, s0: FullState, goal: FullState, chunk: int) -> jax.Array:
@@ -145,9 +139,5 @@ def train(model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key
         loss, grads = grad_fn(st.params, idx)
         return st.apply_gradients(grads=grads), loss
 
-    def epoch(st, k):
-        perm = jax.random.permutation(k, cap).reshape(cap // minibatch, minibatch)
-        return jax.lax.scan(one_step, st, perm)
-
-    state, losses = jax.lax.scan(epoch, state, jax.random.split(key, epochs))
+    state, losses = optim.shuffled_epochs(one_step, state, key, cap, minibatch, epochs)
     return state, losses.mean()

@@ -1,10 +1,11 @@
-"""The thin Python driver around the pure trainers: jitted chunks, orbax checkpoints, parquet metrics, a
-progress bar, resume after a crash or SIGKILL, and a clean stop on non-finite losses.
+"""The thin Python driver around the pure methods: it resolves `init_from`, runs a method's preparation step,
+then jitted chunks, orbax checkpoints, parquet metrics, a progress bar, resume after a crash or SIGKILL, and a
+clean stop on non-finite losses.
 
-Run directory layout (`out`):
+Run directory layout (`out`, see ulee_core.runs):
     config.json       the resolved TrainConfig (a different config in the same directory is refused)
     metrics.parquet   one row per batch, rewritten atomically after each chunk
-    checkpoints/      orbax checkpoints of the TrainerState (the last two chunks)
+    checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th)
     done.json         written when the budget is spent
 """
 
@@ -13,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,40 +23,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pandas as pd
 
-from ulee_core import benchmarks, config as config_lib, io, trainers
+from ulee_core import io, registry, runs
 from ulee_core.config import TrainConfig
-
-
-def code_version() -> str:
-    """The commit of the code (short hash), with "-dirty" when tracked files other than outputs (results/,
-    figures/) differ from it: rewriting a committed result must not mark the code that wrote it as modified."""
-    try:
-        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
-                                        timeout=5).stdout.strip()
-        head = git("rev-parse", "--short", "HEAD")
-        if not head:
-            return "unknown"
-        changed = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results",
-                      ":(top,exclude)figures")
-        return head + ("-dirty" if changed else "")
-    except Exception:  # noqa: BLE001 - provenance only
-        return "unknown"
-
-
-def load_splits(cfg: TrainConfig):
-    """(mu_train, mu_eval) for the run's benchmark and split seed."""
-    spec = config_lib.BENCHMARKS[cfg.benchmark]
-    bench = benchmarks.load_benchmark(spec.benchmark, num=cfg.num_rulesets, verbose=cfg.num_rulesets >= 100_000)
-    return benchmarks.split(bench, cfg.resolved_split_seed)
-
-
-def _manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
-    """The last two checkpoints, plus every `keep_every`-th batch for evaluation points (Fig. 3c, 4, 5)."""
-    return ocp.CheckpointManager(
-        (out / "checkpoints").absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, keep_period=keep_every or None, create=True,
-                                             enable_async_checkpointing=False),
-    )
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -68,10 +36,21 @@ _CHUNK_FNS: dict = {}
 
 def _chunk_fn(cfg: TrainConfig):
     """The jitted chunk of a config, shared by every run of that config in this process (one compile)."""
-    key = (trainers.make_batch_fn, cfg)
-    if key not in _CHUNK_FNS:
-        _CHUNK_FNS[key] = jax.jit(trainers.make_batch_fn(cfg))
-    return _CHUNK_FNS[key]
+    if cfg not in _CHUNK_FNS:
+        _CHUNK_FNS[cfg] = jax.jit(registry.implementation(cfg.method).make_batch_fn(cfg))
+    return _CHUNK_FNS[cfg]
+
+
+def initial_state(cfg: TrainConfig, train_bench, eval_bench):
+    """A fresh run's state: the method's pure init from key(seed) (with init_from's policy variables), then
+    its host-side preparation step, if it has one (DIAYN fine-tuning picks each task's skill)."""
+    impl = registry.implementation(cfg.method)
+    key = jax.random.key(cfg.seed)
+    pretrained = runs.pretrained_variables(cfg) if cfg.init_from else None
+    state = impl.init_state(cfg, train_bench, eval_bench, key, pretrained=pretrained)
+    if hasattr(impl, "prepare"):
+        state = impl.prepare(cfg, state, eval_bench, key)
+    return state
 
 
 def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print,
@@ -94,19 +73,18 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
         log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
         return pd.read_parquet(metrics_path)
 
-    train_bench, eval_bench = load_splits(cfg)
-    mngr = _manager(out, keep_every)
+    train_bench, eval_bench = runs.load_splits(cfg)
+    mngr = runs.manager(out, keep_every)
     rows: list[dict] = []
     if mngr.latest_step() is not None:
         step = mngr.latest_step()
-        state = mngr.restore(step, args=ocp.args.StandardRestore(_abstract_state(cfg, train_bench, eval_bench)))
+        state = mngr.restore(step, args=ocp.args.StandardRestore(runs.abstract_state(cfg, train_bench, eval_bench)))
         if metrics_path.exists():
             rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
         log(f"resuming {out} from batch {step}/{cfg.num_batches}")
     else:
         # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
-        state = jax.device_put(trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed)),
-                               jax.devices()[0])
+        state = jax.device_put(initial_state(cfg, train_bench, eval_bench), jax.devices()[0])
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
             mngr.save(0, args=ocp.args.StandardSave(state))
             mngr.wait_until_finished()
@@ -115,7 +93,7 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     done = int(state.batch)
     total = cfg.num_batches
     bar = _bar(total, done, progress)
-    meta = dict(config=cfg_dict, code_version=code_version(), jax=jax.__version__,
+    meta = dict(config=cfg_dict, code_version=io.code_version(), jax=jax.__version__,
                 device=jax.devices()[0].device_kind)
     wall0, steps0 = time.perf_counter(), done
     kill_after = int(os.environ.get("ULEE_TEST_SIGKILL_AFTER_CHUNKS", "0"))  # test hook: simulate a crash
@@ -152,46 +130,6 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     io.write_json(dict(batches=done, train_steps=done * cfg.steps_per_batch, wall_seconds=wall,
                        batches_this_session=done - steps0), out / "done.json")
     return pd.DataFrame(rows)
-
-
-def checkpoint_steps(out) -> list[int]:
-    """Batches with a kept checkpoint in a run directory, ascending."""
-    return sorted(_manager(Path(out)).all_steps())
-
-
-def load_config(out: str | os.PathLike) -> TrainConfig:
-    out = Path(out)
-    if not (out / "config.json").exists():
-        raise FileNotFoundError(f"{out} is not a training run directory (no config.json)")
-    return config_lib.from_dict(json.loads((out / "config.json").read_text()))
-
-
-def load_state(out: str | os.PathLike, step: int | None = None):
-    """(config, full trainer state, batch) of the latest checkpoint (or batch `step`) in a run directory."""
-    out = Path(out)
-    cfg = load_config(out)
-    train_bench, eval_bench = load_splits(cfg)
-    mngr = _manager(out)
-    steps = sorted(mngr.all_steps())
-    if not steps:
-        raise FileNotFoundError(f"no checkpoint in {out / 'checkpoints'}")
-    step = steps[-1] if step is None else step
-    if step not in steps:
-        raise ValueError(f"no checkpoint for batch {step} in {out}; allowed values: {steps}")
-    state = _abstract_state(cfg, train_bench, eval_bench)
-    return cfg, mngr.restore(step, args=ocp.args.StandardRestore(state)), step
-
-
-def _abstract_state(cfg, train_bench, eval_bench):
-    """The state's shapes without running init (no pre-trained load, no DIAYN skill selection)."""
-    init = lambda: trainers.init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed), abstract=True)
-    return jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.eval_shape(init))
-
-
-def load_policy(out: str | os.PathLike, step: int | None = None, with_step: bool = False):
-    """(config, policy TrainState[, batch]) of the latest checkpoint (or batch `step`) in a run directory."""
-    cfg, state, step = load_state(out, step)
-    return (cfg, state.policy, step) if with_step else (cfg, state.policy)
 
 
 def _bar(total, initial, enabled):

@@ -18,6 +18,7 @@ is the same state and cheaper under vmap, where a regenerating reset would run o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 
 import jax
@@ -100,10 +101,19 @@ class EnvState(struct.PyTreeNode):
     """The lifetime's initial timestep (s0), restored at every episode start."""
 
 
+class EnvBatch(struct.PyTreeNode):
+    """A batch of environments: rulesets and the reset key that fixes each one's s0."""
+
+    rulesets: object  # batched xminigrid RuleSet (B, ...)
+    reset_keys: jax.Array  # (B,) typed keys
+
+
 class LifetimeEnv:
     """Fixed-s0 auto-resetting wrapper around an xminigrid environment, with a static reward mode.
 
-    All methods act on one environment; vmap them over environments (rulesets, keys, goals batched).
+    All methods act on one environment; vmap them over environments (rulesets, keys, goals batched). The
+    factories `xland` and `minigrid` return one instance per configuration, so functions compiled for an
+    environment (keyed by the instance) are reused by every caller with the same configuration.
     """
 
     def __init__(self, env, params, mode: str = "extrinsic", goal_mapping: str = "f_counts", s0: str = "fixed"):
@@ -118,17 +128,25 @@ class LifetimeEnv:
     # ---- construction --------------------------------------------------------------------------------
     @classmethod
     def xland(cls, benchmark: str, mode: str = "extrinsic", goal_mapping: str = "f_counts",
-              max_steps: int = EPISODE_MAX_STEPS) -> "LifetimeEnv":
+              max_steps: int = EPISODE_MAX_STEPS) -> LifetimeEnv:
         """One of the paper benchmarks (BENCHMARKS key), 5x5 see-through view, horizon 256."""
+        return _xland(cls, benchmark, mode, goal_mapping, int(max_steps))
+
+    @classmethod
+    def _make_xland(cls, benchmark, mode, goal_mapping, max_steps):
         spec = benchmark_spec(benchmark)
         env, params = xminigrid.make(spec.env_id, max_steps=max_steps, view_size=VIEW_SIZE)
         return cls(env, params, mode, goal_mapping)
 
     @classmethod
-    def minigrid(cls, name: str, horizon: str = "default", s0: str = "per_episode") -> "LifetimeEnv":
+    def minigrid(cls, name: str, horizon: str = "default", s0: str = "per_episode") -> LifetimeEnv:
         """A MiniGrid transfer environment with a 5x5 view; horizon "default" (its own max_steps, as the paper
         says) or "authors" (256, what the released evaluation code forces); s0 "per_episode" (xminigrid's
         default, as the paper says) or "fixed" (one s0 per lifetime, what the released evaluation code does)."""
+        return _minigrid(cls, name, horizon, s0)
+
+    @classmethod
+    def _make_minigrid(cls, name, horizon, s0):
         if name not in MINIGRID_ENVS:
             raise ValueError(f"unknown MiniGrid environment {name!r}; allowed values: {list(MINIGRID_ENVS)}")
         if horizon not in MINIGRID_HORIZONS:
@@ -142,10 +160,6 @@ class LifetimeEnv:
     @property
     def max_steps(self) -> int:
         return int(self.params.max_steps)
-
-    @property
-    def goal_dim(self) -> int:
-        return goal_mappings.goal_dim(self.goal_mapping, self.params.height, self.params.width)
 
     def _p(self, ruleset):
         return self.params if ruleset is None else self.params.replace(ruleset=ruleset)
@@ -212,14 +226,14 @@ class LifetimeEnv:
         )
 
 
-def success(state: EnvState) -> jax.Array:
-    """Did the step that led to `state` achieve the goal? (reward > 0 iff success, in every mode)."""
-    return state.timestep.reward > 0
+@functools.cache
+def _xland(cls, benchmark, mode, goal_mapping, max_steps) -> LifetimeEnv:
+    return cls._make_xland(benchmark, mode, goal_mapping, max_steps)
 
 
-def episode_done(state: EnvState) -> jax.Array:
-    """Did the step that led to `state` end an episode (success, failure end or truncation)?"""
-    return state.timestep.last()
+@functools.cache
+def _minigrid(cls, name, horizon, s0) -> LifetimeEnv:
+    return cls._make_minigrid(name, horizon, s0)
 
 
 def sample_rulesets(benchmark, key: jax.Array, num: int):

@@ -8,7 +8,6 @@ it shows; a figure whose data are missing is drawn as a panel that says so and n
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
@@ -19,14 +18,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from ulee_core import results  # noqa: E402
-from ulee_core.evaluate import PROTOCOLS  # noqa: E402
+from ulee_core import io, registry, results  # noqa: E402
+from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
-COLORS = {  # colourblind palette, fixed per method label
-    "ULEE": "#0173b2", "ULEE (f_grid)": "#56b4e9", "DIAYN": "#de8f05", "DIAYN (f_grid)": "#ece133",
-    "RL2": "#029e73", "PPO": "#cc78bc", "RND": "#ca9161", "Random": "#949494",
-}
+# colourblind palette, one fixed colour per method label (ulee_core.registry)
+COLORS = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
 FIGURES = ("fig2_exploration", "fig3a_adaptation", "fig3b_percentiles", "fig3c_pretraining", "fig4_finetuning",
            "fig5_meta_finetuning")
 
@@ -38,7 +35,7 @@ def _style():
 
 
 def label(method: str, goal_mapping: str, ablation: str = "") -> str:
-    name = {"ulee": "ULEE", "diayn": "DIAYN", "rl2": "RL2", "ppo": "PPO", "rnd": "RND", "random": "Random"}[method]
+    name = registry.RESULT_METHODS[method].label
     if goal_mapping == "f_grid":
         name += " (f_grid)"
     if ablation and ablation != "adversarial+bounded":
@@ -67,22 +64,12 @@ def _missing(ax, what: str):
 
 
 def _save(fig, path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, metadata={"Software": None})
-    os.replace(tmp, path)
+    io.atomic(path, lambda tmp: fig.savefig(tmp, format="png", metadata={"Software": None}))
     plt.close(fig)
 
 
 def _last_k(protocol: str, df: pd.DataFrame) -> int:
     return min(PROTOCOLS[protocol].last_k, int(df.episode.max()))
-
-
-def _per_env_last_k(df: pd.DataFrame, k: int, keys) -> pd.DataFrame:
-    """Mean return over each lifetime's last k episodes: one row per (keys..., env_index)."""
-    E = df.groupby(list(keys) + ["env_index"]).episode.transform("max")
-    tail = df[df.episode > E - k]
-    return tail.groupby(list(keys) + ["env_index"], as_index=False)["return"].mean()
 
 
 def _curves(ax, data: pd.DataFrame, x: str, y: str):
@@ -148,7 +135,7 @@ def fig3b_percentiles(root) -> plt.Figure:
 
     def draw(ax):
         k = _last_k("adaptation", df)
-        per_env = _per_env_last_k(df, k, ["label", "seed"])
+        per_env = results.per_env_last_k(df, k, ["label", "seed"])
         qs = np.arange(0, 101, 5)
         rows = [dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
                 for (lab, seed), g in per_env.groupby(["label", "seed"]) for q in qs]
@@ -167,7 +154,7 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
             _missing(ax, f"the {protocol} protocol ({fig_name})")
     else:
         k = _last_k(protocol, df)
-        per_env = _per_env_last_k(df, k, ["label", "seed", "train_steps"])
+        per_env = results.per_env_last_k(df, k, ["label", "seed", "train_steps"])
         for ax, (name, q) in zip(axes[0], stats):
             agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
             s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
@@ -210,7 +197,7 @@ def minigrid_table(root) -> tuple[str, str]:
         msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
         return msg + "\n", "% " + msg + "\n"
     k = _last_k("minigrid", df)
-    per_env = _per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
+    per_env = results.per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
     per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
     stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
@@ -254,8 +241,6 @@ def render_all(root="results", out="figures", log=print) -> list[Path]:
         written.append(path)
         log(f"{path} ({time.perf_counter() - t0:.1f}s)")
     md, tex = minigrid_table(root)
-    from ulee_core import io
-
     for ext, text in (("md", md), ("tex", tex)):
         path = out / f"minigrid_table.{ext}"
         io.write_text(path, text)

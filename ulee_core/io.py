@@ -1,14 +1,17 @@
-"""Atomic file writes: nothing half-written is ever left under a results or run directory."""
+"""Atomic file writes (nothing half-written is ever left under a results or run directory) and the code
+version recorded with every output."""
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
 import tempfile
 from pathlib import Path
 
 
-def _atomic(path: Path, write) -> Path:
+def atomic(path: Path, write) -> Path:
+    """Write through `write(tmp_path)` into a temporary file beside `path`, then rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
@@ -31,7 +34,7 @@ def write_parquet(df, path, metadata: dict | None = None) -> Path:
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                                b"ulee": json.dumps(metadata, default=str).encode()})
-    return _atomic(path, lambda tmp: pq.write_table(table, tmp))
+    return atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def read_parquet_metadata(path) -> dict:
@@ -42,8 +45,24 @@ def read_parquet_metadata(path) -> dict:
 
 
 def write_json(obj, path) -> Path:
-    return _atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2, default=str)))
+    return atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2, default=str)))
 
 
 def write_text(path, text: str) -> Path:
-    return _atomic(path, lambda tmp: Path(tmp).write_text(text))
+    return atomic(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def code_version() -> str:
+    """The commit of the code (short hash), with "-dirty" when tracked files other than outputs (results/,
+    figures/) differ from it: rewriting a committed result must not mark the code that wrote it as modified."""
+    try:
+        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
+                                        timeout=5).stdout.strip()
+        head = git("rev-parse", "--short", "HEAD")
+        if not head:
+            return "unknown"
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results",
+                      ":(top,exclude)figures")
+        return head + ("-dirty" if changed else "")
+    except Exception:  # noqa: BLE001 - provenance only
+        return "unknown"

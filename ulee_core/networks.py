@@ -14,7 +14,7 @@ Both use `attention_mask` and `relative_scores` below, so their masks and positi
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax

@@ -14,13 +14,12 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import dataclasses
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
-from ulee_core import io
+from ulee_core import io, registry
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
@@ -79,9 +78,9 @@ PLANS = {
 
 
 def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int) -> str:
-    """Mirrors the pre-training notebook's naming."""
-    abl = "adversarial-bounded" if method == "ulee" else "base"
-    return str(Path(runs_dir) / plan.preset / f"{method}-{abl}-{mapping}-{plan.benchmark}-seed{seed}")
+    """The pre-training notebook's run directory (registry.run_dir_name; ULEE runs are its main variant)."""
+    abl = "adversarial+bounded" if method == "ulee" else ""
+    return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, plan.benchmark, seed))
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:

@@ -73,7 +73,7 @@ class AgentTrainState(TrainState):
         return v
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_optimizer(cfg: PPOConfig):
     """One optimiser object per config: TrainStates built from equal configs then have equal pytree metadata,
     so a jitted function compiled for one run is reused by the next (tests, notebooks)."""
@@ -132,13 +132,6 @@ def ppo_loss(logits, values, actions, old_logp, old_values, advantages, targets,
     total = actor + cfg.vf_coef * value - cfg.ent_coef * entropy
     return LossInfo(total=total, actor=actor, value=value, entropy=entropy,
                     approx_kl=jnp.mean((ratio - 1) - log_ratio))
-
-
-def _chunks(x, num_chunks):
-    """(T, B, ...) -> (B * num_chunks, T / num_chunks, ...), env-major."""
-    T, B = x.shape[:2]
-    x = jnp.swapaxes(x, 0, 1)
-    return x.reshape(B * num_chunks, T // num_chunks, *x.shape[2:])
 
 
 def update(policy: Policy, state: AgentTrainState, traj: Transition, window, advantages, targets,

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ulee_core import io
+from ulee_core import io, protocols, registry
 
-METHODS = ("random", "ulee", "rl2", "ppo", "rnd", "diayn")
-PROTOCOLS = ("exploration", "adaptation", "pretrain", "finetune", "meta_finetune", "minigrid")
+METHODS = tuple(registry.RESULT_METHODS)  # method ids in results: the random policy and each source method
+PROTOCOLS = tuple(protocols.PROTOCOLS)
 PRESETS = ("tiny", "cpu", "paper")
 
 # column -> (pandas dtype, meaning)
@@ -53,7 +53,7 @@ def validate(df: pd.DataFrame, where: str = "results") -> pd.DataFrame:
         raise SchemaError(f"{where}: unknown column(s) {extra}; the schema's columns are {list(COLUMNS)}")
     for col, (dtype, _) in COLUMNS.items():
         got = df[col].dtype
-        ok = (pd.api.types.is_string_dtype(got) or got == object) if dtype == "object" else str(got) == dtype
+        ok = (pd.api.types.is_string_dtype(got) or got == object) if dtype == "object" else str(got) == dtype  # noqa: E721
         if not ok:
             raise SchemaError(f"{where}: column {col!r} has dtype {got}, expected {dtype}")
     for col, allowed in CATEGORICAL.items():
@@ -69,11 +69,12 @@ def validate(df: pd.DataFrame, where: str = "results") -> pd.DataFrame:
     return df
 
 
-def frame(episodes: dict[str, np.ndarray], **ident) -> pd.DataFrame:
-    """Build a schema frame from per-(env, episode) arrays returns/success/lengths (N, E) and identifying
-    values (scalars: method, ablation, benchmark, goal_mapping, seed, preset, train_steps, protocol;
-    eval_benchmark a name or (N,) names)."""
-    ret = np.asarray(episodes["returns"], np.float64)
+def frame(episodes, **ident) -> pd.DataFrame:
+    """Build a schema frame from per-(env, episode) arrays returns/success/lengths (N, E) (an
+    episodes.EpisodeLog, or a mapping with those keys) and identifying values (scalars: method, ablation,
+    benchmark, goal_mapping, seed, preset, train_steps, protocol; eval_benchmark a name or (N,) names)."""
+    get = episodes.__getitem__ if isinstance(episodes, dict) else lambda k: getattr(episodes, k)
+    ret = np.asarray(get("returns"), np.float64)
     N, E = ret.shape
     eb = ident["eval_benchmark"]  # one name, or one per environment (MiniGrid)
     eb = np.repeat(np.asarray(eb, object), E) if np.ndim(eb) else np.full(N * E, eb, object)
@@ -86,8 +87,8 @@ def frame(episodes: dict[str, np.ndarray], **ident) -> pd.DataFrame:
         "env_index": np.repeat(np.arange(N, dtype=np.int64), E),
         "episode": np.tile(np.arange(1, E + 1, dtype=np.int64), N),
         "return": ret.reshape(-1),
-        "success": np.asarray(episodes["success"], bool).reshape(-1),
-        "length": np.asarray(episodes["lengths"], np.int64).reshape(-1),
+        "success": np.asarray(get("success"), bool).reshape(-1),
+        "length": np.asarray(get("lengths"), np.int64).reshape(-1),
     })
     return validate(df, "new results")
 
@@ -150,7 +151,7 @@ def load(root="results", **select) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-# ---- aggregations used by every figure ----------------------------------------------------------------------
+# ---- aggregations (figures, notebooks, benches) ----------------------------------------------------------------
 
 
 def reached_curve(success: np.ndarray) -> np.ndarray:
@@ -170,6 +171,13 @@ def last_k_mean(returns: np.ndarray, k: int) -> np.ndarray:
 def percentiles(values: np.ndarray, qs=(20, 40, 50)) -> dict[int, float]:
     """Percentiles across environments (numpy's linear interpolation)."""
     return {int(q): float(np.percentile(values, q)) for q in qs}
+
+
+def per_env_last_k(df: pd.DataFrame, k: int, keys) -> pd.DataFrame:
+    """Mean return over each lifetime's last k episodes: one row per (keys..., env_index)."""
+    E = df.groupby(list(keys) + ["env_index"]).episode.transform("max")
+    tail = df[df.episode > E - k]
+    return tail.groupby(list(keys) + ["env_index"], as_index=False)["return"].mean()
 
 
 def episodes_matrix(df: pd.DataFrame, column: str = "return") -> np.ndarray:

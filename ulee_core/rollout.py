@@ -109,15 +109,26 @@ def _segment(policy: Policy, agent: AgentState):
     return agent.seg_start
 
 
-def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=None):
-    """The policy at the current step without advancing: (logits (B,6), values (B,C), memory_out, k, v,
-    seg_start). Used for acting and for the bootstrap value at the end of an update window."""
+class StepOutput(struct.PyTreeNode):
+    """The policy at one step of B environments."""
+
+    logits: jax.Array  # (B, 6)
+    values: jax.Array  # (B, C)
+    memory: jax.Array  # (B, L, E) each layer's input (training recomputes from these)
+    new_keys: jax.Array  # (B, L, H, D) this step's keys, for the cache
+    new_values: jax.Array  # (B, L, H, D) this step's values, for the cache
+    seg_start: jax.Array  # (B,) int32 the step's attention segment start
+
+
+def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=None) -> StepOutput:
+    """The policy at the current step without advancing. Used for acting and for the bootstrap value at the
+    end of an update window."""
     if pos_table is None:
         pos_table = policy.model.apply(variables, method=ActorCritic.position_table)
     seg = _segment(policy, agent)
-    out = policy.model.apply(variables, policy_input(env_state, agent), agent.cache, pos_table, agent.t, seg,
-                             method=ActorCritic.step)
-    return (*out, seg)
+    logits, values, memory, k, v = policy.model.apply(variables, policy_input(env_state, agent), agent.cache,
+                                                      pos_table, agent.t, seg, method=ActorCritic.step)
+    return StepOutput(logits=logits, values=values, memory=memory, new_keys=k, new_values=v, seg_start=seg)
 
 
 def _write_cache(cache: KVCache, t, k, v) -> KVCache:
@@ -167,10 +178,11 @@ def collect(
             mem = jnp.zeros((num_envs, 1, 1))
             new_cache = agent.cache
         else:
-            logits, value, mem, k_new, v_new, seg = forward(policy, variables, env_state, agent, pos_table)
-            action = jax.random.categorical(k, logits)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], axis=1)[:, 0]
-            new_cache = _write_cache(agent.cache, agent.t, k_new, v_new)
+            out = forward(policy, variables, env_state, agent, pos_table)
+            action = jax.random.categorical(k, out.logits)
+            logp = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=1)[:, 0]
+            value, mem, seg = out.values, out.memory, out.seg_start
+            new_cache = _write_cache(agent.cache, agent.t, out.new_keys, out.new_values)
         inputs = policy_input(env_state, agent)
         new_env = step_env(rulesets, env_state, action, goals)
         ts = new_env.timestep
@@ -227,7 +239,7 @@ def refresh_cache(policy: Policy, variables, agent: AgentState, window: jax.Arra
 
 def bootstrap_value(policy: Policy, variables, env_state, agent: AgentState) -> jax.Array:
     """V of the next (not yet acted on) input: (B, C)."""
-    return forward(policy, variables, env_state, agent)[1]
+    return forward(policy, variables, env_state, agent).values
 
 
 def next_window(window: jax.Array, traj_memory: jax.Array) -> jax.Array:

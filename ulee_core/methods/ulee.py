@@ -10,7 +10,7 @@
     train_difficulty_predictor   push (s_g, xi_M, d_tilde) into B_g, 2 epochs of Eq. 5
     train_goal_search        3 episodic PPO updates rewarded by the just-updated d_hat(f(s_t), xi_M) / 256
 
-Every rollout goes through rollout.collect and every policy update through trainers.run_updates.
+Every rollout goes through rollout.collect and every policy update through learner.run_updates.
 Reported training steps count the Pre-trained Policy's lifetime steps only (5120 per environment and batch);
 `TrainConfig.env_steps_per_batch` adds the goal search (512 + 768).
 """
@@ -24,11 +24,14 @@ import jax.numpy as jnp
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import curriculum, difficulty_predictor as dp_lib, envs as envs_lib, goal_mappings, networks, ppo
-from ulee_core import rollout, trainers
+from ulee_core import curriculum, goal_mappings, networks, ppo, rollout
+from ulee_core import difficulty_predictor as dp_lib
+from ulee_core import envs as envs_lib
+from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
 from ulee_core.curriculum import FullState
 from ulee_core.difficulty_predictor import GoalBuffer
+from ulee_core.envs import EnvBatch
 from ulee_core.ppo import AgentTrainState
 
 
@@ -47,13 +50,6 @@ class ULEEState(struct.PyTreeNode):
     batch: jax.Array  # () int32 batches completed
 
 
-class EnvBatch(struct.PyTreeNode):
-    """A batch of training environments: rulesets and the reset key that fixes each one's s0."""
-
-    rulesets: object  # batched xminigrid RuleSet (B, ...)
-    reset_keys: jax.Array  # (B,) typed keys
-
-
 # ---- the parts of a ULEE run ---------------------------------------------------------------------------------
 
 
@@ -62,13 +58,13 @@ def search_network(cfg: TrainConfig) -> networks.NetworkConfig:
     return dataclasses.replace(cfg.network, encoder="standard")
 
 
-def pretrained_learner(cfg: TrainConfig) -> trainers.Learner:
-    return trainers.Learner(rollout.Policy(cfg.network, "lifetime"), cfg.ppo, cfg.steps_per_update)
+def pretrained_learner(cfg: TrainConfig) -> learner_lib.Learner:
+    return learner_lib.Learner(rollout.Policy(cfg.network, "lifetime"), cfg.ppo, cfg.steps_per_update)
 
 
-def search_learner(cfg: TrainConfig) -> trainers.Learner:
+def search_learner(cfg: TrainConfig) -> learner_lib.Learner:
     # one update = one full episode from a reset (256 steps), GAE cut at the truncation
-    return trainers.Learner(rollout.Policy(search_network(cfg), "episodic"),
+    return learner_lib.Learner(rollout.Policy(search_network(cfg), "episodic"),
                             dataclasses.replace(cfg.ppo, ent_coef=cfg.ulee.search_ent_coef), cfg.episode_steps)
 
 
@@ -77,10 +73,14 @@ def predictor_model(cfg: TrainConfig) -> dp_lib.DifficultyPredictor:
 
 
 def grid_size(cfg: TrainConfig) -> int:
-    return int(trainers.env_of(cfg).params.height)
+    return int(learner_lib.env_of(cfg).params.height)
 
 
-def init_state(cfg: TrainConfig, key: jax.Array) -> ULEEState:
+def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretrained=None) -> ULEEState:
+    """Fresh Pre-trained Policy, Goal-search Policy, Difficulty Predictor and an empty goal buffer (ULEE
+    pre-trains from scratch: pretrained must be None)."""
+    if pretrained is not None:
+        raise ValueError("ULEE pre-training starts from scratch; it takes no pre-trained variables")
     k_pi, k_gs, k_dp, k_run = jax.random.split(key, 4)
     pi = ppo.create_train_state(pretrained_learner(cfg).policy, networks.init_params(cfg.network, k_pi), cfg.ppo)
     gs = None
@@ -110,16 +110,16 @@ def sample_environments(cfg: TrainConfig, train_bench, key, num_envs: int | None
 
 def initial_states(cfg: TrainConfig, envs: EnvBatch) -> FullState:
     """xi_M = s0 of each environment: (B, ...)."""
-    s = jax.vmap(trainers.env_of(cfg, "no_goal").reset)(envs.rulesets, envs.reset_keys).timestep.state
+    s = jax.vmap(learner_lib.env_of(cfg, "no_goal").reset)(envs.rulesets, envs.reset_keys).timestep.state
     return FullState(grid=s.grid, pos=s.agent.position)
 
 
 def search_goals(cfg: TrainConfig, goal_search: AgentTrainState | None, envs: EnvBatch, key) -> FullState:
     """Candidate goal states GC_M (B, C, ...): k no-goal episodes from s0 with fresh memory, every n-th
     pre-action state from t = 0 (C = 35 at paper size; candidate 0 is s0)."""
-    env = trainers.env_of(cfg, "no_goal")
+    env = learner_lib.env_of(cfg, "no_goal")
     learner = search_learner(cfg)
-    start = trainers.new_lifetimes(learner.policy.net, env, envs.rulesets, envs.reset_keys)
+    start = learner_lib.new_lifetimes(learner.policy.net, env, envs)
     policy, variables = (None, None) if goal_search is None else (learner.policy, goal_search.variables)
     _, _, tr = rollout.collect(policy, variables, env, envs.rulesets, start.env, start.agent, key,
                                cfg.ulee.search_episodes * cfg.episode_steps, record_states=True,
@@ -147,25 +147,24 @@ def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key)
 
 def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
     """The Pre-trained Policy's lifetime under fixed goals, with a PPO update every steps_per_update steps.
-    Returns (policy, LossInfo per update, summed stats, SuccessRing of the last K completed episodes)."""
-    env = trainers.env_of(cfg, "self_goal")
+    Returns learner.Updates; its aux is the SuccessRing of the last K completed episodes."""
+    env = learner_lib.env_of(cfg, "self_goal")
     learner = pretrained_learner(cfg)
-    carry = trainers.new_lifetimes(cfg.network, env, envs.rulesets, envs.reset_keys)
+    carry = learner_lib.new_lifetimes(cfg.network, env, envs)
     ring = curriculum.empty_ring(cfg.num_envs, cfg.ulee.success_episodes)
     observe = lambda r, tr, _: curriculum.record_episodes(r, tr.done, tr.success)
-    policy, _, infos, stats, ring = trainers.run_updates(learner, policy, carry, key, cfg.updates_per_batch, env,
-                                                         goals=goals, observe=observe, aux=ring)
-    return policy, infos, stats, ring
+    return learner_lib.run_updates(learner, policy, carry, key, cfg.updates_per_batch, env, goals=goals,
+                                   observe=observe, aux=ring)
 
 
 def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
     """ULEE (SED): K extra episodes per environment, each from s0 with fresh memory (as if a first episode),
     after the lifetime's updates. These steps are not counted as training steps. Returns d_tilde (B,)."""
     K, B = cfg.ulee.success_episodes, cfg.num_envs
-    env = trainers.env_of(cfg, "self_goal")
+    env = learner_lib.env_of(cfg, "self_goal")
     tile = lambda x: jnp.concatenate([x] * K, axis=0)  # (K * B, ...), copy j of env i at j * B + i
     rulesets, keys, g = jax.tree.map(tile, envs.rulesets), tile(envs.reset_keys), tile(goals)
-    start = trainers.new_lifetimes(cfg.network, env, rulesets, keys)
+    start = learner_lib.new_lifetimes(cfg.network, env, EnvBatch(rulesets=rulesets, reset_keys=keys))
     _, _, tr = rollout.collect(pretrained_learner(cfg).policy, policy.variables, env, rulesets, start.env,
                                start.agent, key, cfg.episode_steps, goals=g, record_memory=False)
     succ = curriculum.first_episode_success(tr.done, tr.success).reshape(K, B)
@@ -190,15 +189,13 @@ def search_rewards(cfg: TrainConfig, predictor: TrainState, xi: FullState, tr: r
 def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor: TrainState, envs: EnvBatch,
                       xi: FullState, key):
     """search_updates episodic PPO updates of pi_gs, each transition rewarded with
-    scale * d_hat(f(s_t), xi_M) of its pre-action state (Eq. 3). Returns (goal_search, LossInfo, stats)."""
-    env = trainers.env_of(cfg, "no_goal")
+    scale * d_hat(f(s_t), xi_M) of its pre-action state (Eq. 3). Returns learner.Updates."""
+    env = learner_lib.env_of(cfg, "no_goal")
     learner = search_learner(cfg)
-    carry = trainers.new_lifetimes(learner.policy.net, env, envs.rulesets, envs.reset_keys)
+    carry = learner_lib.new_lifetimes(learner.policy.net, env, envs)
     reward_fn = lambda aux, tr, _: (aux, search_rewards(cfg, predictor, xi, tr)[..., None])
-    goal_search, _, infos, stats, _ = trainers.run_updates(learner, goal_search, carry, key,
-                                                           cfg.ulee.search_updates, env, reward_fn=reward_fn,
-                                                           record_states=True)
-    return goal_search, infos, stats
+    return learner_lib.run_updates(learner, goal_search, carry, key, cfg.ulee.search_updates, env,
+                                   reward_fn=reward_fn, record_states=True)
 
 
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
@@ -248,11 +245,12 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
     goal_states, goals, idx = select_goals(cfg, candidates, d_hat, k_select)
 
-    policy, infos, stats, ring = live_lifetimes(cfg, state.policy, envs, goals, k_life)
+    life = live_lifetimes(cfg, state.policy, envs, goals, k_life)
+    policy, stats = life.state, life.stats
     if u.difficulty == "sed":
         d_tilde = single_episode_difficulty(cfg, policy, envs, goals, k_sed)
     else:
-        d_tilde = curriculum.ring_difficulty(ring)
+        d_tilde = curriculum.ring_difficulty(life.aux)
 
     # held-out check: predictions made before the predictor saw these goals, against the best constant
     d_hat_goal = jnp.take_along_axis(d_hat, idx[:, None], axis=1)[:, 0]
@@ -263,18 +261,19 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
 
     goal_search, gs_metrics = state.goal_search, {}
     if goal_search is not None:
-        goal_search, gs_infos, gs_stats = train_goal_search(cfg, goal_search, predictor, envs, xi, k_gs)
-        gs_metrics = dict(search_reward=gs_stats["reward"] / (u.search_updates * cfg.episode_steps * cfg.num_envs),
-                          search_loss=gs_infos.total.mean(), search_entropy=gs_infos.entropy.mean())
+        gs = train_goal_search(cfg, goal_search, predictor, envs, xi, k_gs)
+        goal_search = gs.state
+        gs_metrics = dict(search_reward=gs.stats.reward / (u.search_updates * cfg.episode_steps * cfg.num_envs),
+                          search_loss=gs.infos.total.mean(), search_entropy=gs.infos.entropy.mean())
 
-    episodes = jnp.maximum(stats["episodes"], 1)
+    episodes = jnp.maximum(stats.episodes, 1)
     in_range = curriculum.valid_candidates(u, d_tilde)  # (B,) goals with LB <= d_tilde <= UB
     start_goals = jax.vmap(goal_mappings.get(cfg.goal_mapping))(xi.grid, xi.pos)  # f(s0)
     metrics = dict(
-        **trainers.loss_metrics(infos),
-        episode_return=stats["reward"] / episodes,
-        success_rate=stats["successes"] / episodes,
-        episodes_per_env=stats["episodes"] / cfg.num_envs,
+        **learner_lib.loss_metrics(life.infos),
+        episode_return=stats.reward / episodes,
+        success_rate=stats.successes / episodes,
+        episodes_per_env=stats.episodes / cfg.num_envs,
         difficulty_mean=d_tilde.mean(),
         frac_goals_in_bounds=in_range.mean(),
         **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, in_range),

@@ -10,18 +10,17 @@ After each PPO update the predictor takes one epoch of MSE steps over the window
 
 from __future__ import annotations
 
-import functools
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import goal_mappings, networks, rollout, trainers
+from ulee_core import goal_mappings, networks, optim, rollout
+from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
+from ulee_core.methods import rl2
 
 orth = nn.initializers.orthogonal(np.sqrt(2))
 
@@ -79,11 +78,6 @@ class RNDCarry(struct.PyTreeNode):
     key: jax.Array  # (2,) raw key data
 
 
-@functools.lru_cache(maxsize=None)
-def _adam(lr: float):
-    return optax.adam(lr, eps=1e-5)
-
-
 def network_of(cfg: TrainConfig) -> RNDNetwork:
     return RNDNetwork(cfg.rnd.output_dim, cfg.rnd.hidden, cfg.goal_mapping)
 
@@ -91,7 +85,7 @@ def network_of(cfg: TrainConfig) -> RNDNetwork:
 def init_rnd(cfg: TrainConfig, key, num_envs: int) -> RNDCarry:
     k_t, k_p, k_run = jax.random.split(key, 3)
     net, dummy = network_of(cfg), jnp.zeros((1, 5, 5, 2), jnp.uint8)
-    pred = TrainState.create(apply_fn=None, params=net.init(k_p, dummy)["params"], tx=_adam(cfg.rnd.predictor_lr))
+    pred = TrainState.create(apply_fn=None, params=net.init(k_p, dummy)["params"], tx=optim.adam(cfg.rnd.predictor_lr))
     return RNDCarry(predictor=pred.replace(step=jnp.zeros((), jnp.int32)), target_params=net.init(k_t, dummy)["params"],
                     returns=jnp.zeros(num_envs), rms=init_rms(), key=jax.random.key_data(k_run))
 
@@ -131,20 +125,17 @@ def train_predictor(cfg: TrainConfig, rnd: RNDCarry, obs: jax.Array) -> RNDCarry
         g = jax.grad(lambda p: novelty(cfg, p, rnd.target_params, obs[idx]).mean())(st.params)
         return st.apply_gradients(grads=g), None
 
-    def epoch(st, kk):
-        return jax.lax.scan(step, st, jax.random.permutation(kk, n).reshape(-1, mb))[0], None
-
-    pred, _ = jax.lax.scan(epoch, rnd.predictor, jax.random.split(k, cfg.rnd.predictor_epochs))
+    pred, _ = optim.shuffled_epochs(step, rnd.predictor, k, n, mb, cfg.rnd.predictor_epochs)
     return rnd.replace(predictor=pred, key=jax.random.key_data(key))
 
 
-def learner_of(cfg: TrainConfig) -> trainers.Learner:
-    return trainers.Learner(trainers.policy_of(cfg), cfg.ppo, cfg.steps_per_update, critic_episodic=(True, False),
-                            critic_coefs=(cfg.rnd.ext_coef, cfg.rnd.int_coef))
+def learner_of(cfg: TrainConfig) -> learner_lib.Learner:
+    return learner_lib.Learner(learner_lib.policy_of(cfg), cfg.ppo, cfg.steps_per_update,
+                               critic_episodic=(True, False), critic_coefs=(cfg.rnd.ext_coef, cfg.rnd.int_coef))
 
 
 def make_hooks(cfg: TrainConfig):
-    """(reward_fn, observe) for trainers.run_updates; aux is the RNDCarry."""
+    """(reward_fn, observe) for learner.run_updates; aux is the RNDCarry."""
 
     def reward_fn(rnd: RNDCarry, tr, env_state):
         T, B = tr.action.shape
@@ -158,3 +149,18 @@ def make_hooks(cfg: TrainConfig):
         return train_predictor(cfg, rnd, next_observations(tr, env_state).reshape(T * B, 5, 5, 2))
 
     return reward_fn, observe
+
+
+# ---- the method interface (ulee_core.registry) -------------------------------------------------------------------
+
+
+def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretrained=None) -> rl2.TrainerState:
+    """PPO from scratch on the fixed tasks, plus RND's target, predictor and normaliser (`aux`)."""
+    return rl2.init_state(cfg, train_bench, eval_bench, key, pretrained,
+                          aux_init=lambda c, k: init_rnd(c, k, c.batch_envs))
+
+
+def make_batch_fn(cfg: TrainConfig):
+    reward_fn, observe = make_hooks(cfg)
+    return rl2.make_batch_fn(cfg, learner_of(cfg), reward_fn, observe)
+

@@ -10,8 +10,6 @@ the MLP; f_grid uses a CNN over the full state (agent-position plane + tile/colo
 
 from __future__ import annotations
 
-import functools
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -19,8 +17,11 @@ import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import envs as envs_lib, goal_mappings, networks, ppo, rollout, trainers
+from ulee_core import envs as envs_lib
+from ulee_core import goal_mappings, networks, optim, ppo, rollout
+from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
+from ulee_core.envs import EnvBatch
 from ulee_core.ppo import AgentTrainState
 
 
@@ -66,22 +67,20 @@ class DIAYNState(struct.PyTreeNode):
     batch: jax.Array  # () int32
 
 
-@functools.lru_cache(maxsize=None)
-def _adam(lr: float):
-    return optax.adam(lr, eps=1e-5)
-
-
 def discriminator_of(cfg: TrainConfig) -> Discriminator:
     return Discriminator(cfg.diayn.num_skills, cfg.goal_mapping, cfg.diayn.discriminator_hidden)
 
 
-def init_state(cfg: TrainConfig, key) -> DIAYNState:
+def init_state(cfg: TrainConfig, train_bench, eval_bench, key, pretrained=None) -> DIAYNState:
+    """Fresh skill policy and discriminator (DIAYN pre-trains from scratch: pretrained must be None)."""
+    if pretrained is not None:
+        raise ValueError("DIAYN pre-training starts from scratch; it takes no pre-trained variables")
     k_pi, k_d, k_run = jax.random.split(key, 3)
-    policy = trainers.policy_of(cfg)
+    policy = learner_lib.policy_of(cfg)
     pi = ppo.create_train_state(policy, networks.init_params(cfg.network, k_pi), cfg.ppo)
-    size = int(trainers.env_of(cfg).params.height)
+    size = int(learner_lib.env_of(cfg).params.height)
     params = discriminator_of(cfg).init(k_d, jnp.zeros((1, size, size, 2), jnp.uint8), jnp.zeros((1, 2), jnp.int32))
-    disc = TrainState.create(apply_fn=None, params=params["params"], tx=_adam(cfg.diayn.discriminator_lr)).replace(
+    disc = TrainState.create(apply_fn=None, params=params["params"], tx=optim.adam(cfg.diayn.discriminator_lr)).replace(
         step=jnp.zeros((), jnp.int32))
     return DIAYNState(policy=pi, discriminator=disc, rng=jax.random.key_data(k_run), batch=jnp.zeros((), jnp.int32))
 
@@ -100,10 +99,7 @@ def train_discriminator(cfg: TrainConfig, disc: TrainState, grid, pos, skill, ke
         loss, g = jax.value_and_grad(loss_fn)(st.params, idx)
         return st.apply_gradients(grads=g), loss
 
-    def epoch(st, k):
-        return jax.lax.scan(step, st, jax.random.permutation(k, n).reshape(-1, mb))
-
-    disc, losses = jax.lax.scan(epoch, disc, jax.random.split(key, cfg.diayn.discriminator_epochs))
+    disc, losses = optim.shuffled_epochs(step, disc, key, n, mb, cfg.diayn.discriminator_epochs)
     return disc, losses.mean()
 
 
@@ -134,22 +130,24 @@ def make_batch_fn(cfg: TrainConfig):
     def one_batch(state: DIAYNState, train_bench):
         key = jax.random.wrap_key_data(state.rng)
         key, k_rs, k_reset, k_skill, k_upd, k_disc = jax.random.split(key, 6)
-        env = trainers.env_of(cfg, "no_goal")
-        rulesets = envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs)
-        carry = trainers.new_lifetimes(cfg.network, env, rulesets, jax.random.split(k_reset, cfg.num_envs))
+        env = learner_lib.env_of(cfg, "no_goal")
+        batch = EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
+                         reset_keys=jax.random.split(k_reset, cfg.num_envs))
+        carry = learner_lib.new_lifetimes(cfg.network, env, batch)
         # a uniform skill per episode: drawn up front, followed by collect at every episode start
         sched = jax.random.randint(k_skill, (cfg.num_envs, episodes), 0, cfg.diayn.num_skills)
         carry = carry.replace(agent=carry.agent.replace(skill=sched[:, 0]))
         aux = DiscCarry(disc=state.discriminator, key=k_disc, loss=jnp.zeros(()))
-        ts, _, infos, stats, aux = trainers.run_updates(
-            trainers.learner_of(cfg), state.policy, carry, k_upd, cfg.updates_per_batch, env, reward_fn=rewards,
+        out = learner_lib.run_updates(
+            learner_lib.learner_of(cfg), state.policy, carry, k_upd, cfg.updates_per_batch, env, reward_fn=rewards,
             observe=observe, aux=aux, record_states=True, skill_schedule=sched)
         steps = cfg.updates_per_batch * cfg.steps_per_update * cfg.num_envs
-        metrics = dict(**trainers.loss_metrics(infos), skill_reward=stats["reward"] / steps,
-                       discriminator_loss=aux.loss / cfg.updates_per_batch,
-                       episodes_per_env=stats["episodes"] / cfg.num_envs,
-                       episode_return=stats["reward"] / jnp.maximum(stats["episodes"], 1))
-        new = DIAYNState(policy=ts, discriminator=aux.disc, rng=jax.random.key_data(key), batch=state.batch + 1)
+        metrics = dict(**learner_lib.loss_metrics(out.infos), skill_reward=out.stats.reward / steps,
+                       discriminator_loss=out.aux.loss / cfg.updates_per_batch,
+                       episodes_per_env=out.stats.episodes / cfg.num_envs,
+                       episode_return=out.stats.reward / jnp.maximum(out.stats.episodes, 1))
+        new = DIAYNState(policy=out.state, discriminator=out.aux.disc, rng=jax.random.key_data(key),
+                         batch=state.batch + 1)
         return new, metrics
 
     def chunk(state, train_bench):

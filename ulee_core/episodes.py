@@ -1,0 +1,203 @@
+"""The episode runner: fresh lifetimes of E sequential episodes for any policy (or the random policy), through
+the one rollout mechanism (rollout.collect), plus DIAYN's skill schedules. Every evaluation protocol and every
+host-side preparation step (DIAYN's skill choice before fine-tuning) runs episodes through `run_lifetimes`.
+
+Rollouts are vmapped over environments, in chunks of `env_chunk` environments and `step_chunk` steps (one
+jitted function per (policy, environment, sizes), shared by every chunk and call), until every environment has
+completed its episodes.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ulee_core import envs as envs_lib
+from ulee_core import rollout
+from ulee_core.networks import NetworkConfig
+
+# ---- the one evaluation rollout -------------------------------------------------------------------------------
+
+
+class EpisodeStarts(struct.PyTreeNode):
+    """The full state each episode started from (recorded on request: tests and inspection)."""
+
+    grid: jax.Array  # (B, E, H, W, 2) uint8
+    pos: jax.Array  # (B, E, 2) int32 agent position
+    direction: jax.Array  # (B, E) int32 agent direction
+
+
+class EpisodeLog(struct.PyTreeNode):
+    """Per-environment outcomes of the first E episodes of a lifetime."""
+
+    returns: jax.Array  # (B, E) float32
+    success: jax.Array  # (B, E) bool
+    lengths: jax.Array  # (B, E) int32
+    count: jax.Array  # (B,) int32 completed episodes
+    starts: EpisodeStarts | None = None
+
+
+def empty_log(num_envs: int, episodes: int, grid_shape: tuple[int, int] | None = None) -> EpisodeLog:
+    """grid_shape (H, W): also record each episode's initial state."""
+    starts = None
+    if grid_shape is not None:
+        starts = EpisodeStarts(grid=jnp.zeros((num_envs, episodes, *grid_shape, 2), jnp.uint8),
+                               pos=jnp.zeros((num_envs, episodes, 2), jnp.int32),
+                               direction=jnp.zeros((num_envs, episodes), jnp.int32))
+    return EpisodeLog(returns=jnp.zeros((num_envs, episodes)), success=jnp.zeros((num_envs, episodes), bool),
+                      lengths=jnp.zeros((num_envs, episodes), jnp.int32), count=jnp.zeros(num_envs, jnp.int32),
+                      starts=starts)
+
+
+def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array, tr: rollout.Transition | None = None
+                  ) -> EpisodeLog:
+    """Add a window of steps (reward, done: (T, B)) to the log; steps after the E-th episode are ignored.
+    tr: the window's transitions with recorded states, when the log records episode starts."""
+    E = log.returns.shape[1]
+    rows = jnp.arange(log.returns.shape[0])
+    states = (tr.grid, tr.agent_pos, tr.agent_dir) if log.starts is not None else None
+
+    def step(lg: EpisodeLog, x):
+        r, d, st = x
+        live = lg.count < E
+        i = jnp.minimum(lg.count, E - 1)
+        starts = lg.starts
+        if starts is not None:  # an episode's first step: nothing logged in its slot yet
+            first = live & (lg.lengths[rows, i] == 0)
+            put = lambda a, v: a.at[rows, i].set(jnp.where(first.reshape((-1,) + (1,) * (v.ndim - 1)), v,
+                                                           a[rows, i]))
+            starts = EpisodeStarts(grid=put(starts.grid, st[0]), pos=put(starts.pos, st[1]),
+                                   direction=put(starts.direction, st[2].astype(jnp.int32)))
+        return EpisodeLog(
+            returns=lg.returns.at[rows, i].add(jnp.where(live, r, 0.0)),
+            success=lg.success.at[rows, i].max(live & (r > 0)),
+            lengths=lg.lengths.at[rows, i].add(live.astype(jnp.int32)),
+            count=lg.count + (live & d).astype(jnp.int32),
+            starts=starts,
+        ), None
+
+    return jax.lax.scan(step, log, (reward, done, states))[0]
+
+
+@functools.cache
+def _advance_fn(policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool,
+                record_starts: bool = False):
+    """A jitted step_chunk of evaluation, one per (policy, env, sizes): shared by all env chunks and calls."""
+
+    def advance(variables, rulesets, env_state, agent, log, key, schedule, goals):
+        env_state, agent, tr = rollout.collect(policy, variables, env, rulesets, env_state, agent, key, steps,
+                                               goals=goals, record_memory=False, record_states=record_starts,
+                                               skill_schedule=schedule if with_skills else None)
+        return env_state, agent, fold_episodes(log, tr.reward, tr.done, tr)
+
+    return jax.jit(advance)
+
+
+@functools.cache
+def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool, episode: int = 0):
+    return jax.jit(jax.vmap(lambda rs, k: env.reset(rs, k, episode), in_axes=(0 if batched_rulesets else None, 0)))
+
+
+def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.LifetimeEnv, rulesets, key: jax.Array,
+                  num_envs: int, episodes: int, skills: np.ndarray | None = None, env_chunk: int = 2048,
+                  step_chunk: int = 256, progress: bool = False, desc: str = "evaluating", reset_keys=None,
+                  initial: envs_lib.EnvState | None = None, goals=None, first_episode: int = 0,
+                  record_starts: bool = False) -> EpisodeLog:
+    """num_envs fresh lifetimes of `episodes` episodes each.
+
+    policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
+    MiniGrid environment (one layout). skills: (num_envs, episodes) skill of each episode (DIAYN). s0 comes
+    from `reset_keys` (num_envs,) when given (the fixed tasks' own keys), else from `key`; `initial` (batched
+    EnvState) starts from given states instead. first_episode: the lifetime's episode the run starts at (a
+    later phase of a lifetime; only per-episode s0 environments start elsewhere than s0). goals:
+    (num_envs, goal_dim) for a self_goal environment (ULEE's intrinsic-success probe).
+    Returns an EpisodeLog of numpy arrays (returns/success/lengths (num_envs, episodes)); with record_starts
+    its `starts` hold each episode's initial state."""
+    logs = []
+    net = policy.net if policy is not None else None
+    max_steps = episodes * env.max_steps  # every episode ends by max_steps
+    reset = _reset_fn(env, rulesets is not None, first_episode)
+    grid_shape = (int(env.params.height), int(env.params.width)) if record_starts else None
+    bar = _bar(num_envs * episodes, progress, desc)
+    keys = jax.random.split(key, num_envs + 1)
+    if reset_keys is not None:
+        keys = jnp.concatenate([reset_keys, keys[-1:]])
+    for start in range(0, num_envs, env_chunk):
+        n = min(env_chunk, num_envs - start)
+        sl = slice(start, start + n)
+        rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
+        env_state = reset(rs, keys[sl]) if initial is None else jax.tree.map(lambda x: x[sl], initial)
+        agent = rollout.init_agent(net, n) if net is not None else _random_agent(n)
+        sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
+        if sched is not None:
+            agent = agent.replace(skill=sched[:, 0])
+        log = empty_log(n, episodes, grid_shape)
+        fn = _advance_fn(policy, env, min(step_chunk, max_steps), sched is not None, record_starts)
+        k = jax.random.fold_in(keys[-1], start)
+        done_before, t = 0, 0
+        while t < max_steps:
+            k, sub = jax.random.split(k)
+            env_state, agent, log = fn(variables, rs, env_state, agent, log, sub,
+                                       sched if sched is not None else jnp.zeros((n, 1), jnp.int32),
+                                       None if goals is None else goals[sl])
+            t += min(step_chunk, max_steps)
+            finished = int(jnp.minimum(log.count, episodes).sum())
+            if bar is not None:
+                bar.update(finished - done_before)
+            done_before = finished
+            if finished == n * episodes:
+                break
+        logs.append(jax.device_get(log))
+    if bar is not None:
+        bar.close()
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *logs)
+
+
+def concat_episodes(first: EpisodeLog, then: EpisodeLog) -> EpisodeLog:
+    """Two phases of the same lifetimes (DIAYN's skill episodes, then its best-skill episodes): (B, E1 + E2)."""
+    cat = lambda a, b: np.concatenate([a, b], axis=1)
+    starts = None if first.starts is None else jax.tree.map(cat, first.starts, then.starts)
+    return EpisodeLog(returns=cat(first.returns, then.returns), success=cat(first.success, then.success),
+                      lengths=cat(first.lengths, then.lengths), count=first.count + then.count, starts=starts)
+
+
+def _random_agent(n: int) -> rollout.AgentState:
+    # the random policy has no network: a minimal memory that collect carries untouched
+    return rollout.init_agent(NetworkConfig(hidden=4, num_heads=1, memory_len=1, num_layers=1), n)
+
+
+# ---- DIAYN skill schedules --------------------------------------------------------------------------------------
+
+
+def exploration_skills(key: jax.Array, num_envs: int, num_skills: int, episodes_per_skill: int = 2) -> np.ndarray:
+    """(num_envs, num_skills * episodes_per_skill): passes of independent random permutations, so each skill
+    is used once before any skill repeats (the paper; the authors' code runs 0, 0, 1, 1, ... in order)."""
+    keys = jax.random.split(key, num_envs * episodes_per_skill)
+    perms = jax.vmap(lambda k: jax.random.permutation(k, num_skills))(keys)
+    return np.asarray(perms).reshape(num_envs, episodes_per_skill * num_skills)
+
+
+def best_skill(skills: np.ndarray, returns: np.ndarray, num_skills: int) -> np.ndarray:
+    """Per environment, the skill with the highest mean return over its episodes (ties: lowest id).
+    skills, returns: (N, E) -> (N,)."""
+    one_hot = skills[..., None] == np.arange(num_skills)  # (N, E, S)
+    total = (returns[..., None] * one_hot).sum(1)
+    count = one_hot.sum(1)
+    mean = np.where(count > 0, total / np.maximum(count, 1), -np.inf)
+    return np.argmax(mean, axis=1)  # argmax returns the first maximum: the lowest id
+
+
+
+def _bar(total, enabled, desc):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="episode", desc=desc, file=sys.stderr)
+
+

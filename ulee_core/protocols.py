@@ -1,0 +1,58 @@
+"""The evaluation protocols of the paper as plain facts (no JAX): sizes, summaries, where environments come
+from. Read by the evaluation runner, the results schema and the figures.
+
+| protocol      | paper         | environments                         | episodes | summary              |
+|---------------|---------------|--------------------------------------|----------|----------------------|
+| exploration   | Fig. 2        | 16,384 fresh mu_eval                 | 20       | reached by episode j |
+| adaptation    | Fig. 3a/b     | 16,384 fresh mu_eval                 | 30       | mean of last 10      |
+| pretrain      | Fig. 3c       | 1,024 fresh mu_eval per point        | 25       | mean of last 5       |
+| finetune      | Fig. 4        | the seed's fixed set of 2,048 tasks  | 30       | mean of last 10      |
+| meta_finetune | Fig. 5        | 1,024 fresh mu_eval per point        | 25       | mean of last 5       |
+| minigrid      | Table         | 2,048 runs of each MiniGrid env      | 30       | mean of last 10      |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolSpec:
+    """Sizes of a protocol in the paper preset."""
+
+    episodes: int
+    """Sequential episodes per lifetime."""
+    runs: int
+    """Environments (lifetimes)."""
+    last_k: int
+    """Episodes averaged for the protocol's summary number."""
+    source: str
+    """"mu_eval" (fresh environments), "fixed" (the seed's fine-tuning task set) or "minigrid"."""
+    curve: bool = False
+    """Evaluated at many checkpoints of a run, each on a fresh set of environments (paper: "at each evaluation
+    point, we sample a fresh set")."""
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ValueError(f"ProtocolSpec.source={self.source!r}; allowed values: {list(SOURCES)}")
+        for name in ("episodes", "runs", "last_k"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ProtocolSpec.{name} must be >= 1, got {getattr(self, name)!r}")
+
+
+SOURCES = ("mu_eval", "fixed", "minigrid")
+
+PROTOCOLS: dict[str, ProtocolSpec] = {
+    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval"),
+    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval"),
+    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval", curve=True),
+    "finetune": ProtocolSpec(30, 2_048, 10, "fixed"),
+    "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval", curve=True),
+    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid"),
+}
+
+
+def protocol_spec(name: str) -> ProtocolSpec:
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {name!r}; allowed values: {list(PROTOCOLS)}")
+    return PROTOCOLS[name]
