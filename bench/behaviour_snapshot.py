@@ -35,8 +35,11 @@ def snapshot(out: Path):
 
 
 def _files(root: Path):
-    return {str(p.relative_to(root)): p for p in sorted(root.rglob("*.parquet"))
-            if "checkpoints" not in p.parts and ".notebooks" not in p.parts}
+    return {
+        str(p.relative_to(root)): p
+        for p in sorted(root.rglob("*.parquet"))
+        if "checkpoints" not in p.parts and ".notebooks" not in p.parts
+    }
 
 
 def compare(a: Path, b: Path) -> int:
@@ -49,8 +52,9 @@ def compare(a: Path, b: Path) -> int:
     for name in sorted(set(fa) & set(fb)):
         x, y = pd.read_parquet(fa[name]), pd.read_parquet(fb[name])
         if list(x.columns) != list(y.columns) or len(x) != len(y):
-            problems.append(f"{name}: columns or rows differ ({list(x.columns)} x {len(x)} vs "
-                            f"{list(y.columns)} x {len(y)})")
+            problems.append(
+                f"{name}: columns or rows differ ({list(x.columns)} x {len(x)} vs {list(y.columns)} x {len(y)})"
+            )
             continue
         for col in x.columns:
             if col in WALL_CLOCK:
@@ -61,8 +65,10 @@ def compare(a: Path, b: Path) -> int:
                 problems.append(f"{name}: column {col!r} differs")
     for p in problems:
         print("DIFF", p)
-    print(f"compared {len(set(fa) & set(fb))} parquet files: "
-          + ("bit-identical" if not problems else f"{len(problems)} differences"))
+    print(
+        f"compared {len(set(fa) & set(fb))} parquet files: "
+        + ("bit-identical" if not problems else f"{len(problems)} differences")
+    )
     return 1 if problems else 0
 
 

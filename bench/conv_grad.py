@@ -52,13 +52,17 @@ def main():
     for name, (shape, feat) in LAYERS.items():
         x = jnp.asarray(np.random.default_rng(0).random(shape), jnp.float32)
         row = {}
-        for impl, model in (("lax.conv", nn.Conv(feat, (2, 2), padding="VALID")),
-                            ("patch matmul", networks.Conv(feat, (2, 2), padding="VALID"))):
+        for impl, model in (
+            ("lax.conv", nn.Conv(feat, (2, 2), padding="VALID")),
+            ("patch matmul", networks.Conv(feat, (2, 2), padding="VALID")),
+        ):
             p = model.init(jax.random.key(0), x[:1])
             scanned, unrolled = grad_fns(model)
             row[impl] = best_of(scanned, p, x)
-            print(f"{name:9s} {impl:12s} grad in scan {row[impl]:.3f}s  unrolled {best_of(unrolled, p, x):.3f}s",
-                  flush=True)
+            print(
+                f"{name:9s} {impl:12s} grad in scan {row[impl]:.3f}s  unrolled {best_of(unrolled, p, x):.3f}s",
+                flush=True,
+            )
         ratios[name] = row["lax.conv"] / row["patch matmul"]
     print(f"{jax.devices()[0].device_kind}: " + " ".join(f"{k}_slowdown={v:.1f}" for k, v in ratios.items()))
 

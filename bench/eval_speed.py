@@ -17,8 +17,14 @@ from ulee_core import networks, rollout
 
 
 def timed(who, args):
-    kw = dict(benchmark=args.benchmark, episodes=args.episodes, env_chunk=args.num_envs, progress=False,
-              num_rulesets=args.num_rulesets, log=lambda *_: None)
+    kw = dict(
+        benchmark=args.benchmark,
+        episodes=args.episodes,
+        env_chunk=args.num_envs,
+        progress=False,
+        num_rulesets=args.num_rulesets,
+        log=lambda *_: None,
+    )
     E.evaluate("adaptation", who, runs=args.num_envs, **kw)  # compile
     t0 = time.perf_counter()
     df = E.evaluate("adaptation", who, runs=args.num_envs, **kw)
@@ -35,13 +41,25 @@ def main():
     args = ap.parse_args()
     r_eps, r_sps = timed(E.random_policy(0), args)
     net = networks.NetworkConfig()
-    who = E.Evaluated(rollout.Policy(net, "lifetime"), networks.init_params(net, jax.random.key(0)),
-                      dict(method="ulee", ablation="", benchmark=args.benchmark, goal_mapping="f_counts", seed=0,
-                           preset="paper", train_steps=0))
+    who = E.Evaluated(
+        rollout.Policy(net, "lifetime"),
+        networks.init_params(net, jax.random.key(0)),
+        dict(
+            method="ulee",
+            ablation="",
+            benchmark=args.benchmark,
+            goal_mapping="f_counts",
+            seed=0,
+            preset="paper",
+            train_steps=0,
+        ),
+    )
     p_eps, p_sps = timed(who, args)
-    print(f"adaptation protocol on {jax.devices()[0].device_kind}, {args.num_envs} envs x {args.episodes} episodes "
-          f"of {args.benchmark}: random {r_eps:,.0f} episodes/s ({r_sps:,.0f} steps/s); paper-size meta-learner "
-          f"{p_eps:,.1f} episodes/s ({p_sps:,.0f} steps/s); peak RSS {peak_rss_gib():.2f} GiB")
+    print(
+        f"adaptation protocol on {jax.devices()[0].device_kind}, {args.num_envs} envs x {args.episodes} episodes "
+        f"of {args.benchmark}: random {r_eps:,.0f} episodes/s ({r_sps:,.0f} steps/s); paper-size meta-learner "
+        f"{p_eps:,.1f} episodes/s ({p_sps:,.0f} steps/s); peak RSS {peak_rss_gib():.2f} GiB"
+    )
     print(f"random_eps={r_eps:.0f} policy_eps={p_eps:.1f} policy_sps={p_sps:.0f}")
 
 

@@ -14,9 +14,11 @@ def main():
         dt = time.perf_counter() - t0
         worst = max(worst, dt)
         info = benchmarks.summary(arrays)
-        print(f"{name}: {dt:.1f}s  distinct goal+rules={info['distinct_goal_rules']:,}  "
-              f"num_rules share={ {k: round(v, 3) for k, v in info['num_rules_share'].items()} }  "
-              f"hash={benchmarks.array_hash(arrays)[:16]}")
+        print(
+            f"{name}: {dt:.1f}s  distinct goal+rules={info['distinct_goal_rules']:,}  "
+            f"num_rules share={ {k: round(v, 3) for k, v in info['num_rules_share'].items()} }  "
+            f"hash={benchmarks.array_hash(arrays)[:16]}"
+        )
     print(f"seconds_per_1m={worst:.1f}")
 
 

@@ -19,9 +19,19 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 # Table 1, column "Random" (mean over 4 seeds; the authors' random rollouts are identical across seeds)
 PAPER_RANDOM = {
-    "BlockedUnlockPickUp": 0.02, "DoorKey-5x5": 0.05, "DoorKey-8x8": 0.01, "DoorKey-16x16": 0.00,
-    "Empty-8x8": 0.11, "Empty-16x16": 0.05, "EmptyRandom-8x8": 0.24, "EmptyRandom-16x16": 0.15,
-    "FourRooms": 0.02, "LockedRoom": 0.00, "MemoryS8": 0.18, "MemoryS16": 0.22, "Unlock": 0.03,
+    "BlockedUnlockPickUp": 0.02,
+    "DoorKey-5x5": 0.05,
+    "DoorKey-8x8": 0.01,
+    "DoorKey-16x16": 0.00,
+    "Empty-8x8": 0.11,
+    "Empty-16x16": 0.05,
+    "EmptyRandom-8x8": 0.24,
+    "EmptyRandom-16x16": 0.15,
+    "FourRooms": 0.02,
+    "LockedRoom": 0.00,
+    "MemoryS8": 0.18,
+    "MemoryS16": 0.22,
+    "Unlock": 0.03,
     "UnlockPickUp": 0.00,
 }
 
@@ -38,8 +48,11 @@ def report(out: Path, runs: int, episodes: int, doc: str | None):
 
     from ulee_core import results as RS
 
-    lines = [f"| environment | default max_steps | ours: mean of the last 10 of {episodes} (± s.e.) | paper Random | "
-             "wall s |", "|---|---|---|---|---|"]
+    lines = [
+        f"| environment | default max_steps | ours: mean of the last 10 of {episodes} (± s.e.) | paper Random | "
+        "wall s |",
+        "|---|---|---|---|---|",
+    ]
     from ulee_core import evaluate as E
 
     done = 0
@@ -52,8 +65,10 @@ def report(out: Path, runs: int, episodes: int, doc: str | None):
         df, meta = RS.read(path), RS.metadata(path)
         per_env = RS.last_k_mean(RS.episodes_matrix(df), min(10, int(df.episode.max())))
         se = per_env.std(ddof=1) / np.sqrt(len(per_env))
-        lines.append(f"| {name} | {horizon} | {per_env.mean():.3f} ± {se:.3f} ({len(per_env)} runs, s0 "
-                     f"{meta.get('s0')}) | {PAPER_RANDOM[name]:.2f} | {meta['wall_seconds']:.0f} |")
+        lines.append(
+            f"| {name} | {horizon} | {per_env.mean():.3f} ± {se:.3f} ({len(per_env)} runs, s0 "
+            f"{meta.get('s0')}) | {PAPER_RANDOM[name]:.2f} | {meta['wall_seconds']:.0f} |"
+        )
         done += 1
     text = "\n".join(lines) + "\n"
     print(text)
@@ -95,8 +110,24 @@ def main():
                 print(f"{name}: done ({path})")
                 continue
             t0 = time.perf_counter()
-            E.main(["minigrid", "--policy", "random", "--runs", str(args.runs), "--episodes", str(args.episodes),
-                    "--seed", "0", "--minigrid-envs", name, "--out", str(path), "--no-progress"])
+            E.main(
+                [
+                    "minigrid",
+                    "--policy",
+                    "random",
+                    "--runs",
+                    str(args.runs),
+                    "--episodes",
+                    str(args.episodes),
+                    "--seed",
+                    "0",
+                    "--minigrid-envs",
+                    name,
+                    "--out",
+                    str(path),
+                    "--no-progress",
+                ]
+            )
             print(f"{name}: {time.perf_counter() - t0:.0f}s", flush=True)
     report(out, args.runs, args.episodes, args.doc)
 

@@ -28,11 +28,19 @@ def main():
     ap.add_argument("--lifetime", type=int, default=5120)
     ap.add_argument("--benchmark", default="4rooms-small")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--minibatches", type=int, default=None,
-                    help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the "
-                    "cpu preset)")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a config field, e.g. --set ulee.predictor_minibatch=64")
+    ap.add_argument(
+        "--minibatches",
+        type=int,
+        default=None,
+        help="PPO minibatches per update (default: num_envs // 16, i.e. 16 envs per minibatch as in the cpu preset)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field, e.g. --set ulee.predictor_minibatch=64",
+    )
     args = ap.parse_args()
     bad = [item for item in args.set if "=" not in item]
     if bad:
@@ -40,10 +48,17 @@ def main():
     overrides = dict(item.split("=", 1) for item in args.set)
     args.minibatches = args.minibatches or max(1, args.num_envs // 16)
 
-    cfg = config_lib.preset(args.method, args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
-                            lifetime=args.lifetime, benchmark=args.benchmark,
-                            total_steps=args.num_envs * args.lifetime,
-                            **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}), **overrides)
+    cfg = config_lib.preset(
+        args.method,
+        args.preset,
+        num_envs=args.num_envs,
+        fixed_tasks=args.num_envs,
+        lifetime=args.lifetime,
+        benchmark=args.benchmark,
+        total_steps=args.num_envs * args.lifetime,
+        **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}),
+        **overrides,
+    )
     train_bench, eval_bench = runs.load_splits(cfg)
     impl = registry.implementation(cfg.method)
     state = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
@@ -57,13 +72,19 @@ def main():
     dt = time.perf_counter() - t0
     sps = cfg.steps_per_batch / dt
     if cfg.method == "ulee":
-        print(f"ulee ({cfg.ulee.ablation}): all env steps incl. goal search {cfg.env_steps_per_batch:,} -> "
-              f"{cfg.env_steps_per_batch / dt:,.0f} env steps/s")
+        print(
+            f"ulee ({cfg.ulee.ablation}): all env steps incl. goal search {cfg.env_steps_per_batch:,} -> "
+            f"{cfg.env_steps_per_batch / dt:,.0f} env steps/s"
+        )
     env_sps, _ = measure(args.benchmark, args.num_envs, train_bench)
-    print(f"{args.method} on {jax.devices()[0].device_kind}: {args.num_envs} envs x {args.lifetime}-step lifetimes, "
-          f"{cfg.updates_per_batch} PPO updates/batch, network hidden={cfg.network.hidden} M={cfg.network.memory_len}")
-    print(f"batch of {cfg.steps_per_batch:,} steps in {dt:.1f}s; random-policy env steps/s at {args.num_envs} envs: "
-          f"{env_sps:,.0f}; training/env ratio = {sps / env_sps:.3f}")
+    print(
+        f"{args.method} on {jax.devices()[0].device_kind}: {args.num_envs} envs x {args.lifetime}-step lifetimes, "
+        f"{cfg.updates_per_batch} PPO updates/batch, network hidden={cfg.network.hidden} M={cfg.network.memory_len}"
+    )
+    print(
+        f"batch of {cfg.steps_per_batch:,} steps in {dt:.1f}s; random-policy env steps/s at {args.num_envs} envs: "
+        f"{env_sps:,.0f}; training/env ratio = {sps / env_sps:.3f}"
+    )
     print(f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f}")
 
 

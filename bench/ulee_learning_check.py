@@ -39,8 +39,17 @@ SAMPLINGS = ("bounded", "uniform")
 
 
 def configs(args):
-    return {s: C.preset("ulee", "cpu", benchmark=args.benchmark, seed=args.seed,
-                        total_steps=64 * 5120 * args.batches, **{"ulee.sampling": s}) for s in SAMPLINGS}
+    return {
+        s: C.preset(
+            "ulee",
+            "cpu",
+            benchmark=args.benchmark,
+            seed=args.seed,
+            total_steps=64 * 5120 * args.batches,
+            **{"ulee.sampling": s},
+        )
+        for s in SAMPLINGS
+    }
 
 
 def run_dir(args, sampling):
@@ -57,10 +66,27 @@ def train(args, cfgs):
     # side by side: each process gets about one core, and both curves grow together
     procs = []
     for s, cfg in cfgs.items():
-        cmd = [sys.executable, "-m", "ulee_core.train", "--method", "ulee", "--preset", "cpu",
-               "--benchmark", args.benchmark, "--seed", str(args.seed), "--out", str(run_dir(args, s)),
-               "--set", f"total_steps={cfg.total_steps}", "--set", f"ulee.sampling={s}",
-               "--keep-every", str(args.keep_every)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "ulee_core.train",
+            "--method",
+            "ulee",
+            "--preset",
+            "cpu",
+            "--benchmark",
+            args.benchmark,
+            "--seed",
+            str(args.seed),
+            "--out",
+            str(run_dir(args, s)),
+            "--set",
+            f"total_steps={cfg.total_steps}",
+            "--set",
+            f"ulee.sampling={s}",
+            "--keep-every",
+            str(args.keep_every),
+        ]
         procs.append(subprocess.Popen(cmd, cwd=ROOT))
     codes = [p.wait() for p in procs]
     if any(codes):
@@ -73,27 +99,47 @@ def report(args, cfgs):
         path = run_dir(args, s) / "metrics.parquet"
         if not path.exists():
             raise SystemExit(f"no metrics in {path}: run without --report first")
-        frames[s] = pd.read_parquet(path).assign(ablation=cfg.ulee.ablation, sampling=s, preset=cfg.preset,
-                                                 benchmark=cfg.benchmark, seed=cfg.seed)
+        frames[s] = pd.read_parquet(path).assign(
+            ablation=cfg.ulee.ablation, sampling=s, preset=cfg.preset, benchmark=cfg.benchmark, seed=cfg.seed
+        )
     common = min(int(f.batch.max()) for f in frames.values())
     df = pd.concat([f[f.batch <= common] for f in frames.values()], ignore_index=True)
     cfg = cfgs["bounded"]
     out = Path(args.out)
     stem = f"ulee_cpu_{args.benchmark}_seed{args.seed}"
-    io.write_parquet(df, out / f"{stem}.parquet",
-                     metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
-                                   benchmark=args.benchmark, predictor_minibatch=cfg.ulee.predictor_minibatch,
-                                   note="CPU-scale learning check (64 envs x 5120 steps per batch)",
-                                   code_version=io.code_version(),
-                                   train_code_version={s: io.read_parquet_metadata(run_dir(args, s) / "metrics.parquet")
-                                                       .get("code_version") for s in cfgs}))
+    io.write_parquet(
+        df,
+        out / f"{stem}.parquet",
+        metadata=dict(
+            preset="cpu",
+            batches=common,
+            budget_batches=args.batches,
+            seed=args.seed,
+            benchmark=args.benchmark,
+            predictor_minibatch=cfg.ulee.predictor_minibatch,
+            note="CPU-scale learning check (64 envs x 5120 steps per batch)",
+            code_version=io.code_version(),
+            train_code_version={
+                s: io.read_parquet_metadata(run_dir(args, s) / "metrics.parquet").get("code_version") for s in cfgs
+            },
+        ),
+    )
     probe_df = probe(args, cfgs, common)
-    io.write_parquet(probe_df, out / f"{stem}_probe.parquet",
-                     metadata=dict(preset="cpu", batches=common, budget_batches=args.batches, seed=args.seed,
-                                   benchmark=args.benchmark, probe_tasks=args.probe_tasks,
-                                   probe_episodes=args.probe_episodes,
-                                   note="CPU-scale learning check: frozen policies on fixed non-trivial goals",
-                                   code_version=io.code_version()))
+    io.write_parquet(
+        probe_df,
+        out / f"{stem}_probe.parquet",
+        metadata=dict(
+            preset="cpu",
+            batches=common,
+            budget_batches=args.batches,
+            seed=args.seed,
+            benchmark=args.benchmark,
+            probe_tasks=args.probe_tasks,
+            probe_episodes=args.probe_episodes,
+            note="CPU-scale learning check: frozen policies on fixed non-trivial goals",
+            code_version=io.code_version(),
+        ),
+    )
     plot(df, out / f"{stem}.png", args, common, probe_df)
     summarize(df)
     summarize_probe(probe_df)
@@ -108,27 +154,43 @@ def probe(args, cfgs, batches):
     cfg = cfgs["bounded"]  # the probe tasks depend on the benchmark, mapping and horizon only: shared
     train_bench, eval_bench = runs.load_splits(cfg)
     tasks = jax.jit(lambda k: ulee.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
-        jax.random.key(args.seed + PROBE_KEY_OFFSET))
+        jax.random.key(args.seed + PROBE_KEY_OFFSET)
+    )
     valid = np.asarray(tasks.valid)
     key = jax.random.key(args.seed + PROBE_KEY_OFFSET + 1)  # the same rollout key for every policy
 
     def rows(success, **ident):
         s = success[valid]  # (tasks, E)
-        return [dict(**ident, episode=e + 1, success=float(s[:, e].mean()), tasks=int(valid.sum()),
-                     probe_tasks=args.probe_tasks) for e in range(s.shape[1])]
+        return [
+            dict(
+                **ident,
+                episode=e + 1,
+                success=float(s[:, e].mean()),
+                tasks=int(valid.sum()),
+                probe_tasks=args.probe_tasks,
+            )
+            for e in range(s.shape[1])
+        ]
 
-    out = rows(evaluate.self_goal_success(None, None, cfg, tasks.envs, tasks.goals, key, args.probe_episodes),
-               policy="random", sampling="", batch=0, train_steps=0)
+    out = rows(
+        evaluate.self_goal_success(None, None, cfg, tasks.envs, tasks.goals, key, args.probe_episodes),
+        policy="random",
+        sampling="",
+        batch=0,
+        train_steps=0,
+    )
     for s, cfg_s in cfgs.items():
         rd = run_dir(args, s)
         cache_path = rd / "probe.parquet"
         cache = pd.read_parquet(cache_path) if cache_path.exists() else pd.DataFrame(columns=["batch"])
         if len(cache):  # results of other probe settings are recomputed
-            same = (cache.probe_tasks == args.probe_tasks) & (cache.groupby("batch").episode.transform("max")
-                                                               == args.probe_episodes)
+            same = (cache.probe_tasks == args.probe_tasks) & (
+                cache.groupby("batch").episode.transform("max") == args.probe_episodes
+            )
             cache = cache[same]
-        steps = [0] + [b for b in runs.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches)
-                       and b <= batches]
+        steps = [0] + [
+            b for b in runs.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches) and b <= batches
+        ]
         new = []
         for b in steps:
             if (cache.batch == b).any():
@@ -137,48 +199,79 @@ def probe(args, cfgs, batches):
                 variables = ulee.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
             else:
                 variables = runs.load_state(rd, step=b).state.policy.variables
-            success = evaluate.self_goal_success(ulee.pretrained_learner(cfg_s).policy, variables, cfg_s,
-                                                 tasks.envs, tasks.goals, key, args.probe_episodes)
+            success = evaluate.self_goal_success(
+                ulee.pretrained_learner(cfg_s).policy,
+                variables,
+                cfg_s,
+                tasks.envs,
+                tasks.goals,
+                key,
+                args.probe_episodes,
+            )
             new += rows(success, policy="pretrained", sampling=s, batch=b, train_steps=b * cfg_s.steps_per_batch)
-            print(f"probe {s} batch {b}: success per episode "
-                  f"{np.round(success[valid].mean(0), 3).tolist()}", flush=True)
+            print(
+                f"probe {s} batch {b}: success per episode {np.round(success[valid].mean(0), 3).tolist()}", flush=True
+            )
         if new:
             cache = pd.concat([cache, pd.DataFrame(new)], ignore_index=True) if len(cache) else pd.DataFrame(new)
             io.write_parquet(cache, cache_path)
         out += cache[cache.batch.isin(steps)].to_dict("records")
     # the run's identity in every row, as the per-batch file (the cache holds only what varies)
-    return (pd.DataFrame(out).assign(preset=cfg.preset, benchmark=cfg.benchmark, seed=cfg.seed)
-            .sort_values(["policy", "sampling", "batch", "episode"], ignore_index=True))
+    return (
+        pd.DataFrame(out)
+        .assign(preset=cfg.preset, benchmark=cfg.benchmark, seed=cfg.seed)
+        .sort_values(["policy", "sampling", "batch", "episode"], ignore_index=True)
+    )
 
 
 def summarize_probe(df):
     mean = df.groupby(["policy", "sampling", "batch"]).success.mean().rename("success_all_episodes")
     first = df[df.episode == 1].set_index(["policy", "sampling", "batch"]).success.rename("success_episode_1")
     table = pd.concat([first, mean], axis=1).reset_index()
-    print(f"probe: frozen policies on {int(df.tasks.iloc[0])} fixed non-trivial goals, "
-          f"{int(df.episode.max())} episodes each:")
+    print(
+        f"probe: frozen policies on {int(df.tasks.iloc[0])} fixed non-trivial goals, "
+        f"{int(df.episode.max())} episodes each:"
+    )
     print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
 
 
 def summarize(df):
-    cols = ["batch", "success_rate", "frac_nontrivial_goals", "nontrivial_success", "difficulty_mean",
-            "frac_goals_in_bounds", "dp_heldout_mse", "dp_batch_constant_mse", "dp_loss", "search_reward"]
+    cols = [
+        "batch",
+        "success_rate",
+        "frac_nontrivial_goals",
+        "nontrivial_success",
+        "difficulty_mean",
+        "frac_goals_in_bounds",
+        "dp_heldout_mse",
+        "dp_batch_constant_mse",
+        "dp_loss",
+        "search_reward",
+    ]
     for sampling, g in df.groupby("sampling", sort=False):
         print(f"[{sampling}] per batch:")
         print(g[cols].to_string(index=False, float_format=lambda x: f"{x:.4f}"))
     n = int(df.batch.max())
     half = max(2, n // 2 + 1)
     for name, sel in (("batches 2..", df.batch > 1), (f"batches {half}..{n}", df.batch >= half)):
-        summ = df[sel].groupby("sampling").agg(frac_in_bounds=("frac_goals_in_bounds", "mean"),
-                                               heldout_mse=("dp_heldout_mse", "mean"),
-                                               best_constant_mse=("dp_batch_constant_mse", "mean"),
-                                               nontrivial_success=("nontrivial_success", "mean"))
+        summ = (
+            df[sel]
+            .groupby("sampling")
+            .agg(
+                frac_in_bounds=("frac_goals_in_bounds", "mean"),
+                heldout_mse=("dp_heldout_mse", "mean"),
+                best_constant_mse=("dp_batch_constant_mse", "mean"),
+                nontrivial_success=("nontrivial_success", "mean"),
+            )
+        )
         print(f"mean over {name}:\n" + summ.to_string(float_format=lambda x: f"{x:.4f}"))
     b = df[df.sampling == "bounded"].sort_values("batch")
     k = max(1, min(3, n // 3))
-    print(f"bounded: non-trivial intrinsic success first {k} batches={b.nontrivial_success.iloc[:k].mean():.4f} "
-          f"last {k}={b.nontrivial_success.iloc[-k:].mean():.4f}; held-out MSE last {k}="
-          f"{b.dp_heldout_mse.iloc[-k:].mean():.4f} vs best constant {b.dp_batch_constant_mse.iloc[-k:].mean():.4f}")
+    print(
+        f"bounded: non-trivial intrinsic success first {k} batches={b.nontrivial_success.iloc[:k].mean():.4f} "
+        f"last {k}={b.nontrivial_success.iloc[-k:].mean():.4f}; held-out MSE last {k}="
+        f"{b.dp_heldout_mse.iloc[-k:].mean():.4f} vs best constant {b.dp_batch_constant_mse.iloc[-k:].mean():.4f}"
+    )
 
 
 def plot(df, path, args, batches, probe_df):
@@ -204,13 +297,16 @@ def plot(df, path, args, batches, probe_df):
     rand = ep[ep.policy == "random"].success
     if len(rand):
         axes[4].axhline(float(rand.iloc[0]), color="gray", ls=":", label="random policy")
-    axes[4].set_title(f"probe: frozen policy, {int(probe_df.tasks.iloc[0])} fixed goals, "
-                      f"{int(probe_df.episode.max())} eps")
+    axes[4].set_title(
+        f"probe: frozen policy, {int(probe_df.tasks.iloc[0])} fixed goals, {int(probe_df.episode.max())} eps"
+    )
     for ax in axes:
         ax.set_xlabel("batch (64 envs x 5120 steps)")
         ax.legend(fontsize=7)
-    fig.suptitle(f"ULEE learning check, CPU-scale preset 'cpu', {args.benchmark}, seed {args.seed}, "
-                 f"{batches} batches", fontsize=10)
+    fig.suptitle(
+        f"ULEE learning check, CPU-scale preset 'cpu', {args.benchmark}, seed {args.seed}, {batches} batches",
+        fontsize=10,
+    )
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -221,15 +317,25 @@ def plot(df, path, args, batches, probe_df):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--batches", type=int, default=40,
-                    help="training budget of each run, in batches (it names the run directories)")
+    ap.add_argument(
+        "--batches", type=int, default=40, help="training budget of each run, in batches (it names the run directories)"
+    )
     ap.add_argument("--benchmark", default="4rooms-trivial")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
-                    help="2: both runs side by side (default); 1: one after the other in this process")
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        choices=(1, 2),
+        help="2: both runs side by side (default); 1: one after the other in this process",
+    )
     ap.add_argument("--report", action="store_true", help="only write results from the run directories")
-    ap.add_argument("--keep-every", type=int, default=2,
-                    help="keep every N-th batch's checkpoint for the probe (43 MB each at the paper network)")
+    ap.add_argument(
+        "--keep-every",
+        type=int,
+        default=2,
+        help="keep every N-th batch's checkpoint for the probe (43 MB each at the paper network)",
+    )
     ap.add_argument("--probe-tasks", type=int, default=128, help="fixed probe goals (one per environment)")
     ap.add_argument("--probe-episodes", type=int, default=5, help="episodes of each probe lifetime")
     ap.add_argument("--runs", default=str(ROOT / "runs" / "learning-check"))

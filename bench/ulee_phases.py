@@ -17,8 +17,7 @@ from ulee_core import config as config_lib  # noqa: E402
 from ulee_core import curriculum, runs
 from ulee_core.methods import ulee  # noqa: E402
 
-PHASES = ("search_goals", "predict_difficulties", "live_lifetimes", "train_difficulty_predictor",
-          "train_goal_search")
+PHASES = ("search_goals", "predict_difficulties", "live_lifetimes", "train_difficulty_predictor", "train_goal_search")
 
 
 def timed(fn, *args):
@@ -36,16 +35,28 @@ def main():
     ap.add_argument("--lifetime", type=int, default=5120)
     ap.add_argument("--benchmark", default="4rooms-small")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--skip", action="append", default=[], choices=PHASES,
-                    help="phases not to time (live_lifetimes is ~80%% of the batch); skipped phases' "
-                         "outputs are replaced by their inputs (the predictor, policy) or uniform goals")
+    ap.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        choices=PHASES,
+        help="phases not to time (live_lifetimes is ~80%% of the batch); skipped phases' "
+        "outputs are replaced by their inputs (the predictor, policy) or uniform goals",
+    )
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = ap.parse_args()
     overrides = dict(item.split("=", 1) for item in args.set)
-    cfg = config_lib.preset("ulee", args.preset, num_envs=args.num_envs, fixed_tasks=args.num_envs,
-                            lifetime=args.lifetime, benchmark=args.benchmark,
-                            total_steps=args.num_envs * args.lifetime,
-                            **{"ppo.num_minibatches": max(1, args.num_envs // 16)}, **overrides)
+    cfg = config_lib.preset(
+        "ulee",
+        args.preset,
+        num_envs=args.num_envs,
+        fixed_tasks=args.num_envs,
+        lifetime=args.lifetime,
+        benchmark=args.benchmark,
+        total_steps=args.num_envs * args.lifetime,
+        **{"ppo.num_minibatches": max(1, args.num_envs // 16)},
+        **overrides,
+    )
     train_bench, eval_bench = runs.load_splits(cfg)
     state = ulee.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     keys = jax.random.split(jax.random.key(1), 8)
@@ -61,27 +72,46 @@ def main():
 
     envs = jax.jit(lambda k: ulee.sample_environments(cfg, train_bench, k))(keys[0])
     xi = jax.jit(lambda e: ulee.initial_states(cfg, e))(envs)
-    candidates = run("search_goals", lambda gs, e, k: ulee.search_goals(cfg, gs, e, k), state.goal_search, envs,
-                     keys[1])
+    candidates = run(
+        "search_goals", lambda gs, e, k: ulee.search_goals(cfg, gs, e, k), state.goal_search, envs, keys[1]
+    )
     if candidates is None:  # the goal search's shapes without running it
         candidates = jax.jit(lambda e, k: ulee.search_goals(cfg, None, e, k))(envs, keys[1])
-    d_hat = run("predict_difficulties", lambda p, x, c: ulee.predict_difficulties(cfg, p, x, c), state.predictor,
-                xi, candidates)
+    d_hat = run(
+        "predict_difficulties", lambda p, x, c: ulee.predict_difficulties(cfg, p, x, c), state.predictor, xi, candidates
+    )
     if d_hat is None:
         d_hat = jax.numpy.full(candidates.pos.shape[:2], 0.5)
     goal_states, goals, _ = jax.jit(lambda c, d, k: ulee.select_goals(cfg, c, d, k))(candidates, d_hat, keys[2])
-    life = run("live_lifetimes", lambda p, e, g, k: ulee.live_lifetimes(cfg, p, e, g, k), state.policy, envs, goals,
-               keys[3])
+    life = run(
+        "live_lifetimes", lambda p, e, g, k: ulee.live_lifetimes(cfg, p, e, g, k), state.policy, envs, goals, keys[3]
+    )
     d_tilde = jax.numpy.full((cfg.num_envs,), 0.5) if life is None else curriculum.ring_difficulty(life.aux)
-    dp = run("train_difficulty_predictor",
-             lambda p, b, x, g, d, k: ulee.train_difficulty_predictor(cfg, p, b, x, g, d, k),
-             state.predictor, state.buffer, xi, goal_states, d_tilde, keys[4])
+    dp = run(
+        "train_difficulty_predictor",
+        lambda p, b, x, g, d, k: ulee.train_difficulty_predictor(cfg, p, b, x, g, d, k),
+        state.predictor,
+        state.buffer,
+        xi,
+        goal_states,
+        d_tilde,
+        keys[4],
+    )
     predictor = state.predictor if dp is None else dp[0]
     if state.goal_search is not None:
-        run("train_goal_search", lambda gs, p, e, x, k: ulee.train_goal_search(cfg, gs, p, e, x, k),
-            state.goal_search, predictor, envs, xi, keys[5])
-    print(f"ulee ({cfg.ulee.ablation}) phases at {cfg.num_envs} envs x {cfg.lifetime} steps on "
-          f"{jax.devices()[0].device_kind}; sum of timed phases {sum(times.values()):.1f}s")
+        run(
+            "train_goal_search",
+            lambda gs, p, e, x, k: ulee.train_goal_search(cfg, gs, p, e, x, k),
+            state.goal_search,
+            predictor,
+            envs,
+            xi,
+            keys[5],
+        )
+    print(
+        f"ulee ({cfg.ulee.ablation}) phases at {cfg.num_envs} envs x {cfg.lifetime} steps on "
+        f"{jax.devices()[0].device_kind}; sum of timed phases {sum(times.values()):.1f}s"
+    )
     print(" ".join(f"{k}_s={v:.2f}" for k, v in times.items()) + f" total_s={sum(times.values()):.2f}")
 
 

@@ -22,8 +22,10 @@ from ulee_core import benchmarks, envs
 spec = envs.benchmark_spec(benchmark)
 bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets)
 mu_train, mu_eval = benchmarks.split(bench, split_seed)
-print(f"{spec.name}: {bench.num_rulesets():,} rulesets -> mu_train {mu_train.num_rulesets():,}, "
-      f"mu_eval {mu_eval.num_rulesets():,}")
+print(
+    f"{spec.name}: {bench.num_rulesets():,} rulesets -> mu_train {mu_train.num_rulesets():,}, "
+    f"mu_eval {mu_eval.num_rulesets():,}"
+)
 
 # %%
 env = envs.LifetimeEnv.xland(benchmark)
@@ -46,8 +48,15 @@ rows = []
 for i in range(num_show):
     goal = np.asarray(rulesets.goal[i]).tolist()
     rules = [r.tolist() for r in np.asarray(rulesets.rules[i]) if np.any(r)]
-    rows.append(dict(env=i, goal=goal, num_rules=len(rules), rules=rules,
-                     init_tiles=int(np.any(np.asarray(rulesets.init_tiles[i]) != 0, axis=-1).sum())))
+    rows.append(
+        dict(
+            env=i,
+            goal=goal,
+            num_rules=len(rules),
+            rules=rules,
+            init_tiles=int(np.any(np.asarray(rulesets.init_tiles[i]) != 0, axis=-1).sum()),
+        )
+    )
 pd.DataFrame(rows)
 
 # %%

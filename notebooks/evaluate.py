@@ -28,10 +28,26 @@ written, frames = [], {}
 for protocol in protocols:
     runs, episodes = sizes[protocol]
     t0 = time.perf_counter()
-    df = evaluate.evaluate(protocol, who, benchmark=benchmark, runs=runs, episodes=episodes, progress=progress,
-                           minigrid_envs=minigrid_envs or None, num_rulesets=num_rulesets or None)
-    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0,
-                                 dict(checkpoint=checkpoint, runs=runs, episodes=episodes)))
+    df = evaluate.evaluate(
+        protocol,
+        who,
+        benchmark=benchmark,
+        runs=runs,
+        episodes=episodes,
+        progress=progress,
+        minigrid_envs=minigrid_envs or None,
+        num_rulesets=num_rulesets or None,
+    )
+    written.append(
+        evaluate.save(
+            df,
+            results_dir,
+            who,
+            protocol,
+            time.perf_counter() - t0,
+            dict(checkpoint=checkpoint, runs=runs, episodes=episodes),
+        )
+    )
     frames[protocol] = df
 written
 

@@ -47,8 +47,9 @@ for step in runs.checkpoint_steps(run_dir):
     who = evaluate.from_checkpoint(run_dir, step)
     t0 = time.perf_counter()
     df = evaluate.evaluate(protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress)
-    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0,
-                                 dict(run_dir=str(run_dir), step=step)))
+    written.append(
+        evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0, dict(run_dir=str(run_dir), step=step))
+    )
 written
 
 # %%

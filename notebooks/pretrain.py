@@ -32,14 +32,28 @@ if total_steps:
 if method in ("ulee", "diayn"):
     sets["goal_mapping"] = goal_mapping
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-run_dir = Path(runs_dir) / preset / registry.run_dir_name(method, cfg.ulee.ablation if method == "ulee" else "",
-                                                         goal_mapping, benchmark, seed)
+run_dir = (
+    Path(runs_dir)
+    / preset
+    / registry.run_dir_name(method, cfg.ulee.ablation if method == "ulee" else "", goal_mapping, benchmark, seed)
+)
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
 
 # %%
-cols = [c for c in ("episode_return", "success_rate", "frac_goals_in_bounds", "dp_heldout_mse", "skill_reward",
-                    "discriminator_loss", "entropy") if c in metrics]
+cols = [
+    c
+    for c in (
+        "episode_return",
+        "success_rate",
+        "frac_goals_in_bounds",
+        "dp_heldout_mse",
+        "skill_reward",
+        "discriminator_loss",
+        "entropy",
+    )
+    if c in metrics
+]
 fig, axes = plt.subplots(1, len(cols), figsize=(3.2 * len(cols), 2.8), squeeze=False)
 for ax, c in zip(axes[0], cols):
     ax.plot(metrics.train_steps, metrics[c], marker="o")
@@ -51,7 +65,8 @@ plt.show()
 # %%
 written = []
 if cfg.method in config.PRETRAINING_METHODS:  # Fig. 3c (ULEE and DIAYN): a fresh mu_eval set per kept checkpoint
-    written = evaluate.pretraining_curve(run_dir, results_dir, runs=curve_runs, episodes=curve_episodes,
-                                         progress=progress)
+    written = evaluate.pretraining_curve(
+        run_dir, results_dir, runs=curve_runs, episodes=curve_episodes, progress=progress
+    )
 curve = results.load(results_dir, protocol="pretrain", method=method, seed=seed) if written else None
 written

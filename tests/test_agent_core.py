@@ -38,8 +38,9 @@ def test_patch_conv_equals_flax_conv(k, padding):
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_ours), jax.tree.leaves(p_ref)))
     p = jax.tree.map(lambda a: a + 0.1, p_ref)  # non-zero bias too
     np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), rtol=1e-5, atol=1e-5)
-    grad = lambda m: jax.grad(lambda q, xs: jax.lax.scan(
-        lambda c, xi: (c + jnp.sum(jnp.sin(m.apply(q, xi))), None), 0.0, xs)[0])(p, x.reshape(2, 3, 7, 5, 3))
+    grad = lambda m: jax.grad(
+        lambda q, xs: jax.lax.scan(lambda c, xi: (c + jnp.sum(jnp.sin(m.apply(q, xi))), None), 0.0, xs)[0]
+    )(p, x.reshape(2, 3, 7, 5, 3))
     for a, b in zip(jax.tree.leaves(grad(ours)), jax.tree.leaves(grad(ref))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
@@ -89,11 +90,20 @@ def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
             sl = slice(c * ch, (c + 1) * ch)
             x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
             times = jnp.broadcast_to(tr.times[sl][None], (B, ch))
-            logits, values = pol.model.apply(var, x, full[:, c * ch: c * ch + 16], times,
-                                             jnp.swapaxes(tr.seg_start[sl], 0, 1), method=N.ActorCritic.sequence)
+            logits, values = pol.model.apply(
+                var,
+                x,
+                full[:, c * ch : c * ch + 16],
+                times,
+                jnp.swapaxes(tr.seg_start[sl], 0, 1),
+                method=N.ActorCritic.sequence,
+            )
             lp = jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)
-            worst = max(worst, float(jnp.abs(lp[..., 0] - jnp.swapaxes(tr.logp[sl], 0, 1)).max()),
-                        float(jnp.abs(values - jnp.swapaxes(tr.value[sl], 0, 1)).max()))
+            worst = max(
+                worst,
+                float(jnp.abs(lp[..., 0] - jnp.swapaxes(tr.logp[sl], 0, 1)).max()),
+                float(jnp.abs(values - jnp.swapaxes(tr.value[sl], 0, 1)).max()),
+            )
         window = R.next_window(window, tr.memory_out)
     assert ends > 0 and worst < 1e-5
     if mode == "episodic":  # each episode's first step has its own segment start
@@ -151,8 +161,13 @@ class ProbeEnv:
         key, k = jax.random.split(key)
         cue = jax.random.randint(k, (), 0, 2)
         obs = jnp.zeros((5, 5, 2), jnp.uint8).at[:, :, 0].set(jnp.where(cue == 0, 3, 4).astype(jnp.uint8))
-        return TimeStep(state=_ProbeState(key=key, cue=cue), step_type=jnp.where(last, 2, 0).astype(jnp.uint8),
-                        reward=reward, discount=jnp.asarray(1.0), observation=obs)
+        return TimeStep(
+            state=_ProbeState(key=key, cue=cue),
+            step_type=jnp.where(last, 2, 0).astype(jnp.uint8),
+            reward=reward,
+            discount=jnp.asarray(1.0),
+            observation=obs,
+        )
 
     def reset(self, ruleset, key):
         ts = self._ts(key, jnp.asarray(0.0), False)
@@ -168,13 +183,18 @@ def test_ppo_learns_probe_task():
     from ulee_core import config as C
     from ulee_core import learner
 
-    cfg = C.preset("ppo", "tiny", fixed_tasks=16, steps_per_update=16, lifetime=16,
-                   **{"ppo.lr": 1e-3, "ppo.num_minibatches": 2})
+    cfg = C.preset(
+        "ppo", "tiny", fixed_tasks=16, steps_per_update=16, lifetime=16, **{"ppo.lr": 1e-3, "ppo.num_minibatches": 2}
+    )
     env = ProbeEnv()
     pol = learner.policy_of(cfg)
     ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
-    carry = learner.LifetimeCarry(rulesets=None, env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(
-        jax.random.key(1), 16)), agent=R.init_agent(cfg.network, 16), window=R.empty_window(cfg.network, 16))
+    carry = learner.LifetimeCarry(
+        rulesets=None,
+        env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(1), 16)),
+        agent=R.init_agent(cfg.network, 16),
+        window=R.empty_window(cfg.network, 16),
+    )
     run = jax.jit(lambda ts, c, k: learner.run_updates(learner.learner_of(cfg), ts, c, k, 12, env))
     rewards = []
     for i in range(3):  # 3 x 12 updates x 16 steps x 16 envs ~ 9k steps

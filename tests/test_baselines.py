@@ -39,8 +39,9 @@ def test_skill_bias_is_constant_and_distinct_per_skill(runs):
     assert b0.shape == (10, 6) and len({tuple(r) for r in b0.round(6)}) == 10
     assert np.abs(b0).max() > 1.0  # scaled by 8
     # the actor's own weights did change
-    assert not np.array_equal(np.asarray(start.params["actor_out"]["kernel"]),
-                              np.asarray(trained.params["actor_out"]["kernel"]))
+    assert not np.array_equal(
+        np.asarray(start.params["actor_out"]["kernel"]), np.asarray(trained.params["actor_out"]["kernel"])
+    )
 
 
 def test_discriminator_reward_is_log_q_plus_log_z():
@@ -49,15 +50,21 @@ def test_discriminator_reward_is_log_q_plus_log_z():
     r = diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), scale=1.0)
     np.testing.assert_allclose(r, np.log(probs[np.arange(3), skill]) + np.log(3), rtol=1e-5)
     assert abs(float(r[2])) < 1e-6  # a uniform discriminator pays nothing
-    np.testing.assert_allclose(diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), 1 / 256),
-                               np.asarray(r) / 256, rtol=1e-5)
+    np.testing.assert_allclose(
+        diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), 1 / 256), np.asarray(r) / 256, rtol=1e-5
+    )
 
 
 def test_rnd_normaliser_matches_numpy_running_variance():
     rng = np.random.default_rng(0)
     B, gamma = 3, 0.99
-    carry = rnd.RNDCarry(predictor=None, target_params=None, returns=jnp.zeros(B), rms=rnd.init_rms(),
-                         key=jax.random.key_data(jax.random.key(0)))
+    carry = rnd.RNDCarry(
+        predictor=None,
+        target_params=None,
+        returns=jnp.zeros(B),
+        rms=rnd.init_rms(),
+        key=jax.random.key_data(jax.random.key(0)),
+    )
     ret, seen = np.zeros(B), []
     for _ in range(4):
         bonus = rng.random((16, B)).astype(np.float32)
@@ -87,12 +94,15 @@ def test_fixed_task_set_shared_by_methods_and_from_mu_eval(small_benchmark):
     cfgs = [C.preset(m, "tiny", **TINY) for m in ("ppo", "rnd")]
     train_b, eval_b = run_dirs.load_splits(cfgs[0])
     states = [driver.initial_state(c, train_b, eval_b) for c in cfgs]
-    _, eval_rs, eval_keys = E.evaluation_environments("finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000,
-                                                      episode_steps=16)
+    _, eval_rs, eval_keys = E.evaluation_environments(
+        "finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000, episode_steps=16
+    )
     for st in states:
         np.testing.assert_array_equal(st.carry.rulesets.init_tiles, eval_rs.init_tiles)
-        np.testing.assert_array_equal(st.carry.env.initial.state.grid,
-                                      jax.vmap(learner.env_of(cfgs[0]).reset)(eval_rs, eval_keys).initial.state.grid)
+        np.testing.assert_array_equal(
+            st.carry.env.initial.state.grid,
+            jax.vmap(learner.env_of(cfgs[0]).reset)(eval_rs, eval_keys).initial.state.grid,
+        )
     eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}
     train_rows = {bytes(r) for r in np.asarray(train_b.init_tiles).reshape(train_b.num_rulesets(), -1)}
     tiles = np.asarray(eval_rs.init_tiles).reshape(4, -1)
@@ -112,8 +122,9 @@ def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
     assert int(st.policy.step) == 0  # a fresh optimiser
     # the first evaluation of the meta fine-tuning run equals the checkpoint's own
     ulee_who = E.from_checkpoint(runs / "ulee")
-    rl2_who = E.Evaluated(learner.policy_of(cfg), st.policy.variables, dict(ulee_who.ident),
-                          episode_steps=16, num_rulesets=4000)
+    rl2_who = E.Evaluated(
+        learner.policy_of(cfg), st.policy.variables, dict(ulee_who.ident), episode_steps=16, num_rulesets=4000
+    )
     kw = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
     a = E.evaluate("meta_finetune", ulee_who, **kw)
     b = E.evaluate("meta_finetune", rl2_who, **kw)
@@ -126,8 +137,12 @@ def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
 
 
 def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
-    m = driver.train(C.preset("finetune_diayn", "tiny", init_from=str(runs / "diayn"), **TINY), tmp_path / "fd",
-                     progress=False, log=lambda *_: None)
+    m = driver.train(
+        C.preset("finetune_diayn", "tiny", init_from=str(runs / "diayn"), **TINY),
+        tmp_path / "fd",
+        progress=False,
+        log=lambda *_: None,
+    )
     assert len(m) == 2
     who = E.from_checkpoint(tmp_path / "fd")
     assert who.ident["method"] == "diayn" and who.fixed_skills.shape == (4,)
@@ -139,20 +154,34 @@ def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
     src = ppo.create_train_state(learner.policy_of(cfg), run_dirs.pretrained_variables(cfg), cfg.ppo)
     S, k = 10, cfg.diayn.skill_episodes
     sched = np.repeat(np.arange(S), k)[None].repeat(4, 0)
-    ep = EP.run_lifetimes(learner.policy_of(cfg), src.variables, learner.env_of(cfg), carry.rulesets, k_aux, 4,
-                         S * k, skills=sched, initial=carry.env)
+    ep = EP.run_lifetimes(
+        learner.policy_of(cfg),
+        src.variables,
+        learner.env_of(cfg),
+        carry.rulesets,
+        k_aux,
+        4,
+        S * k,
+        skills=sched,
+        initial=carry.env,
+    )
     per_skill = ep.returns.reshape(4, S, k).mean(-1)
     expect = np.array([int(np.flatnonzero(row == row.max())[0]) for row in per_skill])
     np.testing.assert_array_equal(who.fixed_skills, expect)
-    m = driver.train(C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), **TINY), tmp_path / "fm",
-                     progress=False, log=lambda *_: None)
+    m = driver.train(
+        C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), **TINY),
+        tmp_path / "fm",
+        progress=False,
+        log=lambda *_: None,
+    )
     assert len(m) == 2 and E.from_checkpoint(tmp_path / "fm").ident["method"] == "ulee"
 
 
 @pytest.mark.parametrize("method", ["rnd", "diayn"])
 def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
-    m = driver.train(C.preset(method, "tiny", goal_mapping="f_grid", **TINY), tmp_path / method, progress=False,
-                     log=lambda *_: None)
+    m = driver.train(
+        C.preset(method, "tiny", goal_mapping="f_grid", **TINY), tmp_path / method, progress=False, log=lambda *_: None
+    )
     assert len(m) == 2 and np.isfinite(m.loss).all()
 
 

@@ -37,8 +37,11 @@ def test_deterministic_and_seed_dependent():
 def test_shapes_and_dtypes():
     t, s = B.generate("trivial-1m", num=2000), B.generate("small-1m", num=2000)
     assert {k: (v.shape, v.dtype) for k, v in t.items()} == {
-        "goals": ((2000, 5), np.int32), "rules": ((2000, 1, 7), np.uint8),
-        "init_tiles": ((2000, 5, 2), np.uint8), "num_rules": ((2000, 1), np.uint8)}
+        "goals": ((2000, 5), np.int32),
+        "rules": ((2000, 1, 7), np.uint8),
+        "init_tiles": ((2000, 5, 2), np.uint8),
+        "num_rules": ((2000, 1), np.uint8),
+    }
     assert s["rules"].shape == (2000, 4, 7) and s["init_tiles"].shape == (2000, 10, 2)
 
 

@@ -19,9 +19,27 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _train(out, extra_env=None):
     env = {**os.environ, **(extra_env or {})}
-    return subprocess.run([sys.executable, "-m", "ulee_core.train", "--method", "rl2", "--preset", "tiny",
-                           "--seed", "3", "--out", str(out), "--no-progress"],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ulee_core.train",
+            "--method",
+            "rl2",
+            "--preset",
+            "tiny",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 @pytest.mark.slow
@@ -83,6 +101,7 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
             bad = state.batch >= 1  # the second batch "diverges"
             m = dict(m, loss=jax.numpy.where(bad, jax.numpy.nan, m["loss"]))
             return s, m
+
         return chunk
 
     monkeypatch.setattr(rl2, "make_batch_fn", poisoned)

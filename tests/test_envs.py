@@ -56,8 +56,13 @@ def test_f_grid_is_not_met_by_moving(ruleset):
         if not np.array_equal(probe.timestep.state.agent.position, st.timestep.state.agent.position):
             assert float(probe.timestep.reward) == 0.0
             return
-        st = st.replace(timestep=st.timestep.replace(state=st.timestep.state.replace(
-            agent=st.timestep.state.agent.replace(direction=(st.timestep.state.agent.direction + 1) % 4))))
+        st = st.replace(
+            timestep=st.timestep.replace(
+                state=st.timestep.state.replace(
+                    agent=st.timestep.state.agent.replace(direction=(st.timestep.state.agent.direction + 1) % 4)
+                )
+            )
+        )
     pytest.skip("agent boxed in")
 
 
@@ -74,8 +79,10 @@ def test_no_goal_episode_is_256_steps_and_restores_s0(ruleset):
     assert np.flatnonzero(np.asarray(last)).tolist() == [255, 511]
     assert float(jnp.abs(rew).sum()) == 0.0
     a, b = s.timestep.state, st0.timestep.state
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves((a.grid, a.agent, a.step_num)),
-                                                      jax.tree.leaves((b.grid, b.agent, b.step_num))))
+    assert all(
+        np.array_equal(x, y)
+        for x, y in zip(jax.tree.leaves((a.grid, a.agent, a.step_num)), jax.tree.leaves((b.grid, b.agent, b.step_num)))
+    )
     assert np.array_equal(s.timestep.observation, st0.timestep.observation)
 
 
@@ -91,8 +98,7 @@ def test_extrinsic_reward_formula_and_reset(small_benchmark):
         s = jax.vmap(env.step)(rulesets, s, a, None)
         return s, (s.timestep.reward, s.timestep.last(), s.timestep.state.step_num)
 
-    _, (rew, last, stepnum) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.key(2), 512)))(
-        states)
+    _, (rew, last, stepnum) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.key(2), 512)))(states)
     rew, last = np.asarray(rew), np.asarray(last)
     assert np.all(rew[~last] == 0)
     assert np.all(np.asarray(stepnum)[last] == 0)  # every episode end restores s0 (step 0)
@@ -114,7 +120,8 @@ def test_minigrid_envs(name):
     st = env.reset(None, jax.random.key(0))
     assert st.timestep.observation.shape == (5, 5, 2)
     assert env.max_steps == {"FourRooms": 100, "LockedRoom": 190, "MemoryS8": 320, "Empty-8x8": 256}.get(
-        name, env.max_steps)
+        name, env.max_steps
+    )
     assert envs.LifetimeEnv.minigrid(name, horizon="authors").max_steps == 256
 
 

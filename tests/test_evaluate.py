@@ -19,10 +19,7 @@ from ulee_core.config import TINY_NET
 
 
 def test_reached_curve_hand_made():
-    success = np.array([[0, 0, 1, 0],
-                        [1, 0, 0, 0],
-                        [0, 0, 0, 0],
-                        [0, 0, 0, 1]], bool)
+    success = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1]], bool)
     # reached by episode j: env1 from 1, env0 from 3, env3 from 4, env2 never
     np.testing.assert_allclose(RS.reached_curve(success), [0.25, 0.25, 0.5, 0.75])
 
@@ -94,8 +91,9 @@ def test_collect_follows_skill_schedule():
     sched = jnp.asarray([[0, 1, 2, 0, 1, 2, 0, 1]] * B)
     es = jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(0), B))
     ag = R.init_agent(net, B).replace(skill=sched[:, 0])
-    _, _, tr = R.collect(pol, N.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T,
-                         skill_schedule=sched)
+    _, _, tr = R.collect(
+        pol, N.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T, skill_schedule=sched
+    )
     done = np.asarray(tr.done)
     before = np.cumsum(done, 0) - done
     np.testing.assert_array_equal(np.asarray(tr.inputs.skill), np.asarray(sched)[0][np.minimum(before, 7)])
@@ -136,8 +134,9 @@ def empty8x8_random_walk_expectation(max_steps=256):
 
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
-    ep = EP.run_lifetimes(None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0),
-                         num_envs=1024, episodes=4)
+    ep = EP.run_lifetimes(
+        None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=1024, episodes=4
+    )
     n = ep.returns.size
     assert ep.returns.shape == (1024, 4)
     se_ret = ep.returns.std() / np.sqrt(n)
@@ -153,11 +152,23 @@ def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
 
 
 def _frame(method="ulee"):
-    ep = dict(returns=np.array([[0.0, 0.5], [1.0, 0.25]]), success=np.array([[0, 1], [1, 1]], bool),
-              lengths=np.array([[256, 10], [1, 20]]))
-    return RS.frame(ep, method=method, ablation="adversarial+bounded", benchmark="4rooms-small",
-                    goal_mapping="f_counts", seed=3, preset="tiny", train_steps=1024, protocol="adaptation",
-                    eval_benchmark="4rooms-small")
+    ep = dict(
+        returns=np.array([[0.0, 0.5], [1.0, 0.25]]),
+        success=np.array([[0, 1], [1, 1]], bool),
+        lengths=np.array([[256, 10], [1, 20]]),
+    )
+    return RS.frame(
+        ep,
+        method=method,
+        ablation="adversarial+bounded",
+        benchmark="4rooms-small",
+        goal_mapping="f_counts",
+        seed=3,
+        preset="tiny",
+        train_steps=1024,
+        protocol="adaptation",
+        eval_benchmark="4rooms-small",
+    )
 
 
 def test_schema_round_trip(tmp_path):
@@ -194,15 +205,31 @@ def test_schema_violations_name_the_problem(tmp_path):
     with pytest.raises(RS.SchemaError, match=r"bad.parquet: missing column\(s\) \['success'\]"):
         RS.read(bad)
     with pytest.raises(RS.SchemaError):
-        RS.write(df.assign(protocol="zero-shot"), tmp_path / "x.parquet", code_version="a", config={},
-                 wall_seconds=0)
+        RS.write(df.assign(protocol="zero-shot"), tmp_path / "x.parquet", code_version="a", config={}, wall_seconds=0)
     assert not (tmp_path / "x.parquet").exists()
 
 
 def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
     out = tmp_path / "r.parquet"
-    E.main(["minigrid", "--policy", "random", "--runs", "8", "--episodes", "3", "--seed", "0",
-            "--minigrid-envs", "Empty-8x8", "DoorKey-5x5", "--out", str(out), "--no-progress"])
+    E.main(
+        [
+            "minigrid",
+            "--policy",
+            "random",
+            "--runs",
+            "8",
+            "--episodes",
+            "3",
+            "--seed",
+            "0",
+            "--minigrid-envs",
+            "Empty-8x8",
+            "DoorKey-5x5",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     text = capsys.readouterr().out
     assert "Empty-8x8" in text and "DoorKey-5x5" in text and "episodes/s" in text
     df = RS.read(out)
@@ -219,3 +246,24 @@ def test_eval_environments_paired_across_methods_independent_across_seeds(small_
     assert keys is None  # fresh environments: s0 comes from the evaluation key
     np.testing.assert_array_equal(a.goal, b.goal)
     assert not np.array_equal(a.goal, c.goal)
+
+
+def test_episode_runner_compiles_once_per_configuration(small_benchmark):
+    """The runner's compiled functions are keyed by the environment's configuration, not by a fresh object per
+    call: repeated evaluations of one run (ULEE's probe, one evaluation per checkpoint) reuse one compile."""
+    from ulee_core import config as C
+    from ulee_core import envs as envs_lib
+    from ulee_core import learner
+
+    cfg = C.preset("ulee", "tiny")
+    assert learner.env_of(cfg, "self_goal") is learner.env_of(C.preset("ulee", "tiny"), "self_goal")
+    batch = envs_lib.EnvBatch(
+        rulesets=envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), 3),
+        reset_keys=jax.random.split(jax.random.key(1), 3),
+    )
+    goals = jnp.zeros((3, 156), jnp.int32)
+    E.self_goal_success(None, None, cfg, batch, goals, jax.random.key(2), episodes=2)
+    size = EP._advance_fn.cache_info().currsize
+    for k in range(3):
+        E.self_goal_success(None, None, C.preset("ulee", "tiny"), batch, goals, jax.random.key(3 + k), episodes=2)
+    assert EP._advance_fn.cache_info().currsize == size

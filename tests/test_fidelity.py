@@ -23,12 +23,26 @@ from ulee_core.methods import rnd
 
 
 def _diayn_evaluated(episode_steps=16):
-    net = dataclasses.replace(TINY_NET, encoder="skill", num_skills=3, skill_bias_scale=8.0,
-                              output_init="fan_in_uniform")
-    ident = dict(method="diayn", ablation="", benchmark="4rooms-small", goal_mapping="f_counts", seed=0,
-                 preset="tiny", train_steps=0)
-    return E.Evaluated(R.Policy(net, "episodic"), N.init_params(net, jax.random.key(0)), ident, num_skills=3,
-                       episode_steps=episode_steps, num_rulesets=4000)
+    net = dataclasses.replace(
+        TINY_NET, encoder="skill", num_skills=3, skill_bias_scale=8.0, output_init="fan_in_uniform"
+    )
+    ident = dict(
+        method="diayn",
+        ablation="",
+        benchmark="4rooms-small",
+        goal_mapping="f_counts",
+        seed=0,
+        preset="tiny",
+        train_steps=0,
+    )
+    return E.Evaluated(
+        R.Policy(net, "episodic"),
+        N.init_params(net, jax.random.key(0)),
+        ident,
+        num_skills=3,
+        episode_steps=episode_steps,
+        num_rulesets=4000,
+    )
 
 
 def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
@@ -63,14 +77,25 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
 def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
     kw = dict(num_envs=16, episodes=4, record_starts=True)
     default = EP.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
-    fixed = EP.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default", "fixed"), None,
-                            jax.random.key(0), **kw)
+    fixed = EP.run_lifetimes(
+        None, None, E._minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
+    )
     same = lambda ep: np.all(ep.starts.pos[:, 1:] == ep.starts.pos[:, :1], axis=-1)  # (16, 3)
     assert same(fixed).all()
     assert same(default).mean() < 0.2  # 36 interior cells: a repeat has probability 1/36
     np.testing.assert_array_equal(default.starts.pos[:, 0], fixed.starts.pos[:, 0])  # the same first s0
-    assert E.evaluate("minigrid", E.random_policy(0, "tiny"), runs=2, episodes=1, minigrid_envs=["Empty-8x8"],
-                      progress=False, log=lambda *_: None).attrs["s0"] == "per_episode"
+    assert (
+        E.evaluate(
+            "minigrid",
+            E.random_policy(0, "tiny"),
+            runs=2,
+            episodes=1,
+            minigrid_envs=["Empty-8x8"],
+            progress=False,
+            log=lambda *_: None,
+        ).attrs["s0"]
+        == "per_episode"
+    )
     with pytest.raises(ValueError, match="allowed values"):
         envs.LifetimeEnv.minigrid("Empty-8x8", s0="sometimes")
 
@@ -94,10 +119,16 @@ def test_per_episode_s0_follows_xminigrids_own_auto_reset_wrapper():
 
         return jax.lax.scan(body, state, actions)[1]
 
-    ref_pos, ref_last = run(lambda ts, a: ref.step(params, ts, a), jax.vmap(ref.reset, (None, 0))(params, keys),
-                            lambda ts: (ts.state.agent.position, ts.last()))
-    our_pos = run(lambda st, a: ours.step(None, st, a), jax.vmap(ours.reset, (None, 0))(None, keys),
-                  lambda st: st.timestep.state.agent.position)
+    ref_pos, ref_last = run(
+        lambda ts, a: ref.step(params, ts, a),
+        jax.vmap(ref.reset, (None, 0))(params, keys),
+        lambda ts: (ts.state.agent.position, ts.last()),
+    )
+    our_pos = run(
+        lambda st, a: ours.step(None, st, a),
+        jax.vmap(ours.reset, (None, 0))(None, keys),
+        lambda st: st.timestep.state.agent.position,
+    )
     np.testing.assert_array_equal(our_pos, ref_pos)
     # and reset(..., episode=2) is where the reference's third episode starts (after its second episode end)
     third = np.asarray(jax.vmap(lambda k: ours.reset(None, k, 2))(keys).timestep.state.agent.position)
@@ -120,10 +151,17 @@ def recompute_logp_values(pol, variables, tr, window, chunk):
         sl = slice(c * chunk, (c + 1) * chunk)
         x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
         times = jnp.broadcast_to(tr.times[sl][None], (B, chunk))
-        logits, values = pol.model.apply(variables, x, full[:, c * chunk: c * chunk + M], times,
-                                         jnp.swapaxes(tr.seg_start[sl], 0, 1), method=N.ActorCritic.sequence)
-        lps.append(jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None],
-                                       -1)[..., 0])
+        logits, values = pol.model.apply(
+            variables,
+            x,
+            full[:, c * chunk : c * chunk + M],
+            times,
+            jnp.swapaxes(tr.seg_start[sl], 0, 1),
+            method=N.ActorCritic.sequence,
+        )
+        lps.append(
+            jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)[..., 0]
+        )
         vals.append(values)
     return jnp.concatenate(lps, 1), jnp.concatenate(vals, 1)
 
@@ -179,12 +217,13 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
 def test_curve_points_get_fresh_environments_and_a_point_is_reproducible(small_benchmark):
     who = E.random_policy(0, "tiny")
     at = lambda steps, protocol="pretrain": E.protocol_environments(
-        protocol, dataclasses.replace(who, ident={**who.ident, "train_steps": steps}), 32, "4rooms-small")[1]
+        protocol, dataclasses.replace(who, ident={**who.ident, "train_steps": steps}), 32, "4rooms-small"
+    )[1]
     a, b, a2 = at(1024), at(2048), at(1024)
     np.testing.assert_array_equal(a.goal, a2.goal)
     assert not np.array_equal(a.goal, b.goal)
     assert not np.array_equal(at(1024, "meta_finetune").goal, at(2048, "meta_finetune").goal)
-    assert not np.array_equal(at(1024, "pretrain").goal, at(2 ** 32 + 1024, "pretrain").goal)  # > 32 bits
+    assert not np.array_equal(at(1024, "pretrain").goal, at(2**32 + 1024, "pretrain").goal)  # > 32 bits
     # the final-checkpoint protocols stay paired with the random policy (0 steps)
     np.testing.assert_array_equal(at(0, "adaptation").goal, at(4096, "adaptation").goal)
 
@@ -193,8 +232,13 @@ def test_curve_points_get_fresh_environments_and_a_point_is_reproducible(small_b
 
 
 def _rows(rulesets):
-    flat = np.concatenate([np.asarray(x).reshape(len(np.asarray(rulesets.goal)), -1)
-                           for x in (rulesets.goal, rulesets.rules, rulesets.init_tiles)], axis=1)
+    flat = np.concatenate(
+        [
+            np.asarray(x).reshape(len(np.asarray(rulesets.goal)), -1)
+            for x in (rulesets.goal, rulesets.rules, rulesets.init_tiles)
+        ],
+        axis=1,
+    )
     return [r.tobytes() for r in flat]
 
 
@@ -205,8 +249,7 @@ def test_evaluation_uses_the_runs_split_seed(small_benchmark):
     train_rows = _rows(jax.vmap(mu_train.get_ruleset)(jnp.arange(mu_train.num_rulesets())))
     eval_rows = set(_rows(jax.vmap(mu_eval.get_ruleset)(jnp.arange(mu_eval.num_rulesets()))))
     train_only = set(train_rows) - eval_rows  # duplicates in both halves tell nothing
-    for who in (E.random_policy(0, "tiny", split_seed=7),
-                dataclasses.replace(_diayn_evaluated(), split_seed=7)):
+    for who in (E.random_policy(0, "tiny", split_seed=7), dataclasses.replace(_diayn_evaluated(), split_seed=7)):
         for protocol in ("adaptation", "pretrain", "finetune"):
             rows = _rows(E.protocol_environments(protocol, who, 64, "4rooms-small")[1])
             assert not set(rows) & train_only, protocol
@@ -234,8 +277,16 @@ def test_rnd_f_grid_networks_match_the_authors_layer_shapes():
     conv = lambda k, cin, cout: k * k * cin * cout + cout
     dense = lambda i, o: i * o + o
     # tile + colour tables; 2x2 convs 32, 32, 64 (5 -> 2) and the 1x1 conv 64; MLP 256 -> 256 -> 256 -> 64
-    expected = (13 + 12) * 16 + conv(2, 32, 32) + conv(2, 32, 32) + conv(2, 32, 64) + conv(1, 64, 64) \
-        + dense(2 * 2 * 64, 256) + dense(256, 256) + dense(256, 64)
+    expected = (
+        (13 + 12) * 16
+        + conv(2, 32, 32)
+        + conv(2, 32, 32)
+        + conv(2, 32, 64)
+        + conv(1, 64, 64)
+        + dense(2 * 2 * 64, 256)
+        + dense(256, 256)
+        + dense(256, 64)
+    )
     assert N.count_params(params) == expected == 169_104  # the authors' count (ulee-authors-code.md §3.5)
 
 

@@ -18,13 +18,26 @@ def _write(root, protocol, method, seed, mapping="f_counts", steps=0, env_names=
     success = rng.random((N, E)) < 0.3
     ret = np.where(success, rng.uniform(0.2, 1.0, (N, E)), 0.0)
     ep = dict(returns=ret, success=success, lengths=np.where(success, 50, 256))
-    ident = dict(method=method, ablation="adversarial+bounded" if method == "ulee" else "",
-                 benchmark="" if method == "random" else "4rooms-small",
-                 goal_mapping="" if method in ("random", "ppo") else mapping, seed=seed, preset="tiny",
-                 train_steps=steps, protocol=protocol)
+    ident = dict(
+        method=method,
+        ablation="adversarial+bounded" if method == "ulee" else "",
+        benchmark="" if method == "random" else "4rooms-small",
+        goal_mapping="" if method in ("random", "ppo") else mapping,
+        seed=seed,
+        preset="tiny",
+        train_steps=steps,
+        protocol=protocol,
+    )
     df = RS.frame(ep, **ident, eval_benchmark="4rooms-small" if env_names is None else np.asarray(env_names))
-    name = RS.file_name(protocol, method, ident["benchmark"], ident["goal_mapping"], seed, ident["ablation"],
-                        steps if protocol in ("pretrain", "finetune", "meta_finetune") else None)
+    name = RS.file_name(
+        protocol,
+        method,
+        ident["benchmark"],
+        ident["goal_mapping"],
+        seed,
+        ident["ablation"],
+        steps if protocol in ("pretrain", "finetune", "meta_finetune") else None,
+    )
     RS.write(df, Path(root) / name, code_version="test", config={}, wall_seconds=0.0)
 
 
@@ -54,17 +67,21 @@ def _digest(paths):
 def test_figures_render_every_figure_deterministically(fixture_results, tmp_path):
     a = figures.render_all(fixture_results, tmp_path / "a", log=lambda *_: None)
     b = figures.render_all(fixture_results, tmp_path / "b", log=lambda *_: None)
-    assert sorted(p.name for p in a) == sorted([f"{n}.png" for n in figures.FIGURES] + ["minigrid_table.md",
-                                                                                        "minigrid_table.tex"])
+    assert sorted(p.name for p in a) == sorted(
+        [f"{n}.png" for n in figures.FIGURES] + ["minigrid_table.md", "minigrid_table.tex"]
+    )
     assert _digest(a) == _digest(b)  # same data, same bytes
     md = (tmp_path / "a" / "minigrid_table.md").read_text()
     assert "preset tiny" in md and "ULEE (f_grid)" in md and "**" in md and "Empty-8x8" in md
     # the table's numbers are the per-seed means of the last-10 returns, averaged over seeds
     df = RS.load(fixture_results, protocol="minigrid", method="random")
     df = df[df.eval_benchmark == "DoorKey-5x5"]
-    per_seed = [RS.last_k_mean(RS.episodes_matrix(g.assign(env_index=g.env_index.rank(method="dense")
-                                                           .astype("int64"))), 10).mean()
-                for _, g in df.groupby("seed")]
+    per_seed = [
+        RS.last_k_mean(
+            RS.episodes_matrix(g.assign(env_index=g.env_index.rank(method="dense").astype("int64"))), 10
+        ).mean()
+        for _, g in df.groupby("seed")
+    ]
     assert f"{np.mean(per_seed):.2f} ± {np.std(per_seed, ddof=1):.2f}" in md
 
 
@@ -155,8 +172,9 @@ def test_benchmark_inspection_notebook(tmp_path):
 
     built = pipeline.build_notebook("benchmark_inspection", tmp_path)
     out = tmp_path / "out.ipynb"
-    pm.execute_notebook(built, out, parameters=dict(num_show=2), kernel_name=pipeline.KERNEL, cwd=str(tmp_path),
-                        progress_bar=False)
+    pm.execute_notebook(
+        built, out, parameters=dict(num_show=2), kernel_name=pipeline.KERNEL, cwd=str(tmp_path), progress_bar=False
+    )
     import nbformat
 
     nb = nbformat.read(out, as_version=4)

@@ -23,9 +23,13 @@ from ulee_core.methods import ulee
 
 def test_candidates_35_per_env_and_include_s0(small_benchmark):
     # the paper's sizes: 2 episodes x 256 steps, every 15th state from t = 0 -> t = 0, 15, ..., 510
-    cfg = C.preset("ulee", "tiny", episode_steps=256, num_envs=2, **{"ulee.subsample": 15,
-                                                                      "ulee.goal_search": "random",
-                                                                      "ulee.predictor_minibatch": 2})
+    cfg = C.preset(
+        "ulee",
+        "tiny",
+        episode_steps=256,
+        num_envs=2,
+        **{"ulee.subsample": 15, "ulee.goal_search": "random", "ulee.predictor_minibatch": 2},
+    )
     envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(0))
     cands = jax.jit(lambda e, k: ulee.search_goals(cfg, None, e, k))(envs, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
@@ -36,8 +40,18 @@ def test_candidates_35_per_env_and_include_s0(small_benchmark):
     # candidate 2 is the state after 30 random actions: replay them by hand
     env = learner.env_of(cfg, "no_goal")
     start = learner.new_lifetimes(cfg.network, env, envs)
-    _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(1), 512,
-                         record_states=True, record_memory=False)
+    _, _, tr = R.collect(
+        None,
+        None,
+        env,
+        envs.rulesets,
+        start.env,
+        start.agent,
+        jax.random.key(1),
+        512,
+        record_states=True,
+        record_memory=False,
+    )
     np.testing.assert_array_equal(cands.grid[:, 2], tr.grid[30])
     np.testing.assert_array_equal(cands.pos[:, 34], tr.agent_pos[510])
 
@@ -52,8 +66,13 @@ def _draws(cfg, d_hat, n=4000):
 
 def test_bounded_sampling_stays_in_bounds_and_is_uniform():
     cfg = C.ULEEConfig()
-    d_hat = jnp.asarray([[0.05, 0.1, 0.5, 0.9, 0.95, 0.99],  # valid: 1, 2, 3 (bounds inclusive)
-                         [0.0, 0.01, 0.95, 0.97, 0.99, 1.0]], jnp.float32)  # none valid -> uniform over all 6
+    d_hat = jnp.asarray(
+        [
+            [0.05, 0.1, 0.5, 0.9, 0.95, 0.99],  # valid: 1, 2, 3 (bounds inclusive)
+            [0.0, 0.01, 0.95, 0.97, 0.99, 1.0],
+        ],
+        jnp.float32,
+    )  # none valid -> uniform over all 6
     picks = _draws(cfg, d_hat)
     assert set(np.unique(picks[:, 0])) == {1, 2, 3}
     n = len(picks)
@@ -68,7 +87,7 @@ def test_uniform_and_gaussian_schemes():
     d_hat = jnp.asarray([[0.0, 0.2, 0.6, 1.0]], jnp.float32)
     uni = _draws(C.ULEEConfig(sampling="uniform"), d_hat)[:, 0]
     assert np.all(np.abs(np.bincount(uni, minlength=4) / len(uni) - 0.25) < 0.04)
-    w = np.exp(-((np.asarray(d_hat[0]) - 0.6) ** 2) / (2 * 0.2 ** 2))
+    w = np.exp(-((np.asarray(d_hat[0]) - 0.6) ** 2) / (2 * 0.2**2))
     gw = _draws(C.ULEEConfig(sampling="gaussian_weights"), d_hat)[:, 0]
     np.testing.assert_allclose(np.bincount(gw, minlength=4) / len(gw), w / w.sum(), atol=0.03)
     # nearest to a N(0.6, 0.2) target: the midpoints 0.1, 0.4, 0.8 split the real line between candidates
@@ -81,8 +100,9 @@ def test_uniform_and_gaussian_schemes():
 
 
 def test_take_picks_the_chosen_candidate():
-    states = FullState(grid=jnp.arange(2 * 3 * 2 * 2 * 2, dtype=jnp.uint8).reshape(2, 3, 2, 2, 2),
-                       pos=jnp.arange(12).reshape(2, 3, 2))
+    states = FullState(
+        grid=jnp.arange(2 * 3 * 2 * 2 * 2, dtype=jnp.uint8).reshape(2, 3, 2, 2, 2), pos=jnp.arange(12).reshape(2, 3, 2)
+    )
     got = curriculum.take(states, jnp.asarray([2, 0]))
     np.testing.assert_array_equal(got.grid, np.stack([states.grid[0, 2], states.grid[1, 0]]))
     np.testing.assert_array_equal(got.pos, [[4, 5], [6, 7]])
@@ -117,8 +137,9 @@ def test_first_episode_success():
     #            env0: success at t=2   env1: truncation at t=3, then success   env2: nothing
     done = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], bool)
     success = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 1, 0]], bool)
-    np.testing.assert_array_equal(curriculum.first_episode_success(jnp.asarray(done), jnp.asarray(success)),
-                                  [True, False, False])
+    np.testing.assert_array_equal(
+        curriculum.first_episode_success(jnp.asarray(done), jnp.asarray(success)), [True, False, False]
+    )
 
 
 def test_nontrivial_goal_stats_by_hand():
@@ -183,10 +204,14 @@ def test_predictor_chunked_equals_direct():
     model = DP.make_predictor(hidden=16)
     st = DP.create_state(model, jax.random.key(0), 1e-3)
     rng = np.random.default_rng(1)
-    s0 = FullState(grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
-                   pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32))
-    g = FullState(grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
-                  pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32))
+    s0 = FullState(
+        grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
+        pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32),
+    )
+    g = FullState(
+        grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
+        pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32),
+    )
     direct = model.apply({"params": st.params}, s0, g)
     np.testing.assert_allclose(DP.predict(model, st.params, s0, g, chunk=3), direct, rtol=1e-5, atol=1e-6)
 
@@ -198,22 +223,39 @@ def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
     xi = ulee.initial_states(cfg, envs)
     env = learner.env_of(cfg, "no_goal")
     start = learner.new_lifetimes(cfg.network, env, envs)
-    _, _, tr = R.collect(None, None, env, envs.rulesets, start.env, start.agent, jax.random.key(2), 16,
-                         record_states=True, record_memory=False)
+    _, _, tr = R.collect(
+        None,
+        None,
+        env,
+        envs.rulesets,
+        start.env,
+        start.agent,
+        jax.random.key(2),
+        16,
+        record_states=True,
+        record_memory=False,
+    )
     r = ulee.search_rewards(cfg, state.predictor, xi, tr)
     model = ulee.predictor_model(cfg)
     assert r.shape == (16, 2)
     for t in (0, 5, 15):
         for b in range(2):
             one = lambda x: x[None]
-            d = model.apply({"params": state.predictor.params}, jax.tree.map(one, FullState(xi.grid[b], xi.pos[b])),
-                            FullState(tr.grid[t, b][None], tr.agent_pos[t, b][None]))[0]
+            d = model.apply(
+                {"params": state.predictor.params},
+                jax.tree.map(one, FullState(xi.grid[b], xi.pos[b])),
+                FullState(tr.grid[t, b][None], tr.agent_pos[t, b][None]),
+            )[0]
             assert float(r[t, b]) == pytest.approx(float(d) / 256, rel=1e-5)
 
 
 def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
-    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.difficulty": "sed", "ulee.goal_search": "random",
-                                                  "ulee.predictor_minibatch": 2})
+    cfg = C.preset(
+        "ulee",
+        "tiny",
+        num_envs=2,
+        **{"ulee.difficulty": "sed", "ulee.goal_search": "random", "ulee.predictor_minibatch": 2},
+    )
     state = ulee.init_state(cfg, None, None, jax.random.key(0))
     envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
@@ -269,11 +311,18 @@ def curriculum_goal(cfg):
 ABLATIONS = {
     # every value of every switch appears at least once
     "ulee": {},
-    "random+uniform+sed+f_grid": {"ulee.goal_search": "random", "ulee.sampling": "uniform",
-                                  "ulee.difficulty": "sed", "goal_mapping": "f_grid"},
+    "random+uniform+sed+f_grid": {
+        "ulee.goal_search": "random",
+        "ulee.sampling": "uniform",
+        "ulee.difficulty": "sed",
+        "goal_mapping": "f_grid",
+    },
     "adversarial+gaussian+sed": {"ulee.sampling": "gaussian", "ulee.difficulty": "sed"},
-    "random+gaussian_weights+f_grid": {"ulee.goal_search": "random", "ulee.sampling": "gaussian_weights",
-                                       "goal_mapping": "f_grid"},
+    "random+gaussian_weights+f_grid": {
+        "ulee.goal_search": "random",
+        "ulee.sampling": "gaussian_weights",
+        "goal_mapping": "f_grid",
+    },
 }
 
 

@@ -45,8 +45,13 @@ class DIAYNConfig:
     """Fine-tuning: episodes per skill and environment used to pick the best skill (not counted)."""
 
     def __post_init__(self):
-        for name in ("num_skills", "discriminator_epochs", "discriminator_minibatches", "discriminator_hidden",
-                     "skill_episodes"):
+        for name in (
+            "num_skills",
+            "discriminator_epochs",
+            "discriminator_minibatches",
+            "discriminator_hidden",
+            "skill_episodes",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"DIAYNConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if not self.discriminator_lr > 0:
@@ -131,17 +136,27 @@ class ULEEConfig:
     """r_gs = scale * d_hat(f(s_t), xi_M); the authors divide by 256 (Eq. 3 has no scale)."""
 
     def __post_init__(self):
-        for name, allowed in (("goal_search", GOAL_SEARCH), ("sampling", GOAL_SAMPLING),
-                              ("difficulty", DIFFICULTY)):
+        for name, allowed in (("goal_search", GOAL_SEARCH), ("sampling", GOAL_SAMPLING), ("difficulty", DIFFICULTY)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ULEEConfig.{name}={getattr(self, name)!r}; allowed values: {list(allowed)}")
-        for name in ("search_episodes", "subsample", "success_episodes", "buffer_batches", "predictor_epochs",
-                     "predictor_minibatch", "predictor_chunk", "predictor_hidden", "search_updates"):
+        for name in (
+            "search_episodes",
+            "subsample",
+            "success_episodes",
+            "buffer_batches",
+            "predictor_epochs",
+            "predictor_minibatch",
+            "predictor_chunk",
+            "predictor_hidden",
+            "search_updates",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ULEEConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if not 0.0 <= self.lower_bound <= self.upper_bound <= 1.0:
-            raise ValueError(f"ULEEConfig bounds must satisfy 0 <= lower_bound <= upper_bound <= 1, got "
-                             f"({self.lower_bound}, {self.upper_bound})")
+            raise ValueError(
+                f"ULEEConfig bounds must satisfy 0 <= lower_bound <= upper_bound <= 1, got "
+                f"({self.lower_bound}, {self.upper_bound})"
+            )
         if not self.gaussian_std > 0 or not self.predictor_lr > 0:
             raise ValueError("ULEEConfig.gaussian_std and predictor_lr must be > 0")
 
@@ -150,6 +165,8 @@ class ULEEConfig:
         """The paper's name of this variant: "adversarial+bounded" is ULEE itself; "sed" marks ULEE (SED)."""
         name = f"{self.goal_search}+{self.sampling}"
         return name + "+sed" if self.difficulty == "sed" else name
+
+
 PRESETS = ("tiny", "cpu", "paper")
 
 
@@ -212,42 +229,65 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.benchmark={self.benchmark!r}; allowed values: {sorted(BENCHMARKS)}")
         if self.goal_mapping not in MAPPINGS:
             raise ValueError(f"TrainConfig.goal_mapping={self.goal_mapping!r}; allowed values: {list(MAPPINGS)}")
-        for name in ("num_envs", "lifetime", "steps_per_update", "total_steps", "batches_per_chunk",
-                     "num_rulesets", "fixed_tasks", "episode_steps"):
+        for name in (
+            "num_envs",
+            "lifetime",
+            "steps_per_update",
+            "total_steps",
+            "batches_per_chunk",
+            "num_rulesets",
+            "fixed_tasks",
+            "episode_steps",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if self.lifetime % self.steps_per_update:
-            raise ValueError(f"TrainConfig.lifetime={self.lifetime} must be a multiple of "
-                             f"steps_per_update={self.steps_per_update}")
+            raise ValueError(
+                f"TrainConfig.lifetime={self.lifetime} must be a multiple of steps_per_update={self.steps_per_update}"
+            )
         if self.steps_per_update % min(self.ppo.chunk_len, self.steps_per_update):
-            raise ValueError(f"TrainConfig.steps_per_update={self.steps_per_update} must be a multiple of "
-                             f"ppo.chunk_len={self.ppo.chunk_len}")
+            raise ValueError(
+                f"TrainConfig.steps_per_update={self.steps_per_update} must be a multiple of "
+                f"ppo.chunk_len={self.ppo.chunk_len}"
+            )
         envs = self.batch_envs
         spec = registry.method(self.method)
         fixed = spec.fixed_tasks
         if envs % self.ppo.num_minibatches:
-            raise ValueError(f"{'fixed_tasks' if fixed else 'num_envs'}={envs} must be a multiple "
-                             f"of ppo.num_minibatches={self.ppo.num_minibatches}")
+            raise ValueError(
+                f"{'fixed_tasks' if fixed else 'num_envs'}={envs} must be a multiple "
+                f"of ppo.num_minibatches={self.ppo.num_minibatches}"
+            )
         if spec.requires_init and not self.init_from:
-            raise ValueError(f"TrainConfig.init_from is required by method {self.method!r}: the run directory of "
-                             f"the pre-trained {registry.method(spec.init_from[0]).label} policy")
+            raise ValueError(
+                f"TrainConfig.init_from is required by method {self.method!r}: the run directory of "
+                f"the pre-trained {registry.method(spec.init_from[0]).label} policy"
+            )
         if self.init_from and not spec.init_from:
             users = [n for n, m in registry.METHODS.items() if m.init_from]
             raise ValueError(f"TrainConfig.init_from is only used by methods {users}, not {self.method!r}")
         if self.method == "diayn" and (self.steps_per_update * envs) % self.diayn.discriminator_minibatches:
-            raise ValueError(f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "
-                             f"steps_per_update * num_envs = {self.steps_per_update * envs}")
+            raise ValueError(
+                f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "
+                f"steps_per_update * num_envs = {self.steps_per_update * envs}"
+            )
         if self.method == "rnd" and (self.steps_per_update * envs) % self.rnd.predictor_minibatches:
-            raise ValueError(f"rnd.predictor_minibatches={self.rnd.predictor_minibatches} must divide "
-                             f"steps_per_update * fixed_tasks = {self.steps_per_update * envs}")
+            raise ValueError(
+                f"rnd.predictor_minibatches={self.rnd.predictor_minibatches} must divide "
+                f"steps_per_update * fixed_tasks = {self.steps_per_update * envs}"
+            )
         if self.method == "ulee":
             u = self.ulee
             if (u.buffer_batches * self.num_envs) % u.predictor_minibatch:
-                raise ValueError(f"ulee.predictor_minibatch={u.predictor_minibatch} must divide the buffer "
-                                 f"capacity ulee.buffer_batches * num_envs = {u.buffer_batches * self.num_envs}")
+                raise ValueError(
+                    f"ulee.predictor_minibatch={u.predictor_minibatch} must divide the buffer "
+                    f"capacity ulee.buffer_batches * num_envs = {u.buffer_batches * self.num_envs}"
+                )
             if self.episode_steps % min(self.ppo.chunk_len, self.episode_steps):
-                raise ValueError(f"episode_steps={self.episode_steps} must be a multiple of ppo.chunk_len="
-                                 f"{self.ppo.chunk_len} (one goal-search update is one episode)")
+                raise ValueError(
+                    f"episode_steps={self.episode_steps} must be a multiple of ppo.chunk_len="
+                    f"{self.ppo.chunk_len} (one goal-search update is one episode)"
+                )
 
     @property
     def memory_mode(self) -> str:
@@ -307,28 +347,47 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     net = TINY_NET if name == "tiny" else NetworkConfig()
     net = dataclasses.replace(net, encoder=spec.encoder, num_critics=spec.num_critics)
     if spec.skill_policy:
-        net = dataclasses.replace(net, num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0,
-                                  output_init="fan_in_uniform")
+        net = dataclasses.replace(
+            net, num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0, output_init="fan_in_uniform"
+        )
     spu = spec.steps_per_update  # DIAYN updates every 512 steps
     if name == "tiny":
-        base.update(num_rulesets=4000, num_envs=4, lifetime=64, steps_per_update=32, total_steps=4 * 64 * 3,
-                    episode_steps=16, fixed_tasks=4, network=net,
-                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
-                    ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64),
-                    diayn=DIAYNConfig(discriminator_minibatches=2, skill_episodes=2),
-                    rnd=RNDConfig(predictor_minibatches=2))
+        base.update(
+            num_rulesets=4000,
+            num_envs=4,
+            lifetime=64,
+            steps_per_update=32,
+            total_steps=4 * 64 * 3,
+            episode_steps=16,
+            fixed_tasks=4,
+            network=net,
+            ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
+            ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64),
+            diayn=DIAYNConfig(discriminator_minibatches=2, skill_episodes=2),
+            rnd=RNDConfig(predictor_minibatches=2),
+        )
     elif name == "cpu":
-        base.update(num_rulesets=1_000_000, num_envs=64, lifetime=5120, steps_per_update=spu,
-                    total_steps=64 * 5120 * 10, fixed_tasks=64, network=net,
-                    ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
-                    # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
-                    # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
-                    # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
-                    ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10,
-                                    predictor_chunk=256))
+        base.update(
+            num_rulesets=1_000_000,
+            num_envs=64,
+            lifetime=5120,
+            steps_per_update=spu,
+            total_steps=64 * 5120 * 10,
+            fixed_tasks=64,
+            network=net,
+            ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
+            # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
+            # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
+            # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
+            ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10, predictor_chunk=256),
+        )
     else:
-        base.update(steps_per_update=spu, network=net, ppo=PPOConfig(ent_coef=ent[method]),
-                    total_steps=1_000_000_000 if spec.fixed_tasks else 5_000_000_000)
+        base.update(
+            steps_per_update=spu,
+            network=net,
+            ppo=PPOConfig(ent_coef=ent[method]),
+            total_steps=1_000_000_000 if spec.fixed_tasks else 5_000_000_000,
+        )
     overrides = dict(overrides)
     if "init_from" in overrides:  # validated together with the method
         base["init_from"] = str(overrides.pop("init_from"))

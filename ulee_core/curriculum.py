@@ -54,14 +54,13 @@ def sample_goals(cfg: ULEEConfig, d_hat: jax.Array, key: jax.Array) -> jax.Array
         target = cfg.gaussian_mean + cfg.gaussian_std * jax.random.normal(key, (B, 1))
         return jnp.argmin(jnp.abs(d_hat - target), axis=1).astype(jnp.int32)
     else:  # gaussian_weights: categorical with weights exp(-(d - mean)^2 / (2 std^2))
-        logits = -((d_hat - cfg.gaussian_mean) ** 2) / (2 * cfg.gaussian_std ** 2)
+        logits = -((d_hat - cfg.gaussian_mean) ** 2) / (2 * cfg.gaussian_std**2)
     return jax.random.categorical(key, logits, axis=1).astype(jnp.int32)
 
 
 def take(states: FullState, idx: jax.Array) -> FullState:
     """states with leading (B, C), idx (B,) -> FullState with leading (B,)."""
-    return jax.tree.map(lambda x: jnp.take_along_axis(x, idx.reshape(-1, *([1] * (x.ndim - 1))), axis=1)[:, 0],
-                        states)
+    return jax.tree.map(lambda x: jnp.take_along_axis(x, idx.reshape(-1, *([1] * (x.ndim - 1))), axis=1)[:, 0], states)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -78,8 +77,11 @@ class SuccessRing(struct.PyTreeNode):
 
 
 def empty_ring(num_envs: int, k: int) -> SuccessRing:
-    return SuccessRing(outcomes=jnp.zeros((num_envs, k), jnp.float32), ptr=jnp.zeros(num_envs, jnp.int32),
-                       count=jnp.zeros(num_envs, jnp.int32))
+    return SuccessRing(
+        outcomes=jnp.zeros((num_envs, k), jnp.float32),
+        ptr=jnp.zeros(num_envs, jnp.int32),
+        count=jnp.zeros(num_envs, jnp.int32),
+    )
 
 
 def record_episodes(ring: SuccessRing, done: jax.Array, success: jax.Array) -> SuccessRing:
@@ -119,8 +121,7 @@ def nontrivial(goals: jax.Array, start_goals: jax.Array) -> jax.Array:
     return jnp.any(goals != start_goals, axis=-1)
 
 
-def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax.Array,
-                          in_bounds: jax.Array) -> dict:
+def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax.Array, in_bounds: jax.Array) -> dict:
     """Outcomes on goals the agent must change something to meet: f(s_g) != f(s0). The others are met by
     almost any first step, and their one-step episodes dominate the pooled lifetime success rate.
 
@@ -129,6 +130,8 @@ def nontrivial_goal_stats(goals: jax.Array, start_goals: jax.Array, d_tilde: jax
     share with d_tilde in bounds (0 where there are none)."""
     changed = nontrivial(goals, start_goals)
     n = jnp.maximum(changed.sum(), 1)
-    return dict(frac_nontrivial_goals=changed.mean(),
-                nontrivial_success=jnp.sum((1.0 - d_tilde) * changed) / n,
-                nontrivial_frac_in_bounds=jnp.sum(in_bounds * changed) / n)
+    return dict(
+        frac_nontrivial_goals=changed.mean(),
+        nontrivial_success=jnp.sum((1.0 - d_tilde) * changed) / n,
+        nontrivial_frac_in_bounds=jnp.sum(in_bounds * changed) / n,
+    )

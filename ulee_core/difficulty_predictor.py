@@ -36,17 +36,18 @@ class DifficultyPredictor(nn.Module):
         H, W = s0.grid.shape[-3:-1]
 
         def plane(pos):  # one-hot agent position (N, H, W, 1)
-            return (jax.nn.one_hot(pos[..., 0], H)[..., :, None] * jax.nn.one_hot(pos[..., 1], W)[..., None, :]
-                    )[..., None]
+            return (jax.nn.one_hot(pos[..., 0], H)[..., :, None] * jax.nn.one_hot(pos[..., 1], W)[..., None, :])[
+                ..., None
+            ]
 
         diff = difference(s0.grid, goal.grid, self.signed)
         embed = TileEmbedding(self.embed_dim)  # shared by both states
         h = jnp.concatenate([plane(s0.pos), plane(goal.pos), diff, embed(s0.grid), embed(goal.grid)], axis=-1)
-        for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"),
-                             (16, 1, "SAME")):
+        for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"), (16, 1, "SAME")):
             h = nn.relu(Conv(feat, (k, k), padding=pad)(h))
-        h = jnp.concatenate([h.reshape(h.shape[0], -1), s0.pos.astype(jnp.float32), goal.pos.astype(jnp.float32)],
-                            axis=-1)
+        h = jnp.concatenate(
+            [h.reshape(h.shape[0], -1), s0.pos.astype(jnp.float32), goal.pos.astype(jnp.float32)], axis=-1
+        )
         for _ in range(2):
             h = nn.relu(nn.Dense(self.hidden)(h))
         # small last layer: initial predictions ~0.5 everywhere, so bounded sampling starts out uniform
@@ -99,8 +100,12 @@ class GoalBuffer(struct.PyTreeNode):
 
 
 def empty_buffer(capacity: int, size: int = 13) -> GoalBuffer:
-    return GoalBuffer(s0=_dummy(capacity, size), goal=_dummy(capacity, size),
-                      target=jnp.zeros(capacity, jnp.float32), size=jnp.asarray(0, jnp.int32))
+    return GoalBuffer(
+        s0=_dummy(capacity, size),
+        goal=_dummy(capacity, size),
+        target=jnp.zeros(capacity, jnp.float32),
+        size=jnp.asarray(0, jnp.int32),
+    )
 
 
 def push(buffer: GoalBuffer, s0: FullState, goal: FullState, target: jax.Array) -> GoalBuffer:
@@ -111,8 +116,12 @@ def push(buffer: GoalBuffer, s0: FullState, goal: FullState, target: jax.Array) 
     def put(old, new):
         return jnp.roll(old, n, axis=0).at[:n].set(new.astype(old.dtype))
 
-    return GoalBuffer(s0=jax.tree.map(put, buffer.s0, s0), goal=jax.tree.map(put, buffer.goal, goal),
-                      target=put(buffer.target, target), size=jnp.minimum(buffer.size + n, cap))
+    return GoalBuffer(
+        s0=jax.tree.map(put, buffer.s0, s0),
+        goal=jax.tree.map(put, buffer.goal, goal),
+        target=put(buffer.target, target),
+        size=jnp.minimum(buffer.size + n, cap),
+    )
 
 
 def masked_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
@@ -121,8 +130,9 @@ def masked_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Arra
     return jnp.sum(mask * (pred - target) ** 2) / jnp.maximum(mask.sum(), 1.0)
 
 
-def train(model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key: jax.Array, epochs: int,
-          minibatch: int):
+def train(
+    model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key: jax.Array, epochs: int, minibatch: int
+):
     """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors).
     Returns (state, mean minibatch loss)."""
     cap = buffer.target.shape[0]

@@ -53,8 +53,9 @@ def initial_state(cfg: TrainConfig, train_bench, eval_bench):
     return state
 
 
-def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print,
-          keep_every: int = 0) -> pd.DataFrame:
+def train(
+    cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print, keep_every: int = 0
+) -> pd.DataFrame:
     """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics.
     keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points)."""
     out = Path(out)
@@ -93,8 +94,9 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
     done = int(state.batch)
     total = cfg.num_batches
     bar = _bar(total, done, progress)
-    meta = dict(config=cfg_dict, code_version=io.code_version(), jax=jax.__version__,
-                device=jax.devices()[0].device_kind)
+    meta = dict(
+        config=cfg_dict, code_version=io.code_version(), jax=jax.__version__, device=jax.devices()[0].device_kind
+    )
     wall0, steps0 = time.perf_counter(), done
     kill_after = int(os.environ.get("ULEE_TEST_SIGKILL_AFTER_CHUNKS", "0"))  # test hook: simulate a crash
     chunks_run = 0
@@ -107,28 +109,40 @@ def train(cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=p
             raise NonFiniteLossError(
                 f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
                 f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last good checkpoint "
-                f"(batch {done}) is kept in {out / 'checkpoints'}")
+                f"(batch {done}) is kept in {out / 'checkpoints'}"
+            )
         state = new_state
         for i in range(cfg.batches_per_chunk):
             done += 1
-            rows.append(dict(batch=done, train_steps=done * cfg.steps_per_batch,
-                             env_steps=done * cfg.env_steps_per_batch, chunk_seconds=dt,
-                             **{k: float(v[i]) for k, v in m.items()}))
+            rows.append(
+                dict(
+                    batch=done,
+                    train_steps=done * cfg.steps_per_batch,
+                    env_steps=done * cfg.env_steps_per_batch,
+                    chunk_seconds=dt,
+                    **{k: float(v[i]) for k, v in m.items()},
+                )
+            )
         io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
         mngr.save(done, args=ocp.args.StandardSave(state))
         mngr.wait_until_finished()
         chunks_run += 1
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
-            bar.set_postfix(sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}",
-                            ret=f"{rows[-1]['episode_return']:.3f}")
+            bar.set_postfix(
+                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episode_return']:.3f}"
+            )
         if kill_after and chunks_run >= kill_after:
             os.kill(os.getpid(), signal.SIGKILL)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - wall0
-    io.write_json(dict(batches=done, train_steps=done * cfg.steps_per_batch, wall_seconds=wall,
-                       batches_this_session=done - steps0), out / "done.json")
+    io.write_json(
+        dict(
+            batches=done, train_steps=done * cfg.steps_per_batch, wall_seconds=wall, batches_this_session=done - steps0
+        ),
+        out / "done.json",
+    )
     return pd.DataFrame(rows)
 
 

@@ -34,8 +34,17 @@ from ulee_core import goal_mappings
 
 # xminigrid imports environment modules lazily inside `make`. Their module-level jnp constants would become
 # leaked tracers if that first import happened while tracing a jitted function, so import them all now.
-for _mod in ("xland", "minigrid.blockedunlockpickup", "minigrid.doorkey", "minigrid.empty", "minigrid.fourrooms",
-             "minigrid.lockedroom", "minigrid.memory", "minigrid.unlock", "minigrid.unlockpickup"):
+for _mod in (
+    "xland",
+    "minigrid.blockedunlockpickup",
+    "minigrid.doorkey",
+    "minigrid.empty",
+    "minigrid.fourrooms",
+    "minigrid.lockedroom",
+    "minigrid.memory",
+    "minigrid.unlock",
+    "minigrid.unlockpickup",
+):
     importlib.import_module(f"xminigrid.envs.{_mod}")
 
 REWARD_MODES = ("extrinsic", "no_goal", "self_goal")
@@ -127,8 +136,9 @@ class LifetimeEnv:
 
     # ---- construction --------------------------------------------------------------------------------
     @classmethod
-    def xland(cls, benchmark: str, mode: str = "extrinsic", goal_mapping: str = "f_counts",
-              max_steps: int = EPISODE_MAX_STEPS) -> LifetimeEnv:
+    def xland(
+        cls, benchmark: str, mode: str = "extrinsic", goal_mapping: str = "f_counts", max_steps: int = EPISODE_MAX_STEPS
+    ) -> LifetimeEnv:
         """One of the paper benchmarks (BENCHMARKS key), 5x5 see-through view, horizon 256."""
         return _xland(cls, benchmark, mode, goal_mapping, int(max_steps))
 

@@ -46,16 +46,23 @@ def empty_log(num_envs: int, episodes: int, grid_shape: tuple[int, int] | None =
     """grid_shape (H, W): also record each episode's initial state."""
     starts = None
     if grid_shape is not None:
-        starts = EpisodeStarts(grid=jnp.zeros((num_envs, episodes, *grid_shape, 2), jnp.uint8),
-                               pos=jnp.zeros((num_envs, episodes, 2), jnp.int32),
-                               direction=jnp.zeros((num_envs, episodes), jnp.int32))
-    return EpisodeLog(returns=jnp.zeros((num_envs, episodes)), success=jnp.zeros((num_envs, episodes), bool),
-                      lengths=jnp.zeros((num_envs, episodes), jnp.int32), count=jnp.zeros(num_envs, jnp.int32),
-                      starts=starts)
+        starts = EpisodeStarts(
+            grid=jnp.zeros((num_envs, episodes, *grid_shape, 2), jnp.uint8),
+            pos=jnp.zeros((num_envs, episodes, 2), jnp.int32),
+            direction=jnp.zeros((num_envs, episodes), jnp.int32),
+        )
+    return EpisodeLog(
+        returns=jnp.zeros((num_envs, episodes)),
+        success=jnp.zeros((num_envs, episodes), bool),
+        lengths=jnp.zeros((num_envs, episodes), jnp.int32),
+        count=jnp.zeros(num_envs, jnp.int32),
+        starts=starts,
+    )
 
 
-def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array, tr: rollout.Transition | None = None
-                  ) -> EpisodeLog:
+def fold_episodes(
+    log: EpisodeLog, reward: jax.Array, done: jax.Array, tr: rollout.Transition | None = None
+) -> EpisodeLog:
     """Add a window of steps (reward, done: (T, B)) to the log; steps after the E-th episode are ignored.
     tr: the window's transitions with recorded states, when the log records episode starts."""
     E = log.returns.shape[1]
@@ -69,10 +76,12 @@ def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array, tr: rollo
         starts = lg.starts
         if starts is not None:  # an episode's first step: nothing logged in its slot yet
             first = live & (lg.lengths[rows, i] == 0)
-            put = lambda a, v: a.at[rows, i].set(jnp.where(first.reshape((-1,) + (1,) * (v.ndim - 1)), v,
-                                                           a[rows, i]))
-            starts = EpisodeStarts(grid=put(starts.grid, st[0]), pos=put(starts.pos, st[1]),
-                                   direction=put(starts.direction, st[2].astype(jnp.int32)))
+            put = lambda a, v: a.at[rows, i].set(jnp.where(first.reshape((-1,) + (1,) * (v.ndim - 1)), v, a[rows, i]))
+            starts = EpisodeStarts(
+                grid=put(starts.grid, st[0]),
+                pos=put(starts.pos, st[1]),
+                direction=put(starts.direction, st[2].astype(jnp.int32)),
+            )
         return EpisodeLog(
             returns=lg.returns.at[rows, i].add(jnp.where(live, r, 0.0)),
             success=lg.success.at[rows, i].max(live & (r > 0)),
@@ -85,14 +94,26 @@ def fold_episodes(log: EpisodeLog, reward: jax.Array, done: jax.Array, tr: rollo
 
 
 @functools.cache
-def _advance_fn(policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool,
-                record_starts: bool = False):
+def _advance_fn(
+    policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool, record_starts: bool = False
+):
     """A jitted step_chunk of evaluation, one per (policy, env, sizes): shared by all env chunks and calls."""
 
     def advance(variables, rulesets, env_state, agent, log, key, schedule, goals):
-        env_state, agent, tr = rollout.collect(policy, variables, env, rulesets, env_state, agent, key, steps,
-                                               goals=goals, record_memory=False, record_states=record_starts,
-                                               skill_schedule=schedule if with_skills else None)
+        env_state, agent, tr = rollout.collect(
+            policy,
+            variables,
+            env,
+            rulesets,
+            env_state,
+            agent,
+            key,
+            steps,
+            goals=goals,
+            record_memory=False,
+            record_states=record_starts,
+            skill_schedule=schedule if with_skills else None,
+        )
         return env_state, agent, fold_episodes(log, tr.reward, tr.done, tr)
 
     return jax.jit(advance)
@@ -103,11 +124,25 @@ def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool, episode: int = 
     return jax.jit(jax.vmap(lambda rs, k: env.reset(rs, k, episode), in_axes=(0 if batched_rulesets else None, 0)))
 
 
-def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.LifetimeEnv, rulesets, key: jax.Array,
-                  num_envs: int, episodes: int, skills: np.ndarray | None = None, env_chunk: int = 2048,
-                  step_chunk: int = 256, progress: bool = False, desc: str = "evaluating", reset_keys=None,
-                  initial: envs_lib.EnvState | None = None, goals=None, first_episode: int = 0,
-                  record_starts: bool = False) -> EpisodeLog:
+def run_lifetimes(
+    policy: rollout.Policy | None,
+    variables,
+    env: envs_lib.LifetimeEnv,
+    rulesets,
+    key: jax.Array,
+    num_envs: int,
+    episodes: int,
+    skills: np.ndarray | None = None,
+    env_chunk: int = 2048,
+    step_chunk: int = 256,
+    progress: bool = False,
+    desc: str = "evaluating",
+    reset_keys=None,
+    initial: envs_lib.EnvState | None = None,
+    goals=None,
+    first_episode: int = 0,
+    record_starts: bool = False,
+) -> EpisodeLog:
     """num_envs fresh lifetimes of `episodes` episodes each.
 
     policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
@@ -142,9 +177,16 @@ def run_lifetimes(policy: rollout.Policy | None, variables, env: envs_lib.Lifeti
         done_before, t = 0, 0
         while t < max_steps:
             k, sub = jax.random.split(k)
-            env_state, agent, log = fn(variables, rs, env_state, agent, log, sub,
-                                       sched if sched is not None else jnp.zeros((n, 1), jnp.int32),
-                                       None if goals is None else goals[sl])
+            env_state, agent, log = fn(
+                variables,
+                rs,
+                env_state,
+                agent,
+                log,
+                sub,
+                sched if sched is not None else jnp.zeros((n, 1), jnp.int32),
+                None if goals is None else goals[sl],
+            )
             t += min(step_chunk, max_steps)
             finished = int(jnp.minimum(log.count, episodes).sum())
             if bar is not None:
@@ -162,8 +204,13 @@ def concat_episodes(first: EpisodeLog, then: EpisodeLog) -> EpisodeLog:
     """Two phases of the same lifetimes (DIAYN's skill episodes, then its best-skill episodes): (B, E1 + E2)."""
     cat = lambda a, b: np.concatenate([a, b], axis=1)
     starts = None if first.starts is None else jax.tree.map(cat, first.starts, then.starts)
-    return EpisodeLog(returns=cat(first.returns, then.returns), success=cat(first.success, then.success),
-                      lengths=cat(first.lengths, then.lengths), count=first.count + then.count, starts=starts)
+    return EpisodeLog(
+        returns=cat(first.returns, then.returns),
+        success=cat(first.success, then.success),
+        lengths=cat(first.lengths, then.lengths),
+        count=first.count + then.count,
+        starts=starts,
+    )
 
 
 def _random_agent(n: int) -> rollout.AgentState:
@@ -192,12 +239,9 @@ def best_skill(skills: np.ndarray, returns: np.ndarray, num_skills: int) -> np.n
     return np.argmax(mean, axis=1)  # argmax returns the first maximum: the lowest id
 
 
-
 def _bar(total, enabled, desc):
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
     return tqdm(total=total, unit="episode", desc=desc, file=sys.stderr)
-
-

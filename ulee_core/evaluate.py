@@ -49,15 +49,31 @@ def eval_key(seed: int, protocol: str, train_steps: int = 0) -> jax.Array:
     return key
 
 
-def self_goal_success(policy: rollout.Policy | None, variables, cfg, envs: envs_lib.EnvBatch, goals: jax.Array,
-                      key: jax.Array, episodes: int = 5) -> np.ndarray:
+def self_goal_success(
+    policy: rollout.Policy | None,
+    variables,
+    cfg,
+    envs: envs_lib.EnvBatch,
+    goals: jax.Array,
+    key: jax.Array,
+    episodes: int = 5,
+) -> np.ndarray:
     """Intrinsic success of a frozen policy (no updates) under given goals: fresh lifetimes of `episodes`
     self_goal episodes from each environment's own s0 (ULEE's probe tasks, `methods.ulee.probe_tasks`).
     cfg: the run's TrainConfig (episode length, goal mapping); envs: (B,); goals: (B, goal_dim).
     Returns success (B, episodes) bool."""
     n = int(goals.shape[0])
-    ep = run_lifetimes(policy, variables, learner_lib.env_of(cfg, "self_goal"), envs.rulesets, key, n, episodes,
-                       reset_keys=envs.reset_keys, goals=goals)
+    ep = run_lifetimes(
+        policy,
+        variables,
+        learner_lib.env_of(cfg, "self_goal"),
+        envs.rulesets,
+        key,
+        n,
+        episodes,
+        reset_keys=envs.reset_keys,
+        goals=goals,
+    )
     return ep.success
 
 
@@ -92,10 +108,14 @@ def random_policy(seed: int, preset: str = "cpu", split_seed: int = -1) -> Evalu
     rulesets; otherwise the paper's 256 and 1M) and split so that it pairs with the trained runs of that
     preset and seed."""
     sized = config.preset("rl2", preset, seed=seed, split_seed=split_seed)
-    return Evaluated(None, None, dict(method="random", ablation="", benchmark="", goal_mapping="", seed=seed,
-                                      preset=preset, train_steps=0),
-                     episode_steps=sized.episode_steps, num_rulesets=sized.num_rulesets,
-                     split_seed=sized.resolved_split_seed)
+    return Evaluated(
+        None,
+        None,
+        dict(method="random", ablation="", benchmark="", goal_mapping="", seed=seed, preset=preset, train_steps=0),
+        episode_steps=sized.episode_steps,
+        num_rulesets=sized.num_rulesets,
+        split_seed=sized.resolved_split_seed,
+    )
 
 
 def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
@@ -104,20 +124,40 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
     run = run_dirs.load_state(run_dir, step=step)
     cfg, state, batch = run.config, run.state, run.step
     src = run_dirs.load_config(cfg.init_from) if cfg.init_from else cfg
-    ident = dict(method=src.method, ablation=src.ulee.ablation if src.method == "ulee" else "",
-                 benchmark=cfg.benchmark, goal_mapping=src.goal_mapping if registry.method(src.method).pretraining
-                 else "", seed=cfg.seed, preset=cfg.preset, train_steps=batch * cfg.steps_per_batch)
+    ident = dict(
+        method=src.method,
+        ablation=src.ulee.ablation if src.method == "ulee" else "",
+        benchmark=cfg.benchmark,
+        goal_mapping=src.goal_mapping if registry.method(src.method).pretraining else "",
+        seed=cfg.seed,
+        preset=cfg.preset,
+        train_steps=batch * cfg.steps_per_batch,
+    )
     fixed = None
     if cfg.fixed_task_run and cfg.network.encoder == "skill":  # a fine-tuned DIAYN policy keeps its skill per task
         fixed = np.asarray(state.carry.agent.skill)
-    return Evaluated(rollout.Policy(cfg.network, cfg.memory_mode), state.policy.variables, ident,
-                     num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0, fixed_skills=fixed,
-                     episode_steps=cfg.episode_steps, num_rulesets=cfg.num_rulesets,
-                     split_seed=cfg.resolved_split_seed)
+    return Evaluated(
+        rollout.Policy(cfg.network, cfg.memory_mode),
+        state.policy.variables,
+        ident,
+        num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0,
+        fixed_skills=fixed,
+        episode_steps=cfg.episode_steps,
+        num_rulesets=cfg.num_rulesets,
+        split_seed=cfg.resolved_split_seed,
+    )
 
 
-def evaluation_environments(protocol: str, benchmark: str, seed: int, runs: int, num_rulesets: int = 1_000_000,
-                            split_seed: int | None = None, episode_steps: int = 256, train_steps: int = 0):
+def evaluation_environments(
+    protocol: str,
+    benchmark: str,
+    seed: int,
+    runs: int,
+    num_rulesets: int = 1_000_000,
+    split_seed: int | None = None,
+    episode_steps: int = 256,
+    train_steps: int = 0,
+):
     """(env, rulesets (runs, ...), reset keys (runs,) or None) of an XLand protocol: fresh mu_eval draws, or the
     seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on). split_seed: the
     evaluated run's (None: seed + 100); train_steps: the checkpoint's (curve protocols draw a set per point)."""
@@ -127,21 +167,33 @@ def evaluation_environments(protocol: str, benchmark: str, seed: int, runs: int,
         tasks = learner_lib.fixed_task_set(mu_eval, seed, runs)
         rulesets, keys = tasks.rulesets, tasks.reset_keys
     else:
-        rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol, train_steps), 1),
-                                            runs)
+        rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol, train_steps), 1), runs)
     return _xland_env(benchmark, episode_steps), rulesets, keys
 
 
-def protocol_environments(protocol: str, who: Evaluated, runs: int, benchmark: str | None = None,
-                          num_rulesets: int | None = None, episode_steps: int | None = None):
+def protocol_environments(
+    protocol: str,
+    who: Evaluated,
+    runs: int,
+    benchmark: str | None = None,
+    num_rulesets: int | None = None,
+    episode_steps: int | None = None,
+):
     """The XLand environments `evaluate` runs `who` on: evaluation_environments with the run's own seed, split
     seed, benchmark size, horizon and (curve protocols) checkpoint steps."""
     bench = benchmark or who.ident["benchmark"]
     if not bench:
         raise ValueError(f"protocol {protocol!r} needs --benchmark (allowed values: {sorted(envs_lib.BENCHMARKS)})")
-    return evaluation_environments(protocol, bench, who.ident["seed"], runs, num_rulesets or who.num_rulesets,
-                                   split_seed=who.resolved_split_seed, episode_steps=episode_steps or who.episode_steps,
-                                   train_steps=who.ident["train_steps"])
+    return evaluation_environments(
+        protocol,
+        bench,
+        who.ident["seed"],
+        runs,
+        num_rulesets or who.num_rulesets,
+        split_seed=who.resolved_split_seed,
+        episode_steps=episode_steps or who.episode_steps,
+        train_steps=who.ident["train_steps"],
+    )
 
 
 @functools.lru_cache(maxsize=4)
@@ -156,10 +208,21 @@ def _xland_env(benchmark: str, episode_steps: int) -> envs_lib.LifetimeEnv:
     return envs_lib.LifetimeEnv.xland(benchmark, "extrinsic", max_steps=episode_steps)
 
 
-def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: int | None = None,
-             episodes: int | None = None, env_chunk: int = 2048, progress: bool = True, num_rulesets: int | None = None,
-             minigrid_envs=None, minigrid_horizon: str = "default", episode_steps: int | None = None, log=print,
-             minigrid_s0: str = "per_episode"):
+def evaluate(
+    protocol: str,
+    who: Evaluated,
+    benchmark: str | None = None,
+    runs: int | None = None,
+    episodes: int | None = None,
+    env_chunk: int = 2048,
+    progress: bool = True,
+    num_rulesets: int | None = None,
+    minigrid_envs=None,
+    minigrid_horizon: str = "default",
+    episode_steps: int | None = None,
+    log=print,
+    minigrid_s0: str = "per_episode",
+):
     """Run a protocol; returns the results frame (schema of ulee_core.results), its s0 mode in
     `df.attrs["s0"]` ("fixed" on XLand; minigrid_s0 on MiniGrid). num_rulesets and episode_steps default to
     the evaluated run's own; mu_eval is the run's split."""
@@ -180,15 +243,19 @@ def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: 
             ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name)
             frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=name))
             k = min(spec.last_k, episodes)
-            log(f"{name:22s} mean return over the last {k} of {episodes} episodes: "
-                f"{results.last_k_mean(ep.returns, k).mean():.4f}")
+            log(
+                f"{name:22s} mean return over the last {k} of {episodes} episodes: "
+                f"{results.last_k_mean(ep.returns, k).mean():.4f}"
+            )
     else:
         bench = benchmark or who.ident["benchmark"]
         env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
         ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol, reset_keys)
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
-        log(f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
-            f"episodes {results.last_k_mean(ep.returns, min(spec.last_k, episodes)).mean():.4f}")
+        log(
+            f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
+            f"episodes {results.last_k_mean(ep.returns, min(spec.last_k, episodes)).mean():.4f}"
+        )
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
@@ -196,18 +263,40 @@ def evaluate(protocol: str, who: Evaluated, benchmark: str | None = None, runs: 
     return df
 
 
-def _run(who: Evaluated, env, rulesets, key, runs, episodes, env_chunk, progress, desc, reset_keys=None,
-         record_starts: bool = False) -> EpisodeLog:
+def _run(
+    who: Evaluated,
+    env,
+    rulesets,
+    key,
+    runs,
+    episodes,
+    env_chunk,
+    progress,
+    desc,
+    reset_keys=None,
+    record_starts: bool = False,
+) -> EpisodeLog:
     k_roll, k_skill = jax.random.split(key)
     if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so both DIAYN phases share them
         reset_keys = jax.random.split(k_roll, runs + 1)[:runs]
     kw = dict(env_chunk=env_chunk, progress=progress, desc=desc, reset_keys=reset_keys, record_starts=record_starts)
     if who.fixed_skills is not None:  # a fine-tuned DIAYN policy keeps each task's selected skill
         if len(who.fixed_skills) != runs:
-            raise ValueError(f"the checkpoint fine-tuned {len(who.fixed_skills)} tasks; evaluate it with --runs "
-                             f"{len(who.fixed_skills)}")
-        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes,
-                             skills=np.repeat(who.fixed_skills[:, None], episodes, 1), **kw)
+            raise ValueError(
+                f"the checkpoint fine-tuned {len(who.fixed_skills)} tasks; evaluate it with --runs "
+                f"{len(who.fixed_skills)}"
+            )
+        return run_lifetimes(
+            who.policy,
+            who.variables,
+            env,
+            rulesets,
+            k_roll,
+            runs,
+            episodes,
+            skills=np.repeat(who.fixed_skills[:, None], episodes, 1),
+            **kw,
+        )
     if not who.num_skills:
         return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, **kw)
     # DIAYN: 2 episodes per skill in a random order, then (if more episodes are asked) the best skill
@@ -220,27 +309,40 @@ def _run(who: Evaluated, env, rulesets, key, runs, episodes, env_chunk, progress
     best = best_skill(sched, first.returns, S)
     # the best-skill phase continues the same lifetime: the same reset keys, from episode `explore` on (the same
     # s0 with fixed s0; the continuing per-episode sequence otherwise); memory is per-episode for DIAYN anyway
-    rest = run_lifetimes(who.policy, who.variables, env, rulesets, jax.random.fold_in(k_roll, 1), runs,
-                         episodes - explore, skills=np.repeat(best[:, None], episodes - explore, 1),
-                         first_episode=explore, **kw)
+    rest = run_lifetimes(
+        who.policy,
+        who.variables,
+        env,
+        rulesets,
+        jax.random.fold_in(k_roll, 1),
+        runs,
+        episodes - explore,
+        skills=np.repeat(best[:, None], episodes - explore, 1),
+        first_episode=explore,
+        **kw,
+    )
     return concat_episodes(first, rest)
 
 
-def pretraining_curve(run_dir, results_dir, runs: int | None = None, episodes: int | None = None,
-                      progress: bool = False, log=print) -> list[Path]:
+def pretraining_curve(
+    run_dir, results_dir, runs: int | None = None, episodes: int | None = None, progress: bool = False, log=print
+) -> list[Path]:
     """Fig. 3c for a pre-training run (ULEE or DIAYN): the "pretrain" protocol at every kept checkpoint, each
     on its own fresh mu_eval set; one results file per checkpoint. Returns the written paths."""
     cfg = run_dirs.load_config(run_dir)
     if cfg.method not in config.PRETRAINING_METHODS:
-        raise ValueError(f"{run_dir} holds a {cfg.method!r} run; the pre-training curve is for methods "
-                         f"{list(config.PRETRAINING_METHODS)}")
+        raise ValueError(
+            f"{run_dir} holds a {cfg.method!r} run; the pre-training curve is for methods "
+            f"{list(config.PRETRAINING_METHODS)}"
+        )
     written = []
     for step in run_dirs.checkpoint_steps(run_dir):
         who = from_checkpoint(run_dir, step)
         t0 = time.perf_counter()
         df = evaluate("pretrain", who, runs=runs, episodes=episodes, progress=progress, log=log)
-        written.append(save(df, results_dir, who, "pretrain", time.perf_counter() - t0,
-                            dict(run_dir=str(run_dir), step=step)))
+        written.append(
+            save(df, results_dir, who, "pretrain", time.perf_counter() - t0, dict(run_dir=str(run_dir), step=step))
+        )
     return written
 
 
@@ -248,26 +350,49 @@ def _minigrid_env(name: str, horizon: str, s0: str = "per_episode") -> envs_lib.
     return envs_lib.LifetimeEnv.minigrid(name, horizon, s0)
 
 
-def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, config: dict | None = None,
-         with_step: bool | None = None):
+def save(
+    df,
+    results_dir,
+    who: Evaluated,
+    protocol: str,
+    wall_seconds: float,
+    config: dict | None = None,
+    with_step: bool | None = None,
+):
     """Write one evaluation under results_dir with the schema's file name; returns the path.
     with_step (default: protocols evaluated along training) adds the checkpoint's steps to the name."""
     i = who.ident
     if with_step is None:
         with_step = protocol in ("pretrain", "finetune", "meta_finetune")
-    name = results.file_name(protocol, i["method"], i["benchmark"], i["goal_mapping"], i["seed"], i["ablation"],
-                             i["train_steps"] if with_step else None)
-    return results.write(df[df.protocol == protocol], Path(results_dir) / name, code_version=io.code_version(),
-                         config=config or {}, wall_seconds=wall_seconds, runs=int(df.env_index.nunique()),
-                         episodes=int(df.episode.max()), s0=df.attrs.get("s0", "fixed"))
+    name = results.file_name(
+        protocol,
+        i["method"],
+        i["benchmark"],
+        i["goal_mapping"],
+        i["seed"],
+        i["ablation"],
+        i["train_steps"] if with_step else None,
+    )
+    return results.write(
+        df[df.protocol == protocol],
+        Path(results_dir) / name,
+        code_version=io.code_version(),
+        config=config or {},
+        wall_seconds=wall_seconds,
+        runs=int(df.env_index.nunique()),
+        episodes=int(df.episode.max()),
+        s0=df.attrs.get("s0", "fixed"),
+    )
 
 
 # ---- command line --------------------------------------------------------------------------------------------------
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.evaluate", description="Run an evaluation protocol of "
-                                 "the paper and write its results parquet (docs/results-schema.md).")
+    ap = argparse.ArgumentParser(
+        prog="python -m ulee_core.evaluate",
+        description="Run an evaluation protocol of the paper and write its results parquet (docs/results-schema.md).",
+    )
     ap.add_argument("protocol", choices=list(PROTOCOLS))
     who = ap.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
@@ -278,14 +403,23 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=None, help="episodes per environment (default: the protocol's)")
     ap.add_argument("--seed", type=int, default=0, help="training seed the evaluation belongs to (random policy)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="preset label (random policy)")
-    ap.add_argument("--split-seed", type=int, default=-1, help="(random policy) mu_eval split seed of the runs it "
-                    "pairs with (default: seed + 100); a checkpoint uses its own")
+    ap.add_argument(
+        "--split-seed",
+        type=int,
+        default=-1,
+        help="(random policy) mu_eval split seed of the runs it "
+        "pairs with (default: seed + 100); a checkpoint uses its own",
+    )
     ap.add_argument("--num-rulesets", type=int, default=None, help="benchmark size (default: the run's, or 1M)")
     ap.add_argument("--env-chunk", type=int, default=2048, help="environments per compiled chunk (memory bound)")
     ap.add_argument("--minigrid-envs", nargs="*", default=None, help="subset of MiniGrid environments")
     ap.add_argument("--minigrid-horizon", choices=list(envs_lib.MINIGRID_HORIZONS), default="default")
-    ap.add_argument("--minigrid-s0", choices=list(envs_lib.S0_MODES), default="per_episode",
-                    help="MiniGrid: a fresh s0 every episode (xminigrid's default, the paper) or one per lifetime")
+    ap.add_argument(
+        "--minigrid-s0",
+        choices=list(envs_lib.S0_MODES),
+        default="per_episode",
+        help="MiniGrid: a fresh s0 every episode (xminigrid's default, the paper) or one per lifetime",
+    )
     ap.add_argument("--out", required=True, help="output parquet file")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -298,12 +432,30 @@ def main(argv=None):
     else:
         who = from_checkpoint(args.checkpoint, args.step)
     t0 = time.perf_counter()
-    df = evaluate(args.protocol, who, args.benchmark, args.runs, args.episodes, args.env_chunk,
-                  not args.no_progress, args.num_rulesets, args.minigrid_envs, args.minigrid_horizon,
-                  minigrid_s0=args.minigrid_s0)
+    df = evaluate(
+        args.protocol,
+        who,
+        args.benchmark,
+        args.runs,
+        args.episodes,
+        args.env_chunk,
+        not args.no_progress,
+        args.num_rulesets,
+        args.minigrid_envs,
+        args.minigrid_horizon,
+        minigrid_s0=args.minigrid_s0,
+    )
     wall = time.perf_counter() - t0
-    results.write(df, args.out, code_version=io.code_version(), config=dict(vars(args)), wall_seconds=wall,
-                  runs=int(df.env_index.nunique()), episodes=int(df.episode.max()), s0=df.attrs["s0"])
+    results.write(
+        df,
+        args.out,
+        code_version=io.code_version(),
+        config=dict(vars(args)),
+        wall_seconds=wall,
+        runs=int(df.env_index.nunique()),
+        episodes=int(df.episode.max()),
+        s0=df.attrs["s0"],
+    )
     print(f"wrote {len(df):,} rows to {args.out} in {wall:.1f}s ({len(df) / wall:,.0f} episodes/s)")
 
 

@@ -24,14 +24,30 @@ from ulee_core.protocols import PROTOCOLS  # noqa: E402
 MAKE_HINT = "make reproduce PRESET=cpu"
 # colourblind palette, one fixed colour per method label (ulee_core.registry)
 COLORS = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
-FIGURES = ("fig2_exploration", "fig3a_adaptation", "fig3b_percentiles", "fig3c_pretraining", "fig4_finetuning",
-           "fig5_meta_finetuning")
+FIGURES = (
+    "fig2_exploration",
+    "fig3a_adaptation",
+    "fig3b_percentiles",
+    "fig3c_pretraining",
+    "fig4_finetuning",
+    "fig5_meta_finetuning",
+)
 
 
 def _style():
-    plt.rcParams.update({"figure.dpi": 100, "savefig.dpi": 110, "font.size": 9, "axes.titlesize": 9,
-                         "legend.fontsize": 7, "axes.spines.top": False, "axes.spines.right": False,
-                         "svg.hashsalt": "ulee", "path.simplify": False})
+    plt.rcParams.update(
+        {
+            "figure.dpi": 100,
+            "savefig.dpi": 110,
+            "font.size": 9,
+            "axes.titlesize": 9,
+            "legend.fontsize": 7,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "svg.hashsalt": "ulee",
+            "path.simplify": False,
+        }
+    )
 
 
 def label(method: str, goal_mapping: str, ablation: str = "") -> str:
@@ -53,8 +69,10 @@ def _provenance(df: pd.DataFrame) -> str:
     eps = int(df.episode.max())
     steps = int(df.train_steps.max())
     scale = " (CPU-scale results)" if "paper" not in presets else ""
-    return (f"preset {presets}{scale};\n{int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
-            f"up to {steps:,} training steps; seeds {sorted(df.seed.unique().tolist())}")
+    return (
+        f"preset {presets}{scale};\n{int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
+        f"up to {steps:,} training steps; seeds {sorted(df.seed.unique().tolist())}"
+    )
 
 
 def _missing(ax, what: str):
@@ -137,11 +155,17 @@ def fig3b_percentiles(root) -> plt.Figure:
         k = _last_k("adaptation", df)
         per_env = results.per_env_last_k(df, k, ["label", "seed"])
         qs = np.arange(0, 101, 5)
-        rows = [dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
-                for (lab, seed), g in per_env.groupby(["label", "seed"]) for q in qs]
+        rows = [
+            dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
+            for (lab, seed), g in per_env.groupby(["label", "seed"])
+            for q in qs
+        ]
         _curves(ax, pd.DataFrame(rows), "percentile", "ret")
-        ax.set(title=f"Return over the last {k} episodes by task percentile", xlabel="task percentile",
-               ylabel="mean return")
+        ax.set(
+            title=f"Return over the last {k} episodes by task percentile",
+            xlabel="task percentile",
+            ylabel="mean return",
+        )
 
     return _single_panel(df, "Fig. 3b", "the fast-adaptation protocol (Fig. 3b)", draw)
 
@@ -178,15 +202,19 @@ def fig5_meta_finetuning(root):
 TABLE_METHODS = ("Random", "DIAYN", "DIAYN (f_grid)", "ULEE", "ULEE (f_grid)")
 
 
-S0_CAPTION = {"per_episode": "a fresh s0 every episode (XLand-MiniGrid's default)",
-              "fixed": "s0 fixed per lifetime"}
+S0_CAPTION = {"per_episode": "a fresh s0 every episode (XLand-MiniGrid's default)", "fixed": "s0 fixed per lifetime"}
 
 
 def _minigrid_s0(root) -> str:
     """How the table's MiniGrid results drew s0, from the files' metadata (files written before the field
     existed kept s0 fixed)."""
-    modes = sorted({results.metadata(f).get("s0", "fixed") for f in sorted(Path(root).rglob("*.parquet"))
-             if f.parent.name == "minigrid"})
+    modes = sorted(
+        {
+            results.metadata(f).get("s0", "fixed")
+            for f in sorted(Path(root).rglob("*.parquet"))
+            if f.parent.name == "minigrid"
+        }
+    )
     return "s0: " + " / ".join(S0_CAPTION.get(m, m) for m in modes)
 
 
@@ -202,11 +230,19 @@ def minigrid_table(root) -> tuple[str, str]:
     stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
     envs = sorted(stats.eval_benchmark.unique())
-    md = [f"MiniGrid: mean return over the last {k} episodes; {_provenance(df).replace(chr(10), ' ')}; "
-          f"{_minigrid_s0(root)}", "",
-          "| environment | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    tex = [r"\begin{tabular}{l" + "c" * len(cols) + "}", r"\toprule",
-           "Environment & " + " & ".join(c.replace("_", r"\_") for c in cols) + r" \\", r"\midrule"]
+    md = [
+        f"MiniGrid: mean return over the last {k} episodes; {_provenance(df).replace(chr(10), ' ')}; "
+        f"{_minigrid_s0(root)}",
+        "",
+        "| environment | " + " | ".join(cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
+    tex = [
+        r"\begin{tabular}{l" + "c" * len(cols) + "}",
+        r"\toprule",
+        "Environment & " + " & ".join(c.replace("_", r"\_") for c in cols) + r" \\",
+        r"\midrule",
+    ]
     for env in envs:
         row = stats[stats.eval_benchmark == env].set_index("label")
         best = row["mean"].max()

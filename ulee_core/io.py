@@ -32,8 +32,9 @@ def write_parquet(df, path, metadata: dict | None = None) -> Path:
 
     table = pa.Table.from_pandas(df, preserve_index=False)
     if metadata:
-        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
-                                               b"ulee": json.dumps(metadata, default=str).encode()})
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), b"ulee": json.dumps(metadata, default=str).encode()}
+        )
     return atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
@@ -56,13 +57,21 @@ def code_version() -> str:
     """The commit of the code (short hash), with "-dirty" when tracked files other than outputs (results/,
     figures/) differ from it: rewriting a committed result must not mark the code that wrote it as modified."""
     try:
-        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
-                                        timeout=5).stdout.strip()
+        git = lambda *a: subprocess.run(
+            ["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=5
+        ).stdout.strip()
         head = git("rev-parse", "--short", "HEAD")
         if not head:
             return "unknown"
-        changed = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results",
-                      ":(top,exclude)figures")
+        changed = git(
+            "status",
+            "--porcelain",
+            "--untracked-files=no",
+            "--",
+            ":(top)",
+            ":(top,exclude)results",
+            ":(top,exclude)figures",
+        )
         return head + ("-dirty" if changed else "")
     except Exception:  # noqa: BLE001 - provenance only
         return "unknown"

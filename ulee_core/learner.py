@@ -108,9 +108,20 @@ class Updates(struct.PyTreeNode):
     aux: object  # the hooks' carried value
 
 
-def run_updates(learner: Learner, ts: AgentTrainState, carry: LifetimeCarry, key, num_updates: int,
-                env: envs_lib.LifetimeEnv, goals=None, reward_fn=None, observe=None, aux=None,
-                record_states: bool = False, skill_schedule=None) -> Updates:
+def run_updates(
+    learner: Learner,
+    ts: AgentTrainState,
+    carry: LifetimeCarry,
+    key,
+    num_updates: int,
+    env: envs_lib.LifetimeEnv,
+    goals=None,
+    reward_fn=None,
+    observe=None,
+    aux=None,
+    record_states: bool = False,
+    skill_schedule=None,
+) -> Updates:
     """num_updates x (collect steps_per_update steps, then one PPO update). Shared by every trainer.
 
     goals: (B, goal_dim) for self_goal environments; skill_schedule: (B, E) skill per episode (DIAYN).
@@ -124,9 +135,19 @@ def run_updates(learner: Learner, ts: AgentTrainState, carry: LifetimeCarry, key
     def body(c, k):
         ts, carry, aux = c
         k_col, k_upd = jax.random.split(k)
-        es, ag, tr = rollout.collect(policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k_col,
-                                     learner.steps_per_update, goals=goals, record_states=record_states,
-                                     skill_schedule=skill_schedule)
+        es, ag, tr = rollout.collect(
+            policy,
+            ts.variables,
+            env,
+            carry.rulesets,
+            carry.env,
+            carry.agent,
+            k_col,
+            learner.steps_per_update,
+            goals=goals,
+            record_states=record_states,
+            skill_schedule=skill_schedule,
+        )
         if reward_fn is None:
             rewards = tr.reward[..., None]
         else:
@@ -153,5 +174,10 @@ def run_updates(learner: Learner, ts: AgentTrainState, carry: LifetimeCarry, key
 
 def loss_metrics(infos: LossInfo) -> dict:
     """Mean PPO diagnostics over the updates of a batch."""
-    return dict(loss=infos.total.mean(), actor_loss=infos.actor.mean(), value_loss=infos.value.mean(),
-                entropy=infos.entropy.mean(), approx_kl=infos.approx_kl.mean())
+    return dict(
+        loss=infos.total.mean(),
+        actor_loss=infos.actor.mean(),
+        value_loss=infos.value.mean(),
+        entropy=infos.entropy.mean(),
+        approx_kl=infos.approx_kl.mean(),
+    )

@@ -113,8 +113,12 @@ def attention_mask(query_time, query_seg_start, key_time, memory_len: int):
     memory_len past steps (or is the query itself) and in the query's segment (episode or lifetime).
 
     Shapes broadcast: e.g. query (..., Q, 1) against keys (..., 1, K)."""
-    return (key_time <= query_time) & (key_time >= query_time - memory_len) & (key_time >= query_seg_start) & (
-        key_time >= 0)
+    return (
+        (key_time <= query_time)
+        & (key_time >= query_time - memory_len)
+        & (key_time >= query_seg_start)
+        & (key_time >= 0)
+    )
 
 
 def sinusoid(positions: jax.Array, dim: int) -> jax.Array:
@@ -151,13 +155,15 @@ class Conv(nn.Module):
         """x: (..., H, W, C) -> (..., H - kh + 1, W - kw + 1, features)."""
         kh, kw = self.kernel_size
         if self.padding not in ("VALID", "SAME") or (self.padding == "SAME" and (kh, kw) != (1, 1)):
-            raise ValueError(f"Conv.padding={self.padding!r} with kernel {self.kernel_size}; allowed values: "
-                             "'VALID', or 'SAME' for 1x1 kernels")
+            raise ValueError(
+                f"Conv.padding={self.padding!r} with kernel {self.kernel_size}; allowed values: "
+                "'VALID', or 'SAME' for 1x1 kernels"
+            )
         kernel = self.param("kernel", self.kernel_init, (kh, kw, x.shape[-1], self.features))
         bias = self.param("bias", self.bias_init, (self.features,))
         H, W = x.shape[-3] - kh + 1, x.shape[-2] - kw + 1
         # patch channels in the kernel's (i, j, c) row-major order
-        patches = jnp.concatenate([x[..., i:i + H, j:j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
+        patches = jnp.concatenate([x[..., i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
         return patches @ kernel.reshape(kh * kw * x.shape[-1], self.features) + bias
 
 
@@ -287,8 +293,10 @@ class ActorCritic(nn.Module):
         if cfg.skill_bias_scale > 0:
             # DIAYN's frozen per-skill logit bias lives in its own collection so it never receives gradients.
             self.skill_bias = self.variable(
-                "constants", "skill_bias",
-                lambda: orth(cfg.skill_bias_scale)(self.make_rng("params"), (cfg.num_skills, NUM_ACTIONS)))
+                "constants",
+                "skill_bias",
+                lambda: orth(cfg.skill_bias_scale)(self.make_rng("params"), (cfg.num_skills, NUM_ACTIONS)),
+            )
 
     # ---- heads -----------------------------------------------------------------------------------------
     def heads(self, h, skill=None):
@@ -396,8 +404,7 @@ def init_params(cfg: NetworkConfig, key: jax.Array):
 
 def empty_cache(cfg: NetworkConfig, num_envs: int) -> KVCache:
     shape = (num_envs, cfg.num_layers, cfg.memory_len, cfg.num_heads, cfg.head_dim)
-    return KVCache(keys=jnp.zeros(shape), values=jnp.zeros(shape),
-                   slot_time=jnp.full((cfg.memory_len,), -1, jnp.int32))
+    return KVCache(keys=jnp.zeros(shape), values=jnp.zeros(shape), slot_time=jnp.full((cfg.memory_len,), -1, jnp.int32))
 
 
 def count_params(tree) -> int:

@@ -59,21 +59,62 @@ class Plan:
 
 PLANS = {
     # seconds per task: the notebook tests and a smoke run of the whole pipeline
-    "tiny": Plan("tiny", "4rooms-small", (0,), 4 * 64 * 2, 4 * 64, 4,
-                 {"exploration": [8, 20], "adaptation": [8, 30], "minigrid": [4, 3], "pretrain": [8, 25],
-                  "finetune": [4, 30], "meta_finetune": [8, 25]}, ("Empty-8x8", "DoorKey-5x5")),
+    "tiny": Plan(
+        "tiny",
+        "4rooms-small",
+        (0,),
+        4 * 64 * 2,
+        4 * 64,
+        4,
+        {
+            "exploration": [8, 20],
+            "adaptation": [8, 30],
+            "minigrid": [4, 3],
+            "pretrain": [8, 25],
+            "finetune": [4, 30],
+            "meta_finetune": [8, 25],
+        },
+        ("Empty-8x8", "DoorKey-5x5"),
+    ),
     # every figure and the table at a reduced budget on a 2-core CPU (README states the measured time)
-    "cpu": Plan("cpu", "4rooms-small", (0,), 64 * 5120, 64 * 5120, 64,
-                {"exploration": [64, 20], "adaptation": [64, 30], "minigrid": [8, 6], "pretrain": [32, 25],
-                 "finetune": [64, 30], "meta_finetune": [32, 25]},
-                # DIAYN (f_grid)'s discriminator CNN over 32,768 full states per update took > 28 min for one
-                # batch on 2 cores (measured, interrupted): left to the paper preset; its table column says "–"
-                diayn_mappings=("f_counts",)),
+    "cpu": Plan(
+        "cpu",
+        "4rooms-small",
+        (0,),
+        64 * 5120,
+        64 * 5120,
+        64,
+        {
+            "exploration": [64, 20],
+            "adaptation": [64, 30],
+            "minigrid": [8, 6],
+            "pretrain": [32, 25],
+            "finetune": [64, 30],
+            "meta_finetune": [32, 25],
+        },
+        # DIAYN (f_grid)'s discriminator CNN over 32,768 full states per update took > 28 min for one
+        # batch on 2 cores (measured, interrupted): left to the paper preset; its table column says "–"
+        diayn_mappings=("f_counts",),
+    ),
     # the paper's configuration unchanged (one GPU)
-    "paper": Plan("paper", "4rooms-small", (0, 1, 2, 3), 0, 1_000_000_000, 2048,
-                  {"exploration": [16_384, 20], "adaptation": [16_384, 30], "minigrid": [2048, 30],
-                   "pretrain": [1024, 25], "finetune": [2048, 30], "meta_finetune": [1024, 25]},
-                  meta_steps=5_000_000_000, keep_every=10),
+    "paper": Plan(
+        "paper",
+        "4rooms-small",
+        (0, 1, 2, 3),
+        0,
+        1_000_000_000,
+        2048,
+        {
+            "exploration": [16_384, 20],
+            "adaptation": [16_384, 30],
+            "minigrid": [2048, 30],
+            "pretrain": [1024, 25],
+            "finetune": [2048, 30],
+            "meta_finetune": [1024, 25],
+        },
+        meta_steps=5_000_000_000,
+        keep_every=10,
+    ),
 }
 
 
@@ -84,44 +125,92 @@ def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int) 
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
-    common = dict(preset=plan.preset, benchmark=plan.benchmark, runs_dir=runs_dir, results_dir=results_dir,
-                  progress=False)
+    common = dict(
+        preset=plan.preset, benchmark=plan.benchmark, runs_dir=runs_dir, results_dir=results_dir, progress=False
+    )
     tasks: list[Task] = []
     mg = list(plan.minigrid_envs)
     for seed in plan.seeds:
         s = f"seed{seed}"
         pre = {}
         for method in ("ulee", "diayn"):
-            for mapping in (("f_counts", "f_grid") if method == "ulee" else plan.diayn_mappings):
+            for mapping in ("f_counts", "f_grid") if method == "ulee" else plan.diayn_mappings:
                 name = f"pretrain-{method}-{mapping}-{s}"
                 runs, eps = plan.sizes["pretrain"]
-                tasks.append(Task(name, "pretrain", dict(common, method=method, goal_mapping=mapping, seed=seed,
-                                                         total_steps=plan.pretrain_steps,
-                                                         keep_every=plan.keep_every,
-                                                         curve_runs=runs, curve_episodes=eps)))
+                tasks.append(
+                    Task(
+                        name,
+                        "pretrain",
+                        dict(
+                            common,
+                            method=method,
+                            goal_mapping=mapping,
+                            seed=seed,
+                            total_steps=plan.pretrain_steps,
+                            keep_every=plan.keep_every,
+                            curve_runs=runs,
+                            curve_episodes=eps,
+                        ),
+                    )
+                )
                 pre[(method, mapping)] = (name, run_dir_of(plan, runs_dir, method, mapping, seed))
-        ev = dict(results_dir=results_dir, benchmark=plan.benchmark, sizes=plan.sizes, minigrid_envs=mg,
-                  progress=False, seed=seed, preset=plan.preset)
-        tasks.append(Task(f"evaluate-random-{s}", "evaluate",
-                          dict(ev, checkpoint="random", protocols=["exploration", "adaptation", "minigrid"])))
+        ev = dict(
+            results_dir=results_dir,
+            benchmark=plan.benchmark,
+            sizes=plan.sizes,
+            minigrid_envs=mg,
+            progress=False,
+            seed=seed,
+            preset=plan.preset,
+        )
+        tasks.append(
+            Task(
+                f"evaluate-random-{s}",
+                "evaluate",
+                dict(ev, checkpoint="random", protocols=["exploration", "adaptation", "minigrid"]),
+            )
+        )
         for (method, mapping), (dep, rd) in pre.items():
-            tasks.append(Task(f"evaluate-{method}-{mapping}-{s}", "evaluate",
-                              dict(ev, checkpoint=rd, protocols=["exploration", "adaptation", "minigrid"]), (dep,)))
+            tasks.append(
+                Task(
+                    f"evaluate-{method}-{mapping}-{s}",
+                    "evaluate",
+                    dict(ev, checkpoint=rd, protocols=["exploration", "adaptation", "minigrid"]),
+                    (dep,),
+                )
+            )
         runs, eps = plan.sizes["finetune"]
-        ft = dict(common, kind="fixed", seed=seed, total_steps=plan.finetune_steps, keep_every=plan.keep_every,
-                  eval_runs=runs, eval_episodes=eps)
+        ft = dict(
+            common,
+            kind="fixed",
+            seed=seed,
+            total_steps=plan.finetune_steps,
+            keep_every=plan.keep_every,
+            eval_runs=runs,
+            eval_episodes=eps,
+        )
         for method, src in (("ppo", None), ("rnd", None), ("finetune_meta", "ulee"), ("finetune_diayn", "diayn")):
             dep, rd = pre[(src, "f_counts")] if src else (None, "")
-            tasks.append(Task(f"finetune-{method}-{s}", "finetune", dict(ft, method=method, init_from=rd),
-                              (dep,) if dep else ()))
+            tasks.append(
+                Task(f"finetune-{method}-{s}", "finetune", dict(ft, method=method, init_from=rd), (dep,) if dep else ())
+            )
         runs, eps = plan.sizes["meta_finetune"]
-        mf = dict(common, kind="meta", method="rl2", seed=seed, total_steps=plan.meta_steps or plan.finetune_steps,
-                  keep_every=plan.keep_every, eval_runs=runs, eval_episodes=eps)
+        mf = dict(
+            common,
+            kind="meta",
+            method="rl2",
+            seed=seed,
+            total_steps=plan.meta_steps or plan.finetune_steps,
+            keep_every=plan.keep_every,
+            eval_runs=runs,
+            eval_episodes=eps,
+        )
         dep, rd = pre[("ulee", "f_counts")]
         tasks.append(Task(f"meta-rl2-scratch-{s}", "finetune", dict(mf, init_from="")))
         tasks.append(Task(f"meta-rl2-ulee-{s}", "finetune", dict(mf, init_from=rd), (dep,)))
-    tasks.append(Task("figures", "figures", dict(results_dir=results_dir, figures_dir="figures"),
-                      tuple(t.name for t in tasks)))
+    tasks.append(
+        Task("figures", "figures", dict(results_dir=results_dir, figures_dir="figures"), tuple(t.name for t in tasks))
+    )
     return tasks
 
 
@@ -153,18 +242,40 @@ def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
     records.mkdir(parents=True, exist_ok=True)
     out = records / f"{task.name}.ipynb"
     t0 = time.perf_counter()
-    pm.execute_notebook(built / f"{task.notebook}.ipynb", out, parameters=task.params, kernel_name=KERNEL,
-                        cwd=str(cwd), progress_bar=False, log_output=False)
+    pm.execute_notebook(
+        built / f"{task.notebook}.ipynb",
+        out,
+        parameters=task.params,
+        kernel_name=KERNEL,
+        cwd=str(cwd),
+        progress_bar=False,
+        log_output=False,
+    )
     relativize_record(out, cwd)
-    marker = dict(task=task.name, notebook=task.notebook, params=task.params, seconds=time.perf_counter() - t0,
-                  record=str(out.resolve().relative_to(Path(cwd).resolve())) if out.resolve().is_relative_to(
-                      Path(cwd).resolve()) else out.name)
+    marker = dict(
+        task=task.name,
+        notebook=task.notebook,
+        params=task.params,
+        seconds=time.perf_counter() - t0,
+        record=str(out.resolve().relative_to(Path(cwd).resolve()))
+        if out.resolve().is_relative_to(Path(cwd).resolve())
+        else out.name,
+    )
     io.write_json(marker, records / f"{task.name}.done.json")
     return marker
 
 
-def run(preset: str = "cpu", jobs: int = 1, force: bool = False, only=None, dry_run: bool = False,
-        results_dir: str = "results", runs_dir: str = "runs", cwd: Path = ROOT, log=print) -> list[dict]:
+def run(
+    preset: str = "cpu",
+    jobs: int = 1,
+    force: bool = False,
+    only=None,
+    dry_run: bool = False,
+    results_dir: str = "results",
+    runs_dir: str = "runs",
+    cwd: Path = ROOT,
+    log=print,
+) -> list[dict]:
     """Execute the preset's plan; returns the markers of the tasks run now."""
     if preset not in PLANS:
         raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
@@ -185,8 +296,10 @@ def run(preset: str = "cpu", jobs: int = 1, force: bool = False, only=None, dry_
     built = Path(cwd) / results_dir / "records" / ".notebooks"
     for stem in sorted({t.notebook for t in pending}):
         build_notebook(stem, built)
-    env_defaults = {"JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "ulee-repro" / "jax"),
-                    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2"}
+    env_defaults = {
+        "JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "ulee-repro" / "jax"),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2",
+    }
     for k, v in env_defaults.items():  # kernels inherit the environment: one compile cache across notebooks
         os.environ.setdefault(k, v)
     names = {t.name for t in pending}
@@ -197,8 +310,11 @@ def run(preset: str = "cpu", jobs: int = 1, force: bool = False, only=None, dry_
     with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
         running: dict = {}
         while len(done) < len(pending):
-            ready = [t for t in pending if t.name not in done and t.name not in running
-                     and all(d not in names or d in done for d in t.after)]
+            ready = [
+                t
+                for t in pending
+                if t.name not in done and t.name not in running and all(d not in names or d in done for d in t.after)
+            ]
             for t in ready[: max(0, jobs - len(running))]:
                 running[t.name] = pool.submit(execute, t, records, built, Path(cwd))
             finished, _ = cf.wait(running.values(), return_when=cf.FIRST_COMPLETED)
@@ -212,9 +328,10 @@ def run(preset: str = "cpu", jobs: int = 1, force: bool = False, only=None, dry_
                     log(f"  {name}: {marker['seconds']:.0f}s")
     bar.close()
     total = time.perf_counter() - t_all
-    io.write_json(dict(preset=preset, tasks=len(markers), seconds=total,
-                       per_task={m["task"]: m["seconds"] for m in markers}),
-                  Path(cwd) / results_dir / "records" / preset / "last_run.json")
+    io.write_json(
+        dict(preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}),
+        Path(cwd) / results_dir / "records" / preset / "last_run.json",
+    )
     log(f"{preset}: ran {len(markers)} tasks in {total / 60:.1f} min")
     return markers
 

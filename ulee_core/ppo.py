@@ -77,15 +77,18 @@ class AgentTrainState(TrainState):
 def make_optimizer(cfg: PPOConfig):
     """One optimiser object per config: TrainStates built from equal configs then have equal pytree metadata,
     so a jitted function compiled for one run is reused by the next (tests, notebooks)."""
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                       optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr, eps=cfg.adam_eps))
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr, eps=cfg.adam_eps),
+    )
 
 
 def create_train_state(policy: Policy, variables, cfg: PPOConfig) -> AgentTrainState:
     # apply_fn is unused (the policy's methods are called explicitly); None keeps the metadata comparable
     # a strong int32 step, as it comes back from a checkpoint: fresh and resumed states then hit one compile
-    return AgentTrainState.create(apply_fn=None, params=variables["params"], tx=make_optimizer(cfg),
-                                  constants=variables.get("constants")).replace(step=jnp.zeros((), jnp.int32))
+    return AgentTrainState.create(
+        apply_fn=None, params=variables["params"], tx=make_optimizer(cfg), constants=variables.get("constants")
+    ).replace(step=jnp.zeros((), jnp.int32))
 
 
 def gae(rewards, values, dones, last_value, gamma: float, lam: float):
@@ -126,16 +129,24 @@ def ppo_loss(logits, values, actions, old_logp, old_values, advantages, targets,
     actor = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
     v_clipped = old_values + jnp.clip(values - old_values, -cfg.clip_eps, cfg.clip_eps)
     # one clipped loss per value head, summed (RND has two heads)
-    value = 0.5 * jnp.sum(jnp.mean(jnp.maximum((values - targets) ** 2, (v_clipped - targets) ** 2),
-                                   axis=tuple(range(values.ndim - 1))))
+    value = 0.5 * jnp.sum(
+        jnp.mean(jnp.maximum((values - targets) ** 2, (v_clipped - targets) ** 2), axis=tuple(range(values.ndim - 1)))
+    )
     entropy = jnp.mean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1))
     total = actor + cfg.vf_coef * value - cfg.ent_coef * entropy
-    return LossInfo(total=total, actor=actor, value=value, entropy=entropy,
-                    approx_kl=jnp.mean((ratio - 1) - log_ratio))
+    return LossInfo(total=total, actor=actor, value=value, entropy=entropy, approx_kl=jnp.mean((ratio - 1) - log_ratio))
 
 
-def update(policy: Policy, state: AgentTrainState, traj: Transition, window, advantages, targets,
-           cfg: PPOConfig, key: jax.Array):
+def update(
+    policy: Policy,
+    state: AgentTrainState,
+    traj: Transition,
+    window,
+    advantages,
+    targets,
+    cfg: PPOConfig,
+    key: jax.Array,
+):
     """PPO update on one window.
 
     traj: Transition (T, B); window: (B, M, L, E) per-layer inputs preceding the window;
@@ -144,28 +155,38 @@ def update(policy: Policy, state: AgentTrainState, traj: Transition, window, adv
     M = window.shape[1]
     ch = min(cfg.chunk_len, T)
     if T % ch or B % cfg.num_minibatches:
-        raise ValueError(f"window of {T} steps x {B} envs does not split into chunks of {ch} and "
-                         f"{cfg.num_minibatches} minibatches")
+        raise ValueError(
+            f"window of {T} steps x {B} envs does not split into chunks of {ch} and {cfg.num_minibatches} minibatches"
+        )
     n_chunks = T // ch
     full_mem = jnp.concatenate([window, jnp.swapaxes(traj.memory_out, 0, 1)], axis=1)  # (B, M+T, L, E)
     # memory of chunk c: the M steps before it
-    mem = jnp.stack([full_mem[:, c * ch: c * ch + M] for c in range(n_chunks)], axis=1)  # (B, nC, M, L, E)
+    mem = jnp.stack([full_mem[:, c * ch : c * ch + M] for c in range(n_chunks)], axis=1)  # (B, nC, M, L, E)
     times = jnp.broadcast_to(traj.times[:, None], (T, B))
-    data = dict(inputs=traj.inputs, action=traj.action, logp=traj.logp, value=traj.value, adv=advantages,
-                target=targets, times=times, seg=traj.seg_start)
+    data = dict(
+        inputs=traj.inputs,
+        action=traj.action,
+        logp=traj.logp,
+        value=traj.value,
+        adv=advantages,
+        target=targets,
+        times=times,
+        seg=traj.seg_start,
+    )
     data = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), data)  # env-major (B, T, ...)
     data["mem"] = mem
 
     def loss_fn(params, mb):
         n = mb["action"].shape[0]
-        flat = jax.tree.map(lambda x: x.reshape(n * n_chunks, ch, *x.shape[2:]), {k: v for k, v in mb.items()
-                                                                                 if k != "mem"})
+        flat = jax.tree.map(
+            lambda x: x.reshape(n * n_chunks, ch, *x.shape[2:]), {k: v for k, v in mb.items() if k != "mem"}
+        )
         memory = mb["mem"].reshape(n * n_chunks, *mb["mem"].shape[2:])
         variables = {"params": params, **({"constants": state.constants} if state.constants else {})}
-        logits, values = policy.model.apply(variables, flat["inputs"], memory, flat["times"], flat["seg"],
-                                            method=ActorCritic.sequence)
-        info = ppo_loss(logits, values, flat["action"], flat["logp"], flat["value"], flat["adv"],
-                        flat["target"], cfg)
+        logits, values = policy.model.apply(
+            variables, flat["inputs"], memory, flat["times"], flat["seg"], method=ActorCritic.sequence
+        )
+        info = ppo_loss(logits, values, flat["action"], flat["logp"], flat["value"], flat["adv"], flat["target"], cfg)
         return info.total, info
 
     def minibatch(state, mb):
@@ -174,8 +195,7 @@ def update(policy: Policy, state: AgentTrainState, traj: Transition, window, adv
 
     def epoch(state, k):
         perm = jax.random.permutation(k, B)
-        mbs = jax.tree.map(lambda x: x[perm].reshape(cfg.num_minibatches, B // cfg.num_minibatches,
-                                                     *x.shape[1:]), data)
+        mbs = jax.tree.map(lambda x: x[perm].reshape(cfg.num_minibatches, B // cfg.num_minibatches, *x.shape[1:]), data)
         return jax.lax.scan(minibatch, state, mbs)
 
     state, infos = jax.lax.scan(epoch, state, jax.random.split(key, cfg.update_epochs))

@@ -69,25 +69,67 @@ class Method:
 
 
 _RL2 = "ulee_core.methods.rl2"
-METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("rl2", "RL2", _RL2, "meta", "lifetime", 0.005, "#029e73", init_from=("ulee",)),
-    Method("ppo", "PPO", _RL2, "standard", "episodic", 0.005, "#cc78bc", fixed_tasks=True),
-    Method("rnd", "RND", "ulee_core.methods.rnd", "standard", "episodic", 0.005, "#ca9161", fixed_tasks=True,
-           num_critics=2),
-    Method("ulee", "ULEE", "ulee_core.methods.ulee", "meta", "lifetime", 0.005, "#0173b2", pretraining=True),
-    Method("diayn", "DIAYN", "ulee_core.methods.diayn", "skill", "episodic", 0.03, "#de8f05", steps_per_update=512,
-           pretraining=True),
-    Method("finetune_meta", "ULEE", _RL2, "meta", "lifetime", 0.005, "#0173b2", fixed_tasks=True,
-           init_from=("ulee", "rl2"), requires_init=True, results_as_source=True),
-    # the paper fine-tunes DIAYN with entropy 0.01
-    Method("finetune_diayn", "DIAYN", _RL2, "skill", "episodic", 0.01, "#de8f05", fixed_tasks=True,
-           init_from=("diayn",), requires_init=True, results_as_source=True),
-)}
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("rl2", "RL2", _RL2, "meta", "lifetime", 0.005, "#029e73", init_from=("ulee",)),
+        Method("ppo", "PPO", _RL2, "standard", "episodic", 0.005, "#cc78bc", fixed_tasks=True),
+        Method(
+            "rnd",
+            "RND",
+            "ulee_core.methods.rnd",
+            "standard",
+            "episodic",
+            0.005,
+            "#ca9161",
+            fixed_tasks=True,
+            num_critics=2,
+        ),
+        Method("ulee", "ULEE", "ulee_core.methods.ulee", "meta", "lifetime", 0.005, "#0173b2", pretraining=True),
+        Method(
+            "diayn",
+            "DIAYN",
+            "ulee_core.methods.diayn",
+            "skill",
+            "episodic",
+            0.03,
+            "#de8f05",
+            steps_per_update=512,
+            pretraining=True,
+        ),
+        Method(
+            "finetune_meta",
+            "ULEE",
+            _RL2,
+            "meta",
+            "lifetime",
+            0.005,
+            "#0173b2",
+            fixed_tasks=True,
+            init_from=("ulee", "rl2"),
+            requires_init=True,
+            results_as_source=True,
+        ),
+        # the paper fine-tunes DIAYN with entropy 0.01
+        Method(
+            "finetune_diayn",
+            "DIAYN",
+            _RL2,
+            "skill",
+            "episodic",
+            0.01,
+            "#de8f05",
+            fixed_tasks=True,
+            init_from=("diayn",),
+            requires_init=True,
+            results_as_source=True,
+        ),
+    )
+}
 
 # Method ids in results files: every method that is its own source, plus the random policy.
 RANDOM = Method("random", "Random", "", "standard", "episodic", 0.0, "#949494")
-RESULT_METHODS: dict[str, Method] = {"random": RANDOM, **{n: m for n, m in METHODS.items()
-                                                          if not m.results_as_source}}
+RESULT_METHODS: dict[str, Method] = {"random": RANDOM, **{n: m for n, m in METHODS.items() if not m.results_as_source}}
 VARIANT_COLOURS = {"ULEE (f_grid)": "#56b4e9", "DIAYN (f_grid)": "#ece133"}
 
 

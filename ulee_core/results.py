@@ -78,23 +78,36 @@ def frame(episodes, **ident) -> pd.DataFrame:
     N, E = ret.shape
     eb = ident["eval_benchmark"]  # one name, or one per environment (MiniGrid)
     eb = np.repeat(np.asarray(eb, object), E) if np.ndim(eb) else np.full(N * E, eb, object)
-    df = pd.DataFrame({
-        "method": ident["method"], "ablation": ident.get("ablation", ""), "benchmark": ident.get("benchmark", ""),
-        "goal_mapping": ident.get("goal_mapping", ""), "seed": np.int64(ident["seed"]),
-        "preset": ident["preset"], "train_steps": np.int64(ident.get("train_steps", 0)),
-        "protocol": ident["protocol"],
-        "eval_benchmark": eb,
-        "env_index": np.repeat(np.arange(N, dtype=np.int64), E),
-        "episode": np.tile(np.arange(1, E + 1, dtype=np.int64), N),
-        "return": ret.reshape(-1),
-        "success": np.asarray(get("success"), bool).reshape(-1),
-        "length": np.asarray(get("lengths"), np.int64).reshape(-1),
-    })
+    df = pd.DataFrame(
+        {
+            "method": ident["method"],
+            "ablation": ident.get("ablation", ""),
+            "benchmark": ident.get("benchmark", ""),
+            "goal_mapping": ident.get("goal_mapping", ""),
+            "seed": np.int64(ident["seed"]),
+            "preset": ident["preset"],
+            "train_steps": np.int64(ident.get("train_steps", 0)),
+            "protocol": ident["protocol"],
+            "eval_benchmark": eb,
+            "env_index": np.repeat(np.arange(N, dtype=np.int64), E),
+            "episode": np.tile(np.arange(1, E + 1, dtype=np.int64), N),
+            "return": ret.reshape(-1),
+            "success": np.asarray(get("success"), bool).reshape(-1),
+            "length": np.asarray(get("lengths"), np.int64).reshape(-1),
+        }
+    )
     return validate(df, "new results")
 
 
-def file_name(protocol: str, method: str, benchmark: str, goal_mapping: str, seed: int, ablation: str = "",
-              train_steps: int | None = None) -> str:
+def file_name(
+    protocol: str,
+    method: str,
+    benchmark: str,
+    goal_mapping: str,
+    seed: int,
+    ablation: str = "",
+    train_steps: int | None = None,
+) -> str:
     """results/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>_seed<seed>[_step<steps>].parquet"""
     name = method + (f"-{ablation}" if ablation else "")
     parts = [name, benchmark or "none", goal_mapping or "none", f"seed{seed}"]
@@ -103,12 +116,16 @@ def file_name(protocol: str, method: str, benchmark: str, goal_mapping: str, see
     return f"{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
 
 
-def write(df: pd.DataFrame, path, *, code_version: str, config: dict | None, wall_seconds: float,
-          **extra) -> Path:
+def write(df: pd.DataFrame, path, *, code_version: str, config: dict | None, wall_seconds: float, **extra) -> Path:
     """Validate and write atomically, with provenance metadata (code version, config, wall time, budget)."""
     validate(df, str(path))
-    meta = dict(code_version=code_version, config=config or {}, wall_seconds=float(wall_seconds),
-                created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra)
+    meta = dict(
+        code_version=code_version,
+        config=config or {},
+        wall_seconds=float(wall_seconds),
+        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **extra,
+    )
     return io.write_parquet(df.reset_index(drop=True), path, metadata=meta)
 
 

@@ -126,8 +126,9 @@ def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=N
     if pos_table is None:
         pos_table = policy.model.apply(variables, method=ActorCritic.position_table)
     seg = _segment(policy, agent)
-    logits, values, memory, k, v = policy.model.apply(variables, policy_input(env_state, agent), agent.cache,
-                                                      pos_table, agent.t, seg, method=ActorCritic.step)
+    logits, values, memory, k, v = policy.model.apply(
+        variables, policy_input(env_state, agent), agent.cache, pos_table, agent.t, seg, method=ActorCritic.step
+    )
     return StepOutput(logits=logits, values=values, memory=memory, new_keys=k, new_values=v, seg_start=seg)
 
 
@@ -231,9 +232,11 @@ def refresh_cache(policy: Policy, variables, agent: AgentState, window: jax.Arra
     M = window.shape[1]
     times = agent.t - M + jnp.arange(M)  # (M,) lifetime step of each window entry
     slots = times % M
-    cache = KVCache(keys=agent.cache.keys.at[:, :, slots].set(keys),
-                    values=agent.cache.values.at[:, :, slots].set(values),
-                    slot_time=agent.cache.slot_time.at[slots].set(jnp.where(times >= 0, times, -1)))
+    cache = KVCache(
+        keys=agent.cache.keys.at[:, :, slots].set(keys),
+        values=agent.cache.values.at[:, :, slots].set(values),
+        slot_time=agent.cache.slot_time.at[slots].set(jnp.where(times >= 0, times, -1)),
+    )
     return agent.replace(cache=cache)
 
 

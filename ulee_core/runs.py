@@ -35,8 +35,9 @@ def manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
     """The last two checkpoints, plus every `keep_every`-th batch for evaluation points (Fig. 3c, 4, 5)."""
     return ocp.CheckpointManager(
         (Path(out) / "checkpoints").absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, keep_period=keep_every or None, create=True,
-                                             enable_async_checkpointing=False),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=2, keep_period=keep_every or None, create=True, enable_async_checkpointing=False
+        ),
     )
 
 
@@ -65,8 +66,9 @@ class Checkpoint:
 
 def abstract_state(cfg: TrainConfig, train_bench, eval_bench):
     """The shapes of a method's state (its pure init under jax.eval_shape): the restore target of checkpoints."""
-    init = lambda: registry.implementation(cfg.method).init_state(cfg, train_bench, eval_bench,
-                                                                  jax.random.key(cfg.seed))
+    init = lambda: registry.implementation(cfg.method).init_state(
+        cfg, train_bench, eval_bench, jax.random.key(cfg.seed)
+    )
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.eval_shape(init))
 
 
@@ -93,19 +95,24 @@ def pretrained_variables(cfg: TrainConfig):
     src_cfg = src.config
     allowed = registry.method(cfg.method).init_from
     if src_cfg.method not in allowed:
-        raise ValueError(f"init_from={cfg.init_from!r} holds a {src_cfg.method!r} run; method {cfg.method!r} "
-                         f"starts from one of {list(allowed)}")
+        raise ValueError(
+            f"init_from={cfg.init_from!r} holds a {src_cfg.method!r} run; method {cfg.method!r} "
+            f"starts from one of {list(allowed)}"
+        )
     split = lambda c: (envs_lib.benchmark_spec(c.benchmark).benchmark, c.num_rulesets, c.resolved_split_seed)
     if split(src_cfg) != split(cfg):
         # fine-tuning tasks come from mu_eval: another split could hold tasks the policy pre-trained on
         (src_rs, src_n, src_seed), (rs, n, seed) = split(src_cfg), split(cfg)
-        raise ValueError(f"init_from={cfg.init_from!r} was split with split seed {src_seed} ({src_rs}, {src_n:,} "
-                         f"rulesets); this run uses split seed {seed} ({rs}, {n:,} rulesets): set "
-                         f"split_seed={src_seed} (and the same ruleset benchmark) so that mu_eval holds no task "
-                         f"of the pre-training run's mu_train")
+        raise ValueError(
+            f"init_from={cfg.init_from!r} was split with split seed {src_seed} ({src_rs}, {src_n:,} "
+            f"rulesets); this run uses split seed {seed} ({rs}, {n:,} rulesets): set "
+            f"split_seed={src_seed} (and the same ruleset benchmark) so that mu_eval holds no task "
+            f"of the pre-training run's mu_train"
+        )
     if src_cfg.network != cfg.network:
-        diff = [f for f in dataclasses.asdict(cfg.network)
-                if getattr(src_cfg.network, f) != getattr(cfg.network, f)]
-        raise ValueError(f"init_from={cfg.init_from!r}: network fields {diff} differ from this config's; use the "
-                         f"pre-training run's preset")
+        diff = [f for f in dataclasses.asdict(cfg.network) if getattr(src_cfg.network, f) != getattr(cfg.network, f)]
+        raise ValueError(
+            f"init_from={cfg.init_from!r}: network fields {diff} differ from this config's; use the "
+            f"pre-training run's preset"
+        )
     return src.state.policy.variables

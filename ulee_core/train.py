@@ -19,10 +19,19 @@ def parse(argv=None):
     ap.add_argument("--benchmark", default=None, help="one of " + ", ".join(sorted(config_lib.BENCHMARKS)))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="run directory (checkpoints, metrics.parquet)")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a config field, e.g. --set total_steps=1e6 --set ppo.lr=1e-4")
-    ap.add_argument("--keep-every", type=int, default=0,
-                    help="also keep the checkpoint of every N-th batch (evaluation points); 0 keeps the last two")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field, e.g. --set total_steps=1e6 --set ppo.lr=1e-4",
+    )
+    ap.add_argument(
+        "--keep-every",
+        type=int,
+        default=0,
+        help="also keep the checkpoint of every N-th batch (evaluation points); 0 keeps the last two",
+    )
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -47,8 +56,10 @@ def main(argv=None) -> int:
     metrics = driver.train(cfg, args.out, progress=not args.no_progress, keep_every=args.keep_every)
     if len(metrics):
         last = metrics.iloc[-1]
-        print(f"{cfg.method} {cfg.preset} seed={cfg.seed}: batch {int(last.batch)}/{cfg.num_batches}, "
-              f"train_steps={int(last.train_steps):,}, episode_return={last.episode_return:.3f}")
+        print(
+            f"{cfg.method} {cfg.preset} seed={cfg.seed}: batch {int(last.batch)}/{cfg.num_batches}, "
+            f"train_steps={int(last.train_steps):,}, episode_return={last.episode_return:.3f}"
+        )
     return 0
 
 

@@ -42,8 +42,13 @@ class Discriminator(nn.Module):
             H, W = grid.shape[1:3]
             plane = (jax.nn.one_hot(pos[:, 0], H)[:, :, None] * jax.nn.one_hot(pos[:, 1], W)[:, None, :])[..., None]
             h = jnp.concatenate([plane, networks.TileEmbedding(self.embed_dim)(grid)], axis=-1)
-            for feat, k, pad in ((64, 1, "SAME"), (32, 2, "VALID"), (32, 2, "VALID"), (64, 2, "VALID"),
-                                 (16, 1, "SAME")):
+            for feat, k, pad in (
+                (64, 1, "SAME"),
+                (32, 2, "VALID"),
+                (32, 2, "VALID"),
+                (64, 2, "VALID"),
+                (16, 1, "SAME"),
+            ):
                 h = nn.relu(networks.Conv(feat, (k, k), padding=pad)(h))
             h = jnp.concatenate([h.reshape(h.shape[0], -1), pos.astype(jnp.float32)], axis=-1)
         for _ in range(2):
@@ -81,7 +86,8 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key, pretrained=None) 
     size = int(learner_lib.env_of(cfg).params.height)
     params = discriminator_of(cfg).init(k_d, jnp.zeros((1, size, size, 2), jnp.uint8), jnp.zeros((1, 2), jnp.int32))
     disc = TrainState.create(apply_fn=None, params=params["params"], tx=optim.adam(cfg.diayn.discriminator_lr)).replace(
-        step=jnp.zeros((), jnp.int32))
+        step=jnp.zeros((), jnp.int32)
+    )
     return DIAYNState(policy=pi, discriminator=disc, rng=jax.random.key_data(k_run), batch=jnp.zeros((), jnp.int32))
 
 
@@ -116,38 +122,61 @@ def make_batch_fn(cfg: TrainConfig):
 
     def rewards(aux: DiscCarry, tr: rollout.Transition, _):
         T, B = tr.action.shape
-        logits = model.apply({"params": aux.disc.params}, tr.grid.reshape(T * B, *tr.grid.shape[2:]),
-                             tr.agent_pos.reshape(T * B, 2))
+        logits = model.apply(
+            {"params": aux.disc.params}, tr.grid.reshape(T * B, *tr.grid.shape[2:]), tr.agent_pos.reshape(T * B, 2)
+        )
         return aux, skill_reward(logits, tr.inputs.skill.reshape(-1), scale).reshape(T, B, 1)
 
     def observe(aux: DiscCarry, tr: rollout.Transition, _):
         T, B = tr.action.shape
         key, k = jax.random.split(aux.key)
-        disc, loss = train_discriminator(cfg, aux.disc, tr.grid.reshape(T * B, *tr.grid.shape[2:]),
-                                         tr.agent_pos.reshape(T * B, 2), tr.inputs.skill.reshape(-1), k)
+        disc, loss = train_discriminator(
+            cfg,
+            aux.disc,
+            tr.grid.reshape(T * B, *tr.grid.shape[2:]),
+            tr.agent_pos.reshape(T * B, 2),
+            tr.inputs.skill.reshape(-1),
+            k,
+        )
         return DiscCarry(disc=disc, key=key, loss=aux.loss + loss)
 
     def one_batch(state: DIAYNState, train_bench):
         key = jax.random.wrap_key_data(state.rng)
         key, k_rs, k_reset, k_skill, k_upd, k_disc = jax.random.split(key, 6)
         env = learner_lib.env_of(cfg, "no_goal")
-        batch = EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
-                         reset_keys=jax.random.split(k_reset, cfg.num_envs))
+        batch = EnvBatch(
+            rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
+            reset_keys=jax.random.split(k_reset, cfg.num_envs),
+        )
         carry = learner_lib.new_lifetimes(cfg.network, env, batch)
         # a uniform skill per episode: drawn up front, followed by collect at every episode start
         sched = jax.random.randint(k_skill, (cfg.num_envs, episodes), 0, cfg.diayn.num_skills)
         carry = carry.replace(agent=carry.agent.replace(skill=sched[:, 0]))
         aux = DiscCarry(disc=state.discriminator, key=k_disc, loss=jnp.zeros(()))
         out = learner_lib.run_updates(
-            learner_lib.learner_of(cfg), state.policy, carry, k_upd, cfg.updates_per_batch, env, reward_fn=rewards,
-            observe=observe, aux=aux, record_states=True, skill_schedule=sched)
+            learner_lib.learner_of(cfg),
+            state.policy,
+            carry,
+            k_upd,
+            cfg.updates_per_batch,
+            env,
+            reward_fn=rewards,
+            observe=observe,
+            aux=aux,
+            record_states=True,
+            skill_schedule=sched,
+        )
         steps = cfg.updates_per_batch * cfg.steps_per_update * cfg.num_envs
-        metrics = dict(**learner_lib.loss_metrics(out.infos), skill_reward=out.stats.reward / steps,
-                       discriminator_loss=out.aux.loss / cfg.updates_per_batch,
-                       episodes_per_env=out.stats.episodes / cfg.num_envs,
-                       episode_return=out.stats.reward / jnp.maximum(out.stats.episodes, 1))
-        new = DIAYNState(policy=out.state, discriminator=out.aux.disc, rng=jax.random.key_data(key),
-                         batch=state.batch + 1)
+        metrics = dict(
+            **learner_lib.loss_metrics(out.infos),
+            skill_reward=out.stats.reward / steps,
+            discriminator_loss=out.aux.loss / cfg.updates_per_batch,
+            episodes_per_env=out.stats.episodes / cfg.num_envs,
+            episode_return=out.stats.reward / jnp.maximum(out.stats.episodes, 1),
+        )
+        new = DIAYNState(
+            policy=out.state, discriminator=out.aux.disc, rng=jax.random.key_data(key), batch=state.batch + 1
+        )
         return new, metrics
 
     def chunk(state, train_bench):

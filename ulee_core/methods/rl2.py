@@ -46,8 +46,9 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
     ts = ppo.create_train_state(policy, variables, cfg.ppo)
     carry = learner_lib.fixed_tasks(cfg, eval_bench) if cfg.fixed_task_run else None
     aux = aux_init(cfg, k_aux) if aux_init is not None else None
-    return TrainerState(policy=ts, rng=jax.random.key_data(k_run), batch=jnp.asarray(0, jnp.int32), carry=carry,
-                        aux=aux)
+    return TrainerState(
+        policy=ts, rng=jax.random.key_data(k_run), batch=jnp.asarray(0, jnp.int32), carry=carry, aux=aux
+    )
 
 
 def prepare(cfg: TrainConfig, state: TrainerState, eval_bench, key: jax.Array) -> TrainerState:
@@ -65,8 +66,17 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
     S, k = cfg.network.num_skills, cfg.diayn.skill_episodes
     B = cfg.batch_envs
     sched = np.repeat(np.arange(S), k)[None].repeat(B, 0)  # each skill k times in a row
-    ep = episodes.run_lifetimes(learner_lib.policy_of(cfg), ts.variables, learner_lib.env_of(cfg), carry.rulesets,
-                                key, B, S * k, skills=sched, initial=carry.env)
+    ep = episodes.run_lifetimes(
+        learner_lib.policy_of(cfg),
+        ts.variables,
+        learner_lib.env_of(cfg),
+        carry.rulesets,
+        key,
+        B,
+        S * k,
+        skills=sched,
+        initial=carry.env,
+    )
     return jnp.asarray(episodes.best_skill(sched, ep.returns, S), jnp.int32)
 
 
@@ -80,19 +90,36 @@ def make_batch_fn(cfg: TrainConfig, learner: learner_lib.Learner | None = None, 
         key, k_rs, k_reset, k_upd = jax.random.split(key, 4)
         carry = state.carry
         if not cfg.fixed_task_run:
-            batch = EnvBatch(rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
-                             reset_keys=jax.random.split(k_reset, cfg.num_envs))
+            batch = EnvBatch(
+                rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
+                reset_keys=jax.random.split(k_reset, cfg.num_envs),
+            )
             carry = learner_lib.new_lifetimes(cfg.network, learner_lib.env_of(cfg), batch)
-        out = learner_lib.run_updates(learner, state.policy, carry, k_upd, cfg.updates_per_batch,
-                                      learner_lib.env_of(cfg), reward_fn=reward_fn, observe=observe, aux=state.aux)
+        out = learner_lib.run_updates(
+            learner,
+            state.policy,
+            carry,
+            k_upd,
+            cfg.updates_per_batch,
+            learner_lib.env_of(cfg),
+            reward_fn=reward_fn,
+            observe=observe,
+            aux=state.aux,
+        )
         episodes_ = jnp.maximum(out.stats.episodes, 1)
         metrics = dict(
             **learner_lib.loss_metrics(out.infos),
-            episode_return=out.stats.reward / episodes_, success_rate=out.stats.successes / episodes_,
+            episode_return=out.stats.reward / episodes_,
+            success_rate=out.stats.successes / episodes_,
             episodes_per_env=out.stats.episodes / cfg.batch_envs,
         )
-        new = TrainerState(policy=out.state, rng=jax.random.key_data(key), batch=state.batch + 1,
-                           carry=out.carry if cfg.fixed_task_run else None, aux=out.aux)
+        new = TrainerState(
+            policy=out.state,
+            rng=jax.random.key_data(key),
+            batch=state.batch + 1,
+            carry=out.carry if cfg.fixed_task_run else None,
+            aux=out.aux,
+        )
         return new, metrics
 
     def chunk(state, train_bench):

@@ -64,7 +64,7 @@ def update_rms(rms: RunningMeanStd, x: jax.Array) -> RunningMeanStd:
     b_mean, b_var, b_count = x.mean(), x.var(), x.size
     delta = b_mean - rms.mean
     total = rms.count + b_count
-    m2 = rms.var * rms.count + b_var * b_count + delta ** 2 * rms.count * b_count / total
+    m2 = rms.var * rms.count + b_var * b_count + delta**2 * rms.count * b_count / total
     return RunningMeanStd(mean=rms.mean + delta * b_count / total, var=m2 / total, count=total)
 
 
@@ -86,8 +86,13 @@ def init_rnd(cfg: TrainConfig, key, num_envs: int) -> RNDCarry:
     k_t, k_p, k_run = jax.random.split(key, 3)
     net, dummy = network_of(cfg), jnp.zeros((1, 5, 5, 2), jnp.uint8)
     pred = TrainState.create(apply_fn=None, params=net.init(k_p, dummy)["params"], tx=optim.adam(cfg.rnd.predictor_lr))
-    return RNDCarry(predictor=pred.replace(step=jnp.zeros((), jnp.int32)), target_params=net.init(k_t, dummy)["params"],
-                    returns=jnp.zeros(num_envs), rms=init_rms(), key=jax.random.key_data(k_run))
+    return RNDCarry(
+        predictor=pred.replace(step=jnp.zeros((), jnp.int32)),
+        target_params=net.init(k_t, dummy)["params"],
+        returns=jnp.zeros(num_envs),
+        rms=init_rms(),
+        key=jax.random.key_data(k_run),
+    )
 
 
 def novelty(cfg: TrainConfig, pred_params, target_params, obs: jax.Array) -> jax.Array:
@@ -130,8 +135,13 @@ def train_predictor(cfg: TrainConfig, rnd: RNDCarry, obs: jax.Array) -> RNDCarry
 
 
 def learner_of(cfg: TrainConfig) -> learner_lib.Learner:
-    return learner_lib.Learner(learner_lib.policy_of(cfg), cfg.ppo, cfg.steps_per_update,
-                               critic_episodic=(True, False), critic_coefs=(cfg.rnd.ext_coef, cfg.rnd.int_coef))
+    return learner_lib.Learner(
+        learner_lib.policy_of(cfg),
+        cfg.ppo,
+        cfg.steps_per_update,
+        critic_episodic=(True, False),
+        critic_coefs=(cfg.rnd.ext_coef, cfg.rnd.int_coef),
+    )
 
 
 def make_hooks(cfg: TrainConfig):
@@ -156,11 +166,11 @@ def make_hooks(cfg: TrainConfig):
 
 def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretrained=None) -> rl2.TrainerState:
     """PPO from scratch on the fixed tasks, plus RND's target, predictor and normaliser (`aux`)."""
-    return rl2.init_state(cfg, train_bench, eval_bench, key, pretrained,
-                          aux_init=lambda c, k: init_rnd(c, k, c.batch_envs))
+    return rl2.init_state(
+        cfg, train_bench, eval_bench, key, pretrained, aux_init=lambda c, k: init_rnd(c, k, c.batch_envs)
+    )
 
 
 def make_batch_fn(cfg: TrainConfig):
     reward_fn, observe = make_hooks(cfg)
     return rl2.make_batch_fn(cfg, learner_of(cfg), reward_fn, observe)
-

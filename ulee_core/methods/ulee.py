@@ -64,8 +64,11 @@ def pretrained_learner(cfg: TrainConfig) -> learner_lib.Learner:
 
 def search_learner(cfg: TrainConfig) -> learner_lib.Learner:
     # one update = one full episode from a reset (256 steps), GAE cut at the truncation
-    return learner_lib.Learner(rollout.Policy(search_network(cfg), "episodic"),
-                            dataclasses.replace(cfg.ppo, ent_coef=cfg.ulee.search_ent_coef), cfg.episode_steps)
+    return learner_lib.Learner(
+        rollout.Policy(search_network(cfg), "episodic"),
+        dataclasses.replace(cfg.ppo, ent_coef=cfg.ulee.search_ent_coef),
+        cfg.episode_steps,
+    )
 
 
 def predictor_model(cfg: TrainConfig) -> dp_lib.DifficultyPredictor:
@@ -121,9 +124,18 @@ def search_goals(cfg: TrainConfig, goal_search: AgentTrainState | None, envs: En
     learner = search_learner(cfg)
     start = learner_lib.new_lifetimes(learner.policy.net, env, envs)
     policy, variables = (None, None) if goal_search is None else (learner.policy, goal_search.variables)
-    _, _, tr = rollout.collect(policy, variables, env, envs.rulesets, start.env, start.agent, key,
-                               cfg.ulee.search_episodes * cfg.episode_steps, record_states=True,
-                               record_memory=False)
+    _, _, tr = rollout.collect(
+        policy,
+        variables,
+        env,
+        envs.rulesets,
+        start.env,
+        start.agent,
+        key,
+        cfg.ulee.search_episodes * cfg.episode_steps,
+        record_states=True,
+        record_memory=False,
+    )
     return curriculum.subsample_candidates(tr.grid, tr.agent_pos, cfg.ulee.subsample)
 
 
@@ -153,8 +165,9 @@ def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, go
     carry = learner_lib.new_lifetimes(cfg.network, env, envs)
     ring = curriculum.empty_ring(cfg.num_envs, cfg.ulee.success_episodes)
     observe = lambda r, tr, _: curriculum.record_episodes(r, tr.done, tr.success)
-    return learner_lib.run_updates(learner, policy, carry, key, cfg.updates_per_batch, env, goals=goals,
-                                   observe=observe, aux=ring)
+    return learner_lib.run_updates(
+        learner, policy, carry, key, cfg.updates_per_batch, env, goals=goals, observe=observe, aux=ring
+    )
 
 
 def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
@@ -165,18 +178,36 @@ def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: E
     tile = lambda x: jnp.concatenate([x] * K, axis=0)  # (K * B, ...), copy j of env i at j * B + i
     rulesets, keys, g = jax.tree.map(tile, envs.rulesets), tile(envs.reset_keys), tile(goals)
     start = learner_lib.new_lifetimes(cfg.network, env, EnvBatch(rulesets=rulesets, reset_keys=keys))
-    _, _, tr = rollout.collect(pretrained_learner(cfg).policy, policy.variables, env, rulesets, start.env,
-                               start.agent, key, cfg.episode_steps, goals=g, record_memory=False)
+    _, _, tr = rollout.collect(
+        pretrained_learner(cfg).policy,
+        policy.variables,
+        env,
+        rulesets,
+        start.env,
+        start.agent,
+        key,
+        cfg.episode_steps,
+        goals=g,
+        record_memory=False,
+    )
     succ = curriculum.first_episode_success(tr.done, tr.success).reshape(K, B)
     return 1.0 - succ.mean(axis=0)
 
 
-def train_difficulty_predictor(cfg: TrainConfig, predictor: TrainState, buffer: GoalBuffer, xi: FullState,
-                               goal_states: FullState, d_tilde: jax.Array, key):
+def train_difficulty_predictor(
+    cfg: TrainConfig,
+    predictor: TrainState,
+    buffer: GoalBuffer,
+    xi: FullState,
+    goal_states: FullState,
+    d_tilde: jax.Array,
+    key,
+):
     """Push this batch's triples into B_g and fit Eq. 5. Returns (predictor, buffer, mean loss)."""
     buffer = dp_lib.push(buffer, xi, goal_states, d_tilde)
-    predictor, loss = dp_lib.train(predictor_model(cfg), predictor, buffer, key, cfg.ulee.predictor_epochs,
-                                   cfg.ulee.predictor_minibatch)
+    predictor, loss = dp_lib.train(
+        predictor_model(cfg), predictor, buffer, key, cfg.ulee.predictor_epochs, cfg.ulee.predictor_minibatch
+    )
     return predictor, buffer, loss
 
 
@@ -186,16 +217,18 @@ def search_rewards(cfg: TrainConfig, predictor: TrainState, xi: FullState, tr: r
     return cfg.ulee.search_reward_scale * predict_difficulties(cfg, predictor, xi, states).T
 
 
-def train_goal_search(cfg: TrainConfig, goal_search: AgentTrainState, predictor: TrainState, envs: EnvBatch,
-                      xi: FullState, key):
+def train_goal_search(
+    cfg: TrainConfig, goal_search: AgentTrainState, predictor: TrainState, envs: EnvBatch, xi: FullState, key
+):
     """search_updates episodic PPO updates of pi_gs, each transition rewarded with
     scale * d_hat(f(s_t), xi_M) of its pre-action state (Eq. 3). Returns learner.Updates."""
     env = learner_lib.env_of(cfg, "no_goal")
     learner = search_learner(cfg)
     carry = learner_lib.new_lifetimes(learner.policy.net, env, envs)
     reward_fn = lambda aux, tr, _: (aux, search_rewards(cfg, predictor, xi, tr)[..., None])
-    return learner_lib.run_updates(learner, goal_search, carry, key, cfg.ulee.search_updates, env,
-                                   reward_fn=reward_fn, record_states=True)
+    return learner_lib.run_updates(
+        learner, goal_search, carry, key, cfg.ulee.search_updates, env, reward_fn=reward_fn, record_states=True
+    )
 
 
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
@@ -255,16 +288,21 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     # held-out check: predictions made before the predictor saw these goals, against the best constant
     d_hat_goal = jnp.take_along_axis(d_hat, idx[:, None], axis=1)[:, 0]
     prior_mean = jnp.sum(state.buffer.target * (jnp.arange(state.buffer.target.shape[0]) < state.buffer.size)) / (
-        jnp.maximum(state.buffer.size, 1))
-    predictor, buffer, dp_loss = train_difficulty_predictor(cfg, state.predictor, state.buffer, xi, goal_states,
-                                                            d_tilde, k_dp)
+        jnp.maximum(state.buffer.size, 1)
+    )
+    predictor, buffer, dp_loss = train_difficulty_predictor(
+        cfg, state.predictor, state.buffer, xi, goal_states, d_tilde, k_dp
+    )
 
     goal_search, gs_metrics = state.goal_search, {}
     if goal_search is not None:
         gs = train_goal_search(cfg, goal_search, predictor, envs, xi, k_gs)
         goal_search = gs.state
-        gs_metrics = dict(search_reward=gs.stats.reward / (u.search_updates * cfg.episode_steps * cfg.num_envs),
-                          search_loss=gs.infos.total.mean(), search_entropy=gs.infos.entropy.mean())
+        gs_metrics = dict(
+            search_reward=gs.stats.reward / (u.search_updates * cfg.episode_steps * cfg.num_envs),
+            search_loss=gs.infos.total.mean(),
+            search_entropy=gs.infos.entropy.mean(),
+        )
 
     episodes = jnp.maximum(stats.episodes, 1)
     in_range = curriculum.valid_candidates(u, d_tilde)  # (B,) goals with LB <= d_tilde <= UB
@@ -285,8 +323,14 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         dp_prior_constant_mse=jnp.mean((prior_mean - d_tilde) ** 2),
         **gs_metrics,
     )
-    new = ULEEState(policy=policy, goal_search=goal_search, predictor=predictor, buffer=buffer,
-                    rng=jax.random.key_data(key), batch=state.batch + 1)
+    new = ULEEState(
+        policy=policy,
+        goal_search=goal_search,
+        predictor=predictor,
+        buffer=buffer,
+        rng=jax.random.key_data(key),
+        batch=state.batch + 1,
+    )
     return new, metrics
 
 
