@@ -345,11 +345,10 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     ent = {method: spec.ent_coef}
     base: dict = dict(method=method, preset=name)
     net = TINY_NET if name == "tiny" else NetworkConfig()
-    net = dataclasses.replace(net, encoder=spec.encoder, num_critics=spec.num_critics)
-    if spec.skill_policy:
-        net = dataclasses.replace(
-            net, num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0, output_init="fan_in_uniform"
-        )
+    skill = dict(num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0, output_init="fan_in_uniform")
+    net = dataclasses.replace(
+        net, encoder=spec.encoder, num_critics=spec.num_critics, **(skill if spec.skill_policy else {})
+    )
     spu = spec.steps_per_update  # DIAYN updates every 512 steps
     if name == "tiny":
         base.update(
