@@ -28,3 +28,23 @@ def trivial_benchmark():
     from ulee_core import benchmarks
 
     return benchmarks.load_benchmark("trivial-1m", num=4000, verbose=False)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_functions():
+    """Drop every cached compiled function after each test module: the suite compiles hundreds of programs and
+    holding all of them at once grew the process until XLA crashed late in the suite (seen twice at ~110
+    tests). Recompiles come back from the persistent compilation cache above."""
+    yield
+    import gc
+
+    import jax
+
+    from ulee_core import driver, episodes, evaluate
+
+    jax.clear_caches()
+    episodes._advance_fn.cache_clear()
+    episodes._reset_fn.cache_clear()
+    evaluate._mu_eval.cache_clear()
+    driver._CHUNK_FNS.clear()
+    gc.collect()
