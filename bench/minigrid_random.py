@@ -58,17 +58,19 @@ def report(out: Path, runs: int, episodes: int, doc: str | None):
     text = "\n".join(lines) + "\n"
     print(text)
     if doc:
-        head = (
-            "# Random policy on the MiniGrid environments\n\n"
-            "`python bench/minigrid_random.py --runs 2048 --episodes 30` then `--report --doc docs/minigrid-random.md`\n"
-            "(written by the script). XLand-MiniGrid's default configuration: each environment's default max_steps\n"
-            "and a fresh s0 every episode (`--minigrid-s0 per_episode`, deviation 2b), 5x5 view, uniform random\n"
-            "actions; the number is the per-run mean return over the last 10 of 30 episodes, averaged over runs,\n"
-            "with its standard error over runs. The paper's Random column is identical across its seeds (the\n"
-            "authors' random rollouts share one key). A random policy does not adapt, so fixed and per-episode s0\n"
-            "give the same expectation: the check is of horizons, rewards and dynamics. Wall times are of a\n"
-            "2-core CPU machine, one window; they compare only with each other.\n\n"
-            f"{done} of {len(PAPER_RANDOM)} environments measured.\n\n")
+        head = f"""# Random policy on the MiniGrid environments
+
+`python bench/minigrid_random.py --runs 2048 --episodes 30`, then `--report --doc docs/minigrid-random.md`
+(written by the script). XLand-MiniGrid's default configuration: each environment's default max_steps and a
+fresh s0 every episode (`--minigrid-s0 per_episode`, deviation 2b), 5x5 view, uniform random actions. The number
+is the per-run mean return over the last 10 of 30 episodes, averaged over runs, with its standard error over
+runs. The paper's Random column is identical across its seeds (the authors' random rollouts share one key). A
+random policy does not adapt, so fixed and per-episode s0 give the same expectation: the check is of horizons,
+rewards and dynamics. Wall times are of a 2-core CPU machine in one window; they compare only with each other.
+
+{done} of {len(PAPER_RANDOM)} environments measured.
+
+"""
         from ulee_core import io
 
         io.write_text(doc, head + text)
