@@ -1,9 +1,9 @@
 """Behaviour snapshot for refactors: the tiny-preset metrics of every method and the results of the tiny
 pipeline, written from one commit and compared bit for bit with another's.
 
-    python bench/behaviour_snapshot.py --out /tmp/before              # run at the old commit
-    python bench/behaviour_snapshot.py --out /tmp/after               # run at the new commit
-    python bench/behaviour_snapshot.py --compare /tmp/before /tmp/after
+    python bench/behaviour_snapshot.py --out snapshots/before             # run at the old commit
+    python bench/behaviour_snapshot.py --out snapshots/after              # run at the new commit
+    python bench/behaviour_snapshot.py --compare snapshots/before snapshots/after
 
 `--out` trains rl2, ppo, rnd, diayn, ulee, finetune_meta and finetune_diayn at the tiny preset (the finetune
 methods from the tiny ulee / diayn runs) under OUT/runs and runs `pipeline --preset tiny` with OUT as its working

@@ -70,6 +70,31 @@ def test_attention_mask_rule():
     assert np.flatnonzero(np.asarray(m)).tolist() == [2, 3, 4, 5]
 
 
+def recompute_logp_values(pol, variables, tr, window, chunk):
+    """The PPO loss's recomputation of a collected window: (logp (B, T), values (B, T, C))."""
+    T, B = tr.action.shape
+    M = window.shape[1]
+    full = jnp.concatenate([window, jnp.swapaxes(tr.memory_out, 0, 1)], 1)
+    lps, vals = [], []
+    for c in range(T // chunk):
+        sl = slice(c * chunk, (c + 1) * chunk)
+        x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
+        times = jnp.broadcast_to(tr.times[sl][None], (B, chunk))
+        logits, values = pol.model.apply(
+            variables,
+            x,
+            full[:, c * chunk : c * chunk + M],
+            times,
+            jnp.swapaxes(tr.seg_start[sl], 0, 1),
+            method=N.ActorCritic.sequence,
+        )
+        lps.append(
+            jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)[..., 0]
+        )
+        vals.append(values)
+    return jnp.concatenate(lps, 1), jnp.concatenate(vals, 1)
+
+
 @pytest.mark.parametrize("mode", ["lifetime", "episodic"])
 def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
     # episodes of 11 steps, memory 16, windows of 24 steps in chunks of 8: crosses episode and window bounds
@@ -85,25 +110,12 @@ def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
     for w in range(3):
         es, ag, tr = collect(es, ag, jax.random.key(10 + w))
         ends += int(tr.done.sum())
-        full = jnp.concatenate([window, jnp.swapaxes(tr.memory_out, 0, 1)], 1)
-        for c in range(T // ch):
-            sl = slice(c * ch, (c + 1) * ch)
-            x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
-            times = jnp.broadcast_to(tr.times[sl][None], (B, ch))
-            logits, values = pol.model.apply(
-                var,
-                x,
-                full[:, c * ch : c * ch + 16],
-                times,
-                jnp.swapaxes(tr.seg_start[sl], 0, 1),
-                method=N.ActorCritic.sequence,
-            )
-            lp = jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)
-            worst = max(
-                worst,
-                float(jnp.abs(lp[..., 0] - jnp.swapaxes(tr.logp[sl], 0, 1)).max()),
-                float(jnp.abs(values - jnp.swapaxes(tr.value[sl], 0, 1)).max()),
-            )
+        lp, values = recompute_logp_values(pol, var, tr, window, ch)
+        worst = max(
+            worst,
+            float(jnp.abs(lp - jnp.swapaxes(tr.logp, 0, 1)).max()),
+            float(jnp.abs(values - jnp.swapaxes(tr.value, 0, 1)).max()),
+        )
         window = R.next_window(window, tr.memory_out)
     assert ends > 0 and worst < 1e-5
     if mode == "episodic":  # each episode's first step has its own segment start

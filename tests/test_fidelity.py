@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tests.test_agent_core import recompute_logp_values
 from ulee_core import config as C
 from ulee_core import envs, learner, ppo
 from ulee_core import episodes as EP
@@ -139,31 +140,6 @@ def test_per_episode_s0_follows_xminigrids_own_auto_reset_wrapper():
 
 
 # ---- 3. acting after an update uses K/V projected with the new parameters --------------------------------------
-
-
-def recompute_logp_values(pol, variables, tr, window, chunk):
-    """The PPO loss's recomputation of a collected window: (logp (B, T), values (B, T, C))."""
-    T, B = tr.action.shape
-    M = window.shape[1]
-    full = jnp.concatenate([window, jnp.swapaxes(tr.memory_out, 0, 1)], 1)
-    lps, vals = [], []
-    for c in range(T // chunk):
-        sl = slice(c * chunk, (c + 1) * chunk)
-        x = jax.tree.map(lambda a: jnp.swapaxes(a[sl], 0, 1), tr.inputs)
-        times = jnp.broadcast_to(tr.times[sl][None], (B, chunk))
-        logits, values = pol.model.apply(
-            variables,
-            x,
-            full[:, c * chunk : c * chunk + M],
-            times,
-            jnp.swapaxes(tr.seg_start[sl], 0, 1),
-            method=N.ActorCritic.sequence,
-        )
-        lps.append(
-            jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)[..., 0]
-        )
-        vals.append(values)
-    return jnp.concatenate(lps, 1), jnp.concatenate(vals, 1)
 
 
 def test_rollout_after_an_update_matches_the_recomputation_under_new_parameters(small_benchmark):
