@@ -19,9 +19,13 @@ $(VENV)/.installed: environment.lock
 	touch $@
 
 # The layering contracts (import-linter, pyproject.toml) first: a back-import fails the suite in seconds.
+# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per unit so that module fixtures are
+# built once, costliest files first (tests/conftest.py); compiling dominates and is single-threaded, so 2
+# workers use both cores of a 2-core machine.
+TEST_WORKERS ?= 2
 test: venv
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest --durations=10
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=10
 
 lint: venv
 	$(VENV)/bin/ruff check .

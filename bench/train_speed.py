@@ -5,6 +5,12 @@ Difficulty Predictor training; policy steps/s counts the Pre-trained Policy's li
 
 Also measures random-policy environment steps/s with the same number of environments in the same run, so the
 ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z>.
+
+`--account` adds a FLOP account of the policy's phases (rl2, ppo and the Pre-trained Policy's lifetimes): each
+phase jitted alone on the batch's own shapes and timed after compiling (the rollout of one update window, one
+PPO update, the K/V cache refresh), its share of the measured batch, its FLOPs per policy step counted from the
+layer shapes (bench/flops.py, cross-checked there against XLA's cost analysis) and its achieved GFLOP/s as a
+fraction of a float32 matmul peak measured in the same run.
 """
 
 import argparse
@@ -13,8 +19,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
+import flops  # noqa: E402
 import jax  # noqa: E402
-from common import peak_rss_gib  # noqa: E402
+from common import peak_rss_gib, timed  # noqa: E402
 from env_steps import measure  # noqa: E402
 
 from ulee_core import config as config_lib  # noqa: E402
@@ -41,6 +48,7 @@ def main():
         metavar="FIELD=VALUE",
         help="override a config field, e.g. --set ulee.predictor_minibatch=64",
     )
+    ap.add_argument("--account", action="store_true", help="also print the per-phase FLOP account")
     args = ap.parse_args()
     bad = [item for item in args.set if "=" not in item]
     if bad:
@@ -85,7 +93,73 @@ def main():
         f"batch of {cfg.steps_per_batch:,} steps in {dt:.1f}s; random-policy env steps/s at {args.num_envs} envs: "
         f"{env_sps:,.0f}; training/env ratio = {sps / env_sps:.3f}"
     )
+    if args.account:
+        account(cfg, state, train_bench, eval_bench, dt)
     print(f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f}")
+
+
+def matmul_peak(n: int, repeats: int = 20) -> float:
+    """float32 GFLOP/s of an (n, n) @ (n, n) matmul, median of `repeats` jitted calls."""
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    _, med, _ = timed(f, a, repeats=repeats)
+    return flops.mm(n, n, n) / med / 1e9
+
+
+def account(cfg, state, train_bench, eval_bench, batch_seconds: float):
+    """The policy's phases over one batch: time, share, FLOPs per policy step, GFLOP/s and % of the peak."""
+    from ulee_core import learner as learner_lib
+    from ulee_core import ppo, rollout
+
+    lr = learner_lib.learner_of(cfg)
+    policy, env, U = lr.policy, learner_lib.env_of(cfg), cfg.updates_per_batch
+    ts = state.policy
+    carry = learner_lib.fixed_tasks(cfg, eval_bench)
+    key = jax.random.key(2)
+
+    def collect(ts, carry, k):
+        return rollout.collect(
+            policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k, cfg.steps_per_update
+        )
+
+    def update(ts, carry, k):
+        es, ag, tr = collect(ts, carry, k)
+        last_v = rollout.bootstrap_value(policy, ts.variables, es, ag)
+        adv, tgt = ppo.gae(tr.reward, tr.value[..., 0], tr.done, last_v[:, 0], cfg.ppo.gamma, cfg.ppo.gae_lambda)
+        return ppo.update(policy, ts, tr, carry.window, adv, tgt[..., None], cfg.ppo, k)
+
+    def refresh(ts, carry):
+        return rollout.refresh_cache(policy, ts.variables, carry.agent, carry.window)
+
+    _, t_collect, _ = timed(jax.jit(collect), ts, carry, key)
+    _, t_collect_update, _ = timed(jax.jit(update), ts, carry, key)
+    _, t_refresh, _ = timed(jax.jit(refresh), ts, carry)
+    acc = flops.policy_account(cfg)
+    S = cfg.steps_per_batch
+    phases = {
+        # seconds per batch, FLOPs per policy step
+        "rollout step": (U * t_collect, acc.rollout),
+        "PPO forward+backward (incl. minibatch gathers, Adam)": (U * (t_collect_update - t_collect), acc.ppo),
+        "K/V cache refresh": (U * t_refresh, acc.refresh),
+    }
+    rest = batch_seconds - sum(t for t, _ in phases.values())
+    peak_1024, peak_256 = matmul_peak(1024), matmul_peak(256)
+    print(
+        f"FLOP account, {cfg.num_envs} envs x {cfg.lifetime} steps, {U} updates of {cfg.steps_per_update} steps, "
+        f"{cfg.ppo.num_minibatches} minibatches; matmul peak {peak_1024:.0f} GFLOP/s at 1024^2, "
+        f"{peak_256:.0f} at 256^2 (float32, this run)"
+    )
+    print("| phase | s / batch | share | MFLOP / policy step | GFLOP/s | % of 1024^2 peak |")
+    print("|---|---|---|---|---|---|")
+    for name, (t, f) in phases.items():
+        g = f * S / t / 1e9
+        print(f"| {name} | {t:.2f} | {t / batch_seconds:.0%} | {f / 1e6:.2f} | {g:.1f} | {g / peak_1024:.0%} |")
+    print(f"| rest (GAE, bootstrap values, metrics, method extras) | {rest:.2f} | {rest / batch_seconds:.0%} | | | |")
+    total = acc.total * S / batch_seconds / 1e9
+    print(f"| batch | {batch_seconds:.2f} | 100% | {acc.total / 1e6:.2f} | {total:.1f} | {total / peak_1024:.0%} |")
+    print(f"account_gflops={total:.2f} peak_gflops={peak_1024:.1f} peak256_gflops={peak_256:.1f}")
 
 
 if __name__ == "__main__":

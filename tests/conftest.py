@@ -12,8 +12,40 @@ os.environ.setdefault("ULEE_DATA_DIR", os.path.join(_CACHE, "data"))
 # kernels and the resume test's subprocesses inherit it and load what this process (or an earlier one)
 # compiled instead of compiling the same functions again.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_CACHE, "jax"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# Every program is cached, the small ones too: initialising a tiny ULEE state runs ~1,000 eager operations,
+# each a separate ~10 ms compile, and after the per-module cache release below (or in a notebook kernel) they
+# would all compile again (measured: a warm ULEE run 23.5 s with the 1 s threshold, 13.4 s with 0).
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# Tests compile far more than they run (a tiny ULEE run: 42 s compiling, 2 s running), so LLVM's backend
+# optimisation is off for the test session (-25 % compile time on a tiny RL2 run; -4 % on test_evaluate.py and
+# the ULEE ablations together, whose compute runs slower unoptimised). The HLO programs are the same;
+# every comparison in the suite is between programs compiled alike or against a tolerance. (XLA:CPU's older
+# fusion emitters compiled 15 % faster again but ran the compute-heavy tests up to 2x slower: not used.)
+_TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0",)
+if not any(f.split("=")[0] in os.environ.get("XLA_FLAGS", "") for f in _TEST_XLA_FLAGS):
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_TEST_XLA_FLAGS]).strip()
+
+
+# Test files, costliest first (measured, 2 workers): `make test` hands whole files to its workers in this order
+# (--no-loadscope-reorder), so the long ones start first and the short ones fill in at the end. A file not
+# listed runs after these.
+_COSTLIEST_FIRST = (
+    "test_baselines.py",
+    "test_ulee.py",
+    "test_fidelity.py",
+    "test_pipeline.py",
+    "test_driver.py",
+    "test_agent_core.py",
+    "test_evaluate.py",
+    "test_envs.py",
+    "test_benchmarks.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_COSTLIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order within a file
 
 
 @pytest.fixture(scope="session")
@@ -28,6 +60,53 @@ def trivial_benchmark():
     from ulee_core import benchmarks
 
     return benchmarks.load_benchmark("trivial-1m", num=4000, verbose=False)
+
+
+TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset (4 environments x 64-step lifetimes)
+
+
+class PretrainedRuns:
+    """Tiny pre-training run directories, each trained on first use (two batches, the tiny preset's config
+    otherwise) and then shared by every test of the process: `pretrained.run("ulee")`."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def run(self, method: str):
+        from ulee_core import config, driver
+
+        out = self.root / method
+        if not (out / "done.json").exists():
+            cfg = config.preset(method, "tiny", total_steps=TINY_STEPS)
+            driver.train(cfg, out, progress=False, log=lambda *_: None)
+        return out
+
+
+@pytest.fixture(scope="session")
+def pretrained(tmp_path_factory):
+    return PretrainedRuns(tmp_path_factory.mktemp("pretrained"))
+
+
+def _check_tiny_ulee_run(cfg, out, metrics):
+    """What every tiny two-batch ULEE run through the driver must show, whatever its ablation switches."""
+    import jax
+    import numpy as np
+
+    from ulee_core import networks as N
+    from ulee_core import runs
+
+    assert len(metrics) == 2 and np.all(np.isfinite(metrics.drop(columns=["chunk_seconds"]).to_numpy()))
+    assert list(metrics.train_steps) == [4 * 64, 2 * 4 * 64]
+    assert metrics.env_steps.iloc[0] == cfg.env_steps_per_batch
+    assert ((metrics.frac_goals_in_bounds >= 0) & (metrics.frac_goals_in_bounds <= 1)).all()
+    assert ("search_loss" in metrics) == (cfg.ulee.goal_search == "adversarial")
+    policy = runs.load_state(out).state.policy
+    assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
+
+
+@pytest.fixture(scope="session")
+def check_tiny_ulee_run():
+    return _check_tiny_ulee_run
 
 
 @pytest.fixture(autouse=True, scope="module")

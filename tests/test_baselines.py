@@ -5,6 +5,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 import pytest
 
 from ulee_core import config as C
@@ -18,14 +19,14 @@ TINY = dict(total_steps=4 * 64 * 2)
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Tiny ULEE and DIAYN pre-training runs shared by the tests below (compiled once)."""
-    d = tmp_path_factory.mktemp("pretrained")
-    for method in ("ulee", "diayn"):
-        driver.train(C.preset(method, "tiny", **TINY), d / method, progress=False, log=lambda *_: None)
-    # a run directory of a non-pre-training method (only its config is read)
-    (d / "rl2").mkdir()
-    (d / "rl2" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
+def runs(pretrained):
+    """The session's tiny ULEE and DIAYN pre-training runs (conftest), and a run directory of a
+    non-pre-training method beside them (only its config is read)."""
+    pretrained.run("ulee"), pretrained.run("diayn")
+    d = pretrained.root
+    if not (d / "rl2").exists():
+        (d / "rl2").mkdir()
+        (d / "rl2" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
     return d
 
 
@@ -208,3 +209,27 @@ def test_finetuning_refuses_a_pretraining_run_with_another_split(runs):
         run_dirs.pretrained_variables(cfg)
     same = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), split_seed=100, **TINY)
     assert run_dirs.pretrained_variables(same)["params"]  # the default split (seed + 100) is the same split
+
+
+# ---- the shared ULEE run itself (its ablations: tests/test_ulee.py) ----------------------------------------------
+
+
+def test_default_ulee_batch_through_the_driver(runs, check_tiny_ulee_run):
+    cfg = C.preset("ulee", "tiny", **TINY)
+    # the driver returns the finished run's stored metrics after checking that its config is this one
+    check_tiny_ulee_run(cfg, runs / "ulee", driver.train(cfg, runs / "ulee", progress=False, log=lambda *_: None))
+
+
+def test_ulee_resumes_from_checkpoint(runs, tmp_path):
+    import shutil
+
+    cfg = C.preset("ulee", "tiny", **TINY)
+    ma = driver.train(cfg, runs / "ulee", progress=False, log=lambda *_: None)  # the uninterrupted run
+    # a copy of that run crashed after batch 1: no last checkpoint, no done marker
+    b = tmp_path / "b"
+    shutil.copytree(runs / "ulee", b)
+    shutil.rmtree(b / "checkpoints" / "2")
+    (b / "done.json").unlink()
+    mb = driver.train(cfg, b, progress=False, log=lambda *_: None)
+    cols = [c for c in ma.columns if c != "chunk_seconds"]
+    pd.testing.assert_frame_equal(ma[cols], mb[cols])

@@ -45,8 +45,9 @@ def _train(out, extra_env=None):
 @pytest.mark.slow
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     a, b = tmp_path / "uninterrupted", tmp_path / "killed"
-    r = _train(a)
-    assert r.returncode == 0, r.stderr
+    # the reference run in this process (the CLI's own config: same programs, same results); the killed and
+    # the resumed runs are real processes
+    driver.train(C.preset("rl2", "tiny", seed=3), a, progress=False, log=lambda *_: None)
     r = _train(b, {"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
     assert r.returncode == -signal.SIGKILL
     assert not (b / "done.json").exists() and len(pd.read_parquet(b / "metrics.parquet")) == 1
@@ -57,8 +58,9 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     sa, sb = run_dirs.load_state(a).state.policy, run_dirs.load_state(b).state.policy
     for x, y in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    r = _train(b)
-    assert r.returncode == 0 and "already finished" in r.stdout
+    said = []
+    driver.train(C.preset("rl2", "tiny", seed=3), b, progress=False, log=said.append)
+    assert "already finished" in said[0]
 
 
 def test_config_errors_name_the_field(tmp_path):
@@ -88,23 +90,21 @@ def test_different_config_in_same_dir_is_refused(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
-    from ulee_core.methods import rl2
-
     cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
-    real = rl2.make_batch_fn
+    real = driver._chunk_fn
 
     def poisoned(cfg_):
-        fn = real(cfg_)
+        fn = real(cfg_)  # the compiled chunk itself (the same program as the other rl2 tiny runs)
 
         def chunk(state, bench):
             s, m = fn(state, bench)
-            bad = state.batch >= 1  # the second batch "diverges"
-            m = dict(m, loss=jax.numpy.where(bad, jax.numpy.nan, m["loss"]))
+            if int(state.batch) >= 1:  # the second batch "diverges"
+                m = dict(m, loss=m["loss"] * np.nan)
             return s, m
 
         return chunk
 
-    monkeypatch.setattr(rl2, "make_batch_fn", poisoned)
+    monkeypatch.setattr(driver, "_chunk_fn", poisoned)
     with pytest.raises(driver.NonFiniteLossError, match="last good checkpoint"):
         driver.train(cfg, tmp_path, progress=False)
     assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()

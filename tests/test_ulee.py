@@ -6,7 +6,6 @@ import collections
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pandas as pd
 import pytest
 
 from ulee_core import config as C
@@ -14,7 +13,6 @@ from ulee_core import curriculum, driver, learner
 from ulee_core import difficulty_predictor as DP
 from ulee_core import networks as N
 from ulee_core import rollout as R
-from ulee_core import runs as run_dirs
 from ulee_core.curriculum import FullState
 from ulee_core.methods import ulee
 
@@ -309,8 +307,8 @@ def curriculum_goal(cfg):
 # ---- one batch per ablation, through the driver ---------------------------------------------------------------
 
 ABLATIONS = {
-    # every value of every switch appears at least once
-    "ulee": {},
+    # every value of every switch appears at least once; the defaults (adversarial, bounded, post_adaptation,
+    # f_counts) in the shared tiny ULEE run (tests/test_baselines.py::test_default_ulee_batch_through_the_driver)
     "random+uniform+sed+f_grid": {
         "ulee.goal_search": "random",
         "ulee.sampling": "uniform",
@@ -327,28 +325,6 @@ ABLATIONS = {
 
 
 @pytest.mark.parametrize("name", list(ABLATIONS))
-def test_one_tiny_batch_per_ablation(name, tmp_path):
+def test_one_tiny_batch_per_ablation(name, tmp_path, check_tiny_ulee_run):
     cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2, **ABLATIONS[name])
-    m = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
-    assert len(m) == 2 and np.all(np.isfinite(m.drop(columns=["chunk_seconds"]).to_numpy()))
-    assert list(m.train_steps) == [4 * 64, 2 * 4 * 64]
-    assert m.env_steps.iloc[0] == cfg.env_steps_per_batch
-    assert ((m.frac_goals_in_bounds >= 0) & (m.frac_goals_in_bounds <= 1)).all()
-    assert ("search_loss" in m) == (cfg.ulee.goal_search == "adversarial")
-    policy = run_dirs.load_state(tmp_path / name).state.policy
-    assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
-
-
-def test_ulee_resumes_from_checkpoint(tmp_path):
-    cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2)
-    a, b = tmp_path / "a", tmp_path / "b"
-    ma = driver.train(cfg, a, progress=False, log=lambda *_: None)
-    driver.train(cfg, b, progress=False, log=lambda *_: None)
-    # simulate a crash after batch 1: drop the last checkpoint and the done marker
-    import shutil
-
-    shutil.rmtree(b / "checkpoints" / "2")
-    (b / "done.json").unlink()
-    mb = driver.train(cfg, b, progress=False, log=lambda *_: None)
-    cols = [c for c in ma.columns if c != "chunk_seconds"]
-    pd.testing.assert_frame_equal(ma[cols], mb[cols])
+    check_tiny_ulee_run(cfg, tmp_path / name, driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None))
