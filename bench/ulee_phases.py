@@ -82,7 +82,8 @@ def main():
     )
     if d_hat is None:
         d_hat = jax.numpy.full(candidates.pos.shape[:2], 0.5)
-    goal_states, goals, _ = jax.jit(lambda c, d, k: ulee.select_goals(cfg, c, d, k))(candidates, d_hat, keys[2])
+    chosen = jax.jit(lambda c, d, k: ulee.select_goals(cfg, c, d, k))(candidates, d_hat, keys[2])
+    goal_states, goals = chosen.states, chosen.goals
     life = run(
         "live_lifetimes", lambda p, e, g, k: ulee.live_lifetimes(cfg, p, e, g, k), state.policy, envs, goals, keys[3]
     )
@@ -97,7 +98,7 @@ def main():
         d_tilde,
         keys[4],
     )
-    predictor = state.predictor if dp is None else dp[0]
+    predictor = state.predictor if dp is None else dp.predictor
     if state.goal_search is not None:
         run(
             "train_goal_search",

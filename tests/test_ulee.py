@@ -192,9 +192,9 @@ def test_masked_loss_ignores_empty_rows():
     buf = DP.push(DP.empty_buffer(8), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0]))
     junk = buf.replace(target=buf.target.at[4:].set(99.0), goal=buf.goal.replace(grid=buf.goal.grid.at[4:].set(7)))
     train = jax.jit(lambda s, b: DP.train(model, s, b, jax.random.key(1), 2, 4))
-    (s1, l1), (s2, l2) = train(st, buf), train(st, junk)
-    assert float(l1) == float(l2)
-    for x, y in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+    a, b = train(st, buf), train(st, junk)
+    assert float(a.loss) == float(b.loss)
+    for x, y in zip(jax.tree.leaves(a.state.params), jax.tree.leaves(b.state.params)):
         np.testing.assert_array_equal(x, y)
 
 

@@ -130,11 +130,17 @@ def masked_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Arra
     return jnp.sum(mask * (pred - target) ** 2) / jnp.maximum(mask.sum(), 1.0)
 
 
+class PredictorFit(struct.PyTreeNode):
+    """The Difficulty Predictor after fitting Eq. 5 on its buffer."""
+
+    state: TrainState
+    loss: jax.Array  # () mean minibatch loss of the fit
+
+
 def train(
     model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key: jax.Array, epochs: int, minibatch: int
-):
-    """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors).
-    Returns (state, mean minibatch loss)."""
+) -> PredictorFit:
+    """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors)."""
     cap = buffer.target.shape[0]
     mask = jnp.arange(cap) < buffer.size
 
@@ -150,4 +156,4 @@ def train(
         return st.apply_gradients(grads=grads), loss
 
     state, losses = optim.shuffled_epochs(one_step, state, key, cap, minibatch, epochs)
-    return state, losses.mean()
+    return PredictorFit(state=state, loss=losses.mean())

@@ -149,12 +149,20 @@ def predict_difficulties(cfg: TrainConfig, predictor: TrainState, xi: FullState,
     return d.reshape(B, C)
 
 
-def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key):
-    """(goal states (B,), goal vectors f(s_g) (B, goal_dim), chosen index (B,))."""
+class GoalSelection(struct.PyTreeNode):
+    """Each environment's self-imposed goal, drawn from its candidates by the sampling scheme."""
+
+    states: FullState  # (B, ...) goal states s_g
+    goals: jax.Array  # (B, goal_dim) f(s_g)
+    index: jax.Array  # (B,) int32 chosen candidate
+
+
+def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key) -> GoalSelection:
+    """candidates: (B, C, ...); d_hat: (B, C) predicted difficulties."""
     idx = curriculum.sample_goals(cfg.ulee, d_hat, key)
     chosen = curriculum.take(candidates, idx)
     f = jax.vmap(goal_mappings.get(cfg.goal_mapping))
-    return chosen, f(chosen.grid, chosen.pos), idx
+    return GoalSelection(states=chosen, goals=f(chosen.grid, chosen.pos), index=idx)
 
 
 def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, goals: jax.Array, key):
@@ -194,6 +202,14 @@ def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: E
     return 1.0 - succ.mean(axis=0)
 
 
+class PredictorUpdate(struct.PyTreeNode):
+    """The Difficulty Predictor and its goal buffer after a batch's triples were pushed and fitted."""
+
+    predictor: TrainState
+    buffer: GoalBuffer
+    loss: jax.Array  # () mean minibatch loss of the fit
+
+
 def train_difficulty_predictor(
     cfg: TrainConfig,
     predictor: TrainState,
@@ -203,12 +219,12 @@ def train_difficulty_predictor(
     d_tilde: jax.Array,
     key,
 ):
-    """Push this batch's triples into B_g and fit Eq. 5. Returns (predictor, buffer, mean loss)."""
+    """Push this batch's triples into B_g and fit Eq. 5."""
     buffer = dp_lib.push(buffer, xi, goal_states, d_tilde)
-    predictor, loss = dp_lib.train(
+    fit = dp_lib.train(
         predictor_model(cfg), predictor, buffer, key, cfg.ulee.predictor_epochs, cfg.ulee.predictor_minibatch
     )
-    return predictor, buffer, loss
+    return PredictorUpdate(predictor=fit.state, buffer=buffer, loss=fit.loss)
 
 
 def search_rewards(cfg: TrainConfig, predictor: TrainState, xi: FullState, tr: rollout.Transition) -> jax.Array:
@@ -276,7 +292,8 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     xi = initial_states(cfg, envs)
     candidates = search_goals(cfg, state.goal_search, envs, k_search)
     d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
-    goal_states, goals, idx = select_goals(cfg, candidates, d_hat, k_select)
+    chosen = select_goals(cfg, candidates, d_hat, k_select)
+    goal_states, goals, idx = chosen.states, chosen.goals, chosen.index
 
     life = live_lifetimes(cfg, state.policy, envs, goals, k_life)
     policy, stats = life.state, life.stats
@@ -290,9 +307,8 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     prior_mean = jnp.sum(state.buffer.target * (jnp.arange(state.buffer.target.shape[0]) < state.buffer.size)) / (
         jnp.maximum(state.buffer.size, 1)
     )
-    predictor, buffer, dp_loss = train_difficulty_predictor(
-        cfg, state.predictor, state.buffer, xi, goal_states, d_tilde, k_dp
-    )
+    dp = train_difficulty_predictor(cfg, state.predictor, state.buffer, xi, goal_states, d_tilde, k_dp)
+    predictor, buffer, dp_loss = dp.predictor, dp.buffer, dp.loss
 
     goal_search, gs_metrics = state.goal_search, {}
     if goal_search is not None:
