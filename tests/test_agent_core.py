@@ -70,6 +70,35 @@ def test_attention_mask_rule():
     assert np.flatnonzero(np.asarray(m)).tolist() == [2, 3, 4, 5]
 
 
+def test_relative_shift_lays_out_distances_by_key():
+    # a plain loop over queries i (step t0+i) and keys k (step t0-M+k): distance i + M - k, kept where 0..M
+    T, M = 5, 7
+    scores = np.random.default_rng(0).normal(size=(2, T, M + 1)).astype(np.float32)
+    out = np.asarray(N.relative_shift(jnp.asarray(scores)))
+    assert out.shape == (2, T, M + T)
+    for i in range(T):
+        for k in range(M + T):
+            d = i + M - k
+            np.testing.assert_array_equal(out[:, i, k], scores[:, i, d] if 0 <= d <= M else 0.0)
+
+
+@pytest.mark.parametrize("features,axis,shape", [(5, -1, (3, 4, 7)), ((2, 3), -1, (6, 7)), (5, (-2, -1), (6, 2, 3))])
+def test_dense_equals_flax_dense_in_values_and_gradients(features, axis, shape):
+    import flax.linen as nn
+
+    ref = nn.DenseGeneral(features, axis=axis) if axis != -1 or not isinstance(features, int) else nn.Dense(features)
+    x = jax.random.normal(jax.random.key(0), shape)
+    v_ref, v = ref.init(jax.random.key(1), x), N.Dense(features, axis=axis).init(jax.random.key(1), x)
+    assert jax.tree.map(jnp.shape, v) == jax.tree.map(jnp.shape, v_ref)
+    for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(v_ref)):
+        np.testing.assert_array_equal(a, b)  # same initial values
+    loss = lambda mod: lambda v, x: jnp.sum(jnp.sin(mod.apply(v, x)))
+    np.testing.assert_allclose(loss(N.Dense(features, axis=axis))(v, x), loss(ref)(v, x), rtol=1e-6)
+    g, g_ref = jax.grad(loss(N.Dense(features, axis=axis)), (0, 1))(v, x), jax.grad(loss(ref), (0, 1))(v_ref, x)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def recompute_logp_values(pol, variables, tr, window, chunk):
     """The PPO loss's recomputation of a collected window: (logp (B, T), values (B, T, C))."""
     T, B = tr.action.shape

@@ -170,21 +170,23 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
     rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B_)
     va, vb = N.init_params(TINY_NET, jax.random.key(1)), N.init_params(TINY_NET, jax.random.key(2))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(3), B_))
-    for steps in (10, 21):  # before and after the 16-slot ring wraps
+    for steps in (10, 21):  # before and after the ring (16 past steps + the current one: 17 slots) wraps
         ag, window = R.init_agent(TINY_NET, B_), R.empty_window(TINY_NET, B_)
         _, ag_a, tr = R.collect(pol, va, env, rs, es, ag, jax.random.key(4), steps)
         window = R.next_window(window, tr.memory_out)
         refreshed = R.refresh_cache(pol, vb, ag_a, window).cache
         keys, values = pol.model.apply(vb, window, method=N.ActorCritic.project_memory)
         t = steps - 16 + np.arange(16)
-        slots = t % 16
-        expect_time = np.full(16, -1)
-        expect_time[slots[t >= 0]] = t[t >= 0]
+        slots = t % 17
+        expect_time = np.full(17, -1)
+        for tau in range(steps):  # every step written in turn into slot tau % 17
+            expect_time[tau % 17] = tau
         np.testing.assert_array_equal(refreshed.slot_time, expect_time)
         np.testing.assert_array_equal(refreshed.slot_time, ag_a.cache.slot_time)  # the rollout's own bookkeeping
         live = slots[t >= 0]
-        np.testing.assert_allclose(refreshed.keys[:, :, live], keys[:, :, t >= 0], atol=1e-6)
-        np.testing.assert_allclose(refreshed.values[:, :, live], values[:, :, t >= 0], atol=1e-6)
+        for l in range(TINY_NET.num_layers):
+            np.testing.assert_allclose(refreshed.keys[l][:, :, live], keys[l][:, :, t >= 0], atol=1e-6)
+            np.testing.assert_allclose(refreshed.values[l][:, :, live], values[l][:, :, t >= 0], atol=1e-6)
 
 
 # ---- 4. curves: a fresh environment set per evaluation point --------------------------------------------------

@@ -8,7 +8,9 @@ The transformer has two entry points that compute the same function:
   uses the current parameters, as the authors' per-step re-projection does.
 - `sequence`: a chunk of tokens against a window of cached per-layer *inputs* (training), re-projected with
   the current parameters so gradients see them; the attention mask reproduces the rollout's key sets exactly.
-Both use `attention_mask` and `relative_scores` below, so their masks and position terms cannot drift apart.
+Both use `attention_mask` below and the same per-layer position table W_R R_d, so their masks and position terms
+cannot drift apart (`step` indexes the table by each slot's distance; `sequence` lays the chunk's distances out
+with `relative_shift`, which is exact because a chunk's tokens are consecutive steps).
 """
 
 from __future__ import annotations
@@ -96,11 +98,18 @@ class PolicyInput(struct.PyTreeNode):
 
 
 class KVCache(struct.PyTreeNode):
-    """Projected keys/values of the last memory_len steps, a ring buffer shared in time by all environments."""
+    """Projected keys/values of the last memory_len steps and the current one: a ring buffer of memory_len + 1
+    slots, shared in time by all environments (step tau lives in slot tau % (M+1)).
 
-    keys: jax.Array  # (B, L, M, H, D)
-    values: jax.Array  # (B, L, M, H, D)
-    slot_time: jax.Array  # (M,) int32: lifetime step written into each slot, -1 = empty
+    A step writes its own key and value into the ring first and then attends over the whole ring, so the
+    write happens in place: attending to the old ring and the current token apart made XLA copy the ring at
+    every step (2.3 ms of a 5.1 ms step at 64 envs, bench/rollout_step.py). One array per layer, slots next to
+    the head size, so a step reads each layer's arrays as they are, contiguous batched matrices (slicing one
+    (L, ...) array copied it first)."""
+
+    keys: tuple[jax.Array, ...]  # L x (B, H, M+1, D)
+    values: tuple[jax.Array, ...]  # L x (B, H, M+1, D)
+    slot_time: jax.Array  # (M+1,) int32: lifetime step written into each slot, -1 = empty
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -121,6 +130,22 @@ def attention_mask(query_time, query_seg_start, key_time, memory_len: int):
     )
 
 
+def relative_shift(scores: jax.Array) -> jax.Array:
+    """Position scores by distance -> by key, for a chunk of T consecutive query steps t0..t0+T-1 against the
+    M + T keys of steps t0-M .. t0+T-1 (the M cached steps, then the chunk).
+
+    scores: (..., T, M+1), entry (i, d) for query i at distance d. Returns (..., T, M+T), entry (i, k) =
+    scores[i, i + M - k] where 0 <= i + M - k <= M, else 0: those keys are in the query's future or beyond its
+    window, and attention_mask hides them. Transformer-XL's shift by padding and reshaping: it moves data only,
+    so unlike a gather by distance its gradient is no scatter-add (the slow path of XLA:CPU's PPO backward)."""
+    *lead, T, P = scores.shape
+    K = P - 1 + T
+    rev = scores[..., ::-1]  # column j holds distance M - j
+    padded = jnp.pad(rev, [(0, 0)] * len(lead) + [(0, 0), (0, K + 1 - P)])  # (..., T, K+1)
+    # row i of a (T, K+1) array read as rows of K starts i entries later: a shift right by i
+    return padded.reshape(*lead, T * (K + 1))[..., : T * K].reshape(*lead, T, K)
+
+
 def sinusoid(positions: jax.Array, dim: int) -> jax.Array:
     """Transformer-XL sinusoidal embedding: (P,) -> (P, dim), sines then cosines."""
     inv_freq = 1.0 / (10000 ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
@@ -133,6 +158,17 @@ def sinusoid(positions: jax.Array, dim: int) -> jax.Array:
 # ----------------------------------------------------------------------------------------------------------
 
 orth = nn.initializers.orthogonal
+
+
+@jax.custom_vjp
+def gradient_barrier(x: jax.Array) -> jax.Array:
+    """The identity, whose gradient is materialised: XLA then cannot fuse the backward pass's elementwise
+    chain along the residual stream into one loop that every weight-gradient dot recomputes in transposed
+    order (measured: 3 such fusions were 22 % of a PPO update at the cpu preset). Values are unchanged."""
+    return x
+
+
+gradient_barrier.defvjp(lambda x: (x, None), lambda _, g: (jax.lax.optimization_barrier(g),))
 
 
 class Conv(nn.Module):
@@ -165,6 +201,56 @@ class Conv(nn.Module):
         # patch channels in the kernel's (i, j, c) row-major order
         patches = jnp.concatenate([x[..., i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
         return patches @ kernel.reshape(kh * kw * x.shape[-1], self.features) + bias
+
+
+@jax.custom_vjp
+def _matmul(x, kernel):
+    """x (T, K) @ kernel (K, N)."""
+    return x @ kernel
+
+
+def _matmul_fwd(x, kernel):
+    return x @ kernel, (x, kernel)
+
+
+def _matmul_bwd(res, g):
+    x, kernel = res
+    # dkernel as (g^T x)^T, the same sums as autodiff's x^T g: XLA:CPU then hands the weight-gradient dot the
+    # cotangent g in the layout it comes in and transposes the saved input x, where for x^T g it transposed g,
+    # re-running g's whole fused elementwise backward chain (residual stream, gates, LayerNorms) in transposed
+    # order, once per consumer (22 % of a PPO update at the cpu preset, bench/rollout_step.py --ppo)
+    return g @ kernel.T, (g.T @ x).T
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+class Dense(nn.Module):
+    """nn.Dense / nn.DenseGeneral over trailing axes, with the same parameter names, shapes and initial values
+    (the kernel initialised flat as (in, out), as DenseGeneral does), computed as one (T, in) @ (in, out)
+    matmul whose kernel gradient is ordered for XLA:CPU (see _matmul_bwd). Outputs equal nn.Dense's."""
+
+    features: int | tuple[int, ...]
+    """Output features: an int, or a shape such as (heads, head_dim)."""
+    axis: int | tuple[int, ...] = -1
+    """Trailing input axes contracted: -1, or (-2, -1) for (heads, head_dim) inputs."""
+    use_bias: bool = True
+    kernel_init: object = nn.initializers.lecun_normal()
+    bias_init: object = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        out = (self.features,) if isinstance(self.features, int) else tuple(self.features)
+        n_in = 1 if isinstance(self.axis, int) else len(self.axis)
+        if (self.axis if isinstance(self.axis, int) else tuple(self.axis)) not in (-1, tuple(range(-n_in, 0))):
+            raise ValueError(f"Dense.axis={self.axis!r}; allowed values: trailing axes such as -1 or (-2, -1)")
+        lead, inp = x.shape[: x.ndim - n_in], x.shape[x.ndim - n_in :]
+        K, N = int(np.prod(inp)), int(np.prod(out))
+        kernel = self.param("kernel", lambda rng, shape: self.kernel_init(rng, (K, N)).reshape(shape), (*inp, *out))
+        y = _matmul(x.reshape(-1, K), kernel.reshape(K, N)).reshape(*lead, *out)
+        if self.use_bias:
+            y = y + self.param("bias", lambda rng, shape: self.bias_init(rng, (N,)).reshape(shape), out)
+        return y
 
 
 class TileEmbedding(nn.Module):
@@ -207,7 +293,7 @@ class Encoder(nn.Module):
             ]
         elif cfg.encoder == "skill":
             parts.append(nn.Embed(cfg.num_skills, cfg.embed_dim, name="skill_embed")(x.skill))
-        return nn.Dense(cfg.hidden, name="input_proj")(jnp.concatenate(parts, axis=-1))
+        return Dense(cfg.hidden, name="input_proj")(jnp.concatenate(parts, axis=-1))
 
 
 class Gate(nn.Module):
@@ -218,7 +304,7 @@ class Gate(nn.Module):
     @nn.compact
     def __call__(self, x, y):
         d = x.shape[-1]
-        lin = lambda name: nn.Dense(d, use_bias=False, name=name)
+        lin = lambda name: Dense(d, use_bias=False, name=name)
         r = nn.sigmoid(lin("Wr")(y) + lin("Ur")(x))
         bg = self.param("bg", nn.initializers.constant(self.bias), (d,))
         z = nn.sigmoid(lin("Wz")(y) + lin("Uz")(x) - bg)
@@ -233,14 +319,14 @@ class TransformerLayer(nn.Module):
         cfg = self.cfg
         H, D = cfg.num_heads, cfg.head_dim
         self.ln1, self.ln2 = nn.LayerNorm(), nn.LayerNorm()
-        self.q = nn.DenseGeneral((H, D))
-        self.k = nn.DenseGeneral((H, D))
-        self.v = nn.DenseGeneral((H, D))
-        self.r = nn.DenseGeneral((H, D), use_bias=False)  # W_R: projects the sinusoid
+        self.q = Dense((H, D))
+        self.k = Dense((H, D))
+        self.v = Dense((H, D))
+        self.r = Dense((H, D), use_bias=False)  # W_R: projects the sinusoid
         self.u_bias = self.param("u_bias", nn.initializers.zeros, (H, D))
         self.v_bias = self.param("v_bias", nn.initializers.zeros, (H, D))
-        self.out = nn.DenseGeneral(cfg.hidden, axis=(-2, -1))
-        self.mlp1, self.mlp2 = nn.Dense(cfg.hidden), nn.Dense(cfg.hidden)
+        self.out = Dense(cfg.hidden, axis=(-2, -1))
+        self.mlp1, self.mlp2 = Dense(cfg.hidden), Dense(cfg.hidden)
         self.gate1, self.gate2 = Gate(cfg.gating_bias), Gate(cfg.gating_bias)
 
     def project_kv(self, inputs):
@@ -255,17 +341,25 @@ class TransformerLayer(nn.Module):
     def attend(self, x, q, keys, values, pos_scores, mask):
         """x: (…, Q, E) queries' layer inputs; q = self.q(ln1(x)) (…, Q, H, D); keys/values: (…, K, H, D);
         pos_scores: (…, H, Q, K); mask: (…, Q, K) bool. Returns the block output (…, Q, E)."""
-        D = self.cfg.head_dim
         content = jnp.einsum("...qhd,...khd->...hqk", q + self.u_bias, keys)
-        logits = (content + pos_scores) / np.sqrt(D)
+        att = self.weights(content, pos_scores, mask)
+        return self.block(x, jnp.einsum("...hqk,...khd->...qhd", att, values))
+
+    def weights(self, content, pos_scores, mask):
+        """Attention weights from content and position scores (…, H, Q, K) and the mask (…, Q, K) bool."""
+        logits = (content + pos_scores) / np.sqrt(self.cfg.head_dim)
         logits = jnp.where(mask[..., None, :, :], logits, jnp.finfo(logits.dtype).min)
-        att = jax.nn.softmax(logits, axis=-1)
-        a = self.out(jnp.einsum("...hqk,...khd->...qhd", att, values))
-        h = self.gate1(x, nn.relu(a))
+        return jax.nn.softmax(logits, axis=-1)
+
+    def block(self, x, attended):
+        """The rest of the block after attention: x (…, E) the layer input, attended (…, H, D) the heads'
+        attention-weighted values. Returns the block output (…, E)."""
+        a = self.out(attended)
+        h = gradient_barrier(self.gate1(x, nn.relu(a)))
         f = self.mlp2(nn.gelu(self.mlp1(self.ln2(h))))
         if self.cfg.gate2_order == "gtrxl":
-            return self.gate2(h, nn.relu(f))
-        return self.gate2(f, nn.relu(h))  # the authors' (swapped) order
+            return gradient_barrier(self.gate2(h, nn.relu(f)))
+        return gradient_barrier(self.gate2(f, nn.relu(h)))  # the authors' (swapped) order
 
     def query(self, x):
         """Queries of the layer inputs x (…, Q, E): (…, Q, H, D)."""
@@ -281,15 +375,15 @@ class ActorCritic(nn.Module):
         cfg = self.cfg
         self.encoder = Encoder(cfg)
         self.layers = [TransformerLayer(cfg) for _ in range(cfg.num_layers)]
-        hid = [nn.Dense(h, kernel_init=orth(np.sqrt(2)), bias_init=nn.initializers.zeros) for h in cfg.head_hidden]
+        hid = [Dense(h, kernel_init=orth(np.sqrt(2)), bias_init=nn.initializers.zeros) for h in cfg.head_hidden]
         self.actor_hidden = hid
         fan_in = nn.initializers.variance_scaling(1.0, "fan_in", "uniform")
         diayn = cfg.output_init == "fan_in_uniform"
-        self.actor_out = nn.Dense(NUM_ACTIONS, kernel_init=fan_in if diayn else orth(0.01))
+        self.actor_out = Dense(NUM_ACTIONS, kernel_init=fan_in if diayn else orth(0.01))
         self.critic_hidden = [
-            [nn.Dense(h, kernel_init=orth(np.sqrt(2))) for h in cfg.head_hidden] for _ in range(cfg.num_critics)
+            [Dense(h, kernel_init=orth(np.sqrt(2))) for h in cfg.head_hidden] for _ in range(cfg.num_critics)
         ]
-        self.critic_out = [nn.Dense(1, kernel_init=fan_in if diayn else orth(1.0)) for _ in range(cfg.num_critics)]
+        self.critic_out = [Dense(1, kernel_init=fan_in if diayn else orth(1.0)) for _ in range(cfg.num_critics)]
         if cfg.skill_bias_scale > 0:
             # DIAYN's frozen per-skill logit bias lives in its own collection so it never receives gradients.
             self.skill_bias = self.variable(
@@ -317,55 +411,62 @@ class ActorCritic(nn.Module):
 
     # ---- rollout ----------------------------------------------------------------------------------------
     def position_table(self):
-        """W_R R_d for d = 0..memory_len, per layer: (L, M+1, H, D). Constant while parameters are."""
-        return jnp.stack([layer.positions(self.cfg.memory_len + 1) for layer in self.layers])
+        """W_R R_d for d = 0..memory_len, per layer: (L, H, M+1, D). Constant while parameters are."""
+        return jnp.stack([jnp.swapaxes(layer.positions(self.cfg.memory_len + 1), 0, 1) for layer in self.layers])
 
     def step(self, x: PolicyInput, cache: KVCache, pos_table, t, seg_start):
         """One step for B environments at lifetime step t (scalar int32).
 
-        x: PolicyInput with leading (B,); seg_start: (B,) int32 start of each env's current segment.
+        x: PolicyInput with leading (B,); cache: the ring holding steps t-M .. t-1; pos_table: (L, H, M+1, D)
+        from position_table; seg_start: (B,) int32 start of each env's current segment.
         Returns logits (B, 6), values (B, C), memory_out (B, L, E) (each layer's input, for training) and the
-        new keys/values (B, L, H, D) of this step (written into the cache by the caller)."""
+        ring with this step's keys and values written into slot t % (M+1)."""
         M = self.cfg.memory_len
+        slot = t % cache.slot_time.shape[0]
+        slot_time = cache.slot_time.at[slot].set(t)  # (M+1,): the slot of step t-M-1 now holds step t
+        mask = attention_mask(t, seg_start[:, None], slot_time[None, :], M)[:, None, :]  # (B, 1, M+1)
+        dist = jnp.clip(t - slot_time, 0, M)  # (M+1,)
         h = self.encoder(x)  # (B, E)
-        # keys: M cached slots then the current token
-        key_time = jnp.concatenate([cache.slot_time, jnp.asarray(t, jnp.int32)[None]])  # (M+1,)
-        mask = attention_mask(t, seg_start[:, None], key_time[None, :], M)[:, None, :]  # (B, 1, M+1)
-        dist = jnp.clip(t - key_time, 0, M)  # (M+1,)
-        mems, new_k, new_v = [], [], []
+        mems, keys, values = [], [], []
         for l, layer in enumerate(self.layers):
             mems.append(h)
             k_cur, v_cur = layer.project_kv(h)  # (B, H, D)
-            keys = jnp.concatenate([cache.keys[:, l], k_cur[:, None]], axis=1)  # (B, M+1, H, D)
-            vals = jnp.concatenate([cache.values[:, l], v_cur[:, None]], axis=1)
-            q = layer.query(h[:, None])  # (B, 1, H, D)
-            pos = jnp.einsum("bqhd,khd->bhqk", q + layer.v_bias, pos_table[l][dist])  # (B, H, 1, M+1)
-            h = layer.attend(h[:, None], q, keys, vals, pos, mask)[:, 0]
-            new_k.append(k_cur)
-            new_v.append(v_cur)
-        logits, values = self.heads(h, x.skill)
-        return logits, values, jnp.stack(mems, 1), jnp.stack(new_k, 1), jnp.stack(new_v, 1)
+            k = cache.keys[l].at[:, :, slot].set(k_cur)  # (B, H, M+1, D)
+            v = cache.values[l].at[:, :, slot].set(v_cur)
+            q = layer.query(h)  # (B, H, D)
+            content = jnp.einsum("bhd,bhsd->bhs", q + layer.u_bias, k)  # (B, H, M+1)
+            pos = jnp.einsum("bhd,hsd->bhs", q + layer.v_bias, pos_table[l][:, dist])  # (B, H, M+1)
+            att = layer.weights(content[:, :, None], pos[:, :, None], mask)[:, :, 0]  # (B, H, M+1)
+            h = layer.block(h, jnp.einsum("bhs,bhsd->bhd", att, v))
+            keys.append(k)
+            values.append(v)
+        logits, values_out = self.heads(h, x.skill)
+        return (
+            logits,
+            values_out,
+            jnp.stack(mems, 1),
+            KVCache(keys=tuple(keys), values=tuple(values), slot_time=slot_time),
+        )
 
     def project_memory(self, memory):
-        """Keys and values of cached per-layer inputs under the current parameters.
+        """Keys and values of cached per-layer inputs under the current parameters, in the cache's layout.
 
-        memory: (B, M, L, E) -> keys, values (B, L, M, H, D), in memory order."""
-        ks, vs = zip(*(layer.project_kv(memory[:, :, l]) for l, layer in enumerate(self.layers)))
-        return jnp.stack(ks, 1), jnp.stack(vs, 1)
+        memory: (B, M, L, E) -> keys, values: L x (B, H, M, D) each, in memory order."""
+        kv = [layer.project_kv(memory[:, :, l]) for l, layer in enumerate(self.layers)]  # (B, M, H, D) each
+        return tuple(tuple(jnp.swapaxes(p[i], 1, 2) for p in kv) for i in (0, 1))
 
     # ---- training -------------------------------------------------------------------------------------
     def sequence(self, x: PolicyInput, memory, times, seg_start):
         """Recompute a chunk of T steps against the M cached per-layer inputs that preceded it.
 
         x: PolicyInput with leading (N, T); memory: (N, M, L, E) inputs of the M steps before the chunk (oldest
-        first, constants from the rollout); times: (N, T) lifetime step of each chunk token; seg_start: (N, T).
+        first, constants from the rollout); times: (N, T) lifetime step of each chunk token, consecutive
+        (times[:, i] = times[:, 0] + i, as every chunk of an update window is); seg_start: (N, T).
         Returns logits (N, T, 6) and values (N, T, C)."""
         M = self.cfg.memory_len
-        T = times.shape[1]
         h = self.encoder(x)  # (N, T, E)
         key_time = jnp.concatenate([times[:, :1] - M + jnp.arange(M)[None], times], axis=1)  # (N, M+T)
         mask = attention_mask(times[:, :, None], seg_start[:, :, None], key_time[:, None, :], M)  # (N, T, M+T)
-        dist = jnp.clip(times[:, :, None] - key_time[:, None, :], 0, M)  # (N, T, M+T)
         for l, layer in enumerate(self.layers):
             k_mem, v_mem = layer.project_kv(memory[:, :, l])  # (N, M, H, D)
             k_cur, v_cur = layer.project_kv(h)
@@ -373,9 +474,8 @@ class ActorCritic(nn.Module):
             vals = jnp.concatenate([v_mem, v_cur], axis=1)
             q = layer.query(h)  # (N, T, H, D)
             table = layer.positions(M + 1)  # (M+1, H, D)
-            scores = jnp.einsum("nqhd,phd->nhqp", q + layer.v_bias, table)  # (N, H, T, M+1)
-            idx = jnp.broadcast_to(dist[:, None], (dist.shape[0], scores.shape[1], T, M + T))
-            pos = jnp.take_along_axis(scores, idx, axis=-1)  # (N, H, T, M+T)
+            scores = jnp.einsum("nqhd,phd->nhqp", q + layer.v_bias, table)  # (N, H, T, M+1) by distance
+            pos = relative_shift(scores)  # (N, H, T, M+T) by key
             h = layer.attend(h, q, keys, vals, pos, mask)
         return self.heads(h, x.skill)
 
@@ -403,8 +503,9 @@ def init_params(cfg: NetworkConfig, key: jax.Array):
 
 
 def empty_cache(cfg: NetworkConfig, num_envs: int) -> KVCache:
-    shape = (num_envs, cfg.num_layers, cfg.memory_len, cfg.num_heads, cfg.head_dim)
-    return KVCache(keys=jnp.zeros(shape), values=jnp.zeros(shape), slot_time=jnp.full((cfg.memory_len,), -1, jnp.int32))
+    shape = (num_envs, cfg.num_heads, cfg.memory_len + 1, cfg.head_dim)
+    empty = tuple(jnp.zeros(shape) for _ in range(cfg.num_layers))
+    return KVCache(keys=empty, values=empty, slot_time=jnp.full((cfg.memory_len + 1,), -1, jnp.int32))
 
 
 def count_params(tree) -> int:

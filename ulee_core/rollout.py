@@ -115,8 +115,7 @@ class StepOutput(struct.PyTreeNode):
     logits: jax.Array  # (B, 6)
     values: jax.Array  # (B, C)
     memory: jax.Array  # (B, L, E) each layer's input (training recomputes from these)
-    new_keys: jax.Array  # (B, L, H, D) this step's keys, for the cache
-    new_values: jax.Array  # (B, L, H, D) this step's values, for the cache
+    cache: KVCache  # the K/V ring with this step written in
     seg_start: jax.Array  # (B,) int32 the step's attention segment start
 
 
@@ -126,19 +125,10 @@ def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=N
     if pos_table is None:
         pos_table = policy.model.apply(variables, method=ActorCritic.position_table)
     seg = _segment(policy, agent)
-    logits, values, memory, k, v = policy.model.apply(
+    logits, values, memory, cache = policy.model.apply(
         variables, policy_input(env_state, agent), agent.cache, pos_table, agent.t, seg, method=ActorCritic.step
     )
-    return StepOutput(logits=logits, values=values, memory=memory, new_keys=k, new_values=v, seg_start=seg)
-
-
-def _write_cache(cache: KVCache, t, k, v) -> KVCache:
-    slot = t % cache.slot_time.shape[0]
-    return KVCache(
-        keys=cache.keys.at[:, :, slot].set(k),
-        values=cache.values.at[:, :, slot].set(v),
-        slot_time=cache.slot_time.at[slot].set(t),
-    )
+    return StepOutput(logits=logits, values=values, memory=memory, cache=cache, seg_start=seg)
 
 
 def collect(
@@ -183,7 +173,7 @@ def collect(
             action = jax.random.categorical(k, out.logits)
             logp = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=1)[:, 0]
             value, mem, seg = out.values, out.memory, out.seg_start
-            new_cache = _write_cache(agent.cache, agent.t, out.new_keys, out.new_values)
+            new_cache = out.cache
         inputs = policy_input(env_state, agent)
         new_env = step_env(rulesets, env_state, action, goals)
         ts = new_env.timestep
@@ -227,14 +217,15 @@ def refresh_cache(policy: Policy, variables, agent: AgentState, window: jax.Arra
     """Re-project the K/V cache from the cached per-layer inputs with (new) parameters, after an update.
 
     window: (B, M, L, E) inputs of lifetime steps t-M .. t-1 (t = agent.t), oldest first, as next_window keeps
-    them. Step tau lives in ring slot tau % M; steps before the lifetime start stay empty (slot_time -1)."""
-    keys, values = policy.model.apply(variables, window, method=ActorCritic.project_memory)  # (B, L, M, H, D)
+    them. Step tau lives in ring slot tau % (M+1); steps before the lifetime start stay empty (slot_time -1),
+    and the ring's last slot (step t-M-1, out of every later query's window) is left as it is."""
+    keys, values = policy.model.apply(variables, window, method=ActorCritic.project_memory)  # L x (B, H, M, D)
     M = window.shape[1]
     times = agent.t - M + jnp.arange(M)  # (M,) lifetime step of each window entry
-    slots = times % M
+    slots = times % (M + 1)
     cache = KVCache(
-        keys=agent.cache.keys.at[:, :, slots].set(keys),
-        values=agent.cache.values.at[:, :, slots].set(values),
+        keys=tuple(c.at[:, :, slots].set(k) for c, k in zip(agent.cache.keys, keys)),
+        values=tuple(c.at[:, :, slots].set(v) for c, v in zip(agent.cache.values, values)),
         slot_time=agent.cache.slot_time.at[slots].set(jnp.where(times >= 0, times, -1)),
     )
     return agent.replace(cache=cache)
