@@ -82,6 +82,50 @@ def refresh_flops(net) -> int:
     return net.num_layers * net.memory_len * kv_flops(net)
 
 
+def predictor_flops(hidden: int = 256, size: int = 13, embed_dim: int = 16) -> int:
+    """One (s0, s_g) pair through the Difficulty Predictor: the CNN on the 68-channel grid, then the MLP."""
+    c, s, f = 2 + 2 + 2 * 2 * embed_dim, size, 0  # agent planes, difference channels, two embedded states
+    for feat, k in ((64, 1), (32, 2), (32, 2), (64, 2), (16, 1)):
+        s -= k - 1
+        f += mm(s * s, k * k * c, feat)
+        c = feat
+    return f + mm(1, s * s * c + 4, hidden) + mm(1, hidden, hidden) + mm(1, hidden, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ULEEAccount:
+    """FLOPs per policy (lifetime) step of ULEE's other phases, beside the Pre-trained Policy's PolicyAccount."""
+
+    goal_search: float
+    """The Goal-search Policy's candidate collection (search_episodes episodes per environment)."""
+    goal_search_ppo: float
+    """Its PPO updates: collection, predictor rewards of every visited state, forward + backward."""
+    predictor_scoring: float
+    """d_hat of every candidate goal against its s0."""
+    predictor_training: float
+    """Forward + backward (2x) of the buffer's rows, predictor_epochs times."""
+
+    @property
+    def total(self) -> float:
+        return self.goal_search + self.goal_search_ppo + self.predictor_scoring + self.predictor_training
+
+
+def ulee_account(cfg, search_net) -> ULEEAccount:
+    u, E, S = cfg.ulee, cfg.episode_steps, cfg.steps_per_batch
+    B, T = cfg.num_envs, min(cfg.ppo.chunk_len, E)
+    pair = predictor_flops(u.predictor_hidden)
+    n_cand = len(range(0, u.search_episodes * E, u.subsample))
+    adversarial = u.goal_search == "adversarial"
+    search_step = rollout_step_flops(search_net) + pair + 3 * chunk_forward_flops(search_net, T) / T
+    search_ppo = u.search_updates * E * search_step
+    return ULEEAccount(
+        goal_search=B * u.search_episodes * E * (rollout_step_flops(search_net) if adversarial else 0) / S,
+        goal_search_ppo=B * search_ppo / S if adversarial else 0.0,
+        predictor_scoring=B * n_cand * pair / S,
+        predictor_training=3 * u.predictor_epochs * u.buffer_batches * B * pair / S,
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class PolicyAccount:
     """FLOPs per policy (lifetime) step of an RL² / Pre-trained Policy batch, by phase."""
@@ -136,7 +180,15 @@ def cross_check(cfg, num_envs: int = 8) -> dict:
     memory = jnp.zeros((num_envs, net.memory_len, net.num_layers, net.hidden))
     times = jnp.broadcast_to(jnp.arange(T) + net.memory_len, (num_envs, T))
     seq = lambda v, x, m: model.apply(v, x, m, times, jnp.zeros_like(times), method=model.sequence)
+    from ulee_core import difficulty_predictor as dp
+    from ulee_core.curriculum import FullState
+
+    pairs = FullState(grid=jnp.zeros((num_envs, 13, 13, 2), jnp.uint8), pos=jnp.zeros((num_envs, 2), jnp.int32))
+    pred = dp.make_predictor(cfg.ulee.predictor_hidden)
+    pred_vars = pred.init(jax.random.key(0), pairs, pairs)
     return dict(
+        predictor_analytic=predictor_flops(cfg.ulee.predictor_hidden),
+        predictor_xla=xla_flops(lambda v, a, b: pred.apply(v, a, b), pred_vars, pairs, pairs) / num_envs,
         rollout_analytic=rollout_step_flops(net),
         rollout_xla=xla_flops(step, variables, x1, cache, table) / num_envs,
         chunk_analytic=chunk_forward_flops(net, T),
@@ -163,7 +215,7 @@ def main():
         f"refresh {acc.refresh / 1e6:.3f}, total {acc.total / 1e6:.2f} MFLOP"
     )
     c = cross_check(cfg)
-    for k in ("rollout", "chunk"):
+    for k in ("rollout", "chunk", "predictor"):
         a, x = c[f"{k}_analytic"], c[f"{k}_xla"]
         print(f"{k}: analytic {a / 1e6:.2f} MFLOP, XLA cost analysis {x / 1e6:.2f} MFLOP (XLA / analytic {x / a:.3f})")
     print(" ".join(f"{k}={v:.4g}" for k, v in c.items()))

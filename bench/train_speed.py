@@ -6,11 +6,13 @@ Difficulty Predictor training; policy steps/s counts the Pre-trained Policy's li
 Also measures random-policy environment steps/s with the same number of environments in the same run, so the
 ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z>.
 
-`--account` adds a FLOP account of the policy's phases (rl2, ppo and the Pre-trained Policy's lifetimes): each
-phase jitted alone on the batch's own shapes and timed after compiling (the rollout of one update window, one
-PPO update, the K/V cache refresh), its share of the measured batch, its FLOPs per policy step counted from the
-layer shapes (bench/flops.py, cross-checked there against XLA's cost analysis) and its achieved GFLOP/s as a
-fraction of a float32 matmul peak measured in the same run.
+`--account` adds a FLOP account of the batch's phases: each phase jitted alone on the batch's own shapes and
+timed after compiling (the rollout of one update window, the PPO update's minibatch gathers, its forward and
+backward passes with Adam, the K/V cache refresh; for ULEE also the goal search, the goal-search PPO updates,
+the predictor's scoring of the candidates and its training), its share of the measured batch, its FLOPs per
+policy step counted from the layer shapes (bench/flops.py, cross-checked there against XLA's cost analysis) and
+its achieved GFLOP/s as a fraction of a float32 matmul peak measured in the same run. The Pre-trained Policy's
+phases are timed on extrinsic-reward lifetimes of the same shapes.
 """
 
 import argparse
@@ -109,41 +111,56 @@ def matmul_peak(n: int, repeats: int = 20) -> float:
 
 
 def account(cfg, state, train_bench, eval_bench, batch_seconds: float):
-    """The policy's phases over one batch: time, share, FLOPs per policy step, GFLOP/s and % of the peak."""
+    """The batch's phases: time, share, FLOPs per policy step, GFLOP/s and % of the peak."""
     from ulee_core import learner as learner_lib
     from ulee_core import ppo, rollout
 
-    lr = learner_lib.learner_of(cfg)
-    policy, env, U = lr.policy, learner_lib.env_of(cfg), cfg.updates_per_batch
+    policy, env, U = learner_lib.policy_of(cfg), learner_lib.env_of(cfg), cfg.updates_per_batch
     ts = state.policy
     carry = learner_lib.fixed_tasks(cfg, eval_bench)
     key = jax.random.key(2)
+    ch = min(cfg.ppo.chunk_len, cfg.steps_per_update)
 
     def collect(ts, carry, k):
         return rollout.collect(
             policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k, cfg.steps_per_update
         )
 
-    def update(ts, carry, k):
-        es, ag, tr = collect(ts, carry, k)
+    def targets(ts, es, ag, tr):
         last_v = rollout.bootstrap_value(policy, ts.variables, es, ag)
         adv, tgt = ppo.gae(tr.reward, tr.value[..., 0], tr.done, last_v[:, 0], cfg.ppo.gamma, cfg.ppo.gae_lambda)
-        return ppo.update(policy, ts, tr, carry.window, adv, tgt[..., None], cfg.ppo, k)
+        return adv, tgt[..., None]
+
+    def gathers(tr, window, adv, tgt, k):  # the update's data movement alone: chunk memories, epoch permutations
+        seqs = ppo.sequences(tr, window, adv, tgt, ch)
+        keys = jax.random.split(k, cfg.ppo.update_epochs)
+        return [ppo.epoch_minibatches(seqs, kk, cfg.ppo.num_minibatches) for kk in keys]
+
+    def update(ts, tr, window, adv, tgt, k):
+        return ppo.update(policy, ts, tr, window, adv, tgt, cfg.ppo, k)
 
     def refresh(ts, carry):
         return rollout.refresh_cache(policy, ts.variables, carry.agent, carry.window)
 
-    _, t_collect, _ = timed(jax.jit(collect), ts, carry, key)
-    _, t_collect_update, _ = timed(jax.jit(update), ts, carry, key)
+    _, t_collect, (es, ag, tr) = timed(jax.jit(collect), ts, carry, key)
+    adv, tgt = jax.jit(targets)(ts, es, ag, tr)
+    _, t_gathers, _ = timed(jax.jit(gathers), tr, carry.window, adv, tgt, key)
+    _, t_update, _ = timed(jax.jit(update), ts, tr, carry.window, adv, tgt, key)
     _, t_refresh, _ = timed(jax.jit(refresh), ts, carry)
     acc = flops.policy_account(cfg)
     S = cfg.steps_per_batch
     phases = {
-        # seconds per batch, FLOPs per policy step
+        # seconds per batch, FLOPs per policy step (None: data movement)
         "rollout step": (U * t_collect, acc.rollout),
-        "PPO forward+backward (incl. minibatch gathers, Adam)": (U * (t_collect_update - t_collect), acc.ppo),
+        "PPO minibatch gathers (chunk memories, permutation)": (U * t_gathers, None),
+        "PPO forward+backward, Adam": (U * (t_update - t_gathers), acc.ppo),
         "K/V cache refresh": (U * t_refresh, acc.refresh),
     }
+    total_flops = acc.total
+    if cfg.method == "ulee":
+        extra = ulee_phases(cfg, state, train_bench)
+        phases.update(extra)
+        total_flops += sum(f for _, f in extra.values())
     rest = batch_seconds - sum(t for t, _ in phases.values())
     peak_1024, peak_256 = matmul_peak(1024), matmul_peak(256)
     print(
@@ -154,12 +171,42 @@ def account(cfg, state, train_bench, eval_bench, batch_seconds: float):
     print("| phase | s / batch | share | MFLOP / policy step | GFLOP/s | % of 1024^2 peak |")
     print("|---|---|---|---|---|---|")
     for name, (t, f) in phases.items():
+        if f is None:
+            print(f"| {name} | {t:.2f} | {t / batch_seconds:.0%} | (data movement) | | |")
+            continue
         g = f * S / t / 1e9
         print(f"| {name} | {t:.2f} | {t / batch_seconds:.0%} | {f / 1e6:.2f} | {g:.1f} | {g / peak_1024:.0%} |")
     print(f"| rest (GAE, bootstrap values, metrics, method extras) | {rest:.2f} | {rest / batch_seconds:.0%} | | | |")
-    total = acc.total * S / batch_seconds / 1e9
-    print(f"| batch | {batch_seconds:.2f} | 100% | {acc.total / 1e6:.2f} | {total:.1f} | {total / peak_1024:.0%} |")
+    total = total_flops * S / batch_seconds / 1e9
+    print(f"| batch | {batch_seconds:.2f} | 100% | {total_flops / 1e6:.2f} | {total:.1f} | {total / peak_1024:.0%} |")
     print(f"account_gflops={total:.2f} peak_gflops={peak_1024:.1f} peak256_gflops={peak_256:.1f}")
+
+
+def ulee_phases(cfg, state, train_bench) -> dict:
+    """ULEE's phases besides the Pre-trained Policy's, timed alone on the batch's shapes: (seconds, FLOPs)."""
+    import jax.numpy as jnp
+
+    from ulee_core.methods import ulee
+
+    acc = flops.ulee_account(cfg, ulee.search_learner(cfg).policy.net)
+    k = jax.random.split(jax.random.key(3), 4)
+    envs = jax.jit(lambda k: ulee.sample_environments(cfg, train_bench, k))(k[0])
+    xi = jax.jit(lambda e: ulee.initial_states(cfg, e))(envs)
+    _, t_search, cand = timed(jax.jit(lambda gs, e, k: ulee.search_goals(cfg, gs, e, k)), state.goal_search, envs, k[1])
+    score = jax.jit(lambda p, x, c: ulee.predict_difficulties(cfg, p, x, c))
+    _, t_score, _ = timed(score, state.predictor, xi, cand)
+    goals = jax.tree.map(lambda x: x[:, 0], cand)  # any goal states of the batch's shapes
+    train = jax.jit(lambda p, b, x, g, d, k: ulee.train_difficulty_predictor(cfg, p, b, x, g, d, k))
+    d = jnp.full((cfg.num_envs,), 0.5)
+    _, t_train, _ = timed(train, state.predictor, state.buffer, xi, goals, d, k[2])
+    out = {"goal search (candidate collection)": (t_search, acc.goal_search)}
+    if state.goal_search is not None:
+        gs = jax.jit(lambda gs, p, e, x, k: ulee.train_goal_search(cfg, gs, p, e, x, k))
+        _, t_gs, _ = timed(gs, state.goal_search, state.predictor, envs, xi, k[3])
+        out["goal-search PPO (collect, predictor rewards, updates)"] = (t_gs, acc.goal_search_ppo)
+    out["predictor scoring (candidates)"] = (t_score, acc.predictor_scoring)
+    out["predictor training"] = (t_train, acc.predictor_training)
+    return out
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from flax.training.train_state import TrainState
 
 from ulee_core import optim
 from ulee_core.curriculum import FullState
-from ulee_core.networks import Conv, TileEmbedding
+from ulee_core.networks import Conv, Dense, TileEmbedding
 
 
 class DifficultyPredictor(nn.Module):
@@ -49,9 +49,9 @@ class DifficultyPredictor(nn.Module):
             [h.reshape(h.shape[0], -1), s0.pos.astype(jnp.float32), goal.pos.astype(jnp.float32)], axis=-1
         )
         for _ in range(2):
-            h = nn.relu(nn.Dense(self.hidden)(h))
+            h = nn.relu(Dense(self.hidden)(h))
         # small last layer: initial predictions ~0.5 everywhere, so bounded sampling starts out uniform
-        out = nn.Dense(1, kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "truncated_normal"))(h)
+        out = Dense(1, kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "truncated_normal"))(h)
         return jax.nn.sigmoid(out[..., 0])
 
 

@@ -161,14 +161,25 @@ orth = nn.initializers.orthogonal
 
 
 @jax.custom_vjp
-def gradient_barrier(x: jax.Array) -> jax.Array:
-    """The identity, whose gradient is materialised: XLA then cannot fuse the backward pass's elementwise
-    chain along the residual stream into one loop that every weight-gradient dot recomputes in transposed
-    order (measured: 3 such fusions were 22 % of a PPO update at the cpu preset). Values are unchanged."""
-    return x
+def _matmul(x, kernel):
+    """x (T, K) @ kernel (K, N)."""
+    return x @ kernel
 
 
-gradient_barrier.defvjp(lambda x: (x, None), lambda _, g: (jax.lax.optimization_barrier(g),))
+def _matmul_fwd(x, kernel):
+    return x @ kernel, (x, kernel)
+
+
+def _matmul_bwd(res, g):
+    x, kernel = res
+    # dkernel as (g^T x)^T, the same sums as autodiff's x^T g: XLA:CPU then hands the weight-gradient dot the
+    # cotangent g in the layout it comes in and transposes the saved input x, where for x^T g it transposed g,
+    # re-running g's whole fused elementwise backward chain (residual stream, gates, LayerNorms) in transposed
+    # order, once per consumer (22 % of a PPO update at the cpu preset, bench/rollout_step.py --ppo)
+    return g @ kernel.T, (g.T @ x).T
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
 class Conv(nn.Module):
@@ -200,29 +211,9 @@ class Conv(nn.Module):
         H, W = x.shape[-3] - kh + 1, x.shape[-2] - kw + 1
         # patch channels in the kernel's (i, j, c) row-major order
         patches = jnp.concatenate([x[..., i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
-        return patches @ kernel.reshape(kh * kw * x.shape[-1], self.features) + bias
-
-
-@jax.custom_vjp
-def _matmul(x, kernel):
-    """x (T, K) @ kernel (K, N)."""
-    return x @ kernel
-
-
-def _matmul_fwd(x, kernel):
-    return x @ kernel, (x, kernel)
-
-
-def _matmul_bwd(res, g):
-    x, kernel = res
-    # dkernel as (g^T x)^T, the same sums as autodiff's x^T g: XLA:CPU then hands the weight-gradient dot the
-    # cotangent g in the layout it comes in and transposes the saved input x, where for x^T g it transposed g,
-    # re-running g's whole fused elementwise backward chain (residual stream, gates, LayerNorms) in transposed
-    # order, once per consumer (22 % of a PPO update at the cpu preset, bench/rollout_step.py --ppo)
-    return g @ kernel.T, (g.T @ x).T
-
-
-_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+        K = kh * kw * x.shape[-1]
+        out = _matmul(patches.reshape(-1, K), kernel.reshape(K, self.features))  # kernel gradient as Dense's
+        return out.reshape(*patches.shape[:-1], self.features) + bias
 
 
 class Dense(nn.Module):
@@ -355,11 +346,11 @@ class TransformerLayer(nn.Module):
         """The rest of the block after attention: x (…, E) the layer input, attended (…, H, D) the heads'
         attention-weighted values. Returns the block output (…, E)."""
         a = self.out(attended)
-        h = gradient_barrier(self.gate1(x, nn.relu(a)))
+        h = self.gate1(x, nn.relu(a))
         f = self.mlp2(nn.gelu(self.mlp1(self.ln2(h))))
         if self.cfg.gate2_order == "gtrxl":
-            return gradient_barrier(self.gate2(h, nn.relu(f)))
-        return gradient_barrier(self.gate2(f, nn.relu(h)))  # the authors' (swapped) order
+            return self.gate2(h, nn.relu(f))
+        return self.gate2(f, nn.relu(h))  # the authors' (swapped) order
 
     def query(self, x):
         """Queries of the layer inputs x (…, Q, E): (…, Q, H, D)."""

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
 
-from ulee_core.networks import ActorCritic
+from ulee_core.networks import ActorCritic, PolicyInput
 from ulee_core.rollout import Policy, Transition
 
 
@@ -137,6 +137,51 @@ def ppo_loss(logits, values, actions, old_logp, old_values, advantages, targets,
     return LossInfo(total=total, actor=actor, value=value, entropy=entropy, approx_kl=jnp.mean((ratio - 1) - log_ratio))
 
 
+class Sequences(struct.PyTreeNode):
+    """An update window as whole environment sequences cut into chunks: every field has leading (N, nC) for N
+    sequences of nC chunks (then chunk steps where a field is per step)."""
+
+    inputs: PolicyInput  # (N, nC, ch, ...)
+    action: jax.Array  # (N, nC, ch) int32
+    logp: jax.Array  # (N, nC, ch) behaviour log-probabilities
+    value: jax.Array  # (N, nC, ch, C) behaviour values
+    advantage: jax.Array  # (N, nC, ch)
+    target: jax.Array  # (N, nC, ch, C)
+    times: jax.Array  # (N, nC, ch) int32 lifetime step
+    seg_start: jax.Array  # (N, nC, ch) int32
+    memory: jax.Array  # (N, nC, M, L, E) per-layer inputs of the M steps before each chunk
+
+
+def sequences(traj: Transition, window, advantages, targets, chunk_len: int) -> Sequences:
+    """The window (T, B) as B env-major sequences of T // chunk_len chunks, each with the M cached inputs that
+    precede it. traj: Transition (T, B); window: (B, M, L, E); advantages: (T, B); targets: (T, B, C)."""
+    T, B = traj.action.shape
+    M = window.shape[1]
+    n_chunks = T // chunk_len
+    full_mem = jnp.concatenate([window, jnp.swapaxes(traj.memory_out, 0, 1)], axis=1)  # (B, M+T, L, E)
+    # memory of chunk c: the M steps before it
+    mem = jnp.stack([full_mem[:, c * chunk_len : c * chunk_len + M] for c in range(n_chunks)], axis=1)
+    chunked = lambda x: jnp.swapaxes(x, 0, 1).reshape(B, n_chunks, chunk_len, *x.shape[2:])  # (T, B, ...) ->
+    return Sequences(
+        inputs=jax.tree.map(chunked, traj.inputs),
+        action=chunked(traj.action),
+        logp=chunked(traj.logp),
+        value=chunked(traj.value),
+        advantage=chunked(advantages),
+        target=chunked(targets),
+        times=chunked(jnp.broadcast_to(traj.times[:, None], (T, B))),
+        seg_start=chunked(traj.seg_start),
+        memory=mem,
+    )
+
+
+def epoch_minibatches(seqs: Sequences, key: jax.Array, num_minibatches: int) -> Sequences:
+    """One epoch's random partition of the sequences: every field gets leading (num_minibatches, N // nM)."""
+    B = seqs.action.shape[0]
+    perm = jax.random.permutation(key, B)
+    return jax.tree.map(lambda x: x[perm].reshape(num_minibatches, B // num_minibatches, *x.shape[1:]), seqs)
+
+
 def update(
     policy: Policy,
     state: AgentTrainState,
@@ -152,41 +197,21 @@ def update(
     traj: Transition (T, B); window: (B, M, L, E) per-layer inputs preceding the window;
     advantages: (T, B); targets: (T, B, C). Returns (state, LossInfo averaged over minibatches)."""
     T, B = traj.action.shape
-    M = window.shape[1]
     ch = min(cfg.chunk_len, T)
     if T % ch or B % cfg.num_minibatches:
         raise ValueError(
             f"window of {T} steps x {B} envs does not split into chunks of {ch} and {cfg.num_minibatches} minibatches"
         )
-    n_chunks = T // ch
-    full_mem = jnp.concatenate([window, jnp.swapaxes(traj.memory_out, 0, 1)], axis=1)  # (B, M+T, L, E)
-    # memory of chunk c: the M steps before it
-    mem = jnp.stack([full_mem[:, c * ch : c * ch + M] for c in range(n_chunks)], axis=1)  # (B, nC, M, L, E)
-    times = jnp.broadcast_to(traj.times[:, None], (T, B))
-    data = dict(
-        inputs=traj.inputs,
-        action=traj.action,
-        logp=traj.logp,
-        value=traj.value,
-        adv=advantages,
-        target=targets,
-        times=times,
-        seg=traj.seg_start,
-    )
-    data = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), data)  # env-major (B, T, ...)
-    data["mem"] = mem
+    seqs = sequences(traj, window, advantages, targets, ch)
 
-    def loss_fn(params, mb):
-        n = mb["action"].shape[0]
-        flat = jax.tree.map(
-            lambda x: x.reshape(n * n_chunks, ch, *x.shape[2:]), {k: v for k, v in mb.items() if k != "mem"}
-        )
-        memory = mb["mem"].reshape(n * n_chunks, *mb["mem"].shape[2:])
+    def loss_fn(params, mb: Sequences):
+        # (n, nC, ...) -> (n * nC, ...): every chunk is one recomputed sequence
+        flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), mb)
         variables = {"params": params, **({"constants": state.constants} if state.constants else {})}
         logits, values = policy.model.apply(
-            variables, flat["inputs"], memory, flat["times"], flat["seg"], method=ActorCritic.sequence
+            variables, flat.inputs, flat.memory, flat.times, flat.seg_start, method=ActorCritic.sequence
         )
-        info = ppo_loss(logits, values, flat["action"], flat["logp"], flat["value"], flat["adv"], flat["target"], cfg)
+        info = ppo_loss(logits, values, flat.action, flat.logp, flat.value, flat.advantage, flat.target, cfg)
         return info.total, info
 
     def minibatch(state, mb):
@@ -194,9 +219,7 @@ def update(
         return state.apply_gradients(grads=grads), info
 
     def epoch(state, k):
-        perm = jax.random.permutation(k, B)
-        mbs = jax.tree.map(lambda x: x[perm].reshape(cfg.num_minibatches, B // cfg.num_minibatches, *x.shape[1:]), data)
-        return jax.lax.scan(minibatch, state, mbs)
+        return jax.lax.scan(minibatch, state, epoch_minibatches(seqs, k, cfg.num_minibatches))
 
     state, infos = jax.lax.scan(epoch, state, jax.random.split(key, cfg.update_epochs))
     return state, jax.tree.map(jnp.mean, infos)

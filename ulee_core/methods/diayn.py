@@ -52,8 +52,9 @@ class Discriminator(nn.Module):
                 h = nn.relu(networks.Conv(feat, (k, k), padding=pad)(h))
             h = jnp.concatenate([h.reshape(h.shape[0], -1), pos.astype(jnp.float32)], axis=-1)
         for _ in range(2):
-            h = nn.relu(nn.Dense(self.hidden)(h))
-        return nn.Dense(self.num_skills, kernel_init=nn.initializers.variance_scaling(1.0, "fan_in", "uniform"))(h)
+            h = nn.relu(networks.Dense(self.hidden)(h))
+        fan_in = nn.initializers.variance_scaling(1.0, "fan_in", "uniform")
+        return networks.Dense(self.num_skills, kernel_init=fan_in)(h)
 
 
 def skill_reward(logits: jax.Array, skill: jax.Array, scale: float) -> jax.Array:

@@ -43,8 +43,8 @@ class RNDNetwork(nn.Module):
             h = nn.relu(networks.Conv(64, (1, 1))(h))  # the standard encoder's 1x1 layer (default init), as the authors
             h = h.reshape(h.shape[0], -1)
         for _ in range(2):
-            h = nn.relu(nn.Dense(self.hidden, kernel_init=orth)(h))
-        return nn.Dense(self.out_dim, kernel_init=orth)(h)
+            h = nn.relu(networks.Dense(self.hidden, kernel_init=orth)(h))
+        return networks.Dense(self.out_dim, kernel_init=orth)(h)
 
 
 class RunningMeanStd(struct.PyTreeNode):
