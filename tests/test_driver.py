@@ -45,14 +45,16 @@ def _train(out, extra_env=None):
 @pytest.mark.slow
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     a, b = tmp_path / "uninterrupted", tmp_path / "killed"
-    # the reference run in this process (the CLI's own config: same programs, same results); the killed and
-    # the resumed runs are real processes
-    driver.train(C.preset("rl2", "tiny", seed=3), a, progress=False, log=lambda *_: None)
+    # the reference run in this process (the CLI's own config: same programs, same results); the killed run is
+    # a real process, killed by SIGKILL after its first chunk; the resume, here, has only what it left on disk
+    cfg = C.preset("rl2", "tiny", seed=3)
+    driver.train(cfg, a, progress=False, log=lambda *_: None)
     r = _train(b, {"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
     assert r.returncode == -signal.SIGKILL
     assert not (b / "done.json").exists() and len(pd.read_parquet(b / "metrics.parquet")) == 1
-    r = _train(b)
-    assert r.returncode == 0, r.stderr
+    resumed = []
+    driver.train(cfg, b, progress=False, log=resumed.append)
+    assert any("resum" in line for line in resumed), resumed
     ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (a, b))
     pd.testing.assert_frame_equal(ma, mb)
     sa, sb = run_dirs.load_state(a).state.policy, run_dirs.load_state(b).state.policy

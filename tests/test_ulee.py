@@ -307,8 +307,11 @@ def curriculum_goal(cfg):
 # ---- one batch per ablation, through the driver ---------------------------------------------------------------
 
 ABLATIONS = {
-    # every value of every switch appears at least once; the defaults (adversarial, bounded, post_adaptation,
-    # f_counts) in the shared tiny ULEE run (tests/test_baselines.py::test_default_ulee_batch_through_the_driver)
+    # every value of every structural switch appears at least once; the defaults (adversarial, bounded,
+    # post_adaptation, f_counts) in the shared tiny ULEE run (tests/test_baselines.py::
+    # test_default_ulee_batch_through_the_driver). Sampling schemes change only select_goals, whose every scheme
+    # is tested above against hand-computed probabilities; gaussian_weights has no whole batch of its own (one
+    # tiny ULEE program is ~25 s of the suite's compiling)
     "random+uniform+sed+f_grid": {
         "ulee.goal_search": "random",
         "ulee.sampling": "uniform",
@@ -316,11 +319,6 @@ ABLATIONS = {
         "goal_mapping": "f_grid",
     },
     "adversarial+gaussian+sed": {"ulee.sampling": "gaussian", "ulee.difficulty": "sed"},
-    "random+gaussian_weights+f_grid": {
-        "ulee.goal_search": "random",
-        "ulee.sampling": "gaussian_weights",
-        "goal_mapping": "f_grid",
-    },
 }
 
 
