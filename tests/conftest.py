@@ -109,25 +109,12 @@ def check_tiny_ulee_run():
     return _check_tiny_ulee_run
 
 
-def _memory_maps_in_use() -> float:
-    """This process's memory mappings as a fraction of the kernel's limit (vm.max_map_count)."""
-    try:
-        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit:
-            return sum(1 for _ in maps) / int(limit.read())
-    except OSError:  # not Linux: release every time
-        return 1.0
-
-
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_functions():
-    """Drop every cached compiled function after a test module once the process holds many memory mappings:
-    every compiled program maps memory, and holding all of the suite's hundreds of programs hit
-    vm.max_map_count, which crashed XLA late in a serial suite (seen twice at ~110 tests). Releasing after
-    every module instead re-traced programs that later modules run again. Recompiles come back from the
-    persistent compilation cache above."""
+    """Drop every cached compiled function after each test module: the suite compiles hundreds of programs and
+    holding all of them at once grew the process until XLA crashed late in the suite (seen twice at ~110
+    tests). Recompiles come back from the persistent compilation cache above."""
     yield
-    if _memory_maps_in_use() < 0.3:
-        return
     import gc
 
     import jax
