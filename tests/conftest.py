@@ -35,6 +35,7 @@ _COSTLIEST_FIRST = (
     "test_ulee.py",
     "test_fidelity.py",
     "test_pipeline.py",
+    "test_multidevice.py",
     "test_driver.py",
     "test_agent_core.py",
     "test_evaluate.py",

@@ -95,8 +95,8 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
     cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
     real = driver._chunk_fn
 
-    def poisoned(cfg_):
-        fn = real(cfg_)  # the compiled chunk itself (the same program as the other rl2 tiny runs)
+    def poisoned(cfg_, layout=None):
+        fn = real(cfg_, layout)  # the compiled chunk itself (the same program as the other rl2 tiny runs)
 
         def chunk(state, bench):
             s, m = fn(state, bench)

@@ -23,7 +23,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pandas as pd
 
-from ulee_core import io, registry, runs
+from ulee_core import io, registry, runs, sharding
+from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
 
 
@@ -34,11 +35,61 @@ class NonFiniteLossError(FloatingPointError):
 _CHUNK_FNS: dict = {}
 
 
-def _chunk_fn(cfg: TrainConfig):
-    """The jitted chunk of a config, shared by every run of that config in this process (one compile)."""
-    if cfg not in _CHUNK_FNS:
-        _CHUNK_FNS[cfg] = jax.jit(registry.implementation(cfg.method).make_batch_fn(cfg))
-    return _CHUNK_FNS[cfg]
+def _chunk_fn(cfg: TrainConfig, layout: Layout | None = None):
+    """The jitted chunk of a config (and device layout), shared by every run of it in this process (one
+    compile). On several devices the state keeps its checkpointed shardings in and out."""
+    key = (cfg, None if layout is None else layout.mesh)
+    if key not in _CHUNK_FNS:
+        fn = registry.implementation(cfg.method).make_batch_fn(cfg)
+        if layout is None:
+            _CHUNK_FNS[key] = jax.jit(fn)
+        else:
+            jitted = jax.jit(
+                fn,
+                in_shardings=(layout.state, layout.replicated),
+                out_shardings=(layout.state, layout.replicated),
+            )
+
+            def run(state, bench, _jitted=jitted, _mesh=layout.mesh):
+                with jax.set_mesh(_mesh):  # the pure code's sharding.constrain reads the mesh
+                    return _jitted(state, bench)
+
+            _CHUNK_FNS[key] = run
+    return _CHUNK_FNS[key]
+
+
+class Layout:
+    """Where a run's arrays live on a device mesh: every leaf replicated except the per-environment arrays
+    of a carried `LifetimeCarry` (fixed-task runs), which are split over the mesh's env axis."""
+
+    def __init__(self, mesh, state_like):
+        self.mesh = mesh
+        self.replicated = sharding.replicated(mesh)
+        env = sharding.env_sharded(mesh)
+        is_carry = lambda x: isinstance(x, learner_lib.LifetimeCarry)
+
+        def one(x):
+            if is_carry(x):
+                return x.map_env(lambda _: env, lambda _: self.replicated)
+            return self.replicated
+
+        self.state = jax.tree.map(one, state_like, is_leaf=is_carry)
+
+    def abstract(self, abstract_state):
+        """The restore target: shapes and dtypes with this layout's shardings (a checkpoint written on N
+        devices restores onto this mesh's M)."""
+        return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, self.state)
+
+
+def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
+    """Each PPO minibatch's environments split evenly over the devices."""
+    n, mb = cfg.batch_envs, cfg.ppo.num_minibatches
+    if n % (num_devices * mb):
+        raise ValueError(
+            f"num_envs={n} (environments per batch) must be divisible by devices x ppo.num_minibatches = "
+            f"{num_devices} x {mb} = {num_devices * mb}; choose --devices from "
+            f"{[d for d in range(1, jax.device_count() + 1) if n % (d * mb) == 0]} or another num_envs"
+        )
 
 
 def initial_state(cfg: TrainConfig, train_bench, eval_bench):
@@ -54,10 +105,23 @@ def initial_state(cfg: TrainConfig, train_bench, eval_bench):
 
 
 def train(
-    cfg: TrainConfig, out: str | os.PathLike, progress: bool = True, log=print, keep_every: int = 0
+    cfg: TrainConfig,
+    out: str | os.PathLike,
+    progress: bool = True,
+    log=print,
+    keep_every: int = 0,
+    devices: int | None = None,
 ) -> pd.DataFrame:
     """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics.
-    keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points)."""
+    keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points).
+    devices: how many devices (of every process, after jax.distributed.initialize) split the environment axis;
+    None: all. A checkpoint written on N devices resumes on any M that divides the batch."""
+    n_dev = jax.device_count() if devices is None else int(devices)
+    mesh = sharding.env_mesh(n_dev)
+    check_divisible(cfg, n_dev)
+    primary = jax.process_index() == 0  # the only process that writes files other than checkpoint shards
+    if not primary:
+        progress, log = False, lambda *a, **k: None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
@@ -67,7 +131,7 @@ def train(
         if saved != json.loads(json.dumps(cfg_dict, default=str)):
             diff = sorted(k for k in set(saved) | set(cfg_dict) if saved.get(k) != cfg_dict.get(k))
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
-    else:
+    elif primary:
         io.write_json(cfg_dict, cfg_path)
     metrics_path = out / "metrics.parquet"
     if (out / "done.json").exists():
@@ -75,27 +139,42 @@ def train(
         return pd.read_parquet(metrics_path)
 
     train_bench, eval_bench = runs.load_splits(cfg)
+    abstract = runs.abstract_state(cfg, train_bench, eval_bench)
+    # one device in one process: the plain program (no mesh, no sharding constraints)
+    layout = Layout(mesh, abstract) if n_dev > 1 or jax.process_count() > 1 else None
+    if layout is None:
+        target = runs.on_one_device(abstract)
+        place = lambda tree: jax.device_put(tree, jax.devices()[0])
+    else:
+        target = layout.abstract(abstract)
+        place = lambda tree: sharding.put(tree, layout.state)
+        train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
     mngr = runs.manager(out, keep_every)
     rows: list[dict] = []
     if mngr.latest_step() is not None:
         step = mngr.latest_step()
-        state = mngr.restore(step, args=ocp.args.StandardRestore(runs.abstract_state(cfg, train_bench, eval_bench)))
+        state = mngr.restore(step, args=ocp.args.StandardRestore(target))
         if metrics_path.exists():
             rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
-        log(f"resuming {out} from batch {step}/{cfg.num_batches}")
+        log(f"resuming {out} from batch {step}/{cfg.num_batches}" + (f" on {n_dev} devices" if layout else ""))
     else:
-        # committed to the device like a restored checkpoint, so fresh and resumed runs share one compile
-        state = jax.device_put(initial_state(cfg, train_bench, eval_bench), jax.devices()[0])
+        # committed to the devices like a restored checkpoint, so fresh and resumed runs share one compile
+        state = place(initial_state(cfg, train_bench, eval_bench))
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
             mngr.save(0, args=ocp.args.StandardSave(state))
             mngr.wait_until_finished()
 
-    chunk_fn = _chunk_fn(cfg)
-    done = int(state.batch)
+    chunk_fn = _chunk_fn(cfg, layout)
+    done = int(sharding.fetch(state.batch))
     total = cfg.num_batches
     bar = _bar(total, done, progress)
     meta = dict(
-        config=cfg_dict, code_version=io.code_version(), jax=jax.__version__, device=jax.devices()[0].device_kind
+        config=cfg_dict,
+        code_version=io.code_version(),
+        jax=jax.__version__,
+        device=jax.devices()[0].device_kind,
+        devices=n_dev,
+        processes=jax.process_count(),
     )
     wall0, steps0 = time.perf_counter(), done
     kill_after = int(os.environ.get("ULEE_TEST_SIGKILL_AFTER_CHUNKS", "0"))  # test hook: simulate a crash
@@ -103,7 +182,7 @@ def train(
     while done < total:
         t0 = time.perf_counter()
         new_state, m = chunk_fn(state, train_bench)
-        m = jax.device_get(m)
+        m = sharding.fetch(m)
         dt = time.perf_counter() - t0
         if not all(np.all(np.isfinite(v)) for v in m.values()):
             raise NonFiniteLossError(
@@ -123,8 +202,9 @@ def train(
                     **{k: float(v[i]) for k, v in m.items()},
                 )
             )
-        io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
-        mngr.save(done, args=ocp.args.StandardSave(state))
+        if primary:
+            io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
+        mngr.save(done, args=ocp.args.StandardSave(state))  # every process writes its shards
         mngr.wait_until_finished()
         chunks_run += 1
         if bar is not None:
@@ -137,12 +217,18 @@ def train(
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - wall0
-    io.write_json(
-        dict(
-            batches=done, train_steps=done * cfg.steps_per_batch, wall_seconds=wall, batches_this_session=done - steps0
-        ),
-        out / "done.json",
-    )
+    if primary:
+        io.write_json(
+            dict(
+                batches=done,
+                train_steps=done * cfg.steps_per_batch,
+                wall_seconds=wall,
+                batches_this_session=done - steps0,
+                devices=n_dev,
+                processes=jax.process_count(),
+            ),
+            out / "done.json",
+        )
     return pd.DataFrame(rows)
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ulee_core import envs as envs_lib
-from ulee_core import ppo, rollout
+from ulee_core import ppo, rollout, sharding
 from ulee_core.config import TrainConfig
 from ulee_core.envs import EnvBatch, EnvState
 from ulee_core.networks import NetworkConfig
@@ -27,6 +27,15 @@ class LifetimeCarry(struct.PyTreeNode):
     env: EnvState  # (B, ...)
     agent: AgentState
     window: jax.Array  # (B, M, L, E) per-layer inputs preceding the next update window
+
+    def map_env(self, on_env, on_shared=lambda x: x) -> LifetimeCarry:
+        """Apply on_env to the per-environment arrays (B leading) and on_shared to the rest (sharding)."""
+        return LifetimeCarry(
+            rulesets=jax.tree.map(on_env, self.rulesets),
+            env=jax.tree.map(on_env, self.env),
+            agent=self.agent.map_env(on_env, on_shared),
+            window=on_env(self.window),
+        )
 
 
 def policy_of(cfg: TrainConfig) -> rollout.Policy:
@@ -134,6 +143,7 @@ def run_updates(
 
     def body(c, k):
         ts, carry, aux = c
+        carry = carry.map_env(sharding.constrain)  # devices split the environment axis
         k_col, k_upd = jax.random.split(k)
         es, ag, tr = rollout.collect(
             policy,

@@ -111,6 +111,14 @@ class KVCache(struct.PyTreeNode):
     values: tuple[jax.Array, ...]  # L x (B, H, M+1, D)
     slot_time: jax.Array  # (M+1,) int32: lifetime step written into each slot, -1 = empty
 
+    def map_env(self, on_env, on_shared=lambda x: x) -> KVCache:
+        """Apply on_env to the per-environment arrays (B leading) and on_shared to the rest (sharding)."""
+        return KVCache(
+            keys=tuple(map(on_env, self.keys)),
+            values=tuple(map(on_env, self.values)),
+            slot_time=on_shared(self.slot_time),
+        )
+
 
 # ----------------------------------------------------------------------------------------------------------
 # Masks and relative positions (shared by rollout and training)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
 
+from ulee_core import sharding
 from ulee_core.networks import ActorCritic, PolicyInput
 from ulee_core.rollout import Policy, Transition
 
@@ -179,7 +180,9 @@ def epoch_minibatches(seqs: Sequences, key: jax.Array, num_minibatches: int) -> 
     """One epoch's random partition of the sequences: every field gets leading (num_minibatches, N // nM)."""
     B = seqs.action.shape[0]
     perm = jax.random.permutation(key, B)
-    return jax.tree.map(lambda x: x[perm].reshape(num_minibatches, B // num_minibatches, *x.shape[1:]), seqs)
+    # each minibatch's sequences are split over the devices (the permutation is the one-device one)
+    split = lambda x: sharding.constrain(x[perm].reshape(num_minibatches, B // num_minibatches, *x.shape[1:]), 1)
+    return jax.tree.map(split, seqs)
 
 
 def update(
@@ -202,7 +205,7 @@ def update(
         raise ValueError(
             f"window of {T} steps x {B} envs does not split into chunks of {ch} and {cfg.num_minibatches} minibatches"
         )
-    seqs = sequences(traj, window, advantages, targets, ch)
+    seqs = sharding.constrain_tree(sequences(traj, window, advantages, targets, ch))
 
     def loss_fn(params, mb: Sequences):
         # (n, nC, ...) -> (n * nC, ...): every chunk is one recomputed sequence

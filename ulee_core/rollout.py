@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ulee_core import envs as envs_lib
+from ulee_core import sharding
 from ulee_core.networks import ActorCritic, KVCache, NetworkConfig, PolicyInput, empty_cache
 
 MEMORY_MODES = ("lifetime", "episodic")
@@ -59,6 +60,15 @@ class AgentState(struct.PyTreeNode):
     """(B,) int32: DIAYN skill (0 when unused)."""
     episode: jax.Array
     """(B,) int32: episodes completed in this lifetime (indexes a per-episode skill schedule)."""
+
+    def map_env(self, on_env, on_shared=lambda x: x) -> AgentState:
+        """Apply on_env to the per-environment arrays (B leading) and on_shared to the rest (sharding)."""
+        per_env = ("seg_start", "prev_action", "prev_reward", "new_episode", "skill", "episode")
+        return self.replace(
+            cache=self.cache.map_env(on_env, on_shared),
+            t=on_shared(self.t),
+            **{name: on_env(getattr(self, name)) for name in per_env},
+        )
 
 
 class Transition(struct.PyTreeNode):
@@ -158,6 +168,11 @@ def collect(
     pos_table = None if policy is None else policy.model.apply(variables, method=ActorCritic.position_table)
     step_env = jax.vmap(env.step, in_axes=(0 if rulesets is not None else None, 0, 0, 0 if goals is not None else None))
 
+    # the environment axis is the one that devices split (identity on one device)
+    shard = lambda es, ag: (sharding.constrain_tree(es), ag.map_env(sharding.constrain))
+    env_state, agent = shard(env_state, agent)
+    rulesets, goals, skill_schedule = sharding.constrain_tree((rulesets, goals, skill_schedule))
+
     def body(carry, k):
         env_state, agent = carry
         s = env_state.timestep.state
@@ -207,7 +222,7 @@ def collect(
             skill=skill.astype(jnp.int32),
             episode=episode,
         )
-        return (new_env, new_agent), tr
+        return shard(new_env, new_agent), tr
 
     (env_state, agent), traj = jax.lax.scan(body, (env_state, agent), jax.random.split(key, num_steps))
     return env_state, agent, traj

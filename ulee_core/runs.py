@@ -72,6 +72,13 @@ def abstract_state(cfg: TrainConfig, train_bench, eval_bench):
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.eval_shape(init))
 
 
+def on_one_device(abstract, device=None):
+    """A restore target on one device (default: the first): checkpoints written on any number of devices or
+    processes restore onto it."""
+    one = jax.sharding.SingleDeviceSharding(device or jax.devices()[0])
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one), abstract)
+
+
 def load_state(out: str | os.PathLike, step: int | None = None) -> Checkpoint:
     """The latest checkpoint (or batch `step`) of a run directory."""
     out = Path(out)
@@ -84,7 +91,8 @@ def load_state(out: str | os.PathLike, step: int | None = None) -> Checkpoint:
     step = steps[-1] if step is None else step
     if step not in steps:
         raise ValueError(f"no checkpoint for batch {step} in {out}; allowed values: {steps}")
-    state = mngr.restore(step, args=ocp.args.StandardRestore(abstract_state(cfg, train_bench, eval_bench)))
+    target = on_one_device(abstract_state(cfg, train_bench, eval_bench))
+    state = mngr.restore(step, args=ocp.args.StandardRestore(target))
     return Checkpoint(config=cfg, state=state, step=step)
 
 
