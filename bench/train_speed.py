@@ -20,14 +20,30 @@ import os
 import sys
 import time
 
+import jax
+
+
+def _devices_flag() -> int:
+    """--devices, read before JAX starts (xminigrid starts the backends at import): on a CPU host it makes that
+    many virtual CPU devices."""
+    for i, arg in enumerate(sys.argv):
+        if arg == "--devices" and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if arg.startswith("--devices="):
+            return int(arg.split("=", 1)[1])
+    return 1
+
+
+if _devices_flag() > 1:
+    jax.config.update("jax_num_cpu_devices", _devices_flag())
+
 sys.path.insert(0, os.path.dirname(__file__))
 import flops  # noqa: E402
-import jax  # noqa: E402
 from common import peak_rss_gib, timed  # noqa: E402
 from env_steps import measure  # noqa: E402
 
 from ulee_core import config as config_lib  # noqa: E402
-from ulee_core import registry, runs
+from ulee_core import driver, registry, runs, sharding  # noqa: E402
 
 
 def main():
@@ -51,6 +67,13 @@ def main():
         help="override a config field, e.g. --set ulee.predictor_minibatch=64",
     )
     ap.add_argument("--account", action="store_true", help="also print the per-phase FLOP account")
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=1,
+        help="also time the batch with its environments split over this many devices (virtual CPU devices on a "
+        "CPU host) and print scaling = that speed over the 1-device speed of this run",
+    )
     args = ap.parse_args()
     bad = [item for item in args.set if "=" not in item]
     if bad:
@@ -97,6 +120,24 @@ def main():
     )
     if args.account:
         account(cfg, state, train_bench, eval_bench, dt)
+    if args.devices > 1:
+        driver.check_divisible(cfg, args.devices)
+        layout = driver.Layout(sharding.env_mesh(args.devices), runs.abstract_state(cfg, train_bench, eval_bench))
+        fresh = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
+        state_n = sharding.put(fresh, layout.state)
+        bench_n = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
+        with jax.set_mesh(layout.mesh):
+            t0 = time.perf_counter()
+            compiled_n = driver.jit_chunk(cfg, layout).lower(state_n, bench_n).compile()
+            compile_n = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled_n(state_n, bench_n))
+            dt_n = time.perf_counter() - t0
+        sps_n = cfg.steps_per_batch / dt_n
+        print(
+            f"{args.devices} devices: batch in {dt_n:.1f}s (1 device: {dt:.1f}s), compile {compile_n:.1f}s; "
+            f"policy_sps={sps_n:.0f} scaling={sps_n / sps:.3f}"
+        )
     print(f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f}")
 
 

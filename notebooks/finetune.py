@@ -19,8 +19,13 @@ results_dir = "results"
 eval_runs = 4  # fixed: the task-set size, i.e. fixed_tasks; meta: fresh mu_eval environments
 eval_episodes = 30  # fixed 30 (last 10); meta 25 (last 5)
 progress = True
+devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
 
 # %%
+import jax
+
+if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
+    jax.config.update("jax_num_cpu_devices", devices)
 import time
 from pathlib import Path
 
@@ -38,7 +43,7 @@ if kind == "fixed":
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
 tag = Path(init_from).name if init_from else "scratch"
 run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-seed{seed}"
-metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
+metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 
 # %%
 protocol = "finetune" if kind == "fixed" else "meta_finetune"

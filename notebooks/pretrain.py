@@ -18,8 +18,13 @@ results_dir = "results"
 curve_runs = 16  # Fig. 3c: fresh mu_eval environments per evaluation point (paper 1024)
 curve_episodes = 25  # episodes per environment (paper 25, mean of the last 5)
 progress = True
+devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
 
 # %%
+import jax
+
+if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
+    jax.config.update("jax_num_cpu_devices", devices)
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -38,7 +43,7 @@ run_dir = (
     / registry.run_dir_name(method, cfg.ulee.ablation if method == "ulee" else "", goal_mapping, benchmark, seed)
 )
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
-metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every)
+metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 
 # %%
 cols = [

@@ -2,6 +2,9 @@
 
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -97,7 +100,7 @@ def test_missing_data_is_said_not_dropped(tmp_path):
 def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
     calls, crashed = [], []
 
-    def fake_execute(task, records, built, cwd):
+    def fake_execute(task, records, built, cwd, devices=0):
         calls.append(task.name)
         if task.name == "finetune-ppo-seed0" and not crashed:
             crashed.append(task.name)
@@ -179,3 +182,89 @@ def test_benchmark_inspection_notebook(tmp_path):
 
     nb = nbformat.read(out, as_version=4)
     assert any(o.get("output_type") == "display_data" for c in nb.cells for o in c.get("outputs", []))
+
+
+def _fake_worker(calls: list):
+    def fake_execute(task, records, built, cwd, devices=0):
+        calls.append((task.name, devices))
+        marker = dict(task=task.name, seconds=0.0)
+        (records / f"{task.name}.done.json").write_text(json.dumps(marker))
+        return marker
+
+    return fake_execute
+
+
+def test_shares_are_whole_dependency_groups_covering_the_plan():
+    plan = pipeline.PLANS["paper"]
+    tasks = pipeline.tasks_for(plan)
+    for n in (1, 3, 4, 7):
+        where = pipeline.shares(tasks, plan, n)
+        assert where == pipeline.shares(pipeline.tasks_for(plan), plan, n)  # deterministic
+        assert set(where) == {t.name for t in tasks if t.notebook != "figures"}
+        assert set(where.values()) <= set(range(n))
+        for t in tasks:  # no share waits for another
+            assert all(where[d] == where[t.name] for d in t.after if t.notebook != "figures")
+        loads = [sum(pipeline.estimate_hours(t, plan) for t in tasks if where.get(t.name) == i) for i in range(n)]
+        biggest = max(sum(pipeline.estimate_hours(t, plan) for t in g) for g in pipeline.groups(tasks))
+        assert max(loads) - min(loads) <= biggest + 1e-9  # greedy (LPT) balance bound
+    with pytest.raises(ValueError, match="I must lie in 0..3"):
+        pipeline.parse_shard("4/4")
+    with pytest.raises(ValueError, match="expected I/N"):
+        pipeline.parse_shard("two")
+
+
+def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path, monkeypatch):
+    calls: list = []
+    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    said: list = []
+    pipeline.run("tiny", cwd=tmp_path, shard=(0, 2), devices=2, log=said.append)
+    first = [name for name, _ in calls]
+    assert "figures" not in first and any("figures: not run here" in s for s in said)
+    pipeline.run("tiny", cwd=tmp_path, shard=(1, 2), log=said.append)
+    names = [name for name, _ in calls]
+    every = [t.name for t in pipeline.tasks_for(pipeline.PLANS["tiny"])]
+    assert sorted(names) == sorted(every) and names[-1] == "figures"  # each task once
+    assert all(d == 2 for name, d in calls if name in first)  # --devices reaches the share's tasks
+    assert not list((tmp_path / "results" / "records" / "tiny").glob("*.claim"))  # claims released
+
+
+def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
+    records = tmp_path / "records"
+    assert pipeline.claim(records, "a") and not pipeline.claim(records, "a")
+    # a claim by a dead process of this host is taken over; a live one is respected
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+
+    (records / "b.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=int(dead.stdout))))
+    assert pipeline.claim(records, "b")
+    (records / "c.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=os.getpid())))
+    assert not pipeline.claim(records, "c")
+    # racing workers: exactly one wins
+    import concurrent.futures as cf
+
+    with cf.ThreadPoolExecutor(8) as pool:
+        wins = list(pool.map(lambda _: pipeline.claim(records, "d"), range(16)))
+    assert sum(wins) == 1
+    # a task claimed elsewhere is skipped by the run, and so are its dependents
+    calls: list = []
+    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    tiny = tmp_path / "results" / "records" / "tiny"
+    tiny.mkdir(parents=True)
+    (tiny / "pretrain-ulee-f_counts-seed0.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
+    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
+    ran = {name for name, _ in calls}
+    assert "pretrain-ulee-f_counts-seed0" not in ran and "meta-rl2-ulee-seed0" not in ran
+    assert "figures" not in ran and "pretrain-diayn-f_counts-seed0" in ran
+
+
+def test_list_prints_every_task_with_dependencies_and_hours(capsys):
+    pipeline.main(["--preset", "paper", "--list"])
+    out = capsys.readouterr().out
+    for t in pipeline.tasks_for(pipeline.PLANS["paper"]):
+        assert t.name in out
+    assert "after: pretrain-ulee-f_counts-seed0" in out and "device-hours" in out
+    # ULEE's 5e9 pre-training steps at 4,000 steps/s are ~347 h before evaluation
+    line = next(l for l in out.splitlines() if "pretrain-ulee-f_counts-seed0 " in l)
+    assert 347 <= float(line.split()[1]) < 400

@@ -40,15 +40,10 @@ def _chunk_fn(cfg: TrainConfig, layout: Layout | None = None):
     compile). On several devices the state keeps its checkpointed shardings in and out."""
     key = (cfg, None if layout is None else layout.mesh)
     if key not in _CHUNK_FNS:
-        fn = registry.implementation(cfg.method).make_batch_fn(cfg)
+        jitted = jit_chunk(cfg, layout)
         if layout is None:
-            _CHUNK_FNS[key] = jax.jit(fn)
+            _CHUNK_FNS[key] = jitted
         else:
-            jitted = jax.jit(
-                fn,
-                in_shardings=(layout.state, layout.replicated),
-                out_shardings=(layout.state, layout.replicated),
-            )
 
             def run(state, bench, _jitted=jitted, _mesh=layout.mesh):
                 with jax.set_mesh(_mesh):  # the pure code's sharding.constrain reads the mesh
@@ -56,6 +51,15 @@ def _chunk_fn(cfg: TrainConfig, layout: Layout | None = None):
 
             _CHUNK_FNS[key] = run
     return _CHUNK_FNS[key]
+
+
+def jit_chunk(cfg: TrainConfig, layout: Layout | None = None):
+    """jax.jit of the method's chunk; with a layout, its state and benchmark shardings in and out (trace and
+    call it inside `jax.set_mesh(layout.mesh)`)."""
+    fn = registry.implementation(cfg.method).make_batch_fn(cfg)
+    if layout is None:
+        return jax.jit(fn)
+    return jax.jit(fn, in_shardings=(layout.state, layout.replicated), out_shardings=(layout.state, layout.replicated))
 
 
 class Layout:

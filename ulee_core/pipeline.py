@@ -1,12 +1,20 @@
 """Batch reproduction: every run a preset names, executed as papermill notebooks, then the figures.
 
     python -m ulee_core.pipeline --preset cpu [--jobs 1] [--force] [--only TASK ...] [--dry-run]
+                                 [--devices N] [--shard I/N] [--list]
 
 Each task executes one notebook of notebooks/ (built from its jupytext py:percent source) with papermill; the
 executed notebook is kept as the run's record under <results>/records/<preset>/<task>.ipynb (papermill records
 the parameters in its metadata), and a marker <task>.done.json is written when it succeeds. Tasks with a
 marker are skipped unless --force, so an interrupted reproduction continues where it stopped (a training run
 itself also resumes from its last checkpoint). Independent tasks run in parallel with --jobs N.
+
+Many machines: `--shard I/N` runs the I-th of N deterministic shares of the plan (shares are whole dependency
+groups, so no share waits for another; balanced by estimated device-hours), with runs/ and results/ on a shared
+file system. A task is claimed atomically (an exclusive-create claim file beside its marker) before it runs, so
+two workers never run the same task. The figures task runs in the share that finds every other marker present;
+otherwise run `--only figures` once the shares are done. `--list` prints every task with its dependencies,
+share and estimated device-hours.
 """
 
 from __future__ import annotations
@@ -14,7 +22,9 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import dataclasses
+import json
 import os
+import socket
 import sys
 import time
 from pathlib import Path
@@ -214,6 +224,152 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
     return tasks
 
 
+# Measured rates behind `--list`'s estimates: steps per second of one 2-core CPU host (docs/performance.md,
+# step 9, one machine and window; machines of this kind differ up to 3x). Training counts policy steps at the
+# cpu preset's 64 environments; DIAYN (f_counts) and RND were not measured alone and use RL2's rate. No GPU
+# figure has been measured yet, so paper-preset estimates are CPU-hours too.
+RATES = {
+    "rl2": 5_400.0,
+    "ppo": 5_400.0,
+    "rnd": 5_400.0,
+    "finetune_meta": 5_400.0,
+    "finetune_diayn": 5_400.0,
+    "ulee": 4_000.0,
+    "diayn": 5_400.0,
+    "diayn:f_grid": 2_228.0,
+    "eval": 10_000.0,  # the paper network acting (bench/eval_speed.py)
+    "eval:random": 115_000.0,
+}
+RATES_BASIS = "2-core CPU host, 1 device (docs/performance.md); no GPU figure measured yet"
+EPISODE_STEPS = 256  # XLand episodes; an upper bound per episode (goals reached end episodes earlier)
+
+
+# per preset (config.preset's values; pipeline imports no JAX): steps per batch, and the budget of a training
+# run whose plan says 0 (pre-training / meta-training, fixed-task fine-tuning)
+BATCH_STEPS = {"tiny": 4 * 64, "cpu": 64 * 5120, "paper": 2048 * 5120}
+DEFAULT_BUDGET = {"tiny": (4 * 64 * 3,) * 2, "cpu": (64 * 5120 * 10,) * 2, "paper": (5_000_000_000, 1_000_000_000)}
+
+
+def estimate_hours(task: Task, plan: Plan) -> float:
+    """Device-hours of a task from RATES: its training steps over the method's rate, plus its evaluation steps
+    (runs x episodes x EPISODE_STEPS at every evaluation point; MiniGrid episodes at a quarter of their 2,560-step
+    horizon) over the evaluation rate. A guide for scheduling, not a measurement."""
+    p = task.params
+    if task.notebook == "figures":
+        return 0.0
+    if task.notebook == "evaluate":
+        steps = 0
+        for proto in p["protocols"]:
+            runs, eps = plan.sizes[proto]
+            per_episode = (2560 // 4) * (len(plan.minigrid_envs) or 14) if proto == "minigrid" else EPISODE_STEPS
+            steps += runs * eps * per_episode
+        return steps / RATES["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
+    fixed = p.get("kind") == "fixed"
+    train = int(p.get("total_steps") or DEFAULT_BUDGET[plan.preset][int(fixed)])
+    rate = RATES.get(f"{p['method']}:{p.get('goal_mapping')}", RATES[p["method"]])
+    points = train // BATCH_STEPS[plan.preset] // max(1, int(p.get("keep_every", 1))) + 1
+    if task.notebook == "pretrain":
+        runs, eps = p.get("curve_runs", 0), p.get("curve_episodes", 0)
+    else:
+        runs, eps = p.get("eval_runs", 0), p.get("eval_episodes", 0)
+    evals = points * runs * eps * EPISODE_STEPS
+    return (train / rate + evals / RATES["eval"]) / 3600
+
+
+def groups(tasks: list[Task]) -> list[list[Task]]:
+    """The plan's tasks (without the final figures task) as connected dependency groups, in plan order."""
+    names = {t.name: t for t in tasks if t.notebook != "figures"}
+    parent = {n: n for n in names}
+
+    def find(n):
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for t in names.values():
+        for d in t.after:
+            if d in names:
+                parent[find(d)] = find(t.name)
+    out: dict[str, list[Task]] = {}
+    for t in names.values():
+        out.setdefault(find(t.name), []).append(t)
+    return list(out.values())
+
+
+def shares(tasks: list[Task], plan: Plan, n: int) -> dict[str, int]:
+    """Task name -> share index in 0..n-1: whole dependency groups, largest estimated first, each to the least
+    loaded share (ties: the lowest index). Deterministic; the figures task belongs to every share."""
+    load = [0.0] * n
+    where: dict[str, int] = {}
+    sized = [(sum(estimate_hours(t, plan) for t in g), g) for g in groups(tasks)]
+    for hours, g in sorted(sized, key=lambda x: (-x[0], x[1][0].name)):
+        i = min(range(n), key=lambda k: (load[k], k))
+        load[i] += hours
+        for t in g:
+            where[t.name] = i
+    return where
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """ "I/N" with 0 <= I < N (a SLURM array passes $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT)."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard={text!r}: expected I/N with integers 0 <= I < N, e.g. 0/4") from None
+    if not 0 <= i < n:
+        raise ValueError(f"--shard={text!r}: I must lie in 0..{n - 1} for N={n}")
+    return i, n
+
+
+def listing(plan: Plan, tasks: list[Task], n_shards: int = 1) -> list[str]:
+    where = shares(tasks, plan, n_shards)
+    lines = [f"{plan.preset}: {len(tasks)} tasks; estimated device-hours from {RATES_BASIS}"]
+    total = 0.0
+    for t in tasks:
+        h = estimate_hours(t, plan)
+        total += h
+        share = f"share {where[t.name]}/{n_shards}" if t.name in where else "last"
+        after = ", ".join(t.after) if t.notebook != "figures" else "every other task"
+        lines.append(f"  {t.name:<34} {h:9.2f} h  {share:<11} after: {after or '-'}")
+    lines.append(f"  total {total:.1f} device-hours")
+    return lines
+
+
+def claim(records: Path, name: str) -> bool:
+    """Atomically claim a task for this worker (O_CREAT | O_EXCL on a shared file system). A claim left by a
+    dead process of this host is taken over; a live or foreign one is respected."""
+    path = records / f"{name}.claim"
+    records.mkdir(parents=True, exist_ok=True)
+    me = dict(host=socket.gethostname(), pid=os.getpid(), time=time.time())
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                other = json.loads(path.read_text() or "{}")
+            except (OSError, json.JSONDecodeError):
+                return False
+            if other.get("host") == me["host"] and not _alive(int(other.get("pid", -1))):
+                path.unlink(missing_ok=True)  # its worker died: take it over
+                continue
+            return False
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        return True
+    return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid > 0
+
+
 def build_notebook(stem: str, out_dir: Path) -> Path:
     """notebooks/<stem>.py (jupytext py:percent) -> an .ipynb with the project kernel, for papermill."""
     import jupytext
@@ -235,17 +391,22 @@ def relativize_record(path: Path, cwd: Path) -> None:
     io.write_text(path, text)
 
 
-def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
-    """Run one task's notebook; returns its marker (raises on failure, leaving no marker)."""
+TRAINING_NOTEBOOKS = ("pretrain", "finetune")  # the notebooks that take `devices`
+
+
+def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0) -> dict:
+    """Run one task's notebook; returns its marker (raises on failure, leaving no marker). devices > 0: the
+    training notebooks split their environments over that many devices (0: all)."""
     import papermill as pm
 
     records.mkdir(parents=True, exist_ok=True)
     out = records / f"{task.name}.ipynb"
+    params = dict(task.params, devices=devices) if devices and task.notebook in TRAINING_NOTEBOOKS else task.params
     t0 = time.perf_counter()
     pm.execute_notebook(
         built / f"{task.notebook}.ipynb",
         out,
-        parameters=task.params,
+        parameters=params,
         kernel_name=KERNEL,
         cwd=str(cwd),
         progress_bar=False,
@@ -255,7 +416,7 @@ def execute(task: Task, records: Path, built: Path, cwd: Path) -> dict:
     marker = dict(
         task=task.name,
         notebook=task.notebook,
-        params=task.params,
+        params=params,
         seconds=time.perf_counter() - t0,
         record=str(out.resolve().relative_to(Path(cwd).resolve()))
         if out.resolve().is_relative_to(Path(cwd).resolve())
@@ -275,20 +436,30 @@ def run(
     runs_dir: str = "runs",
     cwd: Path = ROOT,
     log=print,
+    devices: int = 0,
+    shard: tuple[int, int] | None = None,
 ) -> list[dict]:
-    """Execute the preset's plan; returns the markers of the tasks run now."""
+    """Execute the preset's plan (or its share `shard` = (I, N)); returns the markers of the tasks run now."""
     if preset not in PLANS:
         raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
+    if devices < 0:
+        raise ValueError(f"devices={devices}: allowed values are 0 (all) or a positive device count")
     plan = PLANS[preset]
     tasks = tasks_for(plan, runs_dir, results_dir)
+    every = [t.name for t in tasks]
     if only:
-        unknown = sorted(set(only) - {t.name for t in tasks})
+        unknown = sorted(set(only) - set(every))
         if unknown:
-            raise ValueError(f"unknown task(s) {unknown}; allowed values: {[t.name for t in tasks]}")
+            raise ValueError(f"unknown task(s) {unknown}; allowed values: {every}")
         tasks = [t for t in tasks if t.name in only]
+    if shard is not None:
+        where = shares(tasks_for(plan, runs_dir, results_dir), plan, shard[1])
+        tasks = [t for t in tasks if where.get(t.name, shard[0]) == shard[0]]
     records = Path(cwd) / results_dir / "records" / preset
-    pending = [t for t in tasks if force or not (records / f"{t.name}.done.json").exists()]
-    log(f"{preset}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
+    is_done = lambda name: (records / f"{name}.done.json").exists()
+    pending = [t for t in tasks if force or not is_done(t.name)]
+    label = f"{preset}" + (f" share {shard[0]}/{shard[1]}" if shard else "")
+    log(f"{label}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
     if dry_run:
         for t in pending:
             log(f"  would run {t.name} ({t.notebook}.ipynb)")
@@ -303,24 +474,49 @@ def run(
     for k, v in env_defaults.items():  # kernels inherit the environment: one compile cache across notebooks
         os.environ.setdefault(k, v)
     names = {t.name for t in pending}
-    done, markers, t_all = set(), [], time.perf_counter()
+    done, skipped, markers, t_all = set(), set(), [], time.perf_counter()
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(pending), unit="task", desc=f"reproduce ({preset})", file=sys.stderr)
+    bar = tqdm(total=len(pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
+
+    def blocked(t: Task) -> bool:
+        """A dependency another worker holds, or one that cannot run here."""
+        return any(d in skipped for d in t.after)
+
+    def ready_to_run(t: Task) -> bool:
+        if t.notebook == "figures" and shard is not None:  # every share's results first
+            return all(is_done(n) for n in every if n != t.name)
+        return all(d not in names or d in done for d in t.after)
+
     with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
         running: dict = {}
-        while len(done) < len(pending):
-            ready = [
-                t
-                for t in pending
-                if t.name not in done and t.name not in running and all(d not in names or d in done for d in t.after)
-            ]
-            for t in ready[: max(0, jobs - len(running))]:
-                running[t.name] = pool.submit(execute, t, records, built, Path(cwd))
+        while len(done) + len(skipped) < len(pending):
+            for t in pending:
+                if t.name in done or t.name in skipped or t.name in running:
+                    continue
+                last = t.notebook == "figures" and shard is not None
+                if last and any(o.name not in done and o.name not in skipped for o in pending if o is not t):
+                    continue  # decided once this share's own tasks are through
+                if blocked(t) or (last and not ready_to_run(t)):
+                    skipped.add(t.name)
+                    why = "a dependency runs elsewhere" if blocked(t) else "other shares' tasks are not done yet"
+                    log(f"  {t.name}: not run here ({why}); run `--only {t.name}` once they are")
+                    continue
+                if len(running) < jobs and ready_to_run(t):
+                    if not claim(records, t.name):
+                        skipped.add(t.name)
+                        log(f"  {t.name}: claimed by another worker ({records / (t.name + '.claim')}); skipped")
+                        continue
+                    running[t.name] = pool.submit(execute, t, records, built, Path(cwd), devices)
+            if not running:
+                continue
             finished, _ = cf.wait(running.values(), return_when=cf.FIRST_COMPLETED)
             for name, fut in list(running.items()):
                 if fut in finished:
-                    marker = fut.result()  # a failed notebook raises here: its record shows the cell
+                    try:
+                        marker = fut.result()  # a failed notebook raises here: its record shows the cell
+                    finally:
+                        (records / f"{name}.claim").unlink(missing_ok=True)
                     markers.append(marker)
                     done.add(name)
                     del running[name]
@@ -328,11 +524,13 @@ def run(
                     log(f"  {name}: {marker['seconds']:.0f}s")
     bar.close()
     total = time.perf_counter() - t_all
-    io.write_json(
-        dict(preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}),
-        Path(cwd) / results_dir / "records" / preset / "last_run.json",
+    summary = dict(
+        preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}
     )
-    log(f"{preset}: ran {len(markers)} tasks in {total / 60:.1f} min")
+    if shard:
+        summary["shard"] = f"{shard[0]}/{shard[1]}"
+    io.write_json(summary, records / (f"last_run.share{shard[0]}of{shard[1]}.json" if shard else "last_run.json"))
+    log(f"{label}: ran {len(markers)} tasks in {total / 60:.1f} min")
     return markers
 
 
@@ -345,10 +543,31 @@ def main(argv=None):
     ap.add_argument("--dry-run", action="store_true", help="list the tasks that would run")
     ap.add_argument("--results", default="results")
     ap.add_argument("--runs", default="runs")
+    ap.add_argument("--devices", type=int, default=0, help="devices each training notebook uses (0: all)")
+    ap.add_argument("--shard", default=None, metavar="I/N", help="run the I-th of N shares of the plan (0-based)")
+    ap.add_argument("--list", action="store_true", help="print every task, its dependencies, share and device-hours")
     args = ap.parse_args(argv)
     if args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
-    run(args.preset, args.jobs, args.force, args.only, args.dry_run, args.results, args.runs)
+    try:
+        shard = parse_shard(args.shard) if args.shard else None
+    except ValueError as e:
+        ap.error(str(e))
+    if args.list:
+        tasks = tasks_for(PLANS[args.preset], args.runs, args.results)
+        print("\n".join(listing(PLANS[args.preset], tasks, shard[1] if shard else 1)))
+        return
+    run(
+        args.preset,
+        args.jobs,
+        args.force,
+        args.only,
+        args.dry_run,
+        args.results,
+        args.runs,
+        devices=args.devices,
+        shard=shard,
+    )
 
 
 if __name__ == "__main__":
