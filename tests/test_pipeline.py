@@ -88,6 +88,16 @@ def test_figures_render_every_figure_deterministically(fixture_results, tmp_path
     assert f"{np.mean(per_seed):.2f} ± {np.std(per_seed, ddof=1):.2f}" in md
 
 
+def test_one_seed_prints_its_n_not_a_zero_spread(tmp_path, fixture_results):
+    for m in ("random", "ulee"):
+        _write(tmp_path, "minigrid", m, 0, env_names=["Empty-8x8", "DoorKey-5x5"] * 3, E=30)
+    md, tex = figures.minigrid_table(tmp_path)
+    assert "(n = 1)" in md and "±" not in md and "$n = 1$" in tex and "\\pm" not in tex
+    assert "n = 1 seed [0]" in md and "; 3 envs x 30 episodes" in md  # one size, not "3-3"
+    md2, _ = figures.minigrid_table(fixture_results)
+    assert "n = 2 seeds [0, 1]" in md2 and "(n = 1)" not in md2
+
+
 def test_missing_data_is_said_not_dropped(tmp_path):
     paths = figures.render_all(tmp_path / "empty", tmp_path / "figs", log=lambda *_: None)
     assert len(paths) == len(figures.FIGURES) + 2

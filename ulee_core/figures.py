@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+import seaborn as sns  # noqa: E402
 
 from ulee_core import io, registry, results  # noqa: E402
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
@@ -63,15 +64,24 @@ def _labelled(df: pd.DataFrame) -> pd.DataFrame:
     return df.assign(label=[label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)])
 
 
+def _span(values) -> str:
+    lo, hi = int(min(values)), int(max(values))
+    return f"{lo:,}" if lo == hi else f"{lo:,}-{hi:,}"
+
+
 def _provenance(df: pd.DataFrame) -> str:
+    """Preset, benchmark, budget (training steps per run), evaluation size and seeds of the plotted data."""
     presets = ",".join(sorted(df.preset.unique()))
     runs = df.groupby(["label", "seed", "train_steps", "eval_benchmark"]).env_index.nunique()
     eps = int(df.episode.max())
-    steps = int(df.train_steps.max())
     scale = " (CPU-scale results)" if "paper" not in presets else ""
+    benches = ",".join(sorted(b for b in df.benchmark.unique() if b)) or "-"  # '' = the random policy
+    seeds = sorted(df.seed.unique().tolist())
+    trained = df.train_steps[df.method != "random"]
+    budget = int(trained.max()) if len(trained) else 0  # curves: their last evaluation point
     return (
-        f"preset {presets}{scale};\n{int(runs.min())}-{int(runs.max())} envs x {eps} episodes; "
-        f"up to {steps:,} training steps; seeds {sorted(df.seed.unique().tolist())}"
+        f"preset {presets}{scale}; pre-trained on {benches}; budget {budget:,} training steps per run;\n"
+        f"{_span(runs)} envs x {eps} episodes per evaluation; n = {len(seeds)} seed{'s' * (len(seeds) > 1)} {seeds}"
     )
 
 
@@ -90,17 +100,62 @@ def _last_k(protocol: str, df: pd.DataFrame) -> int:
     return min(PROTOCOLS[protocol].last_k, int(df.episode.max()))
 
 
-def _curves(ax, data: pd.DataFrame, x: str, y: str):
-    """Mean over seeds (thick) with each seed as a thin line."""
-    for lab in sorted(data.label.unique()):
-        d = data[data.label == lab]
-        c = COLORS.get(lab.split(" (")[0] if lab not in COLORS else lab, "#333333")
-        for _, s in d.groupby("seed"):
-            s = s.sort_values(x)
-            ax.plot(s[x], s[y], color=c, lw=0.6, alpha=0.5)
-        m = d.groupby(x, as_index=False)[y].mean().sort_values(x)
-        ax.plot(m[x], m[y], color=c, lw=2, label=lab, marker="o", ms=3)
-    ax.legend()
+def _palette(labels) -> dict:
+    """The fixed colour of each label (its method's; variants by their base method's), for every figure."""
+    return {lab: COLORS.get(lab, COLORS.get(lab.split(" (")[0], "#333333")) for lab in labels}
+
+
+def _dashes(labels) -> dict:
+    """A line style per label so ablations of one method stay apart in greyscale."""
+    styles = ["", (4, 2), (1, 1.5), (6, 2, 1, 2), (3, 1, 1, 1, 1, 1)]
+    seen: dict[str, int] = {}
+    out = {}
+    for lab in sorted(labels):
+        base = lab.split(" (")[0]
+        out[lab] = styles[seen.get(base, 0) % len(styles)]
+        seen[base] = seen.get(base, 0) + 1
+    return out
+
+
+def _curves(ax, data: pd.DataFrame, x: str, y: str, seeds_as_lines: bool = False):
+    """Mean over seeds per label; seeds_as_lines: each seed a faint thin line (Fig. 2), else +-1 std shading
+    over seeds (drawn only where n >= 2)."""
+    labels = sorted(data.label.unique())
+    pal, dashes = _palette(labels), _dashes(labels)
+    data = data.sort_values(["label", "seed", x])
+    if seeds_as_lines:
+        sns.lineplot(
+            data=data,
+            x=x,
+            y=y,
+            hue="label",
+            units="seed",
+            estimator=None,
+            palette=pal,
+            lw=0.6,
+            alpha=0.4,
+            legend=False,
+            ax=ax,
+            hue_order=labels,
+        )
+    n_seeds = data.groupby("label").seed.nunique()
+    sns.lineplot(
+        data=data,
+        x=x,
+        y=y,
+        hue="label",
+        style="label",
+        dashes=dashes,
+        palette=pal,
+        hue_order=labels,
+        style_order=labels,
+        errorbar=None if seeds_as_lines or n_seeds.max() < 2 else "sd",
+        lw=2,
+        marker="o",
+        ms=3,
+        ax=ax,
+    )
+    ax.legend(title=None)
 
 
 def fig2_exploration(root) -> plt.Figure:
@@ -116,7 +171,7 @@ def fig2_exploration(root) -> plt.Figure:
         for (lab, seed), g in d.groupby(["label", "seed"]):
             curve = results.reached_curve(results.episodes_matrix(g, "success"))
             rows += [dict(label=lab, seed=seed, episode=j + 1, reached=v) for j, v in enumerate(curve)]
-        _curves(ax, pd.DataFrame(rows), "episode", "reached")
+        _curves(ax, pd.DataFrame(rows), "episode", "reached", seeds_as_lines=True)
         ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="fraction of goals reached")
     return _titled(fig, "Fig. 2", df)
 
@@ -184,6 +239,7 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
             s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
             _curves(ax, s, "train_steps", "value")
             ax.set(title=f"{title}: {name} of last-{k} return", xlabel="training steps", ylabel="return")
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     return _titled(fig, fig_name, df)
 
 
@@ -219,7 +275,8 @@ def _minigrid_s0(root) -> str:
 
 
 def minigrid_table(root) -> tuple[str, str]:
-    """(markdown, latex): mean +- std over seeds of the mean last-10 return per MiniGrid env, best in bold."""
+    """(markdown, latex): mean +- std over seeds (n >= 2; "(n = 1)" otherwise) of the mean last-10 return per
+    MiniGrid env, best in bold."""
     df = _labelled(results.load(root, protocol="minigrid"))
     if df.empty:
         msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
@@ -227,7 +284,7 @@ def minigrid_table(root) -> tuple[str, str]:
     k = _last_k("minigrid", df)
     per_env = results.per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
     per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
-    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std"]).reset_index()
+    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).reset_index()
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
     envs = sorted(stats.eval_benchmark.unique())
     md = [
@@ -252,9 +309,10 @@ def minigrid_table(root) -> tuple[str, str]:
                 cells_md.append("–")
                 cells_tex.append("--")
                 continue
-            m, s = row.loc[c, "mean"], row.loc[c, "std"]
-            txt = f"{m:.2f} ± {0.0 if np.isnan(s) else s:.2f}"
-            ttx = f"{m:.2f} $\\pm$ {0.0 if np.isnan(s) else s:.2f}"
+            m, s, n = row.loc[c, "mean"], row.loc[c, "std"], int(row.loc[c, "count"])
+            # a spread needs two seeds: one seed prints its n instead of a "± 0.00"
+            txt = f"{m:.2f} ± {s:.2f}" if n >= 2 else f"{m:.2f} (n = 1)"
+            ttx = f"{m:.2f} $\\pm$ {s:.2f}" if n >= 2 else f"{m:.2f} ($n = 1$)"
             bold = np.isclose(m, best)
             cells_md.append(f"**{txt}**" if bold else txt)
             cells_tex.append(f"\\textbf{{{ttx}}}" if bold else ttx)
