@@ -97,6 +97,58 @@ def test_uniform_and_gaussian_schemes():
     np.testing.assert_allclose(np.bincount(ga, minlength=4) / len(ga), expect, atol=0.025)
 
 
+def test_learning_progress_sampling_is_proportional_to_progress_plus_floor():
+    cfg = C.ULEEConfig(sampling="learning_progress", lp_floor=0.01)
+    lp = jnp.asarray([[0.0, 0.1, 0.3, 0.0], [0.0, 0.0, 0.0, 0.0]], jnp.float32)
+    # hand-computed: (0.01, 0.11, 0.31, 0.01) / 0.44; no progress anywhere: uniform
+    expect = np.array([[0.01, 0.11, 0.31, 0.01], [0.25] * 4]) / np.array([[0.44], [1.0]])
+    np.testing.assert_allclose(curriculum.learning_progress_weights(cfg, lp), expect, rtol=1e-6)
+    keys = jax.random.split(jax.random.key(3), 20_000)
+    picks = np.asarray(jax.jit(jax.vmap(lambda k: curriculum.sample_goals(cfg, lp * 0, k, lp)))(keys))
+    for row in range(2):
+        np.testing.assert_allclose(np.bincount(picks[:, row], minlength=4) / len(picks), expect[row], atol=0.012)
+    with pytest.raises(ValueError, match="lp_floor must be > 0"):
+        C.ULEEConfig(lp_floor=0.0)
+    with pytest.raises(ValueError, match="needs the candidates' learning-progress scores"):
+        curriculum.sample_goals(cfg, lp, keys[0])
+
+
+def test_learning_progress_snapshot_is_refreshed_every_interval():
+    """The score is |d_hat_now - d_hat_snapshot| of each candidate; the snapshot takes the current predictor at
+    batches 0, dt, 2 dt, ... after scoring, and is kept in between."""
+    from ulee_core import difficulty_predictor as dp_lib
+    from ulee_core.methods import ulee
+
+    cfg = C.preset("ulee", "tiny", **{"ulee.sampling": "learning_progress", "ulee.lp_interval": 3})
+    state = ulee.init_state(cfg, *runs_splits(cfg), jax.random.key(0))
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), state.lp_params, state.predictor.params))
+    moved = jax.tree.map(lambda p: p + 0.05, state.predictor.params)  # the predictor after some training
+    state = state.replace(predictor=state.predictor.replace(params=moved))
+    size = ulee.grid_size(cfg)
+    grid = jnp.zeros((4, 2, size, size, 2), jnp.uint8).at[:, 1, 2, 3, 0].set(5)
+    cands = ulee.FullState(grid=grid, pos=jnp.tile(jnp.asarray([[1, 1], [3, 4]], jnp.int32), (4, 1, 1)))
+    xi = ulee.FullState(grid=grid[:, 0], pos=cands.pos[:, 0])
+    d_now = ulee.predict_difficulties(cfg, state.predictor, xi, cands)
+    for batch, refreshed in ((0, True), (1, False), (2, False), (3, True), (7, False), (9, True)):
+        s = state.replace(batch=jnp.asarray(batch, jnp.int32))
+        lp, snap, stats = ulee.learning_progress(cfg, s, xi, cands, d_now)
+        model = ulee.predictor_model(cfg)
+        flat = lambda t: jax.tree.map(lambda x: x.reshape(8, *x.shape[2:]), t)
+        s0 = jax.tree.map(lambda x: jnp.repeat(x, 2, axis=0), xi)
+        old = dp_lib.predict(model, state.lp_params, s0, flat(cands), 64).reshape(4, 2)
+        np.testing.assert_allclose(lp, np.abs(np.asarray(d_now) - np.asarray(old)), atol=1e-6)
+        assert float(jnp.abs(lp).max()) > 0  # the moved predictor disagrees with its snapshot
+        expect = moved if refreshed else state.lp_params
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), snap, expect)), batch
+        assert float(stats["lp_refreshed"]) == float(refreshed)
+
+
+def runs_splits(cfg):
+    from ulee_core import runs
+
+    return runs.load_splits(cfg)
+
+
 def test_take_picks_the_chosen_candidate():
     states = FullState(
         grid=jnp.arange(2 * 3 * 2 * 2 * 2, dtype=jnp.uint8).reshape(2, 3, 2, 2, 2), pos=jnp.arange(12).reshape(2, 3, 2)
@@ -310,11 +362,12 @@ ABLATIONS = {
     # every value of every structural switch appears at least once; the defaults (adversarial, bounded,
     # post_adaptation, f_counts) in the shared tiny ULEE run (tests/test_baselines.py::
     # test_default_ulee_batch_through_the_driver). Sampling schemes change only select_goals, whose every scheme
-    # is tested above against hand-computed probabilities; gaussian_weights has no whole batch of its own (one
+    # is tested above against hand-computed probabilities; learning progress also carries a predictor snapshot
+    # in the checkpoint, so it gets a whole batch here; uniform and gaussian_weights have none of their own (one
     # tiny ULEE program is ~25 s of the suite's compiling)
-    "random+uniform+sed+f_grid": {
+    "random+learning_progress+sed+f_grid": {
         "ulee.goal_search": "random",
-        "ulee.sampling": "uniform",
+        "ulee.sampling": "learning_progress",
         "ulee.difficulty": "sed",
         "goal_mapping": "f_grid",
     },
@@ -325,4 +378,7 @@ ABLATIONS = {
 @pytest.mark.parametrize("name", list(ABLATIONS))
 def test_one_tiny_batch_per_ablation(name, tmp_path, check_tiny_ulee_run):
     cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2, **ABLATIONS[name])
-    check_tiny_ulee_run(cfg, tmp_path / name, driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None))
+    metrics = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
+    check_tiny_ulee_run(cfg, tmp_path / name, metrics)
+    if cfg.ulee.sampling == "learning_progress":  # snapshot taken at batch 0 (index 0), kept at batch 1
+        assert list(metrics.lp_refreshed) == [1.0, 0.0] and (metrics.lp_max >= metrics.lp_mean).all()

@@ -21,7 +21,7 @@ METHODS = tuple(registry.METHODS)
 # unsupervised pre-training methods: their pre-training curve is evaluated (paper Fig. 3c: ULEE and DIAYN)
 PRETRAINING_METHODS = registry.pretraining_methods()
 GOAL_SEARCH = ("adversarial", "random")
-GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights")
+GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights", "learning_progress")
 DIFFICULTY = ("post_adaptation", "sed")
 
 
@@ -95,7 +95,9 @@ class ULEEConfig:
     """"adversarial" (a Goal-search Policy trained on predicted difficulty) or "random" (uniform actions)."""
     sampling: str = "bounded"
     """Goal selection among candidates: "bounded" (uniform over LB <= d_hat <= UB, else over all), "uniform",
-    "gaussian" (nearest d_hat to a N(mean, std) target) or "gaussian_weights" (weights N(d_hat; mean, std))."""
+    "gaussian" (nearest d_hat to a N(mean, std) target), "gaussian_weights" (weights N(d_hat; mean, std)) or
+    "learning_progress" (weights |d_hat_tau - d_hat_snapshot| + lp_floor: the paper's Appendix "Learning Progress"
+    LP_post score with the Difficulty Predictor standing in for d_tilde; not in the paper's experiments)."""
     difficulty: str = "post_adaptation"
     """Empirical difficulty: "post_adaptation" (last K episodes of the lifetime, Eq. 2) or "sed" (K extra
     single episodes from fresh memory after the lifetime: the ULEE (SED) ablation)."""
@@ -134,6 +136,11 @@ class ULEEConfig:
     """Goal-search Policy entropy coefficient."""
     search_reward_scale: float = 1.0 / 256
     """r_gs = scale * d_hat(f(s_t), xi_M); the authors divide by 256 (Eq. 3 has no scale)."""
+    lp_interval: int = 10
+    """Learning-progress sampling: the predictor snapshot is refreshed every lp_interval batches (Delta tau), so
+    a batch compares the current predictor with the one of 1..lp_interval batches ago."""
+    lp_floor: float = 0.01
+    """Learning-progress sampling: added to every candidate's score, so none has zero probability."""
 
     def __post_init__(self):
         for name, allowed in (("goal_search", GOAL_SEARCH), ("sampling", GOAL_SAMPLING), ("difficulty", DIFFICULTY)):
@@ -149,6 +156,7 @@ class ULEEConfig:
             "predictor_chunk",
             "predictor_hidden",
             "search_updates",
+            "lp_interval",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ULEEConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -159,6 +167,10 @@ class ULEEConfig:
             )
         if not self.gaussian_std > 0 or not self.predictor_lr > 0:
             raise ValueError("ULEEConfig.gaussian_std and predictor_lr must be > 0")
+        if not self.lp_floor > 0:
+            raise ValueError(
+                f"ULEEConfig.lp_floor must be > 0 (no candidate without probability), got {self.lp_floor!r}"
+            )
 
     @property
     def ablation(self) -> str:

@@ -1,7 +1,8 @@
 """ULEE's goal curriculum without networks: candidate goals, goal selection and empirical difficulty.
 
 - Candidates (paper §3.2.1): every n-th state visited by the goal search, from t = 0, so s0 is always one.
-- Selection (Eq. 4 and Appendix "Goal sampling strategy"): bounded uniform, uniform, and two Gaussian schemes.
+- Selection (Eq. 4 and Appendix "Goal sampling strategy"): bounded uniform, uniform, two Gaussian schemes, and
+  learning progress (Appendix "Learning Progress", proposed there as future work).
 - Empirical difficulty (Eq. 2): 1 - success rate over the last K completed episodes of the lifetime, kept in a
   per-environment ring buffer; or, for ULEE (SED), over K memory-reset single episodes.
 """
@@ -40,10 +41,22 @@ def valid_candidates(cfg: ULEEConfig, d_hat: jax.Array) -> jax.Array:
     return (d_hat >= cfg.lower_bound) & (d_hat <= cfg.upper_bound)
 
 
-def sample_goals(cfg: ULEEConfig, d_hat: jax.Array, key: jax.Array) -> jax.Array:
-    """Index of the chosen candidate per environment. d_hat: (B, C) predicted difficulties -> (B,) int32."""
+def learning_progress_weights(cfg: ULEEConfig, lp: jax.Array) -> jax.Array:
+    """Sampling probabilities of learning-progress sampling: (lp + floor) normalised per environment.
+    lp: (B, C) scores |d_hat_tau - d_hat_snapshot| -> (B, C)."""
+    w = lp + cfg.lp_floor
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def sample_goals(cfg: ULEEConfig, d_hat: jax.Array, key: jax.Array, lp: jax.Array | None = None) -> jax.Array:
+    """Index of the chosen candidate per environment. d_hat: (B, C) predicted difficulties; lp: (B, C)
+    learning-progress scores (sampling "learning_progress" only) -> (B,) int32."""
     B, C = d_hat.shape
-    if cfg.sampling == "uniform":
+    if cfg.sampling == "learning_progress":
+        if lp is None:
+            raise ValueError("learning_progress sampling needs the candidates' learning-progress scores (lp)")
+        logits = jnp.log(learning_progress_weights(cfg, lp))
+    elif cfg.sampling == "uniform":
         logits = jnp.zeros_like(d_hat)
     elif cfg.sampling == "bounded":
         valid = valid_candidates(cfg, d_hat)

@@ -23,6 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pandas as pd
 
+from ulee_core import config as config_lib
 from ulee_core import io, registry, runs, sharding
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
@@ -132,8 +133,10 @@ def train(
     cfg_dict = cfg.to_dict()
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        if saved != json.loads(json.dumps(cfg_dict, default=str)):
-            diff = sorted(k for k in set(saved) | set(cfg_dict) if saved.get(k) != cfg_dict.get(k))
+        # compared as configs: a run saved before a field existed resumes while that field keeps its default
+        if config_lib.from_dict(saved) != cfg:
+            now = json.loads(json.dumps(cfg_dict, default=str))
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
     elif primary:
         io.write_json(cfg_dict, cfg_path)

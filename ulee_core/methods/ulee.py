@@ -48,6 +48,9 @@ class ULEEState(struct.PyTreeNode):
     """B_g: the last buffer_batches batches of (s_g, xi_M, d_tilde)."""
     rng: jax.Array  # (2,) uint32 raw key data
     batch: jax.Array  # () int32 batches completed
+    lp_params: object = None
+    """Learning-progress sampling only: the Difficulty Predictor's parameters at the last snapshot (refreshed
+    every ulee.lp_interval batches); None otherwise."""
 
 
 # ---- the parts of a ULEE run ---------------------------------------------------------------------------------
@@ -91,7 +94,7 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
         sl = search_learner(cfg)
         gs = ppo.create_train_state(sl.policy, networks.init_params(sl.policy.net, k_gs), sl.ppo)
     size = grid_size(cfg)
-    return ULEEState(
+    state = ULEEState(
         policy=pi,
         goal_search=gs,
         predictor=dp_lib.create_state(predictor_model(cfg), k_dp, cfg.ulee.predictor_lr, size),
@@ -99,6 +102,9 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
         rng=jax.random.key_data(k_run),
         batch=jnp.asarray(0, jnp.int32),
     )
+    if cfg.ulee.sampling == "learning_progress":  # the first snapshot is the initial predictor
+        state = state.replace(lp_params=state.predictor.params)
+    return state
 
 
 # ---- Algorithm 1, phase by phase --------------------------------------------------------------------------------
@@ -157,9 +163,9 @@ class GoalSelection(struct.PyTreeNode):
     index: jax.Array  # (B,) int32 chosen candidate
 
 
-def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key) -> GoalSelection:
-    """candidates: (B, C, ...); d_hat: (B, C) predicted difficulties."""
-    idx = curriculum.sample_goals(cfg.ulee, d_hat, key)
+def select_goals(cfg: TrainConfig, candidates: FullState, d_hat: jax.Array, key, lp=None) -> GoalSelection:
+    """candidates: (B, C, ...); d_hat: (B, C) predicted difficulties; lp: (B, C) learning-progress scores."""
+    idx = curriculum.sample_goals(cfg.ulee, d_hat, key, lp)
     chosen = curriculum.take(candidates, idx)
     f = jax.vmap(goal_mappings.get(cfg.goal_mapping))
     return GoalSelection(states=chosen, goals=f(chosen.grid, chosen.pos), index=idx)
@@ -247,6 +253,23 @@ def train_goal_search(
     )
 
 
+def learning_progress(cfg: TrainConfig, state: ULEEState, xi: FullState, candidates: FullState, d_hat: jax.Array):
+    """LP_post(g) ~ |d_hat_tau(g) - d_hat_snapshot(g)| of every candidate (paper Appendix "Learning Progress",
+    with the Difficulty Predictor's estimate for d_tilde, as the appendix suggests).
+
+    The snapshot scores this batch first; at batches tau = 0, dt, 2 dt, ... it is then replaced by the predictor
+    of this batch (before this batch's fit), so it is always 1..dt batches old. Returns (lp (B, C), the next
+    snapshot, score statistics); (None, None, {}) for the other sampling schemes."""
+    if cfg.ulee.sampling != "learning_progress":
+        return None, None, {}
+    old = predict_difficulties(cfg, state.predictor.replace(params=state.lp_params), xi, candidates)
+    lp = jnp.abs(d_hat - old)
+    refresh = state.batch % cfg.ulee.lp_interval == 0
+    snapshot = jax.tree.map(lambda new, kept: jnp.where(refresh, new, kept), state.predictor.params, state.lp_params)
+    stats = dict(lp_mean=lp.mean(), lp_max=lp.max(), lp_refreshed=refresh.astype(jnp.float32))
+    return lp, snapshot, stats
+
+
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
 
 
@@ -292,8 +315,11 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     xi = initial_states(cfg, envs)
     candidates = search_goals(cfg, state.goal_search, envs, k_search)
     d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
-    chosen = select_goals(cfg, candidates, d_hat, k_select)
+    lp, lp_params, lp_metrics = learning_progress(cfg, state, xi, candidates, d_hat)
+    chosen = select_goals(cfg, candidates, d_hat, k_select, lp)
     goal_states, goals, idx = chosen.states, chosen.goals, chosen.index
+    if lp is not None:
+        lp_metrics["lp_chosen_mean"] = jnp.take_along_axis(lp, idx[:, None], axis=1).mean()
 
     life = live_lifetimes(cfg, state.policy, envs, goals, k_life)
     policy, stats = life.state, life.stats
@@ -338,6 +364,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         dp_batch_constant_mse=jnp.var(d_tilde),
         dp_prior_constant_mse=jnp.mean((prior_mean - d_tilde) ** 2),
         **gs_metrics,
+        **lp_metrics,
     )
     new = ULEEState(
         policy=policy,
@@ -346,6 +373,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         buffer=buffer,
         rng=jax.random.key_data(key),
         batch=state.batch + 1,
+        lp_params=lp_params,
     )
     return new, metrics
 
