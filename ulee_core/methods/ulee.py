@@ -48,9 +48,22 @@ class ULEEState(struct.PyTreeNode):
     """B_g: the last buffer_batches batches of (s_g, xi_M, d_tilde)."""
     rng: jax.Array  # (2,) uint32 raw key data
     batch: jax.Array  # () int32 batches completed
-    lp_params: object = None
-    """Learning-progress sampling only: the Difficulty Predictor's parameters at the last snapshot (refreshed
-    every ulee.lp_interval batches); None otherwise."""
+
+
+class LearningProgressState(ULEEState):
+    """ULEE with learning-progress sampling (a separate class, so that the checkpoints of every other variant
+    keep their layout): also the Difficulty Predictor's parameters at the last snapshot."""
+
+    lp_params: object
+    """Predictor parameters at the last snapshot (refreshed every ulee.lp_interval batches)."""
+
+
+def _with_snapshot(state: ULEEState, lp_params) -> ULEEState:
+    """state as a LearningProgressState holding lp_params (unchanged when lp_params is None)."""
+    if lp_params is None:
+        return state
+    fields = {f.name: getattr(state, f.name) for f in dataclasses.fields(ULEEState)}
+    return LearningProgressState(**fields, lp_params=lp_params)
 
 
 # ---- the parts of a ULEE run ---------------------------------------------------------------------------------
@@ -103,7 +116,7 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
         batch=jnp.asarray(0, jnp.int32),
     )
     if cfg.ulee.sampling == "learning_progress":  # the first snapshot is the initial predictor
-        state = state.replace(lp_params=state.predictor.params)
+        state = _with_snapshot(state, state.predictor.params)
     return state
 
 
@@ -373,9 +386,8 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         buffer=buffer,
         rng=jax.random.key_data(key),
         batch=state.batch + 1,
-        lp_params=lp_params,
     )
-    return new, metrics
+    return _with_snapshot(new, lp_params), metrics
 
 
 def make_batch_fn(cfg: TrainConfig):
