@@ -42,7 +42,7 @@ if kind == "fixed":
     sets["fixed_tasks"] = eval_runs
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
 tag = Path(init_from).name if init_from else "scratch"
-run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-seed{seed}"
+run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-{benchmark}-seed{seed}"
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 
 # %%

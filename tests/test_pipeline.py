@@ -1,5 +1,6 @@
 """Notebooks under papermill, the batch driver's skip/resume, and deterministic figures from fixture results."""
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -204,6 +205,25 @@ def _fake_worker(calls: list):
     return fake_execute
 
 
+def test_paper_plan_writes_every_series_the_figures_and_table_draw():
+    """The needs come from the figures' own selection (figures.NEEDS); the plan's tasks declare what they write."""
+    plan = pipeline.PLANS["paper"]
+    written = {tuple(dataclasses.astuple(o)) for t in pipeline.tasks_for(plan) for o in t.outputs}
+    need = figures.needs(plan.benchmarks, plan.seeds, plan.minigrid_benchmark)
+    assert need - written == set()
+    assert set(plan.benchmarks) == set(figures.BENCHMARKS) and plan.seeds == (0, 1, 2, 3)
+    # every ablation of the paper (and learning progress) on every benchmark, f_grid runs on 4Rooms-Small only
+    for v in figures.ULEE_VARIANTS:
+        for b in figures.BENCHMARKS:
+            assert ("exploration", "ulee", v, "f_counts", b, 3) in written
+    grid = {(o[1], o[4]) for o in written if o[3] == "f_grid"}
+    assert grid == {("ulee", "4rooms-small"), ("diayn", "4rooms-small")}
+    assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "4rooms-small", 0) in written
+    # the dependencies name tasks of the plan, and every output's producer depends on its checkpoint
+    names = {t.name for t in pipeline.tasks_for(plan)}
+    assert all(d in names for t in pipeline.tasks_for(plan) for d in t.after)
+
+
 def test_shares_are_whole_dependency_groups_covering_the_plan():
     plan = pipeline.PLANS["paper"]
     tasks = pipeline.tasks_for(plan)
@@ -274,7 +294,7 @@ def test_list_prints_every_task_with_dependencies_and_hours(capsys):
     out = capsys.readouterr().out
     for t in pipeline.tasks_for(pipeline.PLANS["paper"]):
         assert t.name in out
-    assert "after: pretrain-ulee-f_counts-seed0" in out and "device-hours" in out
+    assert "after: pretrain-ulee-f_counts-4rooms-small-seed0" in out and "device-hours" in out
     # ULEE's 5e9 pre-training steps at 4,000 steps/s are ~347 h before evaluation
-    line = next(l for l in out.splitlines() if "pretrain-ulee-f_counts-seed0 " in l)
+    line = next(l for l in out.splitlines() if "pretrain-ulee-f_counts-4rooms-small-seed0 " in l)
     assert 347 <= float(line.split()[1]) < 400

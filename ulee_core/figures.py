@@ -8,6 +8,7 @@ it shows; a figure whose data are missing is drawn as a panel that says so and n
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from ulee_core import io, registry, results  # noqa: E402
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
+PAPER_HINT = "make reproduce PRESET=paper"
 # colourblind palette, one fixed colour per method label (ulee_core.registry)
 COLORS = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
 FIGURES = (
@@ -33,6 +35,107 @@ FIGURES = (
     "fig4_finetuning",
     "fig5_meta_finetuning",
 )
+
+
+# ---- what each figure draws: the selection below is the figures' code, and the pipeline's plans are tested
+# against it (tests/test_pipeline.py: the paper plan writes every series every figure needs) ------------------
+
+BENCHMARKS = ("4rooms-trivial", "4rooms-small", "6rooms-small")  # one panel each, in the paper's order
+MAIN = "adversarial+bounded"  # ULEE itself
+ULEE_VARIANTS = (
+    MAIN,
+    "random+bounded",
+    "adversarial+uniform",
+    "random+uniform",
+    "adversarial+bounded+sed",
+    "adversarial+learning_progress",  # the Appendix's learning-progress score (not in the paper's figures)
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Series:
+    """One line of a figure (or column of the table): a method as its results files name it."""
+
+    method: str
+    """Results method id ("random", "ulee", "diayn", "ppo", "rnd", "rl2")."""
+    ablation: str = ""
+    """ULEE variant (ULEEConfig.ablation)."""
+    mapping: str = ""
+    """Goal mapping ("" for methods without one)."""
+    benchmarks: tuple[str, ...] = ()
+    """Only in these panels (() = every benchmark)."""
+
+
+PRETRAINED = (*(Series("ulee", v, "f_counts") for v in ULEE_VARIANTS), Series("diayn", "", "f_counts"))
+NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
+    "fig2_exploration": ("exploration", (Series("random"), *PRETRAINED)),
+    "fig3a_adaptation": ("adaptation", (Series("random"), *PRETRAINED)),
+    "fig3b_percentiles": ("adaptation", (Series("random"), *PRETRAINED)),
+    "fig3c_pretraining": ("pretrain", PRETRAINED),
+    "fig4_finetuning": (
+        "finetune",
+        (Series("ppo"), Series("rnd"), Series("ulee", MAIN, "f_counts"), Series("diayn", "", "f_counts")),
+    ),
+    "fig5_meta_finetuning": (
+        "meta_finetune",
+        (Series("rl2"), Series("ulee", MAIN, "f_counts"), Series("ulee", MAIN, "f_grid", ("4rooms-small",))),
+    ),
+    # the table's benchmark is the one its pre-training ran on (the paper: 4Rooms-Small)
+    "minigrid_table": (
+        "minigrid",
+        (
+            Series("random"),
+            Series("diayn", "", "f_counts"),
+            Series("diayn", "", "f_grid"),
+            Series("ulee", MAIN, "f_counts"),
+            Series("ulee", MAIN, "f_grid"),
+        ),
+    ),
+}
+
+
+def needs(benchmarks, seeds, minigrid_benchmark: str) -> set[tuple]:
+    """(protocol, method, ablation, mapping, benchmark, seed) of every series the figures and the table draw
+    for these benchmarks and seeds (the random policy's MiniGrid runs have benchmark "")."""
+    out = set()
+    for protocol, series in NEEDS.values():
+        for sr in series:
+            if protocol == "minigrid":
+                b = [minigrid_benchmark if sr.method != "random" else ""]
+            else:
+                b = [x for x in benchmarks if not sr.benchmarks or x in sr.benchmarks]
+            out |= {(protocol, sr.method, sr.ablation, sr.mapping, x, seed) for x in b for seed in seeds}
+    return out
+
+
+def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
+    """The rows of a protocol's results that a figure draws (its NEEDS series), labelled."""
+    protocol, series = NEEDS[figure]
+    if df.empty:
+        return _labelled(df)
+    keep = np.zeros(len(df), bool)
+    panel = df.eval_benchmark if protocol != "minigrid" else df.benchmark
+    for sr in series:
+        m = (df.method == sr.method).to_numpy() & (df.ablation == sr.ablation).to_numpy()
+        m &= (df.goal_mapping == sr.mapping).to_numpy()
+        if sr.benchmarks:
+            m &= panel.isin(sr.benchmarks).to_numpy()
+        keep |= m
+    return _labelled(df[keep])
+
+
+def _panels(df: pd.DataFrame) -> list[str]:
+    """The paper's three benchmarks, then any other benchmark with data."""
+    extra = sorted(set(df.eval_benchmark) - set(BENCHMARKS)) if not df.empty else []
+    return list(BENCHMARKS) + extra
+
+
+def _missing_benchmark(ax, what: str, bench: str, df: pd.DataFrame):
+    hint = MAKE_HINT if bench in set(df.eval_benchmark) or df.empty else PAPER_HINT
+    ax.text(0.5, 0.5, f"{bench}: no results for\n{what}\nrun: {hint}", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(bench)
 
 
 def _style():
@@ -159,13 +262,13 @@ def _curves(ax, data: pd.DataFrame, x: str, y: str, seeds_as_lines: bool = False
 
 
 def fig2_exploration(root) -> plt.Figure:
-    df = _labelled(results.load(root, protocol="exploration"))
-    benches = sorted(df.eval_benchmark.unique()) or ["(none)"]
-    fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.3), squeeze=False)
+    df = select(results.load(root, protocol="exploration"), "fig2_exploration")
+    benches = _panels(df)
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.4), squeeze=False)
     for ax, b in zip(axes[0], benches):
-        d = df[df.eval_benchmark == b]
+        d = df[df.eval_benchmark == b] if not df.empty else df
         if d.empty:
-            _missing(ax, "the exploration protocol (Fig. 2)")
+            _missing_benchmark(ax, "the exploration protocol (Fig. 2)", b, df)
             continue
         rows = []
         for (lab, seed), g in d.groupby(["label", "seed"]):
@@ -176,13 +279,17 @@ def fig2_exploration(root) -> plt.Figure:
     return _titled(fig, "Fig. 2", df)
 
 
-def _single_panel(df: pd.DataFrame, fig_name: str, what: str, draw) -> plt.Figure:
-    """One-axis figure: draw(ax) on the data, or a panel naming the missing protocol."""
-    fig, ax = plt.subplots(figsize=(4.8, 3.3))
-    if df.empty:
-        _missing(ax, what)
-    else:
-        draw(ax)
+def _per_benchmark(df: pd.DataFrame, fig_name: str, what: str, draw, width: float = 4.4) -> plt.Figure:
+    """One panel per benchmark: draw(ax, rows of that benchmark), or a panel naming the missing results."""
+    benches = _panels(df)
+    fig, axes = plt.subplots(1, len(benches), figsize=(width * len(benches), 3.4), squeeze=False)
+    for ax, b in zip(axes[0], benches):
+        d = df[df.eval_benchmark == b] if not df.empty else df
+        if d.empty:
+            _missing_benchmark(ax, what, b, df)
+        else:
+            draw(ax, d)
+            ax.set_title(f"{ax.get_title()} ({b})")
     return _titled(fig, fig_name, df)
 
 
@@ -193,22 +300,22 @@ def _titled(fig, fig_name: str, df: pd.DataFrame) -> plt.Figure:
 
 
 def fig3a_adaptation(root) -> plt.Figure:
-    df = _labelled(results.load(root, protocol="adaptation"))
+    df = select(results.load(root, protocol="adaptation"), "fig3a_adaptation")
 
-    def draw(ax):
-        per = df.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
+    def draw(ax, d):
+        per = d.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
         _curves(ax, per, "episode", "return")
-        ax.set(title="Fast adaptation: return per episode", xlabel="episode", ylabel="mean return")
+        ax.set(title="Return per episode", xlabel="episode", ylabel="mean return")
 
-    return _single_panel(df, "Fig. 3a", "the fast-adaptation protocol (Fig. 3a)", draw)
+    return _per_benchmark(df, "Fig. 3a", "the fast-adaptation protocol (Fig. 3a)", draw)
 
 
 def fig3b_percentiles(root) -> plt.Figure:
-    df = _labelled(results.load(root, protocol="adaptation"))
+    df = select(results.load(root, protocol="adaptation"), "fig3b_percentiles")
 
-    def draw(ax):
-        k = _last_k("adaptation", df)
-        per_env = results.per_env_last_k(df, k, ["label", "seed"])
+    def draw(ax, d):
+        k = _last_k("adaptation", d)
+        per_env = results.per_env_last_k(d, k, ["label", "seed"])
         qs = np.arange(0, 101, 5)
         rows = [
             dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
@@ -216,43 +323,43 @@ def fig3b_percentiles(root) -> plt.Figure:
             for q in qs
         ]
         _curves(ax, pd.DataFrame(rows), "percentile", "ret")
-        ax.set(
-            title=f"Return over the last {k} episodes by task percentile",
-            xlabel="task percentile",
-            ylabel="mean return",
-        )
+        ax.set(title=f"Last-{k} return by task percentile", xlabel="task percentile", ylabel="mean return")
 
-    return _single_panel(df, "Fig. 3b", "the fast-adaptation protocol (Fig. 3b)", draw)
+    return _per_benchmark(df, "Fig. 3b", "the fast-adaptation protocol (Fig. 3b)", draw)
 
 
 def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th pct.", 40), ("20th pct.", 20))):
-    df = _labelled(results.load(root, protocol=protocol))
-    fig, axes = plt.subplots(1, len(stats), figsize=(4.0 * len(stats), 3.3), squeeze=False)
-    if df.empty:
-        for ax in axes[0]:
-            _missing(ax, f"the {protocol} protocol ({fig_name})")
-    else:
-        k = _last_k(protocol, df)
-        per_env = results.per_env_last_k(df, k, ["label", "seed", "train_steps"])
-        for ax, (name, q) in zip(axes[0], stats):
+    """Rows: benchmarks; columns: the statistics of the per-task last-k return over training steps."""
+    df = select(results.load(root, protocol=protocol), fig_name)
+    benches = _panels(df)
+    fig, axes = plt.subplots(len(benches), len(stats), figsize=(4.0 * len(stats), 2.9 * len(benches)), squeeze=False)
+    for row, b in zip(axes, benches):
+        d = df[df.eval_benchmark == b] if not df.empty else df
+        if d.empty:
+            for ax in row:
+                _missing_benchmark(ax, f"the {protocol} protocol", b, df)
+            continue
+        k = _last_k(protocol, d)
+        per_env = results.per_env_last_k(d, k, ["label", "seed", "train_steps"])
+        for ax, (name, q) in zip(row, stats):
             agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
             s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
             _curves(ax, s, "train_steps", "value")
-            ax.set(title=f"{title}: {name} of last-{k} return", xlabel="training steps", ylabel="return")
+            ax.set(title=f"{title}, {b}: {name} of last-{k}", xlabel="training steps", ylabel="return")
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-    return _titled(fig, fig_name, df)
+    return _titled(fig, fig_name.split("_")[0].replace("fig", "Fig. "), df)
 
 
 def fig3c_pretraining(root):
-    return _stat_curves(root, "pretrain", "Pre-training", "Fig. 3c", stats=(("mean", None),))
+    return _stat_curves(root, "pretrain", "Pre-training", "fig3c_pretraining", stats=(("mean", None),))
 
 
 def fig4_finetuning(root):
-    return _stat_curves(root, "finetune", "Fine-tuning on fixed tasks", "Fig. 4")
+    return _stat_curves(root, "finetune", "Fine-tuning", "fig4_finetuning")
 
 
 def fig5_meta_finetuning(root):
-    return _stat_curves(root, "meta_finetune", "Meta fine-tuning", "Fig. 5")
+    return _stat_curves(root, "meta_finetune", "Meta fine-tuning", "fig5_meta_finetuning")
 
 
 TABLE_METHODS = ("Random", "DIAYN", "DIAYN (f_grid)", "ULEE", "ULEE (f_grid)")
@@ -277,7 +384,7 @@ def _minigrid_s0(root) -> str:
 def minigrid_table(root) -> tuple[str, str]:
     """(markdown, latex): mean +- std over seeds (n >= 2; "(n = 1)" otherwise) of the mean last-10 return per
     MiniGrid env, best in bold."""
-    df = _labelled(results.load(root, protocol="minigrid"))
+    df = select(results.load(root, protocol="minigrid"), "minigrid_table")
     if df.empty:
         msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
         return msg + "\n", "% " + msg + "\n"

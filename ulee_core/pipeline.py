@@ -48,6 +48,45 @@ class Task:
     """papermill parameters (literals only)."""
     after: tuple[str, ...] = ()
     """Tasks that must finish first (their checkpoints are inputs)."""
+    outputs: tuple = ()
+    """The results series it writes (Output), which the figures' needs are checked against."""
+
+
+MAIN_ULEE = "adversarial+bounded"  # ULEE itself (ULEEConfig.ablation)
+
+
+def ulee_overrides(ablation: str) -> dict:
+    """Config overrides of a ULEE variant named as ULEEConfig.ablation ("goal_search+sampling[+sed]")."""
+    parts = ablation.split("+")
+    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "sed"):
+        raise ValueError(f"ULEE variant {ablation!r}: expected goal_search+sampling[+sed], e.g. random+uniform")
+    out = {"ulee.goal_search": parts[0], "ulee.sampling": parts[1]}
+    if len(parts) == 3:
+        out["ulee.difficulty"] = "sed"
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Pretraining:
+    """One pre-training run per benchmark and seed of a plan."""
+
+    method: str
+    """"ulee" or "diayn"."""
+    mapping: str = "f_counts"
+    """Goal mapping."""
+    ablation: str = ""
+    """ULEE variant (ULEEConfig.ablation; "" = the main method); "" for DIAYN."""
+    benchmarks: tuple[str, ...] = ()
+    """Only on these benchmarks (() = every benchmark of the plan)."""
+
+    @property
+    def variant(self) -> str:
+        return (self.ablation or MAIN_ULEE) if self.method == "ulee" else ""
+
+    @property
+    def name(self) -> str:
+        v = self.variant.replace("+", "-")
+        return f"{self.method}{'-' + v if v and v != MAIN_ULEE.replace('+', '-') else ''}-{self.mapping}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,23 +94,45 @@ class Plan:
     """What a preset reproduces, and at which sizes."""
 
     preset: str
-    benchmark: str
+    benchmarks: tuple[str, ...]
     seeds: tuple[int, ...]
     pretrain_steps: int  # per pre-training run (0: the preset's budget)
     finetune_steps: int  # per fine-tuning run
     fixed_tasks: int  # Fig. 4 task-set size
     sizes: dict  # protocol -> [runs, episodes]
+    pretraining: tuple[Pretraining, ...]
+    minigrid_benchmark: str  # whose pre-training runs (and the random policy) the MiniGrid table evaluates
     minigrid_envs: tuple[str, ...] = ()  # () = all 14
     meta_steps: int = 0  # per meta fine-tuning run (0: = finetune_steps)
-    diayn_mappings: tuple[str, ...] = ("f_counts", "f_grid")  # DIAYN pre-training runs (table columns)
+    meta_from: tuple[Pretraining, ...] = (Pretraining("ulee"),)  # Fig. 5: RL2 from these (and from scratch)
+    finetune: bool = True  # Fig. 4 runs (PPO, RND, from ULEE and from DIAYN (f_counts))
     keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
+    budget_note: str = ""  # what the plan's sizes mean (shown by --list)
 
+    def __post_init__(self):
+        for p in self.pretraining + self.meta_from:
+            if p.method == "ulee":
+                ulee_overrides(p.variant)
+            unknown = set(p.benchmarks) - set(self.benchmarks)
+            if unknown:
+                raise ValueError(f"Plan {self.preset}: {p.name} names benchmarks {sorted(unknown)} not in the plan")
+        if self.minigrid_benchmark not in self.benchmarks:
+            raise ValueError(
+                f"Plan {self.preset}: minigrid_benchmark={self.minigrid_benchmark!r} not in its benchmarks"
+            )
+
+    def pretraining_on(self, benchmark: str) -> tuple[Pretraining, ...]:
+        return tuple(p for p in self.pretraining if not p.benchmarks or benchmark in p.benchmarks)
+
+
+PAPER_BENCHMARKS = ("4rooms-trivial", "4rooms-small", "6rooms-small")
+ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
 
 PLANS = {
     # seconds per task: the notebook tests and a smoke run of the whole pipeline
     "tiny": Plan(
         "tiny",
-        "4rooms-small",
+        ("4rooms-small",),
         (0,),
         4 * 64 * 2,
         4 * 64,
@@ -84,12 +145,14 @@ PLANS = {
             "finetune": [4, 30],
             "meta_finetune": [8, 25],
         },
+        (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn"), Pretraining("diayn", "f_grid")),
+        "4rooms-small",
         ("Empty-8x8", "DoorKey-5x5"),
     ),
     # every figure and the table at a reduced budget on a 2-core CPU (README states the measured time)
     "cpu": Plan(
         "cpu",
-        "4rooms-small",
+        ("4rooms-small",),
         (0,),
         64 * 5120,
         64 * 5120,
@@ -104,12 +167,14 @@ PLANS = {
         },
         # DIAYN (f_grid)'s discriminator CNN over 32,768 full states per update took > 28 min for one
         # batch on 2 cores (measured, interrupted): left to the paper preset; its table column says "–"
-        diayn_mappings=("f_counts",),
+        (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn")),
+        "4rooms-small",
     ),
-    # the paper's configuration unchanged (one GPU)
+    # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
+    # learning-progress sampling scheme the paper proposes as future work
     "paper": Plan(
         "paper",
-        "4rooms-small",
+        PAPER_BENCHMARKS,
         (0, 1, 2, 3),
         0,
         1_000_000_000,
@@ -122,102 +187,153 @@ PLANS = {
             "finetune": [2048, 30],
             "meta_finetune": [1024, 25],
         },
+        (
+            Pretraining("ulee"),
+            *(Pretraining("ulee", ablation=a) for a in ULEE_ABLATIONS),
+            Pretraining("ulee", ablation="adversarial+learning_progress"),
+            Pretraining("diayn"),
+            Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",)),
+            Pretraining("diayn", "f_grid", benchmarks=("4rooms-small",)),
+        ),
+        "4rooms-small",
         meta_steps=5_000_000_000,
+        meta_from=(Pretraining("ulee"), Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",))),
         keep_every=10,
     ),
 }
 
 
-def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int) -> str:
-    """The pre-training notebook's run directory (registry.run_dir_name; ULEE runs are its main variant)."""
-    abl = "adversarial+bounded" if method == "ulee" else ""
-    return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, plan.benchmark, seed))
+def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int, benchmark: str = "", ablation=""):
+    """The pre-training notebook's run directory (registry.run_dir_name; ULEE's variant, main by default)."""
+    abl = (ablation or MAIN_ULEE) if method == "ulee" else ""
+    bench = benchmark or plan.benchmarks[0]
+    return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, bench, seed))
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """One results series a task writes: what the figures select on (ulee_core.figures.Series)."""
+
+    protocol: str
+    method: str  # results method id ("random", "ulee", "diayn", "ppo", "rnd", "rl2")
+    ablation: str
+    mapping: str
+    benchmark: str  # where it was trained (the random policy: where it was evaluated; "" for its MiniGrid runs)
+    seed: int
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
-    common = dict(
-        preset=plan.preset, benchmark=plan.benchmark, runs_dir=runs_dir, results_dir=results_dir, progress=False
-    )
+    common = dict(preset=plan.preset, runs_dir=runs_dir, results_dir=results_dir, progress=False)
     tasks: list[Task] = []
     mg = list(plan.minigrid_envs)
+    xland = ["exploration", "adaptation"]
     for seed in plan.seeds:
         s = f"seed{seed}"
-        pre = {}
-        for method in ("ulee", "diayn"):
-            for mapping in ("f_counts", "f_grid") if method == "ulee" else plan.diayn_mappings:
-                name = f"pretrain-{method}-{mapping}-{s}"
+        for bench in plan.benchmarks:
+            b = "" if len(plan.benchmarks) == 1 else f"-{bench}"
+            with_mg = lambda protos: protos + (["minigrid"] if bench == plan.minigrid_benchmark else [])
+            pre = {}
+            for p in plan.pretraining_on(bench):
+                name = f"pretrain-{p.name}{b}-{s}"
                 runs, eps = plan.sizes["pretrain"]
+                over = ulee_overrides(p.variant) if p.method == "ulee" and p.variant != MAIN_ULEE else {}
+                out = Output("pretrain", p.method, p.variant, p.mapping, bench, seed)
                 tasks.append(
                     Task(
                         name,
                         "pretrain",
                         dict(
                             common,
-                            method=method,
-                            goal_mapping=mapping,
+                            benchmark=bench,
+                            method=p.method,
+                            goal_mapping=p.mapping,
+                            overrides=over,
                             seed=seed,
                             total_steps=plan.pretrain_steps,
                             keep_every=plan.keep_every,
                             curve_runs=runs,
                             curve_episodes=eps,
                         ),
+                        outputs=(out,),
                     )
                 )
-                pre[(method, mapping)] = (name, run_dir_of(plan, runs_dir, method, mapping, seed))
-        ev = dict(
-            results_dir=results_dir,
-            benchmark=plan.benchmark,
-            sizes=plan.sizes,
-            minigrid_envs=mg,
-            progress=False,
-            seed=seed,
-            preset=plan.preset,
-        )
-        tasks.append(
-            Task(
-                f"evaluate-random-{s}",
-                "evaluate",
-                dict(ev, checkpoint="random", protocols=["exploration", "adaptation", "minigrid"]),
+                rd = run_dir_of(plan, runs_dir, p.method, p.mapping, seed, bench, p.variant)
+                pre[(p.method, p.variant, p.mapping)] = (name, rd)
+            ev = dict(
+                results_dir=results_dir,
+                benchmark=bench,
+                sizes=plan.sizes,
+                minigrid_envs=mg,
+                progress=False,
+                seed=seed,
+                preset=plan.preset,
             )
-        )
-        for (method, mapping), (dep, rd) in pre.items():
+            protos = with_mg(list(xland))
+            rand_out = tuple(Output(pr, "random", "", "", bench if pr != "minigrid" else "", seed) for pr in protos)
             tasks.append(
                 Task(
-                    f"evaluate-{method}-{mapping}-{s}",
-                    "evaluate",
-                    dict(ev, checkpoint=rd, protocols=["exploration", "adaptation", "minigrid"]),
-                    (dep,),
+                    f"evaluate-random{b}-{s}", "evaluate", dict(ev, checkpoint="random", protocols=protos), (), rand_out
                 )
             )
-        runs, eps = plan.sizes["finetune"]
-        ft = dict(
-            common,
-            kind="fixed",
-            seed=seed,
-            total_steps=plan.finetune_steps,
-            keep_every=plan.keep_every,
-            eval_runs=runs,
-            eval_episodes=eps,
-        )
-        for method, src in (("ppo", None), ("rnd", None), ("finetune_meta", "ulee"), ("finetune_diayn", "diayn")):
-            dep, rd = pre[(src, "f_counts")] if src else (None, "")
-            tasks.append(
-                Task(f"finetune-{method}-{s}", "finetune", dict(ft, method=method, init_from=rd), (dep,) if dep else ())
+            for (method, variant, mapping), (dep, rd) in pre.items():
+                label = dep.removeprefix("pretrain-")
+                outs = tuple(Output(pr, method, variant, mapping, bench, seed) for pr in protos)
+                tasks.append(
+                    Task(f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs)
+                )
+            if plan.finetune:
+                runs, eps = plan.sizes["finetune"]
+                ft = dict(
+                    common,
+                    benchmark=bench,
+                    kind="fixed",
+                    seed=seed,
+                    total_steps=plan.finetune_steps,
+                    keep_every=plan.keep_every,
+                    eval_runs=runs,
+                    eval_episodes=eps,
+                )
+                sources = (
+                    ("ppo", None, Output("finetune", "ppo", "", "", bench, seed)),
+                    ("rnd", None, Output("finetune", "rnd", "", "", bench, seed)),
+                    ("finetune_meta", ("ulee", MAIN_ULEE, "f_counts"), None),
+                    ("finetune_diayn", ("diayn", "", "f_counts"), None),
+                )
+                for method, src, out in sources:
+                    if src and src not in pre:
+                        continue
+                    dep, rd = pre[src] if src else (None, "")
+                    out = out or Output("finetune", src[0], src[1], src[2], bench, seed)
+                    tasks.append(
+                        Task(
+                            f"finetune-{method}{b}-{s}",
+                            "finetune",
+                            dict(ft, method=method, init_from=rd),
+                            (dep,) if dep else (),
+                            (out,),
+                        )
+                    )
+            runs, eps = plan.sizes["meta_finetune"]
+            mf = dict(
+                common,
+                benchmark=bench,
+                kind="meta",
+                method="rl2",
+                seed=seed,
+                total_steps=plan.meta_steps or plan.finetune_steps,
+                keep_every=plan.keep_every,
+                eval_runs=runs,
+                eval_episodes=eps,
             )
-        runs, eps = plan.sizes["meta_finetune"]
-        mf = dict(
-            common,
-            kind="meta",
-            method="rl2",
-            seed=seed,
-            total_steps=plan.meta_steps or plan.finetune_steps,
-            keep_every=plan.keep_every,
-            eval_runs=runs,
-            eval_episodes=eps,
-        )
-        dep, rd = pre[("ulee", "f_counts")]
-        tasks.append(Task(f"meta-rl2-scratch-{s}", "finetune", dict(mf, init_from="")))
-        tasks.append(Task(f"meta-rl2-ulee-{s}", "finetune", dict(mf, init_from=rd), (dep,)))
+            meta = [p for p in plan.meta_from if not p.benchmarks or bench in p.benchmarks]
+            if meta:
+                out = Output("meta_finetune", "rl2", "", "", bench, seed)
+                tasks.append(Task(f"meta-rl2-scratch{b}-{s}", "finetune", dict(mf, init_from=""), (), (out,)))
+            for p in meta:
+                dep, rd = pre[(p.method, p.variant, p.mapping)]
+                out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
+                suffix = "ulee" if p.mapping == "f_counts" and p.variant == MAIN_ULEE else p.name
+                tasks.append(Task(f"meta-rl2-{suffix}{b}-{s}", "finetune", dict(mf, init_from=rd), (dep,), (out,)))
     tasks.append(
         Task("figures", "figures", dict(results_dir=results_dir, figures_dir="figures"), tuple(t.name for t in tasks))
     )
@@ -326,12 +442,13 @@ def listing(plan: Plan, tasks: list[Task], n_shards: int = 1) -> list[str]:
     where = shares(tasks, plan, n_shards)
     lines = [f"{plan.preset}: {len(tasks)} tasks; estimated device-hours from {RATES_BASIS}"]
     total = 0.0
+    width = max(len(t.name) for t in tasks)
     for t in tasks:
         h = estimate_hours(t, plan)
         total += h
         share = f"share {where[t.name]}/{n_shards}" if t.name in where else "last"
         after = ", ".join(t.after) if t.notebook != "figures" else "every other task"
-        lines.append(f"  {t.name:<34} {h:9.2f} h  {share:<11} after: {after or '-'}")
+        lines.append(f"  {t.name:<{width}} {h:9.2f} h  {share:<11} after: {after or '-'}")
     lines.append(f"  total {total:.1f} device-hours")
     return lines
 
