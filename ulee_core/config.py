@@ -8,6 +8,7 @@ Presets:
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import typing
 
@@ -425,6 +426,10 @@ def apply_overrides(cfg, overrides: dict):
     for key, value in list(flat.items()):
         if isinstance(value, str) and hints.get(key) in (int, float, bool):
             flat[key] = _parse(value, hints[key], key)
+        elif isinstance(value, str) and typing.get_origin(hints.get(key)) in (collections.abc.Sequence, tuple, list):
+            # "128,128" or "[128, 128]": a sequence of ints (network.head_hidden)
+            items = [x for x in value.strip("[]() ").split(",") if x.strip()]
+            flat[key] = tuple(_parse(x.strip(), int, key) for x in items)
     return dataclasses.replace(cfg, **flat)
 
 
