@@ -24,9 +24,9 @@ def runs(pretrained):
     non-pre-training method beside them (only its config is read)."""
     pretrained.run("ulee"), pretrained.run("diayn")
     d = pretrained.root
-    if not (d / "rl2").exists():
-        (d / "rl2").mkdir()
-        (d / "rl2" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
+    if not (d / "rl2-config-only").exists():
+        (d / "rl2-config-only").mkdir()
+        (d / "rl2-config-only" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
     return d
 
 
@@ -200,7 +200,7 @@ def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_p
         assert sorted(df.train_steps.unique()) == [b * 4 * 64 for b in run_dirs.checkpoint_steps(runs / method)]
         assert (df.groupby("train_steps").env_index.nunique() == 4).all() and df.episode.max() == 25
     with pytest.raises(ValueError, match="pre-training curve is for methods"):
-        E.pretraining_curve(runs / "rl2", tmp_path)
+        E.pretraining_curve(runs / "rl2-config-only", tmp_path)
 
 
 def test_finetuning_refuses_a_pretraining_run_with_another_split(runs):

@@ -86,6 +86,14 @@ class Layout:
         return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, self.state)
 
 
+def _saved_config(saved: dict):
+    """A run directory's config.json as a TrainConfig (None if it is not one)."""
+    try:
+        return config_lib.from_dict(saved)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
     """Each PPO minibatch's environments split evenly over the devices."""
     n, mb = cfg.batch_envs, cfg.ppo.num_minibatches
@@ -134,7 +142,7 @@ def train(
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
         # compared as configs: a run saved before a field existed resumes while that field keeps its default
-        if config_lib.from_dict(saved) != cfg:
+        if _saved_config(saved) != cfg:
             now = json.loads(json.dumps(cfg_dict, default=str))
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
