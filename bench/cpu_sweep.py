@@ -97,6 +97,13 @@ def main():
     ap.add_argument("--runs-dir", default="runs/cpu-sweep")
     ap.add_argument("--out", default="results/cpu_sweep")
     ap.add_argument("--eval-runs", type=int, default=512)
+    ap.add_argument(
+        "--reference-batch-s",
+        type=float,
+        default=None,
+        help="the first configuration's seconds per batch measured alone (bench/train_speed.py), when its own "
+        "run shared the machine: the others' CPU-time budget is its batches x this",
+    )
     args = ap.parse_args()
     runs, out = ROOT / args.runs_dir, ROOT / args.out
     runs.mkdir(parents=True, exist_ok=True)
@@ -107,7 +114,11 @@ def main():
     summary["random_reached_ep20"] = random_reached
     for name, sets, batches in CONFIGS:
         t = train(name, sets, batches, None if batches else budget, runs, log)
-        budget = budget or t["cpu_s"]
+        if budget is None:
+            if args.reference_batch_s:
+                t["reference_batch_s"] = args.reference_batch_s
+                t["cpu_s"] = args.reference_batch_s * t["batches"]
+            budget = t["cpu_s"]
         reached = evaluate(str(runs / name), out / f"{name}.parquet", args.eval_runs, log)
         t.update(
             overrides=sets,
