@@ -298,3 +298,24 @@ def test_list_prints_every_task_with_dependencies_and_hours(capsys):
     # ULEE's 5e9 pre-training steps at 4,000 steps/s are ~347 h before evaluation
     line = next(l for l in out.splitlines() if "pretrain-ulee-f_counts-4rooms-small-seed0 " in l)
     assert 347 <= float(line.split()[1]) < 400
+
+
+def test_report_exploration_table_and_paired_ratio(fixture_results):
+    from ulee_core import report
+
+    table = report.exploration_table(fixture_results, "4rooms-small", episode=20)
+    # by hand: per seed, the share of environments with a success in any of the 20 episodes
+    df = RS.load(fixture_results, protocol="exploration")
+    for (method, seed), g in df.groupby(["method", "seed"]):
+        lab = figures.label(method, g.goal_mapping.iloc[0], g.ablation.iloc[0])
+        expect = 100 * RS.reached_curve(RS.episodes_matrix(g, "success"))[-1]
+        assert np.isclose(table.loc[lab, seed], expect)
+    assert np.isclose(table.loc["ULEE", "std"], np.std([table.loc["ULEE", 0], table.loc["ULEE", 1]], ddof=1))
+    r, lo, hi = report.ratio_ci(fixture_results, "4rooms-small", "ULEE", "Random", resamples=2000)
+    assert np.isclose(r, table.loc["ULEE", [0, 1]].mean() / table.loc["Random", [0, 1]].mean())  # equal env counts
+    assert lo <= r <= hi
+    same, lo1, hi1 = report.ratio_ci(fixture_results, "4rooms-small", "ULEE", "ULEE", resamples=500)
+    assert same == lo1 == hi1 == 1.0  # paired: a method against itself has no spread
+    with pytest.raises(ValueError, match="allowed values"):
+        report.ratio_ci(fixture_results, "4rooms-small", "ULEE", "PPO")
+    assert "| ULEE |" in report.markdown(table)
