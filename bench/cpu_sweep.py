@@ -29,7 +29,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ulee_core import io  # noqa: E402
+from ulee_core import io, report  # noqa: E402
 from ulee_core import results as RS  # noqa: E402
 
 BENCH = "4rooms-trivial"
@@ -120,7 +120,11 @@ def main():
                 t["cpu_s"] = args.reference_batch_s * t["batches"]
             budget = t["cpu_s"]
         reached = evaluate(str(runs / name), out / f"{name}.parquet", args.eval_runs, log)
+        pair = pd.concat([RS.read(out / "random_seed0.parquet"), RS.read(out / f"{name}.parquet")])
+        ratio, lo, hi = report.ratio_ci(pair, BENCH, "ULEE", "Random")
         t.update(
+            ratio_to_random_ep20=ratio,
+            ratio_ci95=[lo, hi],
             overrides=sets,
             reached_ep20=reached,
             gap_ep20=reached - random_reached,

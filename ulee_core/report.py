@@ -24,12 +24,19 @@ def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
     return out.rename(columns={"success": "reached"})
 
 
-def exploration_table(root, benchmark: str, episode: int = 20) -> pd.DataFrame:
-    """% of goals reached by `episode`: rows label, columns seed, plus mean and std over seeds (ddof 1)."""
-    df = figures.select(results.load(root, protocol="exploration"), "fig2_exploration")
+def exploration(source) -> pd.DataFrame:
+    """Fig. 2's rows, labelled: from a results root, or from an already loaded frame of exploration results."""
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="exploration")
+    return figures.select(df, "fig2_exploration")
+
+
+def exploration_table(source, benchmark: str, episode: int = 20) -> pd.DataFrame:
+    """% of goals reached by `episode`: rows label, columns seed, plus mean and std over seeds (ddof 1).
+    source: a results root or a frame of exploration results."""
+    df = exploration(source)
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
-        raise ValueError(f"no exploration results for benchmark {benchmark!r} under {root}")
+        raise ValueError(f"no exploration results for benchmark {benchmark!r}")
     r = reached_by(df, episode)
     table = r.groupby(["label", "seed"]).reached.mean().mul(100).unstack("seed")
     table["mean"] = table.mean(axis=1)
@@ -37,10 +44,10 @@ def exploration_table(root, benchmark: str, episode: int = 20) -> pd.DataFrame:
     return table
 
 
-def ratio_ci(root, benchmark: str, num: str, den: str, episode: int = 20, resamples: int = 10_000, seed: int = 0):
+def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resamples: int = 10_000, seed: int = 0):
     """(ratio, low, high): mean reached(num) / mean reached(den) over paired (seed, environment) units, with a
-    95 % percentile bootstrap interval (scipy.stats.bootstrap, paired)."""
-    df = figures.select(results.load(root, protocol="exploration"), "fig2_exploration")
+    95 % percentile bootstrap interval (scipy.stats.bootstrap, paired). source: a results root or a frame."""
+    df = exploration(source)
     r = reached_by(df[df.eval_benchmark == benchmark], episode)
     wide = r.pivot_table(index=["seed", "env_index"], columns="label", values="reached", aggfunc="first")
     for lab in (num, den):
