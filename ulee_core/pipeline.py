@@ -106,6 +106,7 @@ class Plan:
     meta_steps: int = 0  # per meta fine-tuning run (0: = finetune_steps)
     meta_from: tuple[Pretraining, ...] = (Pretraining("ulee"),)  # Fig. 5: RL2 from these (and from scratch)
     finetune: bool = True  # Fig. 4 runs (PPO, RND, from ULEE and from DIAYN (f_counts))
+    finetune_seeds: tuple[int, ...] = ()  # seeds of the Fig. 4 and Fig. 5 runs (() = every seed)
     keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
     budget_note: str = ""  # what the plan's sizes mean (shown by --list)
 
@@ -281,7 +282,8 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 tasks.append(
                     Task(f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs)
                 )
-            if plan.finetune:
+            tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
+            if plan.finetune and tuned:
                 runs, eps = plan.sizes["finetune"]
                 ft = dict(
                     common,
@@ -325,7 +327,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 eval_runs=runs,
                 eval_episodes=eps,
             )
-            meta = [p for p in plan.meta_from if not p.benchmarks or bench in p.benchmarks]
+            meta = [p for p in plan.meta_from if (not p.benchmarks or bench in p.benchmarks) and tuned]
             if meta:
                 out = Output("meta_finetune", "rl2", "", "", bench, seed)
                 tasks.append(Task(f"meta-rl2-scratch{b}-{s}", "finetune", dict(mf, init_from=""), (), (out,)))
