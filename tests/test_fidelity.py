@@ -237,7 +237,7 @@ def test_evaluation_uses_the_runs_split_seed(small_benchmark):
 
 
 def test_diayn_output_layers_use_fan_in_uniform_init():
-    net = C.preset("diayn", "cpu").network  # the paper network: fan-in 256, enough entries for the statistics
+    net = C.preset("diayn", "paper").network  # the paper network: fan-in 256, enough entries for the statistics
     assert net.output_init == "fan_in_uniform"
     p = N.init_params(net, jax.random.key(0))["params"]
     bound = np.sqrt(3.0 / 256)  # variance_scaling(1.0, fan_in, uniform): U(-sqrt(3/fan_in), +sqrt(3/fan_in))
@@ -245,7 +245,7 @@ def test_diayn_output_layers_use_fan_in_uniform_init():
         assert np.abs(w).max() <= bound and np.abs(w).max() > 0.9 * bound
         assert abs(w.std() / (bound / np.sqrt(3)) - 1) < 0.15
     # the other policies keep orthogonal(0.01) logits (tiny)
-    meta = N.init_params(C.preset("rl2", "cpu").network, jax.random.key(0))["params"]
+    meta = N.init_params(C.preset("rl2", "paper").network, jax.random.key(0))["params"]
     assert np.abs(np.asarray(meta["actor_out"]["kernel"])).max() < 0.01
 
 
