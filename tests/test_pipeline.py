@@ -212,6 +212,7 @@ def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     need = figures.needs(plan.benchmarks, plan.seeds, plan.minigrid_benchmark)
     assert need - written == set()
     assert set(plan.benchmarks) == set(figures.BENCHMARKS) and plan.seeds == (0, 1, 2, 3)
+    assert figures.CPU_BENCHMARKS == pipeline.PLANS["cpu"].benchmarks  # the missing panels' hints
     # every ablation of the paper (and learning progress) on every benchmark, f_grid runs on 4Rooms-Small only
     for v in figures.ULEE_VARIANTS:
         for b in figures.BENCHMARKS:

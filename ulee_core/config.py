@@ -347,6 +347,10 @@ class TrainConfig:
 
 
 TINY_NET = NetworkConfig(hidden=32, num_heads=2, memory_len=16, head_hidden=(32, 32))
+# the cpu preset's network (step 11's sweep, docs/cpu-scale.md: at equal CPU time on 4Rooms-Trivial it reached
+# 53.1 % of the goals by episode 20 against the paper network's 37.7 %; random 26.2 %). CPU-scale deviation 27.
+CPU_NET = NetworkConfig(hidden=128, num_heads=4, memory_len=64, head_hidden=(128, 128))
+CPU_BATCHES = 32  # the cpu preset's budget: 32 batches x 64 envs x 5120 steps (step 11's 8 CPU-hour plan)
 
 
 def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig:
@@ -357,7 +361,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     # entropy coefficients of the paper's table (DIAYN fine-tuning uses 0.01 as the paper says)
     ent = {method: spec.ent_coef}
     base: dict = dict(method=method, preset=name)
-    net = TINY_NET if name == "tiny" else NetworkConfig()
+    net = {"tiny": TINY_NET, "cpu": CPU_NET}.get(name, NetworkConfig())
     skill = dict(num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0, output_init="fan_in_uniform")
     net = dataclasses.replace(
         net, encoder=spec.encoder, num_critics=spec.num_critics, **(skill if spec.skill_policy else {})
@@ -384,7 +388,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
             num_envs=64,
             lifetime=5120,
             steps_per_update=spu,
-            total_steps=64 * 5120 * 10,
+            total_steps=64 * 5120 * CPU_BATCHES,
             fixed_tasks=64,
             network=net,
             ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),

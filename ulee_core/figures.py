@@ -41,6 +41,7 @@ FIGURES = (
 # against it (tests/test_pipeline.py: the paper plan writes every series every figure needs) ------------------
 
 BENCHMARKS = ("4rooms-trivial", "4rooms-small", "6rooms-small")  # one panel each, in the paper's order
+CPU_BENCHMARKS = ("4rooms-trivial",)  # pipeline.PLANS["cpu"].benchmarks (tested): the others need the paper plan
 MAIN = "adversarial+bounded"  # ULEE itself
 ULEE_VARIANTS = (
     MAIN,
@@ -131,7 +132,7 @@ def _panels(df: pd.DataFrame) -> list[str]:
 
 
 def _missing_benchmark(ax, what: str, bench: str, df: pd.DataFrame):
-    hint = MAKE_HINT if bench in set(df.eval_benchmark) or df.empty else PAPER_HINT
+    hint = MAKE_HINT if bench in CPU_BENCHMARKS else PAPER_HINT
     ax.text(0.5, 0.5, f"{bench}: no results for\n{what}\nrun: {hint}", ha="center", va="center", transform=ax.transAxes)
     ax.set_xticks([])
     ax.set_yticks([])

@@ -150,26 +150,27 @@ PLANS = {
         "4rooms-small",
         ("Empty-8x8", "DoorKey-5x5"),
     ),
-    # every figure and the table at a reduced budget on a 2-core CPU (README states the measured time)
+    # step 11's CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE, its uniform-sampling
+    # ablation, DIAYN and the random policy at the sizes an 8 CPU-hour budget on 2 cores allows
     "cpu": Plan(
         "cpu",
-        ("4rooms-small",),
-        (0,),
-        64 * 5120,
-        64 * 5120,
+        ("4rooms-trivial",),
+        (0, 1, 2),
+        64 * 5120 * 32,
+        64 * 5120 * 2,
         64,
         {
-            "exploration": [64, 20],
-            "adaptation": [64, 30],
-            "minigrid": [8, 6],
-            "pretrain": [32, 25],
+            "exploration": [1024, 20],
+            "adaptation": [1024, 30],
+            "minigrid": [16, 30],
+            "pretrain": [256, 25],
             "finetune": [64, 30],
-            "meta_finetune": [32, 25],
+            "meta_finetune": [64, 25],
         },
-        # DIAYN (f_grid)'s discriminator CNN over 32,768 full states per update took > 28 min for one
-        # batch on 2 cores (measured, interrupted): left to the paper preset; its table column says "–"
-        (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn")),
-        "4rooms-small",
+        (Pretraining("ulee"), Pretraining("ulee", ablation="adversarial+uniform"), Pretraining("diayn")),
+        "4rooms-trivial",
+        keep_every=8,
+        finetune_seeds=(0,),  # Figs. 4 and 5 at a smaller budget: 2 batches, seed 0 (their titles say so)
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
     # learning-progress sampling scheme the paper proposes as future work
@@ -346,7 +347,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
 # step 9, one machine and window; machines of this kind differ up to 3x). Training counts policy steps at the
 # cpu preset's 64 environments; DIAYN (f_counts) and RND were not measured alone and use RL2's rate. No GPU
 # figure has been measured yet, so paper-preset estimates are CPU-hours too.
-RATES = {
+PAPER_NET_RATES = {
     "rl2": 5_400.0,
     "ppo": 5_400.0,
     "rnd": 5_400.0,
@@ -358,7 +359,17 @@ RATES = {
     "eval": 10_000.0,  # the paper network acting (bench/eval_speed.py)
     "eval:random": 115_000.0,
 }
-RATES_BASIS = "2-core CPU host, 1 device (docs/performance.md); no GPU figure measured yet"
+# the cpu preset's smaller network (step 11's sweep, docs/cpu-scale.md): ULEE 41.3 s per 327,680-step batch;
+# exploration 115 episodes/s (x 256 steps, an upper bound), random 730 episodes/s. The others are scaled from
+# the paper network's rates by ULEE's speed-up (not measured alone).
+_SMALL = 327_680 / 41.3 / PAPER_NET_RATES["ulee"]
+CPU_NET_RATES = {
+    **{k: v * _SMALL for k, v in PAPER_NET_RATES.items() if not k.startswith("eval")},
+    "eval": 115 * 256.0,
+    "eval:random": 730 * 256.0,
+}
+RATES = {"tiny": CPU_NET_RATES, "cpu": CPU_NET_RATES, "paper": PAPER_NET_RATES}
+RATES_BASIS = "2-core CPU host, 1 device (docs/performance.md, docs/cpu-scale.md); no GPU figure measured yet"
 EPISODE_STEPS = 256  # XLand episodes; an upper bound per episode (goals reached end episodes earlier)
 
 
@@ -373,6 +384,7 @@ def estimate_hours(task: Task, plan: Plan) -> float:
     (runs x episodes x EPISODE_STEPS at every evaluation point; MiniGrid episodes at a quarter of their 2,560-step
     horizon) over the evaluation rate. A guide for scheduling, not a measurement."""
     p = task.params
+    rates = RATES[plan.preset]
     if task.notebook == "figures":
         return 0.0
     if task.notebook == "evaluate":
@@ -381,17 +393,17 @@ def estimate_hours(task: Task, plan: Plan) -> float:
             runs, eps = plan.sizes[proto]
             per_episode = (2560 // 4) * (len(plan.minigrid_envs) or 14) if proto == "minigrid" else EPISODE_STEPS
             steps += runs * eps * per_episode
-        return steps / RATES["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
+        return steps / rates["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
     fixed = p.get("kind") == "fixed"
     train = int(p.get("total_steps") or DEFAULT_BUDGET[plan.preset][int(fixed)])
-    rate = RATES.get(f"{p['method']}:{p.get('goal_mapping')}", RATES[p["method"]])
+    rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates[p["method"]])
     points = train // BATCH_STEPS[plan.preset] // max(1, int(p.get("keep_every", 1))) + 1
     if task.notebook == "pretrain":
         runs, eps = p.get("curve_runs", 0), p.get("curve_episodes", 0)
     else:
         runs, eps = p.get("eval_runs", 0), p.get("eval_episodes", 0)
     evals = points * runs * eps * EPISODE_STEPS
-    return (train / rate + evals / RATES["eval"]) / 3600
+    return (train / rate + evals / rates["eval"]) / 3600
 
 
 def groups(tasks: list[Task]) -> list[list[Task]]:
