@@ -105,7 +105,9 @@ def main():
         "run shared the machine: the others' CPU-time budget is its batches x this",
     )
     args = ap.parse_args()
-    runs, out = ROOT / args.runs_dir, ROOT / args.out
+    # paths relative to the repository (the commands run there): results' metadata carries no machine paths
+    runs, out = Path(args.runs_dir), Path(args.out)
+    os.chdir(ROOT)
     runs.mkdir(parents=True, exist_ok=True)
     log = lambda msg: print(time.strftime("%H:%M:%S"), msg, flush=True)
     summary = dict(benchmark=BENCH, seed=0, eval_runs=args.eval_runs, episodes=20, configs={})

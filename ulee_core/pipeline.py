@@ -532,18 +532,26 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
 
     records.mkdir(parents=True, exist_ok=True)
     out = records / f"{task.name}.ipynb"
+    # papermill rewrites the notebook as it runs: it lives in .running/ (git-ignored) until it ends, and moves
+    # beside the markers, its machine paths made relative, whether it succeeded or not
+    running = records / ".running" / f"{task.name}.ipynb"
+    running.parent.mkdir(parents=True, exist_ok=True)
     params = dict(task.params, devices=devices) if devices and task.notebook in TRAINING_NOTEBOOKS else task.params
     t0 = time.perf_counter()
-    pm.execute_notebook(
-        built / f"{task.notebook}.ipynb",
-        out,
-        parameters=params,
-        kernel_name=KERNEL,
-        cwd=str(cwd),
-        progress_bar=False,
-        log_output=False,
-    )
-    relativize_record(out, cwd)
+    try:
+        pm.execute_notebook(
+            built / f"{task.notebook}.ipynb",
+            running,
+            parameters=params,
+            kernel_name=KERNEL,
+            cwd=str(cwd),
+            progress_bar=False,
+            log_output=False,
+        )
+    finally:
+        if running.exists():
+            relativize_record(running, cwd)
+            os.replace(running, out)
     marker = dict(
         task=task.name,
         notebook=task.notebook,
