@@ -227,38 +227,12 @@ def _curves(ax, data: pd.DataFrame, x: str, y: str, seeds_as_lines: bool = False
     labels = sorted(data.label.unique())
     pal, dashes = _palette(labels), _dashes(labels)
     data = data.sort_values(["label", "seed", x])
+    common = dict(data=data, x=x, y=y, hue="label", hue_order=labels, palette=pal, ax=ax)
     if seeds_as_lines:
-        sns.lineplot(
-            data=data,
-            x=x,
-            y=y,
-            hue="label",
-            units="seed",
-            estimator=None,
-            palette=pal,
-            lw=0.6,
-            alpha=0.4,
-            legend=False,
-            ax=ax,
-            hue_order=labels,
-        )
+        sns.lineplot(**common, units="seed", estimator=None, lw=0.6, alpha=0.4, legend=False)
     n_seeds = data.groupby("label").seed.nunique()
-    sns.lineplot(
-        data=data,
-        x=x,
-        y=y,
-        hue="label",
-        style="label",
-        dashes=dashes,
-        palette=pal,
-        hue_order=labels,
-        style_order=labels,
-        errorbar=None if seeds_as_lines or n_seeds.max() < 2 else "sd",
-        lw=2,
-        marker="o",
-        ms=3,
-        ax=ax,
-    )
+    sd = None if seeds_as_lines or n_seeds.max() < 2 else "sd"
+    sns.lineplot(**common, style="label", style_order=labels, dashes=dashes, errorbar=sd, lw=2, marker="o", ms=3)
     ax.legend(title=None)
 
 
