@@ -68,24 +68,34 @@ TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset (4 environments x 64-s
 
 class PretrainedRuns:
     """Tiny pre-training run directories, each trained on first use (two batches, the tiny preset's config
-    otherwise) and then shared by every test of the process: `pretrained.run("ulee")`."""
+    otherwise) and then shared by every test of the session: `pretrained.run("ulee")`. The directory is shared
+    by the xdist workers too (test_baselines and test_multidevice both read the ulee and diayn runs and usually
+    run on different workers): a file lock makes the first worker train a run and the other read it."""
 
     def __init__(self, root):
         self.root = root
 
     def run(self, method: str):
+        import fcntl
+
         from ulee_core import config, driver
 
         out = self.root / method
-        if not (out / "done.json").exists():
-            cfg = config.preset(method, "tiny", total_steps=TINY_STEPS)
-            driver.train(cfg, out, progress=False, log=lambda *_: None)
+        with open(self.root / f"{method}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if training raises
+            if not (out / "done.json").exists():
+                cfg = config.preset(method, "tiny", total_steps=TINY_STEPS)
+                driver.train(cfg, out, progress=False, log=lambda *_: None)
         return out
 
 
 @pytest.fixture(scope="session")
-def pretrained(tmp_path_factory):
-    return PretrainedRuns(tmp_path_factory.mktemp("pretrained"))
+def pretrained(tmp_path_factory, worker_id):
+    # under xdist every worker's base temp dir lies in one directory of this session
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if worker_id != "master" else base) / "pretrained"
+    root.mkdir(exist_ok=True)
+    return PretrainedRuns(root)
 
 
 def _check_tiny_ulee_run(cfg, out, metrics):
@@ -114,7 +124,8 @@ def check_tiny_ulee_run():
 def _release_compiled_functions():
     """Drop every cached compiled function after each test module: the suite compiles hundreds of programs and
     holding all of them at once grew the process until XLA crashed late in the suite (seen twice at ~110
-    tests). Recompiles come back from the persistent compilation cache above."""
+    tests). Recompiles come back from the persistent compilation cache above. (Keeping them below a memory
+    threshold instead saved nothing: measured 473 s against 459 s for the whole suite, one window.)"""
     yield
     import gc
 

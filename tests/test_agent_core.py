@@ -1,5 +1,7 @@
 """Networks, the rollout mechanism and PPO: counts, exact recomputation, GAE, the loss, a probe task."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,10 +132,11 @@ def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
     env = envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
     B, T, ch = 4, 24, 8
     rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B)
-    pol = R.Policy(TINY_NET, mode)
-    var = N.init_params(TINY_NET, jax.random.key(1))
+    net = dataclasses.replace(TINY_NET, num_layers=2)  # the paper's depth: layer 2 attends to layer 1's memory
+    pol = R.Policy(net, mode)
+    var = N.init_params(net, jax.random.key(1))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(2), B))
-    ag, window = R.init_agent(TINY_NET, B), R.empty_window(TINY_NET, B)
+    ag, window = R.init_agent(net, B), R.empty_window(net, B)
     collect = jax.jit(lambda es, ag, k: R.collect(pol, var, env, rs, es, ag, k, T))
     worst, ends = 0.0, 0
     for w in range(3):

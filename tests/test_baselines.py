@@ -24,9 +24,8 @@ def runs(pretrained):
     non-pre-training method beside them (only its config is read)."""
     pretrained.run("ulee"), pretrained.run("diayn")
     d = pretrained.root
-    if not (d / "rl2-config-only").exists():
-        (d / "rl2-config-only").mkdir()
-        (d / "rl2-config-only" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
+    (d / "rl2-config-only").mkdir(exist_ok=True)
+    (d / "rl2-config-only" / "config.json").write_text(json.dumps(C.preset("rl2", "tiny").to_dict()))
     return d
 
 

@@ -166,12 +166,13 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
     # the same lifetime prefix collected with parameters B from the start: its cache must equal parameters A's
     # cache after refresh_cache(B) (keys, values and slot times), including the not yet filled slots' times
     env = envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
-    pol, B_ = R.Policy(TINY_NET), 3
+    net = dataclasses.replace(TINY_NET, num_layers=2)  # the paper's depth: a cache per layer
+    pol, B_ = R.Policy(net), 3
     rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B_)
-    va, vb = N.init_params(TINY_NET, jax.random.key(1)), N.init_params(TINY_NET, jax.random.key(2))
+    va, vb = N.init_params(net, jax.random.key(1)), N.init_params(net, jax.random.key(2))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(3), B_))
     for steps in (10, 21):  # before and after the ring (16 past steps + the current one: 17 slots) wraps
-        ag, window = R.init_agent(TINY_NET, B_), R.empty_window(TINY_NET, B_)
+        ag, window = R.init_agent(net, B_), R.empty_window(net, B_)
         _, ag_a, tr = R.collect(pol, va, env, rs, es, ag, jax.random.key(4), steps)
         window = R.next_window(window, tr.memory_out)
         refreshed = R.refresh_cache(pol, vb, ag_a, window).cache
@@ -184,7 +185,8 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
         np.testing.assert_array_equal(refreshed.slot_time, expect_time)
         np.testing.assert_array_equal(refreshed.slot_time, ag_a.cache.slot_time)  # the rollout's own bookkeeping
         live = slots[t >= 0]
-        for l in range(TINY_NET.num_layers):
+        assert len(refreshed.keys) == 2
+        for l in range(net.num_layers):
             np.testing.assert_allclose(refreshed.keys[l][:, :, live], keys[l][:, :, t >= 0], atol=1e-6)
             np.testing.assert_allclose(refreshed.values[l][:, :, live], values[l][:, :, t >= 0], atol=1e-6)
 

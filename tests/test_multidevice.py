@@ -1,9 +1,10 @@
 """One run over several devices and processes: the environment axis split over 2 virtual CPU devices (one
-process) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo collectives) gives the
-one-device run's metrics and parameters; a 2-device checkpoint resumes on 1 device.
+process: ulee, diayn, ppo) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo
+collectives: rl2) gives the one-device run's metrics and parameters; a 2-device checkpoint resumes on 1 device.
 
 The 2-device runs need their own processes (the device count is fixed when JAX starts): one subprocess trains
-every method there, while the two distributed processes run beside it."""
+ulee, diayn and ppo on 2 virtual devices while the two distributed processes train rl2 beside it (rl2's 2-device
+run is the 2-process one: each program compiled once, the suite's costliest fixture kept short)."""
 
 import json
 import os
@@ -25,6 +26,7 @@ from ulee_core import driver, runs, sharding
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("rl2", "ulee", "diayn", "ppo")  # ppo: a fixed-task run, whose carried environments are split
+ONE_PROCESS = METHODS[1:]  # rl2 runs over 2 processes instead
 TOL = 1e-5  # sums over the split environment axis add in another order (measured: at most 4e-6)
 
 
@@ -36,11 +38,11 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def multidevice_runs(tmp_path_factory):
-    """{method: 2-device run dir} and the 2-process rl2 run dir, all trained at once."""
+    """{method: 2-device run dir} (rl2's is the 2-process run) and the processes' outputs, all trained at once."""
     root = tmp_path_factory.mktemp("multidevice")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     worker = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests" / "multidevice_runs.py"), str(root / "two_devices"), *METHODS],
+        [sys.executable, str(ROOT / "tests" / "multidevice_runs.py"), str(root / "two_devices"), *ONE_PROCESS],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -69,7 +71,7 @@ def multidevice_runs(tmp_path_factory):
             raise
     for proc, text in zip([worker, *dist], outs):
         assert proc.returncode == 0, text[-3000:]
-    return {m: root / "two_devices" / m for m in METHODS}, root / "two_processes", outs
+    return {"rl2": root / "two_processes", **{m: root / "two_devices" / m for m in ONE_PROCESS}}, outs
 
 
 def _metrics(out) -> pd.DataFrame:
@@ -94,13 +96,12 @@ def test_two_devices_match_one(method, multidevice_runs, pretrained):
     assert json.loads((Path(two) / "done.json").read_text())["devices"] == 2
 
 
-def test_two_processes_match_two_devices(multidevice_runs):
-    """jax.distributed over 2 processes x 1 CPU device is the 2-device run (measured: bit for bit)."""
-    devices, procs, outs = multidevice_runs
-    np.testing.assert_allclose(_metrics(procs).to_numpy(), _metrics(devices["rl2"]).to_numpy(), rtol=0, atol=1e-6)
-    assert "batch 2/2" in outs[1] and "batch 2/2" not in outs[2]  # only process 0 reports
-    p_dev = runs.load_state(devices["rl2"]).state.policy.params
-    assert _max_param_diff(runs.load_state(procs).state.policy.params, p_dev) < 1e-6
+def test_only_process_zero_reports(multidevice_runs):
+    """Of the 2 jax.distributed processes (rl2's 2-device run, compared with 1 device above) only process 0
+    prints progress and writes the run's files."""
+    devices, outs = multidevice_runs
+    assert "batch 2/2" in outs[1] and "batch 2/2" not in outs[2]
+    assert json.loads((devices["rl2"] / "done.json").read_text())["devices"] == 2
 
 
 def test_two_device_checkpoint_resumes_on_one(multidevice_runs, pretrained, tmp_path):

@@ -4,6 +4,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -149,6 +150,21 @@ def test_dependencies_point_at_pretraining_runs():
     assert ft.after == ("pretrain-ulee-f_counts-seed0",)
     assert ft.params["init_from"] == pipeline.run_dir_of(pipeline.PLANS["cpu"], "runs", "ulee", "f_counts", 0)
     assert set(tasks["figures"].after) == set(tasks) - {"figures"}
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_each_run_is_evaluated_before_the_next_run_starts(preset):
+    """One worker runs the first ready task in plan order, so a sweep stopped part-way leaves evaluated runs: the
+    random policy leads its seed and benchmark, and every pretraining is followed by its own evaluation."""
+    names = [t.name for t in pipeline.tasks_for(pipeline.PLANS[preset])]
+    for i, name in enumerate(names):
+        if name.startswith("pretrain-"):
+            assert names[i + 1] == "evaluate-" + name.removeprefix("pretrain-"), names[i : i + 2]
+    first = {}  # each seed and benchmark's first task
+    for name in names[:-1]:  # the figures last
+        first.setdefault(re.search(r"(-\drooms-[a-z]+)?-seed\d+$", name).group(0), name)
+    assert len(first) == len(pipeline.PLANS[preset].seeds) * len(pipeline.PLANS[preset].benchmarks)
+    assert all(n.startswith("evaluate-random") for n in first.values()), first
 
 
 # ---- every notebook under papermill at tiny parameters -----------------------------------------------------------

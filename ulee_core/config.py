@@ -346,7 +346,9 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-TINY_NET = NetworkConfig(hidden=32, num_heads=2, memory_len=16, head_hidden=(32, 32))
+# one layer: a tiny program traces and compiles ~14 % faster (the suite is compile-bound); the network tests
+# that check memory passing between layers use the paper's two (tests/test_agent_core.py, test_fidelity.py)
+TINY_NET = NetworkConfig(num_layers=1, hidden=32, num_heads=2, memory_len=16, head_hidden=(32, 32))
 # the cpu preset's network (step 11's sweep, docs/cpu-scale.md: at equal CPU time on 4Rooms-Trivial it reached
 # 53.1 % of the goals by episode 20 against the paper network's 37.7 %; random 26.2 %). CPU-scale deviation 27.
 CPU_NET = NetworkConfig(hidden=128, num_heads=4, memory_len=64, head_hidden=(128, 128))
