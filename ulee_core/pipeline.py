@@ -234,6 +234,23 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
         for bench in plan.benchmarks:
             b = "" if len(plan.benchmarks) == 1 else f"-{bench}"
             with_mg = lambda protos: protos + (["minigrid"] if bench == plan.minigrid_benchmark else [])
+            ev = dict(
+                results_dir=results_dir,
+                benchmark=bench,
+                sizes=plan.sizes,
+                minigrid_envs=mg,
+                progress=False,
+                seed=seed,
+                preset=plan.preset,
+            )
+            protos = with_mg(list(xland))
+            rand_out = tuple(Output(pr, "random", "", "", bench if pr != "minigrid" else "", seed) for pr in protos)
+            # the random policy first (minutes): each run's evaluation below has its baseline once it ends
+            tasks.append(
+                Task(
+                    f"evaluate-random{b}-{s}", "evaluate", dict(ev, checkpoint="random", protocols=protos), (), rand_out
+                )
+            )
             pre = {}
             for p in plan.pretraining_on(bench):
                 name = f"pretrain-{p.name}{b}-{s}"
@@ -261,28 +278,14 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 )
                 rd = run_dir_of(plan, runs_dir, p.method, p.mapping, seed, bench, p.variant)
                 pre[(p.method, p.variant, p.mapping)] = (name, rd)
-            ev = dict(
-                results_dir=results_dir,
-                benchmark=bench,
-                sizes=plan.sizes,
-                minigrid_envs=mg,
-                progress=False,
-                seed=seed,
-                preset=plan.preset,
-            )
-            protos = with_mg(list(xland))
-            rand_out = tuple(Output(pr, "random", "", "", bench if pr != "minigrid" else "", seed) for pr in protos)
-            tasks.append(
-                Task(
-                    f"evaluate-random{b}-{s}", "evaluate", dict(ev, checkpoint="random", protocols=protos), (), rand_out
-                )
-            )
             for (method, variant, mapping), (dep, rd) in pre.items():
                 label = dep.removeprefix("pretrain-")
                 outs = tuple(Output(pr, method, variant, mapping, bench, seed) for pr in protos)
-                tasks.append(
-                    Task(f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs)
+                evaluation = Task(
+                    f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs
                 )
+                # right after its run: a sweep stopped part-way leaves evaluated runs, not trained ones waiting
+                tasks.insert(next(i for i, t in enumerate(tasks) if t.name == dep) + 1, evaluation)
             tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
             if plan.finetune and tuned:
                 runs, eps = plan.sizes["finetune"]
