@@ -109,6 +109,15 @@ def test_missing_data_is_said_not_dropped(tmp_path):
 # ---- the batch driver ------------------------------------------------------------------------------------------
 
 
+def _leave_run_dir(task, cwd):
+    """What a finished pre-training leaves besides its marker: the run directory its dependents read."""
+    for t in pipeline.tasks_for(pipeline.PLANS["tiny"]):
+        path = t.params.get("checkpoint") or t.params.get("init_from")
+        if task.name in t.after and path:
+            (Path(cwd) / path).mkdir(parents=True, exist_ok=True)
+            (Path(cwd) / path / "done.json").write_text("{}")
+
+
 def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
     calls, crashed = [], []
 
@@ -117,6 +126,7 @@ def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
         if task.name == "finetune-ppo-seed0" and not crashed:
             crashed.append(task.name)
             raise RuntimeError("simulated crash")
+        _leave_run_dir(task, cwd)
         marker = dict(task=task.name, seconds=0.0)
         (records / f"{task.name}.done.json").write_text(json.dumps(marker))
         return marker
@@ -214,6 +224,7 @@ def test_benchmark_inspection_notebook(tmp_path):
 def _fake_worker(calls: list):
     def fake_execute(task, records, built, cwd, devices=0):
         calls.append((task.name, devices))
+        _leave_run_dir(task, cwd)
         marker = dict(task=task.name, seconds=0.0)
         (records / f"{task.name}.done.json").write_text(json.dumps(marker))
         return marker
@@ -336,3 +347,26 @@ def test_report_exploration_table_and_paired_ratio(fixture_results):
     with pytest.raises(ValueError, match="allowed values"):
         report.ratio_ci(fixture_results, "4rooms-small", "ULEE", "PPO")
     assert "| ULEE |" in report.markdown(table)
+
+
+def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evaluation(tmp_path, monkeypatch):
+    """A fresh clone has the committed markers but no run directories (checkpoints stay out of git)."""
+    calls: list = []
+    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    records = tmp_path / "results" / "records" / "tiny"
+    records.mkdir(parents=True)
+    waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-seed0"}
+    for t in pipeline.tasks_for(pipeline.PLANS["tiny"]):
+        if t.name not in waiting:
+            (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name)))
+    said: list = []
+    pipeline.run("tiny", cwd=tmp_path, log=said.append)
+    assert [name for name, _ in calls] == ["pretrain-ulee-f_counts-seed0", *sorted(waiting)]
+    assert any("runs/tiny/ulee" in s and "is gone" in s for s in said), said
+    calls.clear()  # with the run directory there (the retraining left it), nothing is trained again
+    ulee_dir = tmp_path / pipeline.run_dir_of(pipeline.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
+    assert (ulee_dir / "done.json").exists()
+    (records / "evaluate-ulee-f_counts-seed0.done.json").unlink()
+    pipeline.run("tiny", cwd=tmp_path, log=said.append)
+    assert [name for name, _ in calls] == ["evaluate-ulee-f_counts-seed0"]

@@ -568,6 +568,24 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     return marker
 
 
+def _with_lost_runs(pending: list[Task], every: list[Task], cwd: Path, log) -> list[Task]:
+    """Add back the finished tasks whose run directory a pending task reads but which is gone: markers and
+    results live in git, run directories (checkpoints) do not, so a fresh clone that evaluates a committed
+    pre-training run has to train it again first."""
+    by_name = {t.name: t for t in every}
+    again = {}
+    for t in pending:
+        path = t.params.get("checkpoint") or t.params.get("init_from")
+        if not path or path == "random" or (cwd / path / "done.json").exists():
+            continue
+        for dep in t.after:
+            if dep not in again and all(p.name != dep for p in pending):
+                again[dep] = by_name[dep]
+                log(f"  {dep}: marked done, but {path} (which {t.name} reads) is gone: running it again")
+    order = {t.name: i for i, t in enumerate(every)}
+    return sorted([*pending, *again.values()], key=lambda t: order[t.name])
+
+
 def run(
     preset: str = "cpu",
     jobs: int = 1,
@@ -600,6 +618,7 @@ def run(
     records = Path(cwd) / results_dir / "records" / preset
     is_done = lambda name: (records / f"{name}.done.json").exists()
     pending = [t for t in tasks if force or not is_done(t.name)]
+    pending = _with_lost_runs(pending, tasks_for(plan, runs_dir, results_dir), Path(cwd), log)
     label = f"{preset}" + (f" share {shard[0]}/{shard[1]}" if shard else "")
     log(f"{label}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
     if dry_run:
