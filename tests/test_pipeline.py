@@ -165,11 +165,17 @@ def test_dependencies_point_at_pretraining_runs():
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_each_run_is_evaluated_before_the_next_run_starts(preset):
     """One worker runs the first ready task in plan order, so a sweep stopped part-way leaves evaluated runs: the
-    random policy leads its seed and benchmark, and every pretraining is followed by its own evaluation."""
-    names = [t.name for t in pipeline.tasks_for(pipeline.PLANS[preset])]
+    random policy leads its seed and benchmark, and every pretraining is followed by its own evaluation, then by
+    the fine-tuning runs that start from it."""
+    tasks = pipeline.tasks_for(pipeline.PLANS[preset])
+    names = [t.name for t in tasks]
     for i, name in enumerate(names):
         if name.startswith("pretrain-"):
             assert names[i + 1] == "evaluate-" + name.removeprefix("pretrain-"), names[i : i + 2]
+    for t in tasks:  # and every task that reads only its checkpoint (fine-tuning from it) follows at once
+        if len(t.after) == 1:
+            between = tasks[names.index(t.after[0]) + 1 : names.index(t.name)]
+            assert all(b.after == t.after for b in between), (t.name, [b.name for b in between])
     first = {}  # each seed and benchmark's first task
     for name in names[:-1]:  # the figures last
         first.setdefault(re.search(r"(-\drooms-[a-z]+)?-seed\d+$", name).group(0), name)

@@ -224,6 +224,23 @@ class Output:
     seed: int
 
 
+def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
+    """Each pre-training run followed at once by the tasks that read only its checkpoint (its evaluation first,
+    then fine-tuning from it). One worker runs the first ready task in plan order, so a sweep stopped part-way
+    (a session's end) leaves evaluated runs, and a run's checkpoint, which git does not keep, is used while the
+    machine still has it."""
+    readers: dict[str, list[Task]] = {}
+    for t in tasks:
+        if len(t.after) == 1:
+            readers.setdefault(t.after[0], []).append(t)
+    placed = {r.name for rs in readers.values() for r in rs}
+    out = []
+    for t in tasks:
+        if t.name not in placed:
+            out += [t, *readers.get(t.name, [])]
+    return out
+
+
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
     common = dict(preset=plan.preset, runs_dir=runs_dir, results_dir=results_dir, progress=False)
     tasks: list[Task] = []
@@ -281,11 +298,9 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
             for (method, variant, mapping), (dep, rd) in pre.items():
                 label = dep.removeprefix("pretrain-")
                 outs = tuple(Output(pr, method, variant, mapping, bench, seed) for pr in protos)
-                evaluation = Task(
-                    f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs
+                tasks.append(
+                    Task(f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs)
                 )
-                # right after its run: a sweep stopped part-way leaves evaluated runs, not trained ones waiting
-                tasks.insert(next(i for i, t in enumerate(tasks) if t.name == dep) + 1, evaluation)
             tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
             if plan.finetune and tuned:
                 runs, eps = plan.sizes["finetune"]
@@ -340,6 +355,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
                 suffix = "ulee" if p.mapping == "f_counts" and p.variant == MAIN_ULEE else p.name
                 tasks.append(Task(f"meta-rl2-{suffix}{b}-{s}", "finetune", dict(mf, init_from=rd), (dep,), (out,)))
+    tasks = _readers_follow_their_run(tasks)
     tasks.append(
         Task("figures", "figures", dict(results_dir=results_dir, figures_dir="figures"), tuple(t.name for t in tasks))
     )
