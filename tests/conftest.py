@@ -90,10 +90,11 @@ class PretrainedRuns:
 
 
 @pytest.fixture(scope="session")
-def pretrained(tmp_path_factory, worker_id):
-    # under xdist every worker's base temp dir lies in one directory of this session
+def pretrained(tmp_path_factory):
+    # under xdist every worker's base temp dir lies in one directory of this session (read from the
+    # environment, not xdist's worker_id fixture, so that `pytest -p no:xdist` works too)
     base = tmp_path_factory.getbasetemp()
-    root = (base.parent if worker_id != "master" else base) / "pretrained"
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "pretrained"
     root.mkdir(exist_ok=True)
     return PretrainedRuns(root)
 

@@ -16,15 +16,13 @@ from ulee_core.config import TINY_NET
 
 
 def test_parameter_counts_match_the_authors():
-    # reference: ulee-authors-code.md §3.5 (flax init of the authors' networks)
-    meta = N.init_params(N.NetworkConfig(), jax.random.key(0))
-    assert N.count_params(meta["params"]) == 1_704_103
-    std = N.init_params(N.NetworkConfig(encoder="standard"), jax.random.key(0))
-    assert N.count_params(std["params"]) == 1_708_823
-    rnd = N.init_params(N.NetworkConfig(encoder="standard", num_critics=2), jax.random.key(0))
-    assert N.count_params(rnd["params"]) == 1_824_280
-    swapped = N.init_params(N.NetworkConfig(gate2_order="authors"), jax.random.key(0))
-    assert N.count_params(swapped["params"]) == 1_704_103
+    # reference: ulee-authors-code.md §3.5 (flax init of the authors' networks); shapes only (jax.eval_shape):
+    # the paper-size orthogonal initialisers would otherwise run eagerly, ~10 s of the suite for four counts
+    count = lambda cfg: N.count_params(jax.eval_shape(lambda k: N.init_params(cfg, k), jax.random.key(0))["params"])
+    assert count(N.NetworkConfig()) == 1_704_103
+    assert count(N.NetworkConfig(encoder="standard")) == 1_708_823
+    assert count(N.NetworkConfig(encoder="standard", num_critics=2)) == 1_824_280
+    assert count(N.NetworkConfig(gate2_order="authors")) == 1_704_103
 
 
 @pytest.mark.parametrize("k,padding", [(1, "SAME"), (2, "VALID"), (3, "VALID")])

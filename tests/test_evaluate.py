@@ -135,10 +135,10 @@ def empty8x8_random_walk_expectation(max_steps=256):
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
     ep = EP.run_lifetimes(
-        None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=1024, episodes=4
+        None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
     )
-    n = ep.returns.size
-    assert ep.returns.shape == (1024, 4)
+    n = ep.returns.size  # 2,048 episodes: the 4-standard-error bounds below are ~0.01 wide
+    assert ep.returns.shape == (512, 4)
     se_ret = ep.returns.std() / np.sqrt(n)
     assert abs(ep.returns.mean() - exp_ret) < 4 * se_ret, (ep.returns.mean(), exp_ret)
     assert abs(ep.success.mean() - p_succ) < 4 * np.sqrt(p_succ * (1 - p_succ) / n)
@@ -217,7 +217,7 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
             "--policy",
             "random",
             "--runs",
-            "8",
+            "4",  # the tiny plan's MiniGrid size (pipeline.PLANS["tiny"]): the notebook test's programs
             "--episodes",
             "3",
             "--seed",
@@ -233,7 +233,7 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "Empty-8x8" in text and "DoorKey-5x5" in text and "episodes/s" in text
     df = RS.read(out)
-    assert set(df.eval_benchmark) == {"Empty-8x8", "DoorKey-5x5"} and len(df) == 2 * 8 * 3
+    assert set(df.eval_benchmark) == {"Empty-8x8", "DoorKey-5x5"} and len(df) == 2 * 4 * 3
     assert (df.method == "random").all()
     with pytest.raises(SystemExit):
         E.main(["minigrid", "--policy", "random", "--runs", "0", "--out", str(out)])

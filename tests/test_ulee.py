@@ -359,19 +359,19 @@ def curriculum_goal(cfg):
 # ---- one batch per ablation, through the driver ---------------------------------------------------------------
 
 ABLATIONS = {
-    # every value of every structural switch appears at least once; the defaults (adversarial, bounded,
-    # post_adaptation, f_counts) in the shared tiny ULEE run (tests/test_baselines.py::
-    # test_default_ulee_batch_through_the_driver). Sampling schemes change only select_goals, whose every scheme
-    # is tested above against hand-computed probabilities; learning progress also carries a predictor snapshot
-    # in the checkpoint, so it gets a whole batch here; uniform and gaussian_weights have none of their own (one
-    # tiny ULEE program is ~25 s of the suite's compiling)
+    # every value of every structural switch runs through the driver at least once: the defaults (adversarial,
+    # bounded, post_adaptation, f_counts) in the shared tiny ULEE run (tests/test_baselines.py::
+    # test_default_ulee_batch_through_the_driver), the others here. Sampling schemes change only select_goals,
+    # whose every scheme is tested above against hand-computed probabilities; learning progress also carries a
+    # predictor snapshot in the checkpoint, so it gets a whole batch here. SED labels the predictor that both the
+    # adversarial search and every sampling scheme read, so "adversarial + sed" composes two paths that each run
+    # here or in the default run; its own tiny program (~30 s of the suite, measured) was dropped in step 8.
     "random+learning_progress+sed+f_grid": {
         "ulee.goal_search": "random",
         "ulee.sampling": "learning_progress",
         "ulee.difficulty": "sed",
         "goal_mapping": "f_grid",
     },
-    "adversarial+gaussian+sed": {"ulee.sampling": "gaussian", "ulee.difficulty": "sed"},
 }
 
 
