@@ -114,9 +114,21 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
 
 def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
 
+    import shutil
+
     cfg = C.preset("ppo", "tiny", total_steps=4 * 64 * 2)
-    metrics = driver.train(cfg, tmp_path, progress=False)
+    metrics = driver.train(cfg, tmp_path / "a", progress=False)
     assert len(metrics) == 2 and metrics.train_steps.tolist() == [256, 512]
+    # its carried environments come back from a checkpoint as they went in: the resumed run ends bit for bit
+    # as the uninterrupted one, and both ran one compiled program (jit keys on weak types, which a checkpoint
+    # does not keep: xminigrid's weakly typed scalars made a resumed run compile its chunk again)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    shutil.rmtree(tmp_path / "b" / "checkpoints" / "2")
+    (tmp_path / "b" / "done.json").unlink()
+    resumed = driver.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None)
+    cols = [c for c in metrics.columns if c != "chunk_seconds"]
+    pd.testing.assert_frame_equal(resumed[cols], metrics[cols])
+    assert driver._chunk_fn(cfg)._cache_size() == 1
     # the fixed tasks come from mu_eval of the run's split, identically for the same seed
     train_b, eval_b = run_dirs.load_splits(cfg)
     s1 = driver.initial_state(cfg, train_b, eval_b)

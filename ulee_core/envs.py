@@ -180,14 +180,14 @@ class LifetimeEnv:
         episode > 0 starts at that episode of the lifetime instead: the same state in "fixed" mode, the
         episode-th state of the auto-reset key chain in "per_episode" mode (a lifetime resumed in phases)."""
         params = self._p(ruleset)
-        ts = self.env.reset(params, key)
+        ts = strongly_typed(self.env.reset(params, key))
         if self.s0 == "per_episode" and episode:
             ts = jax.lax.fori_loop(0, episode, lambda _, t: self._next_s0(params, t), ts)
         return EnvState(timestep=ts, initial=ts)
 
     def _next_s0(self, params, ts: TimeStep) -> TimeStep:
         # xminigrid's GymAutoResetWrapper: the next episode resets with the first half of the state's key
-        return self.env.reset(params, jax.random.split(ts.state.key)[0])
+        return strongly_typed(self.env.reset(params, jax.random.split(ts.state.key)[0]))
 
     def goal_of(self, state: EnvState) -> jax.Array:
         """f(s) of the current state: (goal_dim,) int32."""
@@ -212,7 +212,7 @@ class LifetimeEnv:
             (new.state, new.observation),
         )
         new = new.replace(state=restored[0], observation=restored[1])
-        return state.replace(timestep=new)
+        return state.replace(timestep=strongly_typed(new))
 
     def _intrinsic_step(self, params, ts: TimeStep, action, goal) -> TimeStep:
         grid, agent, changed = take_action(ts.state.grid, ts.state.agent, action)
@@ -234,6 +234,15 @@ class LifetimeEnv:
             discount=jnp.where(terminated, 0.0, 1.0).astype(jnp.float32),
             observation=obs,
         )
+
+
+def strongly_typed(tree):
+    """The tree with its weak-typed leaves as ordinary arrays of the same dtype (values unchanged).
+    xminigrid's reset and step return a few weakly typed scalars per environment (step_num, reward, discount),
+    a checkpoint restores them strongly typed, and jit keys on weak_type: without this a resumed fixed-task run
+    compiled its chunk a second time (measured: the tiny PPO resume), and a scan carrying them traced twice."""
+    strong = lambda x: jax.lax.convert_element_type(x, x.dtype) if getattr(x, "weak_type", False) else x
+    return jax.tree.map(strong, tree)
 
 
 @functools.cache
