@@ -142,7 +142,7 @@ PLANS = {
             "exploration": [8, 20],
             "adaptation": [8, 30],
             "minigrid": [4, 3],
-            "pretrain": [8, 25],
+            "pretrain": [4, 25],  # the size of tests/test_baselines.py's curve: one compiled program for both
             "finetune": [4, 30],
             "meta_finetune": [8, 25],
         },
