@@ -17,12 +17,13 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_CACHE, "jax"))
 # would all compile again (measured: a warm ULEE run 23.5 s with the 1 s threshold, 13.4 s with 0).
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-# Tests compile far more than they run (a tiny ULEE run: 42 s compiling, 2 s running), so LLVM's backend
-# optimisation is off for the test session (-25 % compile time on a tiny RL2 run; -4 % on test_evaluate.py and
-# the ULEE ablations together, whose compute runs slower unoptimised). The HLO programs are the same;
-# every comparison in the suite is between programs compiled alike or against a tolerance. (XLA:CPU's older
-# fusion emitters compiled 15 % faster again but ran the compute-heavy tests up to 2x slower: not used.)
-_TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0",)
+# Tests compile far more than they run (a tiny ULEE run: 42 s compiling, 2 s running), so the test session
+# compiles cheaply: LLVM's backend optimisation off (-25 % compile time on a tiny RL2 run) and XLA:CPU's loop
+# emitters instead of its newer fusion emitters (a tiny RL2 chunk compiled in 7.3 s instead of 12.6 s, ULEE's in
+# 19.3 s instead of 24.4 s; the compute runs ~25 % slower, the Markov-chain test 9 s -> 13 s; the whole suite
+# faster by a fifth or more, docs/performance.md). The computations are the same; every comparison in the
+# suite is between programs compiled alike or against a tolerance.
+_TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 if not any(f.split("=")[0] in os.environ.get("XLA_FLAGS", "") for f in _TEST_XLA_FLAGS):
     os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_TEST_XLA_FLAGS]).strip()
 
@@ -123,10 +124,10 @@ def check_tiny_ulee_run():
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_functions():
-    """Drop every cached compiled function after each test module: the suite compiles hundreds of programs and
-    holding all of them at once grew the process until XLA crashed late in the suite (seen twice at ~110
-    tests). Recompiles come back from the persistent compilation cache above. (Keeping them below a memory
-    threshold instead saved nothing: measured 473 s against 459 s for the whole suite, one window.)"""
+    """Drop the big compiled programs after each test module: the suite compiles hundreds of them, and holding
+    all at once grew the process until XLA crashed late in the suite (seen twice at ~110 tests: each compiled
+    program holds memory maps, ~4,000 for a tiny ULEE chunk, against Linux's vm.max_map_count). Recompiles come
+    back from the persistent compilation cache above."""
     yield
     import gc
 
@@ -134,9 +135,33 @@ def _release_compiled_functions():
 
     from ulee_core import driver, episodes, evaluate
 
-    jax.clear_caches()
     episodes._advance_fn.cache_clear()
     episodes._reset_fn.cache_clear()
     evaluate._mu_eval.cache_clear()
     driver._CHUNK_FNS.clear()
     gc.collect()
+    # The big programs (training chunks, episode runners: ~4,000 memory maps for a tiny ULEE chunk) went with
+    # the caches above. JAX's own caches (thousands of small eager operations, ~3 maps each, which every
+    # module would otherwise trace, lower and load again) are dropped only when the process nears the limit.
+    if _memory_maps() > 0.4 * _MAX_MAP_COUNT:
+        jax.clear_caches()
+        gc.collect()
+
+
+def _read_max_map_count() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except OSError:  # not Linux: no limit to watch, so release every module
+        return 0
+
+
+_MAX_MAP_COUNT = _read_max_map_count()
+
+
+def _memory_maps() -> int:
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 1
