@@ -97,7 +97,10 @@ def test_one_seed_prints_its_n_not_a_zero_spread(tmp_path, fixture_results):
     assert "(n = 1)" in md and "±" not in md and "$n = 1$" in tex and "\\pm" not in tex
     assert "n = 1 seed [0]" in md and "; 3 envs x 30 episodes" in md  # one size, not "3-3"
     md2, _ = figures.minigrid_table(fixture_results)
-    assert "n = 2 seeds [0, 1]" in md2 and "(n = 1)" not in md2
+    assert "n = 2 seeds [0, 1]" in md2 and "(n = 1)" not in md2 and ": n = " not in md2
+    _write(tmp_path, "minigrid", "random", 1, env_names=["Empty-8x8", "DoorKey-5x5"] * 3, E=30)
+    md3, _ = figures.minigrid_table(tmp_path)  # random has seeds 0-1, ULEE only seed 0: the header says both
+    assert "n = 2 seeds [0, 1] (ULEE: n = 1)" in md3
 
 
 def test_missing_data_is_said_not_dropped(tmp_path):

@@ -183,9 +183,13 @@ def _provenance(df: pd.DataFrame) -> str:
     seeds = sorted(df.seed.unique().tolist())
     trained = df.train_steps[df.method != "random"]
     budget = int(trained.max()) if len(trained) else 0  # curves: their last evaluation point
+    # a method with fewer seeds than the others says so: the header's n is the largest
+    per_label = df.groupby("label").seed.nunique() if "label" in df else pd.Series(dtype=int)
+    fewer = "; ".join(f"{lab}: n = {n}" for lab, n in per_label.items() if n < len(seeds))
     return (
         f"preset {presets}{scale}; pre-trained on {benches}; budget {budget:,} training steps per run;\n"
         f"{_span(runs)} envs x {eps} episodes per evaluation; n = {len(seeds)} seed{'s' * (len(seeds) > 1)} {seeds}"
+        + (f" ({fewer})" if fewer else "")
     )
 
 
