@@ -25,8 +25,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # suite is between programs compiled alike or against a tolerance.
 _TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 _user_flags = os.environ.get("XLA_FLAGS", "")  # a flag the user set keeps the user's value
-os.environ["XLA_FLAGS"] = " ".join([_user_flags, *(f for f in _TEST_XLA_FLAGS if f.split("=")[0] not in _user_flags)])
-os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].strip()
+_missing = [f for f in _TEST_XLA_FLAGS if f.split("=")[0] not in _user_flags]
+os.environ["XLA_FLAGS"] = " ".join([_user_flags, *_missing]).strip()
 
 
 # Test files, costliest first (measured, 2 workers): `make test` hands whole files to its workers in this order
