@@ -358,6 +358,33 @@ def test_report_exploration_table_and_paired_ratio(fixture_results):
     assert "| ULEE |" in report.markdown(table)
 
 
+def test_report_adaptation_and_pretraining_tables_match_a_plain_loop(fixture_results):
+    from ulee_core import report
+
+    ad = report.adaptation_table(fixture_results, "4rooms-small")
+    df = RS.load(fixture_results, protocol="adaptation")
+    for (method, seed), g in df.groupby(["method", "seed"]):
+        lab = figures.label(method, g.goal_mapping.iloc[0], g.ablation.iloc[0])
+        m = RS.episodes_matrix(g)  # (N, 30): every environment runs every episode, so the cell is the plain mean
+        assert np.isclose(ad.loc[lab, seed], m.mean())
+        if seed == 0:
+            first0, last0 = m[:, 0].mean(), m[:, -1].mean()
+        else:  # the first/last-episode columns average the two seeds' means
+            assert np.isclose(ad.loc[lab, "episode 1"], (first0 + m[:, 0].mean()) / 2)
+            assert np.isclose(ad.loc[lab, "episode 30"], (last0 + m[:, -1].mean()) / 2)
+    assert np.isclose(ad.loc["ULEE", "std"], np.std(ad.loc["ULEE", [0, 1]], ddof=1))
+
+    pt = report.pretraining_table(fixture_results, "4rooms-small")
+    df = RS.load(fixture_results, protocol="pretrain")
+    assert list(pt.columns) == [0, 1000, 2000]
+    for (seed, steps), g in df.groupby(["seed", "train_steps"]):
+        m = RS.episodes_matrix(g)  # (N, 25): the figure's curve is the mean of each lifetime's last 5 episodes
+        assert np.isclose(pt.loc[("ULEE", seed), steps], m[:, -5:].mean())
+    assert "| ULEE, seed 1 |" in report.markdown(pt, digits=3)
+    with pytest.raises(ValueError, match="no pre-training evaluations"):
+        report.pretraining_table(fixture_results, "6rooms-small")
+
+
 def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evaluation(tmp_path, monkeypatch):
     """A fresh clone has the committed markers but no run directories (checkpoints stay out of git)."""
     calls: list = []

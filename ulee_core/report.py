@@ -4,6 +4,8 @@ Exploration (Fig. 2): per method and seed, the % of mu_eval goals reached by epi
 methods' means (e.g. ULEE / random) with a 95 % bootstrap confidence interval over (seed, environment) pairs.
 Within a seed every method is evaluated on the same environments (`evaluate.eval_key` ignores the method), so
 the resampling is paired: one draw picks (seed, environment) units and both methods' outcomes on them.
+Fast adaptation (Fig. 3a) and the pre-training curve (Fig. 3c): per method and seed, the statistic each figure
+draws, as a table.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import pandas as pd
 from scipy import stats
 
 from ulee_core import figures, results
+from ulee_core.protocols import PROTOCOLS
 
 
 def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
@@ -69,13 +72,49 @@ def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resa
     return float(ratio), ci[0], ci[1]
 
 
+def adaptation_table(source, benchmark: str) -> pd.DataFrame:
+    """Fig. 3a's numbers: rows label, columns seed (+ mean, std over seeds), each cell the mean return per
+    episode over a lifetime's episodes and its environments; plus the seed-mean return of the first and of the
+    last episode. source: a results root or a frame of adaptation results."""
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="adaptation")
+    df = figures.select(df, "fig3a_adaptation")
+    df = df[df.eval_benchmark == benchmark]
+    if df.empty:
+        raise ValueError(f"no adaptation results for benchmark {benchmark!r}")
+    per_seed = df.groupby(["label", "seed"])["return"].mean().unstack("seed")
+    table = per_seed.copy()
+    table["mean"] = per_seed.mean(axis=1)
+    table["std"] = per_seed.std(axis=1, ddof=1)
+    by_ep = df.groupby(["label", "seed", "episode"])["return"].mean().groupby(["label", "episode"]).mean()
+    first, last = int(df.episode.min()), int(df.episode.max())
+    table[f"episode {first}"] = by_ep.xs(first, level="episode")
+    table[f"episode {last}"] = by_ep.xs(last, level="episode")
+    return table
+
+
+def pretraining_table(source, benchmark: str) -> pd.DataFrame:
+    """Fig. 3c's numbers: rows (label, seed), columns the pre-training batch of each checkpoint, each cell the
+    mean over environments of the last-k few-shot return (the figure's curve). source: a results root or a
+    frame of pretrain results."""
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="pretrain")
+    df = figures.select(df, "fig3c_pretraining")
+    df = df[df.eval_benchmark == benchmark]
+    if df.empty:
+        raise ValueError(f"no pre-training evaluations for benchmark {benchmark!r}")
+    k = min(PROTOCOLS["pretrain"].last_k, int(df.episode.max()))
+    per_env = results.per_env_last_k(df, k, ["label", "seed", "train_steps"])
+    table = per_env.groupby(["label", "seed", "train_steps"])["return"].mean().unstack("train_steps")
+    return table
+
+
 def markdown(table: pd.DataFrame, digits: int = 1) -> str:
     """A frame as a markdown table (index first), without optional dependencies."""
     cols = [str(c) for c in table.columns]
     lines = ["| | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for idx, row in table.iterrows():
         cells = ["–" if pd.isna(v) else f"{v:.{digits}f}" for v in row]
-        lines.append(f"| {idx} | " + " | ".join(cells) + " |")
+        name = ", seed ".join(str(i) for i in idx) if isinstance(idx, tuple) else idx  # (label, seed) rows
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -89,10 +128,21 @@ def main(argv=None):
     print(f"% of goals reached by episode {args.episode} on {args.benchmark}\n")
     print(markdown(table))
     labels = set(table.index)
-    for num, den in (("ULEE", "Random"), ("ULEE", "DIAYN")):
+    for num, den in (("ULEE", "Random"), ("ULEE", "DIAYN"), ("ULEE", "ULEE (adversarial+uniform)")):
         if {num, den} <= labels:
             r, lo, hi = ratio_ci(args.results, args.benchmark, num, den, args.episode)
             print(f"\n{num} / {den}: {r:.2f} (95% bootstrap CI {lo:.2f}-{hi:.2f})")
+    for title, fn in (
+        ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table),
+        ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table),
+    ):
+        try:
+            t = fn(args.results, args.benchmark)
+        except ValueError as e:  # a protocol with no results yet: say so, print the rest
+            print(f"\n{title}: {e}")
+            continue
+        print(f"\n{title} on {args.benchmark}\n")
+        print(markdown(t, digits=3))
 
 
 if __name__ == "__main__":
