@@ -103,6 +103,14 @@ def test_one_seed_prints_its_n_not_a_zero_spread(tmp_path, fixture_results):
     assert "n = 2 seeds [0, 1] (ULEE: n = 1)" in md3
 
 
+def test_a_narrow_figure_wraps_its_provenance_without_losing_or_splitting_a_word():
+    text = "Fig. 3c — preset cpu; pre-trained on 4rooms-trivial; budget 10,485,760 training steps per run;\nline two"
+    lines = figures.title_lines(text, width_inches=4.0)  # 4 in at 8 pt: 65 characters
+    assert len(lines) >= 3 and all(len(line) <= 65 for line in lines)
+    assert " ".join(lines).split() == text.split()  # nothing dropped, "4rooms-trivial" not broken at its hyphen
+    assert figures.title_lines(text, width_inches=13.2) == text.split("\n")  # a wide figure keeps its two lines
+
+
 def test_missing_data_is_said_not_dropped(tmp_path):
     paths = figures.render_all(tmp_path / "empty", tmp_path / "figs", log=lambda *_: None)
     assert len(paths) == len(figures.FIGURES) + 2

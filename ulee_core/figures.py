@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import textwrap
 import time
 from pathlib import Path
 
@@ -272,8 +273,16 @@ def _per_benchmark(df: pd.DataFrame, fig_name: str, what: str, draw, width: floa
     return _titled(fig, fig_name, df)
 
 
+def title_lines(text: str, width_inches: float, fontsize: float = 8) -> list[str]:
+    """The title's lines, each wrapped to what fits the figure's width (~0.55 em per character), so that a
+    one-column figure (Fig. 3c) does not clip its provenance."""
+    chars = max(30, int(width_inches * 72 / (0.55 * fontsize)))
+    return [w for line in text.split("\n") for w in textwrap.wrap(line, chars, break_on_hyphens=False)]
+
+
 def _titled(fig, fig_name: str, df: pd.DataFrame) -> plt.Figure:
-    fig.suptitle(f"{fig_name} — " + (_provenance(df) if not df.empty else "no data"), fontsize=8)
+    text = f"{fig_name} — " + (_provenance(df) if not df.empty else "no data")
+    fig.suptitle("\n".join(title_lines(text, fig.get_figwidth())), fontsize=8)
     fig.tight_layout()
     return fig
 
