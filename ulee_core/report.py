@@ -93,8 +93,8 @@ def adaptation_table(source, benchmark: str) -> pd.DataFrame:
 
 
 def pretraining_table(source, benchmark: str) -> pd.DataFrame:
-    """Fig. 3c's numbers: rows (label, seed), columns the pre-training batch of each checkpoint, each cell the
-    mean over environments of the last-k few-shot return (the figure's curve). source: a results root or a
+    """Fig. 3c's numbers: rows (label, seed), columns the training steps of each evaluated checkpoint, each cell
+    the mean over environments of the last-k few-shot return (the figure's curve). source: a results root or a
     frame of pretrain results."""
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="pretrain")
     df = figures.select(df, "fig3c_pretraining")
