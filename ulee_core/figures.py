@@ -205,7 +205,8 @@ def _save(fig, path: Path):
     plt.close(fig)
 
 
-def _last_k(protocol: str, df: pd.DataFrame) -> int:
+def last_k(protocol: str, df: pd.DataFrame) -> int:
+    """How many final episodes a protocol's "last-k" statistic averages: its k, or fewer if the data has fewer."""
     return min(PROTOCOLS[protocol].last_k, int(df.episode.max()))
 
 
@@ -302,7 +303,7 @@ def fig3b_percentiles(root) -> plt.Figure:
     df = select(results.load(root, protocol="adaptation"), "fig3b_percentiles")
 
     def draw(ax, d):
-        k = _last_k("adaptation", d)
+        k = last_k("adaptation", d)
         per_env = results.per_env_last_k(d, k, ["label", "seed"])
         qs = np.arange(0, 101, 5)
         rows = [
@@ -327,7 +328,7 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
             for ax in row:
                 _missing_benchmark(ax, f"the {protocol} protocol", b, df)
             continue
-        k = _last_k(protocol, d)
+        k = last_k(protocol, d)
         per_env = results.per_env_last_k(d, k, ["label", "seed", "train_steps"])
         for ax, (name, q) in zip(row, stats):
             agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
@@ -376,7 +377,7 @@ def minigrid_table(root) -> tuple[str, str]:
     if df.empty:
         msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
         return msg + "\n", "% " + msg + "\n"
-    k = _last_k("minigrid", df)
+    k = last_k("minigrid", df)
     per_env = results.per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
     per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
     stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).reset_index()

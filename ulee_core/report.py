@@ -17,7 +17,6 @@ import pandas as pd
 from scipy import stats
 
 from ulee_core import figures, results
-from ulee_core.protocols import PROTOCOLS
 
 
 def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
@@ -101,7 +100,7 @@ def pretraining_table(source, benchmark: str) -> pd.DataFrame:
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
         raise ValueError(f"no pre-training evaluations for benchmark {benchmark!r}")
-    k = min(PROTOCOLS["pretrain"].last_k, int(df.episode.max()))
+    k = figures.last_k("pretrain", df)  # the figure's own k
     per_env = results.per_env_last_k(df, k, ["label", "seed", "train_steps"])
     table = per_env.groupby(["label", "seed", "train_steps"])["return"].mean().unstack("train_steps")
     return table
