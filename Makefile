@@ -38,9 +38,9 @@ JOBS ?= 1
 reproduce: venv
 	$(PY) -m ulee_core.pipeline --preset $(PRESET) --jobs $(JOBS) $(if $(FORCE),--force,)
 
-# Re-render figures/ from results/ alone.
+# Re-render figures/$(PRESET)/ from results/$(PRESET)/ alone.
 figures: venv
-	$(PY) -m ulee_core.figures --results results --out figures
+	$(PY) -m ulee_core.figures --results results --preset $(PRESET)
 
 # Build notebooks/*.ipynb (outputs-free) from their jupytext py:percent sources, to open in JupyterLab.
 notebooks: venv

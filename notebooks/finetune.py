@@ -58,7 +58,7 @@ for step in runs.checkpoint_steps(run_dir):
 written
 
 # %%
-sel = results.load(results_dir, protocol=protocol, method=who.ident["method"], seed=seed)
+sel = results.load(results_dir, protocol=protocol, preset=preset, method=who.ident["method"], seed=seed)
 sel = sel[sel.benchmark == benchmark]
 k = min(evaluate.PROTOCOLS[protocol].last_k, eval_episodes)
 last = results.per_env_last_k(sel, k, ["train_steps"]).groupby("train_steps")["return"]

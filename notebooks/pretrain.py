@@ -73,5 +73,5 @@ if cfg.method in config.PRETRAINING_METHODS:  # Fig. 3c (ULEE and DIAYN): a fres
     written = evaluate.pretraining_curve(
         run_dir, results_dir, runs=curve_runs, episodes=curve_episodes, progress=progress
     )
-curve = results.load(results_dir, protocol="pretrain", method=method, seed=seed) if written else None
+curve = results.load(results_dir, protocol="pretrain", preset=preset, method=method, seed=seed) if written else None
 written

@@ -174,7 +174,8 @@ def _frame(method="ulee"):
 def test_schema_round_trip(tmp_path):
     df = _frame()
     assert list(df.columns) == list(RS.COLUMNS) and len(df) == 4
-    path = tmp_path / RS.file_name("adaptation", "ulee", "4rooms-small", "f_counts", 3, "adversarial+bounded", 1024)
+    path = tmp_path / RS.key_of(df)
+    assert path.relative_to(tmp_path).parts[:2] == ("tiny", "adaptation")
     RS.write(df, path, code_version="abc", config={"x": 1}, wall_seconds=1.5)
     back = RS.read(path)
     pd.testing.assert_frame_equal(back, df)

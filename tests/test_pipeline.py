@@ -5,6 +5,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -34,16 +35,7 @@ def _write(root, protocol, method, seed, mapping="f_counts", steps=0, env_names=
         protocol=protocol,
     )
     df = RS.frame(ep, **ident, eval_benchmark="4rooms-small" if env_names is None else np.asarray(env_names))
-    name = RS.file_name(
-        protocol,
-        method,
-        ident["benchmark"],
-        ident["goal_mapping"],
-        seed,
-        ident["ablation"],
-        steps if protocol in ("pretrain", "finetune", "meta_finetune") else None,
-    )
-    RS.write(df, Path(root) / name, code_version="test", config={}, wall_seconds=0.0)
+    RS.write(df, Path(root) / RS.key_of(df), code_version="test", config={}, wall_seconds=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +62,8 @@ def _digest(paths):
 
 
 def test_figures_render_every_figure_deterministically(fixture_results, tmp_path):
-    a = figures.render_all(fixture_results, tmp_path / "a", log=lambda *_: None)
-    b = figures.render_all(fixture_results, tmp_path / "b", log=lambda *_: None)
+    a = figures.render_all(fixture_results, tmp_path / "a", preset="tiny", log=lambda *_: None)
+    b = figures.render_all(fixture_results, tmp_path / "b", preset="tiny", log=lambda *_: None)
     assert sorted(p.name for p in a) == sorted(
         [f"{n}.png" for n in figures.FIGURES] + ["minigrid_table.md", "minigrid_table.tex"]
     )
@@ -112,9 +104,55 @@ def test_a_narrow_figure_wraps_its_provenance_without_losing_or_splitting_a_word
 
 
 def test_missing_data_is_said_not_dropped(tmp_path):
-    paths = figures.render_all(tmp_path / "empty", tmp_path / "figs", log=lambda *_: None)
+    _write(tmp_path / "results", "exploration", "random", 0)  # one protocol only: the others say what is missing
+    paths = figures.render_all(tmp_path / "results", tmp_path / "figs", preset="tiny", log=lambda *_: None)
     assert len(paths) == len(figures.FIGURES) + 2
     assert "make reproduce" in (tmp_path / "figs" / "minigrid_table.md").read_text()
+
+
+def test_figures_of_a_missing_or_empty_results_root_overwrite_nothing(tmp_path, capsys):
+    out = tmp_path / "figs"
+    out.mkdir()
+    (out / "fig2_exploration.png").write_bytes(b"committed")
+    _write(tmp_path / "results", "exploration", "random", 0)  # a tiny result: the cpu preset has none
+    for root, preset in ((tmp_path / "reslts", "tiny"), (tmp_path / "results", "cpu")):
+        with pytest.raises(SystemExit) as e:
+            figures.main(["--results", str(root), "--preset", preset, "--out", str(out)])
+        assert e.value.code == 2
+        assert "error:" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["fig2_exploration.png"]
+    assert (out / "fig2_exploration.png").read_bytes() == b"committed"
+
+
+def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
+    key = dict(protocol="exploration", method="random", seed=0)
+    tiny = RS.file_name(preset="tiny", eval_benchmark="4rooms-small", **key)
+    cpu = RS.file_name(preset="cpu", eval_benchmark="4rooms-trivial", **key)
+    other = RS.file_name(preset="cpu", eval_benchmark="4rooms-small", **key)
+    assert tiny == "tiny/exploration/random_none_none_on-4rooms-small_seed0.parquet"
+    assert len({tiny, cpu, other}) == 3  # the bug: all three were exploration/random_none_none_seed0.parquet
+    ulee = dict(protocol="exploration", preset="cpu", method="ulee", seed=1, benchmark="4rooms-trivial")
+    at32, at96 = (RS.file_name(**ulee, ablation="adversarial+bounded", train_steps=n) for n in (32, 96))
+    assert at32 != at96 and at32.endswith("ulee-adversarial-bounded_4rooms-trivial_none_seed1_step32.parquet")
+    same = RS.file_name(**ulee, eval_benchmark="4rooms-trivial", train_steps=32)
+    assert "_on-" not in same  # evaluated where it trained: no suffix
+    with pytest.raises(ValueError, match="preset='cpux'.*allowed values"):
+        RS.file_name(protocol="exploration", preset="cpux", method="random", seed=0)
+
+
+def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):
+    _write(tmp_path / "new", "exploration", "random", 0)
+    _write(tmp_path / "new", "pretrain", "ulee", 1, steps=1000, E=25)
+    flat = tmp_path / "results"
+    for f in (tmp_path / "new").rglob("*.parquet"):  # the old layout: <protocol>/<name without preset/step>
+        (flat / f.parent.name).mkdir(parents=True, exist_ok=True)
+        (flat / f.parent.name / f"old_{f.name}").write_bytes(f.read_bytes())
+    moved = RS.migrate_flat_layout(flat, log=lambda *_: None)
+    assert len(moved) == 2
+    for f in (tmp_path / "new").rglob("*.parquet"):
+        assert (flat / f.relative_to(tmp_path / "new")).read_bytes() == f.read_bytes()
+    assert not (flat / "exploration").exists() and not (flat / "pretrain").exists()
+    assert RS.migrate_flat_layout(flat, log=lambda *_: None) == []  # idempotent
 
 
 # ---- the batch driver ------------------------------------------------------------------------------------------
@@ -200,11 +238,40 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
 NOTEBOOK_TASKS = ["evaluate-random-seed0", "pretrain-ulee-f_counts-seed0", "finetune-ppo-seed0"]
 
 
+def _committed_outputs() -> list[str]:
+    """The results and figures files git holds or would add (every file under them without git)."""
+    got = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard", "results", "figures"],
+        cwd=pipeline.ROOT,
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    if got:
+        return got
+    return [str(p.relative_to(pipeline.ROOT)) for d in ("results", "figures") for p in (pipeline.ROOT / d).rglob("*")]
+
+
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory):
+    """The tiny plan's notebooks (one task each, the random policy's evaluation among them) run in a copy of the
+    repository's committed results and figures."""
     cwd = tmp_path_factory.mktemp("sweep")
+    for rel in _committed_outputs():
+        if (pipeline.ROOT / rel).is_file():
+            (cwd / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(pipeline.ROOT / rel, cwd / rel)
     pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
     return cwd
+
+
+def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(tiny_sweep):
+    committed = [r for r in _committed_outputs() if (pipeline.ROOT / r).is_file()]
+    assert any(r.startswith("results/cpu/exploration/random_") for r in committed)  # the file it used to rewrite
+    changed = [r for r in committed if (tiny_sweep / r).read_bytes() != (pipeline.ROOT / r).read_bytes()]
+    assert changed == []
+    tiny = sorted(str(p.relative_to(tiny_sweep)) for p in (tiny_sweep / "results" / "tiny").rglob("*.parquet"))
+    assert tiny and all(RS.read(tiny_sweep / p).preset.eq("tiny").all() for p in tiny)
+    assert {p.name for p in (tiny_sweep / "figures" / "tiny").iterdir()} >= {f"{f}.png" for f in figures.FIGURES}
 
 
 def test_notebooks_execute_and_write_valid_results(tiny_sweep):
@@ -218,10 +285,10 @@ def test_notebooks_execute_and_write_valid_results(tiny_sweep):
         assert json.loads((records / f"{name}.done.json").read_text())["task"] == name
         for f in (records / f"{name}.ipynb", records / f"{name}.done.json"):  # no machine paths in records
             assert str(tiny_sweep.resolve()) not in f.read_text() and str(pipeline.ROOT) not in f.read_text()
-    df = RS.load(tiny_sweep / "results")
+    df = RS.load(tiny_sweep / "results", preset="tiny")
     assert set(df.protocol) == {"exploration", "adaptation", "minigrid", "pretrain", "finetune"}
     assert set(df.method) == {"random", "ulee", "ppo"}
-    assert (tiny_sweep / "figures" / "fig2_exploration.png").exists()
+    assert (tiny_sweep / "figures" / "tiny" / "fig2_exploration.png").exists()
 
 
 def test_benchmark_inspection_notebook(tmp_path):

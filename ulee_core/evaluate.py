@@ -350,37 +350,18 @@ def _minigrid_env(name: str, horizon: str, s0: str = "per_episode") -> envs_lib.
     return envs_lib.LifetimeEnv.minigrid(name, horizon, s0)
 
 
-def save(
-    df,
-    results_dir,
-    who: Evaluated,
-    protocol: str,
-    wall_seconds: float,
-    config: dict | None = None,
-    with_step: bool | None = None,
-):
-    """Write one evaluation under results_dir with the schema's file name; returns the path.
-    with_step (default: protocols evaluated along training) adds the checkpoint's steps to the name."""
-    i = who.ident
-    if with_step is None:
-        with_step = protocol in ("pretrain", "finetune", "meta_finetune")
-    name = results.file_name(
-        protocol,
-        i["method"],
-        i["benchmark"],
-        i["goal_mapping"],
-        i["seed"],
-        i["ablation"],
-        i["train_steps"] if with_step else None,
-    )
+def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, config: dict | None = None):
+    """Write one protocol's rows of an evaluation under results_dir at its key (results.key_of: the preset,
+    checkpoint and evaluation benchmark are part of it); returns the path."""
+    sub = df[df.protocol == protocol]
     return results.write(
-        df[df.protocol == protocol],
-        Path(results_dir) / name,
+        sub,
+        Path(results_dir) / results.key_of(sub, f"{protocol} of {who.ident}"),
         code_version=io.code_version(),
         config=config or {},
         wall_seconds=wall_seconds,
-        runs=int(df.env_index.nunique()),
-        episodes=int(df.episode.max()),
+        runs=int(sub.env_index.nunique()),
+        episodes=int(sub.episode.max()),
         s0=df.attrs.get("s0", "fixed"),
     )
 

@@ -1,4 +1,5 @@
-"""Every paper figure and the MiniGrid table, rendered from results/ only (`python -m ulee_core.figures`).
+"""Every paper figure and the MiniGrid table of one preset, rendered from its results alone
+(`python -m ulee_core.figures --preset cpu`: results/cpu/ -> figures/cpu/).
 
 Deterministic: fixed rcParams, a fixed method -> colour map, PNG files without a timestamp (metadata
 Software=None), sorted inputs; the same results give the same bytes. Each figure states the preset and budget
@@ -123,7 +124,12 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
         if sr.benchmarks:
             m &= panel.isin(sr.benchmarks).to_numpy()
         keep |= m
-    return _labelled(df[keep])
+    df = df[keep]
+    if not PROTOCOLS[protocol].along_training and len(df):
+        # a figure of one evaluation per run draws each run's latest evaluated checkpoint, never a mix of two
+        run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
+        df = df[df.train_steps == df.groupby(run).train_steps.transform("max")]
+    return _labelled(df)
 
 
 def _panels(df: pd.DataFrame) -> list[str]:
@@ -418,19 +424,30 @@ def minigrid_table(root) -> tuple[str, str]:
     return "\n".join(md) + "\n", "\n".join(tex) + "\n"
 
 
-def render_all(root="results", out="figures", log=print) -> list[Path]:
-    """Render every figure and the table; returns the written paths."""
+class NoResultsError(FileNotFoundError):
+    """The results root holds no results of the preset to draw: nothing is rendered, nothing overwritten."""
+
+
+def render_all(root="results", out=None, preset: str = "cpu", log=print) -> list[Path]:
+    """Render every figure and the table of one preset from <root>/<preset> alone into `out` (default
+    figures/<preset>); returns the written paths. A missing results root, or one without any results file
+    of the preset, raises NoResultsError before anything is written."""
+    source = results.preset_root(root, preset)
+    if not Path(root).is_dir():
+        raise NoResultsError(f"--results {root}: no such directory")
+    if not any(f.parent.name in PROTOCOLS for f in source.glob("*/*.parquet")):
+        raise NoResultsError(f"--results {root}: no results of preset {preset!r} under {source}")
     _style()
-    out = Path(out)
+    out = Path(out) if out else Path("figures") / preset
     written = []
     for name in FIGURES:
         t0 = time.perf_counter()
-        fig = globals()[name](root)
+        fig = globals()[name](source)
         path = out / f"{name}.png"
         _save(fig, path)
         written.append(path)
         log(f"{path} ({time.perf_counter() - t0:.1f}s)")
-    md, tex = minigrid_table(root)
+    md, tex = minigrid_table(source)
     for ext, text in (("md", md), ("tex", tex)):
         path = out / f"minigrid_table.{ext}"
         io.write_text(path, text)
@@ -441,11 +458,15 @@ def render_all(root="results", out="figures", log=print) -> list[Path]:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m ulee_core.figures", description=__doc__.split("\n")[0])
-    ap.add_argument("--results", default="results")
-    ap.add_argument("--out", default="figures")
+    ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
+    ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to draw")
+    ap.add_argument("--out", default=None, help="output folder (default: figures/<preset>)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    render_all(args.results, args.out)
+    try:
+        render_all(args.results, args.out, args.preset)
+    except NoResultsError as e:
+        ap.exit(2, f"error: {e}; nothing was rendered\n")
     print(f"rendered in {time.perf_counter() - t0:.1f}s")
 
 

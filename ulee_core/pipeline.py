@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 from ulee_core import io, registry
+from ulee_core import results as results_lib
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
@@ -357,7 +358,12 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 tasks.append(Task(f"meta-rl2-{suffix}{b}-{s}", "finetune", dict(mf, init_from=rd), (dep,), (out,)))
     tasks = _readers_follow_their_run(tasks)
     tasks.append(
-        Task("figures", "figures", dict(results_dir=results_dir, figures_dir="figures"), tuple(t.name for t in tasks))
+        Task(
+            "figures",
+            "figures",
+            dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}"),
+            tuple(t.name for t in tasks),
+        )
     )
     return tasks
 
@@ -632,6 +638,9 @@ def run(
         where = shares(tasks_for(plan, runs_dir, results_dir), plan, shard[1])
         tasks = [t for t in tasks if where.get(t.name, shard[0]) == shard[0]]
     records = Path(cwd) / results_dir / "records" / preset
+    moved = results_lib.migrate_flat_layout(Path(cwd) / results_dir, log=lambda *_: None)
+    if moved:  # results of the layout before presets had their own roots: moved (bytes unchanged) to their keys
+        log(f"moved {len(moved)} results files to <results>/<preset>/ (docs/results-schema.md)")
     is_done = lambda name: (records / f"{name}.done.json").exists()
     pending = [t for t in tasks if force or not is_done(t.name)]
     pending = _with_lost_runs(pending, tasks_for(plan, runs_dir, results_dir), Path(cwd), log)

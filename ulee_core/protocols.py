@@ -32,6 +32,12 @@ class ProtocolSpec:
     """Evaluated at many checkpoints of a run, each on a fresh set of environments (paper: "at each evaluation
     point, we sample a fresh set")."""
 
+    @property
+    def along_training(self) -> bool:
+        """Evaluated at every kept checkpoint of a run (its figure's x axis is training steps): the curve
+        protocols and fine-tuning on the fixed task set."""
+        return self.curve or self.source == "fixed"
+
     def __post_init__(self):
         if self.source not in SOURCES:
             raise ValueError(f"ProtocolSpec.source={self.source!r}; allowed values: {list(SOURCES)}")

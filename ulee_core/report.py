@@ -1,4 +1,5 @@
-"""The numbers of docs/cpu-scale.md, computed from results/ only (`python -m ulee_core.report`).
+"""The numbers of docs/cpu-scale.md, computed from one preset's results alone (`python -m ulee_core.report
+--preset cpu` reads results/cpu/).
 
 Exploration (Fig. 2): per method and seed, the % of mu_eval goals reached by episode j; and the ratio of two
 methods' means (e.g. ULEE / random) with a 95 % bootstrap confidence interval over (seed, environment) pairs.
@@ -119,10 +120,12 @@ def markdown(table: pd.DataFrame, digits: int = 1) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m ulee_core.report", description=__doc__.split("\n")[0])
-    ap.add_argument("--results", default="results")
+    ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
+    ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to report")
     ap.add_argument("--benchmark", default="4rooms-trivial")
     ap.add_argument("--episode", type=int, default=20)
     args = ap.parse_args(argv)
+    args.results = results.preset_root(args.results, args.preset)  # one preset's results, never a mix
     table = exploration_table(args.results, args.benchmark, args.episode)
     print(f"% of goals reached by episode {args.episode} on {args.benchmark}\n")
     print(markdown(table))

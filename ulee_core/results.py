@@ -1,11 +1,13 @@
-"""The results schema: tidy parquet files, one per (protocol, method, ablation, benchmark, goal mapping, seed
-[, train steps]), validated on write and on read, and a loader for any selection (docs/results-schema.md).
+"""The results schema: tidy parquet files, one per (preset, protocol, method, ablation, benchmark, goal mapping,
+evaluation benchmark, seed, checkpoint), validated on write and on read, and a loader for any selection
+(docs/results-schema.md). Each preset's files live under their own root, <results>/<preset>/.
 
 One row = one episode of one evaluation lifetime.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -101,19 +103,77 @@ def frame(episodes, **ident) -> pd.DataFrame:
 
 def file_name(
     protocol: str,
+    *,
+    preset: str,
     method: str,
-    benchmark: str,
-    goal_mapping: str,
     seed: int,
+    benchmark: str = "",
+    goal_mapping: str = "",
     ablation: str = "",
-    train_steps: int | None = None,
+    eval_benchmark: str = "",
+    train_steps: int = 0,
 ) -> str:
-    """results/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>_seed<seed>[_step<steps>].parquet"""
-    name = method + (f"-{ablation}" if ablation else "")
-    parts = [name, benchmark or "none", goal_mapping or "none", f"seed{seed}"]
-    if train_steps is not None:
+    """A results file's path under the results root: the whole key of the evaluation, so that no two
+    evaluations (of different presets, checkpoints or evaluation benchmarks) ever share a file.
+
+        <preset>/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>[_on-<eval_benchmark>]_seed<seed>[_step<steps>].parquet
+
+    `_on-<eval_benchmark>` is written when an XLand evaluation ran on another benchmark than the training one
+    (always for the random policy, which trained nowhere); `_step<steps>` for every trained policy (the random
+    policy has no checkpoint)."""
+    for field, value, allowed in (("preset", preset, PRESETS), ("protocol", protocol, PROTOCOLS)):
+        if value not in allowed:
+            raise ValueError(f"results key: {field}={value!r}; allowed values: {list(allowed)}")
+    parts = [method + (f"-{ablation}" if ablation else ""), benchmark or "none", goal_mapping or "none"]
+    if eval_benchmark and eval_benchmark != benchmark and protocols.PROTOCOLS[protocol].source != "minigrid":
+        parts.append(f"on-{eval_benchmark}")
+    parts.append(f"seed{seed}")
+    if method != "random":
         parts.append(f"step{train_steps}")
-    return f"{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
+    return f"{preset}/{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
+
+
+def key_of(df: pd.DataFrame, where: str = "results") -> str:
+    """file_name of the evaluation a schema frame holds (one value per key column; MiniGrid files hold many
+    environments)."""
+    one = {}
+    for col in ("preset", "protocol", "method", "seed", "benchmark", "goal_mapping", "ablation", "train_steps"):
+        values = df[col].unique()
+        if len(values) != 1:
+            raise SchemaError(f"{where}: one results file holds one {col}, found {sorted(map(str, values))}")
+        one[col] = values[0].item() if hasattr(values[0], "item") else values[0]
+    evals = df.eval_benchmark.unique()
+    return file_name(**one, eval_benchmark=str(evals[0]) if len(evals) == 1 else "")
+
+
+def preset_root(root, preset: str) -> Path:
+    """Where one preset's results live: <root>/<preset> (a preset writes and reads only its own)."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r}; allowed values: {list(PRESETS)}")
+    return Path(root) / preset
+
+
+def migrate_flat_layout(root="results", log=print) -> list[tuple[Path, Path]]:
+    """Move results files of the old layout (<root>/<protocol>/<name>.parquet, keyed without preset, checkpoint
+    or evaluation benchmark) to their key_of path. Files are moved, not rewritten: their bytes are unchanged.
+    A target that exists already with other bytes is an error (nothing is moved then)."""
+    root = Path(root)
+    moves = []
+    for f in sorted(root.glob("*/*.parquet")):
+        if f.parent.name not in PROTOCOLS:
+            continue
+        target = root / key_of(read(f), str(f))
+        if target.exists() and target.read_bytes() != f.read_bytes():
+            raise FileExistsError(f"{target}: exists with other contents than {f}; nothing was moved")
+        moves.append((f, target))
+    for src, dst in moves:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src, dst)
+        log(f"{src} -> {dst}")
+    for d in {src.parent for src, _ in moves}:
+        if not any(d.iterdir()):
+            d.rmdir()
+    return moves
 
 
 def write(df: pd.DataFrame, path, *, code_version: str, config: dict | None, wall_seconds: float, **extra) -> Path:
@@ -159,6 +219,9 @@ def load(root="results", **select) -> pd.DataFrame:
             continue  # files are grouped by protocol: skip whole folders cheaply
         if f.parent.name not in PROTOCOLS:
             continue  # not a results file (e.g. training metrics or learning checks)
+        if "preset" in select and f.parent.parent.name in PRESETS:
+            if f.parent.parent.name not in np.atleast_1d(select["preset"]):
+                continue  # another preset's root
         df = read(f)
         for k, v in select.items():
             df = df[df[k].isin(np.atleast_1d(v))]
@@ -201,3 +264,19 @@ def episodes_matrix(df: pd.DataFrame, column: str = "return") -> np.ndarray:
     """Rows of one evaluation -> (N, E) array ordered by env_index and episode."""
     p = df.pivot(index="env_index", columns="episode", values=column).sort_index(axis=0).sort_index(axis=1)
     return p.to_numpy()
+
+
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m ulee_core.results", description="Results files (schema tools).")
+    sub = ap.add_subparsers(dest="command", required=True)
+    mg = sub.add_parser("migrate", help="move results of the flat layout (<root>/<protocol>/) to their keys")
+    mg.add_argument("--results", default="results")
+    args = ap.parse_args(argv)
+    moved = migrate_flat_layout(args.results)
+    print(f"moved {len(moved)} results files")
+
+
+if __name__ == "__main__":
+    main()
