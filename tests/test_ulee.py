@@ -113,34 +113,44 @@ def test_learning_progress_sampling_is_proportional_to_progress_plus_floor():
         curriculum.sample_goals(cfg, lp, keys[0])
 
 
-def test_learning_progress_snapshot_is_refreshed_every_interval():
-    """The score is |d_hat_now - d_hat_snapshot| of each candidate; the snapshot takes the current predictor at
-    batches 0, dt, 2 dt, ... after scoring, and is kept in between."""
+def test_learning_progress_compares_with_the_predictor_of_exactly_a_window_ago():
+    """Walk batches 0..8 with Delta tau = 3 and a predictor that moves every batch (P_t = P_0 + 0.04 t, a
+    hand-made sequence): the score at batch t is |d_hat(P_t) - d_hat(P_max(t - 3, 0))| of each candidate, per a
+    plain list of the predictors by batch; it is an absolute value whichever of the two is larger."""
     from ulee_core import difficulty_predictor as dp_lib
     from ulee_core.methods import ulee
 
-    cfg = C.preset("ulee", "tiny", **{"ulee.sampling": "learning_progress", "ulee.lp_interval": 3})
+    cfg = C.preset("ulee", "tiny", **{"ulee.sampling": "learning_progress", "ulee.lp_window": 3})
     state = ulee.init_state(cfg, *runs_splits(cfg), jax.random.key(0))
-    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), state.lp_params, state.predictor.params))
-    moved = jax.tree.map(lambda p: p + 0.05, state.predictor.params)  # the predictor after some training
-    state = state.replace(predictor=state.predictor.replace(params=moved))
+    p0 = state.predictor.params
     size = ulee.grid_size(cfg)
-    grid = jnp.zeros((4, 2, size, size, 2), jnp.uint8).at[:, 1, 2, 3, 0].set(5)
+    grid = jnp.zeros((4, 2, size, size, 2), jnp.uint8).at[:, 1, 2, 3, 0].set(5).at[1:, 0, 4, 4, 0].set(7)
     cands = ulee.FullState(grid=grid, pos=jnp.tile(jnp.asarray([[1, 1], [3, 4]], jnp.int32), (4, 1, 1)))
     xi = ulee.FullState(grid=grid[:, 0], pos=cands.pos[:, 0])
-    d_now = ulee.predict_difficulties(cfg, state.predictor, xi, cands)
-    for batch, refreshed in ((0, True), (1, False), (2, False), (3, True), (7, False), (9, True)):
-        s = state.replace(batch=jnp.asarray(batch, jnp.int32))
-        lp, snap, stats = ulee.learning_progress(cfg, s, xi, cands, d_now)
-        model = ulee.predictor_model(cfg)
-        flat = lambda t: jax.tree.map(lambda x: x.reshape(8, *x.shape[2:]), t)
-        s0 = jax.tree.map(lambda x: jnp.repeat(x, 2, axis=0), xi)
-        old = dp_lib.predict(model, state.lp_params, s0, flat(cands), 64).reshape(4, 2)
-        np.testing.assert_allclose(lp, np.abs(np.asarray(d_now) - np.asarray(old)), atol=1e-6)
-        assert float(jnp.abs(lp).max()) > 0  # the moved predictor disagrees with its snapshot
-        expect = moved if refreshed else state.lp_params
-        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), snap, expect)), batch
-        assert float(stats["lp_refreshed"]) == float(refreshed)
+    model = ulee.predictor_model(cfg)
+    flat = lambda t: jax.tree.map(lambda x: x.reshape(8, *x.shape[2:]), t)
+    s0 = jax.tree.map(lambda x: jnp.repeat(x, 2, axis=0), xi)
+    d_of = lambda params: np.asarray(dp_lib.predict(model, params, s0, flat(cands), 64)).reshape(4, 2)
+    by_batch = []  # the reference: the predictor of every batch, in a plain list
+    signs = set()
+    for t in range(9):
+        params = jax.tree.map(lambda p, t=t: p + 0.04 * t * jnp.sign(jnp.sin(p * 1e3 + 1.0)), p0)
+        by_batch.append(params)
+        state = state.replace(predictor=state.predictor.replace(params=params), batch=jnp.asarray(t, jnp.int32))
+        d_now = ulee.predict_difficulties(cfg, state.predictor, xi, cands)
+        lp, history, stats = ulee.learning_progress(cfg, state, xi, cands, d_now)
+        diff = np.asarray(d_now) - d_of(by_batch[max(t - 3, 0)])
+        np.testing.assert_allclose(np.asarray(lp), np.abs(diff), atol=1e-6)
+        signs |= set(np.sign(diff[np.abs(diff) > 1e-4]).tolist())
+        assert float(stats["lp_window_batches"]) == min(t, 3)
+        if t == 0:
+            assert float(jnp.abs(lp).max()) == 0.0  # no progress yet: uniform sampling
+        state = ulee._with_history(state, history)
+    assert signs == {-1.0, 1.0}  # the old prediction was above the new one somewhere, and below elsewhere
+    # after batch 8 the window holds batches 6, 7, 8 in slots 0, 1, 2
+    for slot, t in ((0, 6), (1, 7), (2, 8)):
+        kept = jax.tree.map(lambda h, slot=slot: h[slot], state.lp_history)
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), kept, by_batch[t]))
 
 
 def runs_splits(cfg):
@@ -363,7 +373,7 @@ ABLATIONS = {
     # bounded, post_adaptation, f_counts) in the shared tiny ULEE run (tests/test_baselines.py::
     # test_default_ulee_batch_through_the_driver), the others here. Sampling schemes change only select_goals,
     # whose every scheme is tested above against hand-computed probabilities; learning progress also carries a
-    # predictor snapshot in the checkpoint, so it gets a whole batch here. SED labels the predictor that both the
+    # window of predictors in the checkpoint, so it gets a whole batch here. SED labels the predictor that both the
     # adversarial search and every sampling scheme read, so "adversarial + sed" composes two paths that each run
     # here or in the default run; its own tiny program (~30 s of the suite, measured) was dropped in step 8.
     "random+learning_progress+sed+f_grid": {
@@ -381,4 +391,4 @@ def test_one_tiny_batch_per_ablation(name, tmp_path, check_tiny_ulee_run):
     metrics = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
     check_tiny_ulee_run(cfg, tmp_path / name, metrics)
     if cfg.ulee.sampling == "learning_progress":  # snapshot taken at batch 0 (index 0), kept at batch 1
-        assert list(metrics.lp_refreshed) == [1.0, 0.0] and (metrics.lp_max >= metrics.lp_mean).all()
+        assert list(metrics.lp_window_batches) == [0.0, 1.0] and (metrics.lp_max >= metrics.lp_mean).all()

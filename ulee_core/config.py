@@ -97,8 +97,9 @@ class ULEEConfig:
     sampling: str = "bounded"
     """Goal selection among candidates: "bounded" (uniform over LB <= d_hat <= UB, else over all), "uniform",
     "gaussian" (nearest d_hat to a N(mean, std) target), "gaussian_weights" (weights N(d_hat; mean, std)) or
-    "learning_progress" (weights |d_hat_tau - d_hat_snapshot| + lp_floor: the paper's Appendix "Learning Progress"
-    LP_post score with the Difficulty Predictor standing in for d_tilde; not in the paper's experiments)."""
+    "learning_progress" (weights |d_hat_tau - d_hat_(tau - lp_window)| + lp_floor: the paper's Appendix "Learning
+    Progress" LP_post score, with the Difficulty Predictor chosen for d_tilde (docs/deviations.md); not in the
+    paper's experiments)."""
     difficulty: str = "post_adaptation"
     """Empirical difficulty: "post_adaptation" (last K episodes of the lifetime, Eq. 2) or "sed" (K extra
     single episodes from fresh memory after the lifetime: the ULEE (SED) ablation)."""
@@ -137,9 +138,10 @@ class ULEEConfig:
     """Goal-search Policy entropy coefficient."""
     search_reward_scale: float = 1.0 / 256
     """r_gs = scale * d_hat(f(s_t), xi_M); the authors divide by 256 (Eq. 3 has no scale)."""
-    lp_interval: int = 10
-    """Learning-progress sampling: the predictor snapshot is refreshed every lp_interval batches (Delta tau), so
-    a batch compares the current predictor with the one of 1..lp_interval batches ago."""
+    lp_window: int = 10
+    """Learning-progress sampling: the measurement window Delta tau, in batches. The score at batch tau compares
+    the Difficulty Predictor of tau with the predictor of exactly tau - Delta tau (before batch Delta tau: with
+    the initial predictor, the oldest there is)."""
     lp_floor: float = 0.01
     """Learning-progress sampling: added to every candidate's score, so none has zero probability."""
 
@@ -157,7 +159,7 @@ class ULEEConfig:
             "predictor_chunk",
             "predictor_hidden",
             "search_updates",
-            "lp_interval",
+            "lp_window",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ULEEConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -454,6 +456,8 @@ def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     d["network"] = NetworkConfig(**d["network"])
     d["ppo"] = PPOConfig(**d["ppo"])
+    if "ulee" in d and "lp_interval" in d["ulee"]:  # the field's name before the window was fixed (same default)
+        d["ulee"] = {("lp_window" if k == "lp_interval" else k): v for k, v in d["ulee"].items()}
     for name, cls in (("ulee", ULEEConfig), ("diayn", DIAYNConfig), ("rnd", RNDConfig)):
         if name in d:
             d[name] = cls(**d[name])

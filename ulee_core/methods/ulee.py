@@ -52,18 +52,19 @@ class ULEEState(struct.PyTreeNode):
 
 class LearningProgressState(ULEEState):
     """ULEE with learning-progress sampling (a separate class, so that the checkpoints of every other variant
-    keep their layout): also the Difficulty Predictor's parameters at the last snapshot."""
+    keep their layout): also the Difficulty Predictor's parameters of the last lp_window batches."""
 
-    lp_params: object
-    """Predictor parameters at the last snapshot (refreshed every ulee.lp_interval batches)."""
+    lp_history: object
+    """Predictor parameters of batches tau - lp_window .. tau - 1, each leaf stacked on a leading (lp_window,)
+    axis; batch t's parameters are in slot t % lp_window (every slot starts as the initial predictor)."""
 
 
-def _with_snapshot(state: ULEEState, lp_params) -> ULEEState:
-    """state as a LearningProgressState holding lp_params (unchanged when lp_params is None)."""
-    if lp_params is None:
+def _with_history(state: ULEEState, lp_history) -> ULEEState:
+    """state as a LearningProgressState holding lp_history (unchanged when lp_history is None)."""
+    if lp_history is None:
         return state
     fields = {f.name: getattr(state, f.name) for f in dataclasses.fields(ULEEState)}
-    return LearningProgressState(**fields, lp_params=lp_params)
+    return LearningProgressState(**fields, lp_history=lp_history)
 
 
 # ---- the parts of a ULEE run ---------------------------------------------------------------------------------
@@ -115,8 +116,9 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
         rng=jax.random.key_data(k_run),
         batch=jnp.asarray(0, jnp.int32),
     )
-    if cfg.ulee.sampling == "learning_progress":  # the first snapshot is the initial predictor
-        state = _with_snapshot(state, state.predictor.params)
+    if cfg.ulee.sampling == "learning_progress":  # every slot of the window starts as the initial predictor
+        window = cfg.ulee.lp_window
+        state = _with_history(state, jax.tree.map(lambda p: jnp.stack([p] * window), state.predictor.params))
     return state
 
 
@@ -267,20 +269,22 @@ def train_goal_search(
 
 
 def learning_progress(cfg: TrainConfig, state: ULEEState, xi: FullState, candidates: FullState, d_hat: jax.Array):
-    """LP_post(g) ~ |d_hat_tau(g) - d_hat_snapshot(g)| of every candidate (paper Appendix "Learning Progress",
-    with the Difficulty Predictor's estimate for d_tilde, as the appendix suggests).
-
-    The snapshot scores this batch first; at batches tau = 0, dt, 2 dt, ... it is then replaced by the predictor
-    of this batch (before this batch's fit), so it is always 1..dt batches old. Returns (lp (B, C), the next
-    snapshot, score statistics); (None, None, {}) for the other sampling schemes."""
+    """LP_post(g) = |d_hat_tau(g) - d_hat_(tau - dt)(g)| of every candidate (paper Appendix "Learning Progress"
+    with a fixed window dt = ulee.lp_window). The Difficulty Predictor stands in for d_tilde: a choice of this
+    project (the appendix names "e.g. an empirical estimate"; docs/deviations.md). d_hat: (B, C) the predictor
+    of batch tau (before this batch's fit) on the candidates; before batch dt the old predictor is the initial
+    one. Returns (lp (B, C), the window with batch tau's predictor in place of tau - dt's, score statistics);
+    (None, None, {}) for the other sampling schemes."""
     if cfg.ulee.sampling != "learning_progress":
         return None, None, {}
-    old = predict_difficulties(cfg, state.predictor.replace(params=state.lp_params), xi, candidates)
+    slot = state.batch % cfg.ulee.lp_window  # holds batch tau - dt (or the initial predictor while tau < dt)
+    old_params = jax.tree.map(lambda h: h[slot], state.lp_history)
+    old = predict_difficulties(cfg, state.predictor.replace(params=old_params), xi, candidates)
     lp = jnp.abs(d_hat - old)
-    refresh = state.batch % cfg.ulee.lp_interval == 0
-    snapshot = jax.tree.map(lambda new, kept: jnp.where(refresh, new, kept), state.predictor.params, state.lp_params)
-    stats = dict(lp_mean=lp.mean(), lp_max=lp.max(), lp_refreshed=refresh.astype(jnp.float32))
-    return lp, snapshot, stats
+    history = jax.tree.map(lambda h, p: h.at[slot].set(p), state.lp_history, state.predictor.params)
+    window = jnp.minimum(state.batch, cfg.ulee.lp_window).astype(jnp.float32)  # batches between the two
+    stats = dict(lp_mean=lp.mean(), lp_max=lp.max(), lp_window_batches=window)
+    return lp, history, stats
 
 
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
@@ -328,7 +332,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     xi = initial_states(cfg, envs)
     candidates = search_goals(cfg, state.goal_search, envs, k_search)
     d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
-    lp, lp_params, lp_metrics = learning_progress(cfg, state, xi, candidates, d_hat)
+    lp, lp_history, lp_metrics = learning_progress(cfg, state, xi, candidates, d_hat)
     chosen = select_goals(cfg, candidates, d_hat, k_select, lp)
     goal_states, goals, idx = chosen.states, chosen.goals, chosen.index
     if lp is not None:
@@ -387,7 +391,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         rng=jax.random.key_data(key),
         batch=state.batch + 1,
     )
-    return _with_snapshot(new, lp_params), metrics
+    return _with_history(new, lp_history), metrics
 
 
 def make_batch_fn(cfg: TrainConfig):
