@@ -1,10 +1,11 @@
 # %% [markdown]
 # # Evaluation
-# Runs evaluation protocols of the paper (exploration, fast adaptation, MiniGrid) for one checkpoint or for the
-# random policy, writes their results through `ulee_core.results`, and plots them.
+# Runs evaluation protocols of the paper (exploration, fast adaptation, MiniGrid) for checkpoints of a run or for
+# the random policy, writes their results through `ulee_core.results`, and plots them.
 
 # %% tags=["parameters"]
 checkpoint = "random"  # a training run directory, or "random"
+steps = []  # checkpoint batches to evaluate, each in turn ([]: the latest); ignored for the random policy
 seed = 0  # (random policy) the training seed whose evaluation environments are used
 preset = "tiny"  # (random policy) preset label
 benchmark = "4rooms-small"  # evaluation benchmark for the XLand protocols
@@ -22,33 +23,42 @@ import matplotlib.pyplot as plt
 
 from ulee_core import evaluate, results
 
-who = evaluate.random_policy(seed, preset) if checkpoint == "random" else evaluate.from_checkpoint(checkpoint)
-print(who.ident)
 written, frames = [], {}
-for protocol in protocols:
-    runs, episodes = sizes[protocol]
-    t0 = time.perf_counter()
-    df = evaluate.evaluate(
-        protocol,
-        who,
-        benchmark=benchmark,
-        runs=runs,
-        episodes=episodes,
-        progress=progress,
-        minigrid_envs=minigrid_envs or None,
-        num_rulesets=num_rulesets or None,
-    )
-    written.append(
-        evaluate.save(
-            df,
-            results_dir,
-            who,
+for step in steps or [None]:  # checkpoint batches (None: the latest)
+    if checkpoint == "random":
+        who = evaluate.random_policy(seed, preset)
+    else:
+        who = evaluate.from_checkpoint(checkpoint, step)
+    print(who.ident)
+    for protocol in protocols:
+        path = evaluate.results_path(results_dir, who, protocol, benchmark)
+        if path.exists():  # evaluated already (e.g. a run continued to a larger budget): kept as it is
+            print(f"{path} exists; not evaluated again")
+            frames[protocol] = results.read(path)
+            continue
+        runs, episodes = sizes[protocol]
+        t0 = time.perf_counter()
+        df = evaluate.evaluate(
             protocol,
-            time.perf_counter() - t0,
-            dict(checkpoint=checkpoint, runs=runs, episodes=episodes),
+            who,
+            benchmark=benchmark,
+            runs=runs,
+            episodes=episodes,
+            progress=progress,
+            minigrid_envs=minigrid_envs or None,
+            num_rulesets=num_rulesets or None,
         )
-    )
-    frames[protocol] = df
+        written.append(
+            evaluate.save(
+                df,
+                results_dir,
+                who,
+                protocol,
+                time.perf_counter() - t0,
+                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes),
+            )
+        )
+        frames[protocol] = df
 written
 
 # %%

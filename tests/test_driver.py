@@ -84,6 +84,22 @@ def test_paper_preset_values():
     assert cfg.network.memory_len == 128 and cfg.ppo.chunk_len == 64
 
 
+def test_a_finished_run_continued_to_a_larger_budget_equals_one_trained_to_it(tmp_path):
+    full, extended = tmp_path / "three", tmp_path / "two_then_three"
+    cfg = C.preset("rl2", "tiny", seed=3)  # 3 batches
+    driver.train(cfg, full, progress=False, log=lambda *_: None)
+    driver.train(C.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2), extended, progress=False, log=print)
+    assert (extended / "done.json").exists()
+    said = []
+    driver.train(cfg, extended, progress=False, log=said.append)
+    assert any("continuing its 2-batch run to 3 batches" in line for line in said), said
+    ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (full, extended))
+    pd.testing.assert_frame_equal(ma, mb)  # the history of batches 1-2 kept, batch 3 as in the full run
+    assert run_dirs.load_config(extended) == cfg
+    with pytest.raises(ValueError, match=r"different config \(fields \['total_steps'\]\)"):
+        driver.train(C.preset("rl2", "tiny", seed=3, total_steps=4 * 64), extended, progress=False)  # shorter: no
+
+
 def test_different_config_in_same_dir_is_refused(tmp_path):
     cfg = C.preset("rl2", "tiny")
     (tmp_path / "config.json").write_text('{"method": "ppo"}')

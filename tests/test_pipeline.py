@@ -473,11 +473,39 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
             (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name)))
     said: list = []
     pipeline.run("tiny", cwd=tmp_path, log=said.append)
-    assert [name for name, _ in calls] == ["pretrain-ulee-f_counts-seed0", *sorted(waiting)]
+    # the figures (marked done) are drawn again last: new results came in
+    assert [name for name, _ in calls] == ["pretrain-ulee-f_counts-seed0", *sorted(waiting), "figures"]
     assert any("runs/tiny/ulee" in s and "is gone" in s for s in said), said
     calls.clear()  # with the run directory there (the retraining left it), nothing is trained again
     ulee_dir = tmp_path / pipeline.run_dir_of(pipeline.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
     assert (ulee_dir / "done.json").exists()
     (records / "evaluate-ulee-f_counts-seed0.done.json").unlink()
     pipeline.run("tiny", cwd=tmp_path, log=said.append)
-    assert [name for name, _ in calls] == ["evaluate-ulee-f_counts-seed0"]
+    assert [name for name, _ in calls] == ["evaluate-ulee-f_counts-seed0", "figures"]
+
+
+def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve():
+    plan = pipeline.PLANS["cpu"]
+    tasks = {t.name: t for t in pipeline.tasks_for(plan)}
+    for run in ("ulee-f_counts", "diayn-f_counts"):
+        base, longer = tasks[f"pretrain-{run}-seed1"], tasks[f"pretrain-{run}-b96-seed1"]
+        assert base.params["total_steps"] == 32 * 64 * 5120 and longer.params["total_steps"] == 96 * 64 * 5120
+        assert {k: v for k, v in longer.params.items() if k != "total_steps"} == {
+            k: v for k, v in base.params.items() if k != "total_steps"
+        }  # the same run (directory, config), continued
+        assert tasks[f"evaluate-{run}-seed1"].params["steps"] == [32]  # the 32-batch results stay at 32
+        ev = tasks[f"evaluate-{run}-b96-seed1"]
+        assert ev.params["steps"] == [96] and ev.after == (longer.name,)
+        assert set(ev.params["protocols"]) == {"exploration", "adaptation", "minigrid"}
+        lead = tasks[f"lead-{run}-seed1"]
+        assert lead.params["steps"] == [8, 16, 32, 48, 64] and lead.params["protocols"] == ["exploration"]
+    assert "pretrain-ulee-adversarial-uniform-f_counts-b96-seed0" not in tasks  # its collapse at 32 is the finding
+    lp = tasks["pretrain-ulee-adversarial-learning_progress-f_counts-seed2"]
+    assert lp.params["overrides"]["ulee.sampling"] == "learning_progress"
+    assert lp.params["total_steps"] == 32 * 64 * 5120
+    names = list(tasks)  # the continued run is evaluated before the next run starts
+    assert names.index("lead-ulee-f_counts-seed0") < names.index("pretrain-ulee-adversarial-uniform-f_counts-seed0")
+    with pytest.raises(ValueError, match=r"lead_steps \[12\] are not kept checkpoints"):
+        dataclasses.replace(plan, lead_steps=(12,))
+    with pytest.raises(ValueError, match="must ascend"):
+        dataclasses.replace(plan, pretraining=(pipeline.Pretraining("ulee", extend_to=(16,)),))

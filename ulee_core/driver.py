@@ -11,6 +11,7 @@ Run directory layout (`out`, see ulee_core.runs):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -94,6 +95,12 @@ def _saved_config(saved: dict):
         return None
 
 
+def _continues(prev: TrainConfig, cfg: TrainConfig) -> bool:
+    """cfg is prev with a larger total_steps only: training on continues prev's run batch for batch (no
+    schedule reads the budget), so a finished run can be extended instead of retrained."""
+    return cfg.total_steps > prev.total_steps and dataclasses.replace(prev, total_steps=cfg.total_steps) == cfg
+
+
 def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
     """Each PPO minibatch's environments split evenly over the devices."""
     n, mb = cfg.batch_envs, cfg.ppo.num_minibatches
@@ -141,8 +148,15 @@ def train(
     cfg_dict = cfg.to_dict()
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
+        prev = _saved_config(saved)
         # compared as configs: a run saved before a field existed resumes while that field keeps its default
-        if _saved_config(saved) != cfg:
+        if prev is not None and prev != cfg and _continues(prev, cfg):
+            # the same run with a larger budget (nothing in a batch depends on the budget): continue it
+            log(f"{out}: continuing its {prev.num_batches}-batch run to {cfg.num_batches} batches")
+            if primary:
+                io.write_json(cfg_dict, cfg_path)
+                (out / "done.json").unlink(missing_ok=True)
+        elif prev != cfg:
             now = json.loads(json.dumps(cfg_dict, default=str))
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")

@@ -328,7 +328,8 @@ def pretraining_curve(
     run_dir, results_dir, runs: int | None = None, episodes: int | None = None, progress: bool = False, log=print
 ) -> list[Path]:
     """Fig. 3c for a pre-training run (ULEE or DIAYN): the "pretrain" protocol at every kept checkpoint, each
-    on its own fresh mu_eval set; one results file per checkpoint. Returns the written paths."""
+    on its own fresh mu_eval set; one results file per checkpoint (a checkpoint whose file exists is skipped:
+    a run continued to a larger budget adds its new points). Returns the written paths."""
     cfg = run_dirs.load_config(run_dir)
     if cfg.method not in config.PRETRAINING_METHODS:
         raise ValueError(
@@ -338,6 +339,9 @@ def pretraining_curve(
     written = []
     for step in run_dirs.checkpoint_steps(run_dir):
         who = from_checkpoint(run_dir, step)
+        if results_path(results_dir, who, "pretrain").exists():
+            log(f"batch {step}: {results_path(results_dir, who, 'pretrain')} exists; not evaluated again")
+            continue
         t0 = time.perf_counter()
         df = evaluate("pretrain", who, runs=runs, episodes=episodes, progress=progress, log=log)
         written.append(
@@ -348,6 +352,24 @@ def pretraining_curve(
 
 def _minigrid_env(name: str, horizon: str, s0: str = "per_episode") -> envs_lib.LifetimeEnv:
     return envs_lib.LifetimeEnv.minigrid(name, horizon, s0)
+
+
+def results_path(results_dir, who: Evaluated, protocol: str, benchmark: str | None = None) -> Path:
+    """Where `save` writes this evaluation (the same results.file_name key), known before running it: a
+    notebook skips an evaluation whose file exists."""
+    i = who.ident
+    xland = protocol_spec(protocol).source != "minigrid"
+    return Path(results_dir) / results.file_name(
+        protocol,
+        preset=i["preset"],
+        method=i["method"],
+        seed=i["seed"],
+        benchmark=i["benchmark"],
+        goal_mapping=i["goal_mapping"],
+        ablation=i["ablation"],
+        eval_benchmark=(benchmark or i["benchmark"]) if xland else "",
+        train_steps=i["train_steps"],
+    )
 
 
 def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, config: dict | None = None):

@@ -79,6 +79,9 @@ class Pretraining:
     """ULEE variant (ULEEConfig.ablation; "" = the main method); "" for DIAYN."""
     benchmarks: tuple[str, ...] = ()
     """Only on these benchmarks (() = every benchmark of the plan)."""
+    extend_to: tuple[int, ...] = ()
+    """Continue the same run past the plan's budget to these batch counts, ascending: one task each, evaluated
+    at its end (the plan's protocols) and, at the plan's lead_steps, with the exploration protocol."""
 
     @property
     def variant(self) -> str:
@@ -88,6 +91,12 @@ class Pretraining:
     def name(self) -> str:
         v = self.variant.replace("+", "-")
         return f"{self.method}{'-' + v if v and v != MAIN_ULEE.replace('+', '-') else ''}-{self.mapping}"
+
+
+# per preset (config.preset's values; pipeline imports no JAX): steps per batch, and the budget of a training
+# run whose plan says 0 (pre-training / meta-training, fixed-task fine-tuning)
+BATCH_STEPS = {"tiny": 4 * 64, "cpu": 64 * 5120, "paper": 2048 * 5120}
+DEFAULT_BUDGET = {"tiny": (4 * 64 * 3,) * 2, "cpu": (64 * 5120 * 32,) * 2, "paper": (5_000_000_000, 1_000_000_000)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,8 +119,28 @@ class Plan:
     finetune_seeds: tuple[int, ...] = ()  # seeds of the Fig. 4 and Fig. 5 runs (() = every seed)
     keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
     budget_note: str = ""  # what the plan's sizes mean (shown by --list)
+    lead_steps: tuple[int, ...] = ()  # batches at which an extended run's exploration is measured (the lead curve)
+
+    @property
+    def pretrain_batches(self) -> int:
+        """Batches of a pre-training run at the plan's budget (config.TrainConfig.num_batches' rounding)."""
+        return max(1, round((self.pretrain_steps or DEFAULT_BUDGET[self.preset][0]) / BATCH_STEPS[self.preset]))
 
     def __post_init__(self):
+        for p in self.pretraining:
+            stages = (self.pretrain_batches, *p.extend_to)
+            if list(stages) != sorted(set(stages)):
+                raise ValueError(
+                    f"Plan {self.preset}: {p.name} extend_to={p.extend_to} must ascend past the "
+                    f"plan's {self.pretrain_batches} batches"
+                )
+            kept = {0, *stages} | set(range(0, stages[-1] + 1, self.keep_every))
+            missing = sorted(set(self.lead_steps) - kept) if p.extend_to else []
+            if missing:
+                raise ValueError(
+                    f"Plan {self.preset}: lead_steps {missing} are not kept checkpoints of {p.name} "
+                    f"(keep_every={self.keep_every})"
+                )
         for p in self.pretraining + self.meta_from:
             if p.method == "ulee":
                 ulee_overrides(p.variant)
@@ -168,10 +197,16 @@ PLANS = {
             "finetune": [64, 30],
             "meta_finetune": [64, 25],
         },
-        (Pretraining("ulee"), Pretraining("ulee", ablation="adversarial+uniform"), Pretraining("diayn")),
+        (
+            Pretraining("ulee", extend_to=(96,)),
+            Pretraining("ulee", ablation="adversarial+uniform"),
+            Pretraining("diayn", extend_to=(96,)),
+            Pretraining("ulee", ablation="adversarial+learning_progress"),
+        ),
         "4rooms-trivial",
         keep_every=8,
         finetune_seeds=(0,),  # Figs. 4 and 5 at a smaller budget: 2 batches, seed 0 (their titles say so)
+        lead_steps=(8, 16, 32, 48, 64),  # with the 96-batch evaluation: the lead over pre-training (3x budget)
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
     # learning-progress sampling scheme the paper proposes as future work
@@ -296,12 +331,25 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 )
                 rd = run_dir_of(plan, runs_dir, p.method, p.mapping, seed, bench, p.variant)
                 pre[(p.method, p.variant, p.mapping)] = (name, rd)
-            for (method, variant, mapping), (dep, rd) in pre.items():
-                label = dep.removeprefix("pretrain-")
-                outs = tuple(Output(pr, method, variant, mapping, bench, seed) for pr in protos)
-                tasks.append(
-                    Task(f"evaluate-{label}", "evaluate", dict(ev, checkpoint=rd, protocols=protos), (dep,), outs)
-                )
+                for batches in p.extend_to:  # the same run continued: a task of its own, right after it
+                    params = dict(tasks[-1].params, total_steps=batches * BATCH_STEPS[plan.preset])
+                    tasks.append(Task(f"pretrain-{p.name}{b}-b{batches}-{s}", "pretrain", params, outputs=(out,)))
+            for p in plan.pretraining_on(bench):
+                dep, rd = pre[(p.method, p.variant, p.mapping)]
+                outs = tuple(Output(pr, p.method, p.variant, p.mapping, bench, seed) for pr in protos)
+                ev_run = dict(ev, checkpoint=rd, protocols=protos)
+                stages = [(dep, plan.pretrain_batches)]
+                stages += [(f"pretrain-{p.name}{b}-b{n}-{s}", n) for n in p.extend_to]
+                for stage, batches in stages:  # each budget evaluated at its own checkpoint
+                    label = stage.removeprefix("pretrain-")
+                    tasks.append(Task(f"evaluate-{label}", "evaluate", dict(ev_run, steps=[batches]), (stage,), outs))
+                if p.extend_to and plan.lead_steps:  # the lead curve: exploration at the earlier checkpoints
+                    steps = [x for x in plan.lead_steps if x < p.extend_to[-1]]
+                    lead_out = (Output("exploration", p.method, p.variant, p.mapping, bench, seed),)
+                    lead_params = dict(ev, checkpoint=rd, protocols=["exploration"], steps=steps)
+                    tasks.append(
+                        Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out)
+                    )
             tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
             if plan.finetune and tuned:
                 runs, eps = plan.sizes["finetune"]
@@ -398,12 +446,6 @@ RATES_BASIS = "2-core CPU host, 1 device (docs/performance.md, docs/cpu-scale.md
 EPISODE_STEPS = 256  # XLand episodes; an upper bound per episode (goals reached end episodes earlier)
 
 
-# per preset (config.preset's values; pipeline imports no JAX): steps per batch, and the budget of a training
-# run whose plan says 0 (pre-training / meta-training, fixed-task fine-tuning)
-BATCH_STEPS = {"tiny": 4 * 64, "cpu": 64 * 5120, "paper": 2048 * 5120}
-DEFAULT_BUDGET = {"tiny": (4 * 64 * 3,) * 2, "cpu": (64 * 5120 * 10,) * 2, "paper": (5_000_000_000, 1_000_000_000)}
-
-
 def estimate_hours(task: Task, plan: Plan) -> float:
     """Device-hours of a task from RATES: its training steps over the method's rate, plus its evaluation steps
     (runs x episodes x EPISODE_STEPS at every evaluation point; MiniGrid episodes at a quarter of their 2,560-step
@@ -418,7 +460,8 @@ def estimate_hours(task: Task, plan: Plan) -> float:
             runs, eps = plan.sizes[proto]
             per_episode = (2560 // 4) * (len(plan.minigrid_envs) or 14) if proto == "minigrid" else EPISODE_STEPS
             steps += runs * eps * per_episode
-        return steps / rates["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
+        points = 1 if p["checkpoint"] == "random" else max(1, len(p.get("steps") or ()))  # checkpoints evaluated
+        return points * steps / rates["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
     fixed = p.get("kind") == "fixed"
     train = int(p.get("total_steps") or DEFAULT_BUDGET[plan.preset][int(fixed)])
     rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates[p["method"]])
@@ -643,6 +686,8 @@ def run(
         log(f"moved {len(moved)} results files to <results>/<preset>/ (docs/results-schema.md)")
     is_done = lambda name: (records / f"{name}.done.json").exists()
     pending = [t for t in tasks if force or not is_done(t.name)]
+    if any(t.notebook != "figures" for t in pending):  # new results: the figures are drawn again last
+        pending += [t for t in tasks if t.notebook == "figures" and t not in pending]
     pending = _with_lost_runs(pending, tasks_for(plan, runs_dir, results_dir), Path(cwd), log)
     label = f"{preset}" + (f" share {shard[0]}/{shard[1]}" if shard else "")
     log(f"{label}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
