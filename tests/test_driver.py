@@ -123,7 +123,7 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
         return chunk
 
     monkeypatch.setattr(driver, "_chunk_fn", poisoned)
-    with pytest.raises(driver.NonFiniteLossError, match="last good checkpoint"):
+    with pytest.raises(driver.NonFiniteLossError, match=r"the last checkpoint \(batch 1, checked"):
         driver.train(cfg, tmp_path, progress=False)
     assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()
 

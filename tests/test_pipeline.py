@@ -8,12 +8,13 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ulee_core import figures, pipeline
+from ulee_core import cli, figures, pipeline
 from ulee_core import results as RS
 
 # ---- figures from a fixture results set ----------------------------------------------------------------------
@@ -116,10 +117,9 @@ def test_figures_of_a_missing_or_empty_results_root_overwrite_nothing(tmp_path, 
     (out / "fig2_exploration.png").write_bytes(b"committed")
     _write(tmp_path / "results", "exploration", "random", 0)  # a tiny result: the cpu preset has none
     for root, preset in ((tmp_path / "reslts", "tiny"), (tmp_path / "results", "cpu")):
-        with pytest.raises(SystemExit) as e:
-            figures.main(["--results", str(root), "--preset", preset, "--out", str(out)])
-        assert e.value.code == 2
-        assert "error:" in capsys.readouterr().err
+        assert cli.run(figures.main, ["--results", str(root), "--preset", preset, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --results ") and "nothing was rendered" in err and err.count("\n") == 1
     assert [p.name for p in out.iterdir()] == ["fig2_exploration.png"]
     assert (out / "fig2_exploration.png").read_bytes() == b"committed"
 
@@ -388,17 +388,35 @@ def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
     with cf.ThreadPoolExecutor(8) as pool:
         wins = list(pool.map(lambda _: pipeline.claim(records, "d"), range(16)))
     assert sum(wins) == 1
-    # a task claimed elsewhere is skipped by the run, and so are its dependents
+    # a stale claim (its host stopped refreshing it) is taken over
+    (records / "e.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
+    assert not pipeline.claim(records, "e") and pipeline.claim(records, "e", stale_after=-1.0)
+    # a task claimed by a live worker elsewhere is waited for, not run: once its marker appears, its
+    # dependents run here and the figures last
     calls: list = []
     monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
     monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
     tiny = tmp_path / "results" / "records" / "tiny"
     tiny.mkdir(parents=True)
-    (tiny / "pretrain-ulee-f_counts-seed0.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
-    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
-    ran = {name for name, _ in calls}
-    assert "pretrain-ulee-f_counts-seed0" not in ran and "meta-rl2-ulee-seed0" not in ran
-    assert "figures" not in ran and "pretrain-diayn-f_counts-seed0" in ran
+    held = "pretrain-ulee-f_counts-seed0"
+    (tiny / f"{held}.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
+    import threading
+
+    def the_other_worker_finishes():
+        while "pretrain-diayn-f_counts-seed0" not in {name for name, _ in calls}:
+            time.sleep(0.05)
+        (tiny / f"{held}.done.json").write_text(json.dumps(dict(task=held)))
+        (tiny / f"{held}.claim").unlink()
+
+    other = threading.Thread(target=the_other_worker_finishes)
+    other.start()
+    said: list = []
+    pipeline.run("tiny", cwd=tmp_path, log=said.append, claim_poll=0.05)
+    other.join()
+    ran = [name for name, _ in calls]
+    assert held not in ran and any(f"{held}: done by another worker" in s for s in said)
+    assert "evaluate-ulee-f_counts-seed0" in ran and "meta-rl2-ulee-seed0" in ran and ran[-1] == "figures"
+    assert ran.index("pretrain-diayn-f_counts-seed0") < ran.index("evaluate-ulee-f_counts-seed0")
 
 
 def test_list_prints_every_task_with_dependencies_and_hours(capsys):

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ulee_core import io
+from ulee_core import cli, io
 
 # Tile and colour ids of xminigrid.core.constants (kept literal so that generation needs no jax import).
 EMPTY, FLOOR, WALL, BALL, SQUARE, PYRAMID, GOAL, KEY = 0, 1, 2, 3, 4, 5, 6, 7
@@ -453,4 +453,4 @@ def main(argv: Iterable[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import math
 import typing
 
 from ulee_core import registry
@@ -434,6 +435,8 @@ def apply_overrides(cfg, overrides: dict):
     for key, value in list(flat.items()):
         if isinstance(value, str) and hints.get(key) in (int, float, bool):
             flat[key] = _parse(value, hints[key], key)
+        elif isinstance(value, float) and hints.get(key) is int:  # 1e6 from a notebook: fine; 4.7: refused
+            flat[key] = _parse(repr(value), int, key)
         elif isinstance(value, str) and typing.get_origin(hints.get(key)) in (collections.abc.Sequence, tuple, list):
             # "128,128" or "[128, 128]": a sequence of ints (network.head_hidden)
             items = [x for x in value.strip("[]() ").split(",") if x.strip()]
@@ -442,14 +445,28 @@ def apply_overrides(cfg, overrides: dict):
 
 
 def _parse(text: str, typ, key):
+    """A --set value as the field's type: bool (true/false/1/0), a finite float, or an integer written as one
+    ("4", "1e6", "1_000"; never "4.7", "inf" or "1e400", which int(float(...)) would silently cut or overflow)."""
+    what = {bool: "true or false", int: "an integer", float: "a finite number"}[typ]
+    bad = ValueError(f"field {key!r} expects {what}, got {text!r}")
+    if typ is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise bad
+        return text.lower() in ("true", "1")
     try:
-        if typ is bool:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            return text.lower() in ("true", "1")
-        return typ(float(text)) if typ is int else typ(text)
+        value = float(text)
     except ValueError:
-        raise ValueError(f"field {key!r} expects {typ.__name__}, got {text!r}") from None
+        raise bad from None
+    if not math.isfinite(value):
+        raise bad
+    if typ is float:
+        return value
+    try:
+        return int(text)
+    except ValueError:
+        if not value.is_integer():
+            raise bad from None
+        return int(value)
 
 
 def from_dict(d: dict) -> TrainConfig:

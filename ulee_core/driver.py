@@ -3,9 +3,11 @@ then jitted chunks, orbax checkpoints, parquet metrics, a progress bar, resume a
 clean stop on non-finite losses.
 
 Run directory layout (`out`, see ulee_core.runs):
-    config.json       the resolved TrainConfig (a different config in the same directory is refused)
-    metrics.parquet   one row per batch, rewritten atomically after each chunk
-    checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th)
+    config.json       the resolved TrainConfig (a different config in the same directory is refused; the same
+                      one with a larger total_steps continues the run)
+    metrics.parquet   one row per batch, rewritten atomically after each chunk (a resume refuses a shortened one)
+    checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
+                      each with its digest in checkpoints.sha256.json; a corrupt one is set aside and skipped
     done.json         written when the budget is spent
 """
 
@@ -143,11 +145,13 @@ def train(
     if not primary:
         progress, log = False, lambda *a, **k: None
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a run directory")
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     cfg_dict = cfg.to_dict()
     if cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
+        saved = runs.read_json(cfg_path)
         prev = _saved_config(saved)
         # compared as configs: a run saved before a field existed resumes while that field keeps its default
         if prev is not None and prev != cfg and _continues(prev, cfg):
@@ -165,7 +169,7 @@ def train(
     metrics_path = out / "metrics.parquet"
     if (out / "done.json").exists():
         log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
-        return pd.read_parquet(metrics_path)
+        return read_metrics(metrics_path)
 
     train_bench, eval_bench = runs.load_splits(cfg)
     abstract = runs.abstract_state(cfg, train_bench, eval_bench)
@@ -178,20 +182,17 @@ def train(
         target = layout.abstract(abstract)
         place = lambda tree: sharding.put(tree, layout.state)
         train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
-    mngr = runs.manager(out, keep_every)
+    # the newest checkpoint that passes its digest check and restores (a corrupt one is named and set aside)
+    mngr, step, state = runs.restore_newest_good(out, target, keep_every, log=log, set_aside=primary)
     rows: list[dict] = []
-    if mngr.latest_step() is not None:
-        step = mngr.latest_step()
-        state = mngr.restore(step, args=ocp.args.StandardRestore(target))
-        if metrics_path.exists():
-            rows = pd.read_parquet(metrics_path).query("batch <= @step").to_dict("records")
+    if step is not None:
+        rows = history_until(metrics_path, step)
         log(f"resuming {out} from batch {step}/{cfg.num_batches}" + (f" on {n_dev} devices" if layout else ""))
     else:
         # committed to the devices like a restored checkpoint, so fresh and resumed runs share one compile
         state = place(initial_state(cfg, train_bench, eval_bench))
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
-            mngr.save(0, args=ocp.args.StandardSave(state))
-            mngr.wait_until_finished()
+            save_checkpoint(mngr, out, 0, state, primary)
 
     chunk_fn = _chunk_fn(cfg, layout)
     done = int(sharding.fetch(state.batch))
@@ -216,8 +217,8 @@ def train(
         if not all(np.all(np.isfinite(v)) for v in m.values()):
             raise NonFiniteLossError(
                 f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
-                f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last good checkpoint "
-                f"(batch {done}) is kept in {out / 'checkpoints'}"
+                f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last checkpoint "
+                f"(batch {done}, checked against its digest when it is restored) is kept in {out / 'checkpoints'}"
             )
         state = new_state
         for i in range(cfg.batches_per_chunk):
@@ -233,8 +234,7 @@ def train(
             )
         if primary:
             io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
-        mngr.save(done, args=ocp.args.StandardSave(state))  # every process writes its shards
-        mngr.wait_until_finished()
+        save_checkpoint(mngr, out, done, state, primary)
         chunks_run += 1
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
@@ -259,6 +259,44 @@ def train(
             out / "done.json",
         )
     return pd.DataFrame(rows)
+
+
+def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:
+    """Every process writes its shards; the primary then records the checkpoint's digest."""
+    mngr.save(step, args=ocp.args.StandardSave(state))
+    mngr.wait_until_finished()
+    if primary:
+        runs.record_digest(out, step)
+
+
+def read_metrics(path: Path) -> pd.DataFrame:
+    """A run's metrics.parquet; a truncated or corrupt one is an error naming it."""
+    try:
+        return pd.read_parquet(path)
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a damaged file
+        raise ValueError(f"{path}: not a readable parquet file ({type(e).__name__}); it is truncated or corrupt") from e
+
+
+def history_until(path: Path, step: int) -> list[dict]:
+    """The per-batch metrics of batches 1..step, which a run resumed from batch `step` continues. A missing or
+    shortened history is refused: resuming would write only the remaining batches and mark the run done with
+    its history silently lost (the metrics cannot be rebuilt from a checkpoint)."""
+    if step == 0:
+        return read_metrics(path).query("batch <= 0").to_dict("records") if path.exists() else []
+    if not path.exists():
+        raise ValueError(
+            f"{path}: missing, but the run has a checkpoint at batch {step}; its per-batch history cannot be "
+            f"rebuilt: restore the file, or train again in a new --out"
+        )
+    rows = read_metrics(path).query("batch <= @step")
+    have = sorted(int(b) for b in rows.batch)
+    if have != list(range(1, step + 1)):
+        missing = sorted(set(range(1, step + 1)) - set(have))
+        raise ValueError(
+            f"{path}: holds {len(have)} of the {step} batches the checkpoint has trained (missing "
+            f"{missing[:5]}{' ...' if len(missing) > 5 else ''}); restore the file, or train again in a new --out"
+        )
+    return rows.to_dict("records")
 
 
 def _bar(total, initial, enabled):

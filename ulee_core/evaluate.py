@@ -22,13 +22,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import os
+import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from ulee_core import benchmarks, config, io, registry, results, rollout
+from ulee_core import benchmarks, cli, config, io, registry, results, rollout
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core import runs as run_dirs
@@ -430,6 +432,11 @@ def main(argv=None):
         v = getattr(args, name)
         if v is not None and v < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    out = Path(args.out)
+    if out.is_dir():  # said before the evaluation runs, not after
+        raise ValueError(f"--out {out}: is a folder; give the path of a .parquet file to write")
+    if out.parent.is_dir() and not os.access(out.parent, os.W_OK):
+        raise PermissionError(13, "cannot write: permission denied", str(out))
     if args.policy:
         who = random_policy(args.seed, args.preset, args.split_seed)
     else:
@@ -463,4 +470,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

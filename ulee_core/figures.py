@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import textwrap
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import seaborn as sns  # noqa: E402
 
-from ulee_core import io, registry, results  # noqa: E402
+from ulee_core import cli, io, registry, results  # noqa: E402
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
@@ -248,6 +249,46 @@ def _curves(ax, data: pd.DataFrame, x: str, y: str, seeds_as_lines: bool = False
     ax.legend(title=None)
 
 
+# ---- the data each figure plots (one benchmark's labelled rows in, one row per plotted point out) ---------------
+
+
+def exploration_curves(d: pd.DataFrame) -> pd.DataFrame:
+    """Fig. 2: (label, seed, episode, reached), the fraction of environments whose goal was reached by episode j."""
+    rows = []
+    for (lab, seed), g in d.groupby(["label", "seed"]):
+        curve = results.reached_curve(results.episodes_matrix(g, "success"))
+        rows += [dict(label=lab, seed=seed, episode=j + 1, reached=v) for j, v in enumerate(curve)]
+    return pd.DataFrame(rows)
+
+
+def adaptation_curves(d: pd.DataFrame) -> pd.DataFrame:
+    """Fig. 3a: (label, seed, episode, return), the mean return of episode j over the environments."""
+    return d.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
+
+
+def percentile_curves(d: pd.DataFrame) -> pd.DataFrame:
+    """Fig. 3b: (label, seed, percentile, ret), percentiles 0, 5, ..., 100 of the per-task last-k return."""
+    per_env = results.per_env_last_k(d, last_k("adaptation", d), ["label", "seed"])
+    qs = np.arange(0, 101, 5)
+    rows = [
+        dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
+        for (lab, seed), g in per_env.groupby(["label", "seed"])
+        for q in qs
+    ]
+    return pd.DataFrame(rows)
+
+
+def training_curves(d: pd.DataFrame, protocol: str, q: float | None = None) -> pd.DataFrame:
+    """Figs. 3c, 4, 5: (label, seed, train_steps, value), the mean (q None) or q-th percentile over tasks of
+    each task's last-k return at each evaluated checkpoint."""
+    per_env = results.per_env_last_k(d, last_k(protocol, d), ["label", "seed", "train_steps"])
+    agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
+    return (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
+
+
+# ---- the figures ------------------------------------------------------------------------------------------------
+
+
 def fig2_exploration(root) -> plt.Figure:
     df = select(results.load(root, protocol="exploration"), "fig2_exploration")
     benches = _panels(df)
@@ -257,11 +298,7 @@ def fig2_exploration(root) -> plt.Figure:
         if d.empty:
             _missing_benchmark(ax, "the exploration protocol (Fig. 2)", b, df)
             continue
-        rows = []
-        for (lab, seed), g in d.groupby(["label", "seed"]):
-            curve = results.reached_curve(results.episodes_matrix(g, "success"))
-            rows += [dict(label=lab, seed=seed, episode=j + 1, reached=v) for j, v in enumerate(curve)]
-        _curves(ax, pd.DataFrame(rows), "episode", "reached", seeds_as_lines=True)
+        _curves(ax, exploration_curves(d), "episode", "reached", seeds_as_lines=True)
         ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="fraction of goals reached")
     return _titled(fig, "Fig. 2", df)
 
@@ -298,8 +335,7 @@ def fig3a_adaptation(root) -> plt.Figure:
     df = select(results.load(root, protocol="adaptation"), "fig3a_adaptation")
 
     def draw(ax, d):
-        per = d.groupby(["label", "seed", "episode"], as_index=False)["return"].mean()
-        _curves(ax, per, "episode", "return")
+        _curves(ax, adaptation_curves(d), "episode", "return")
         ax.set(title="Return per episode", xlabel="episode", ylabel="mean return")
 
     return _per_benchmark(df, "Fig. 3a", "the fast-adaptation protocol (Fig. 3a)", draw)
@@ -310,14 +346,7 @@ def fig3b_percentiles(root) -> plt.Figure:
 
     def draw(ax, d):
         k = last_k("adaptation", d)
-        per_env = results.per_env_last_k(d, k, ["label", "seed"])
-        qs = np.arange(0, 101, 5)
-        rows = [
-            dict(label=lab, seed=seed, percentile=q, ret=np.percentile(g["return"], q))
-            for (lab, seed), g in per_env.groupby(["label", "seed"])
-            for q in qs
-        ]
-        _curves(ax, pd.DataFrame(rows), "percentile", "ret")
+        _curves(ax, percentile_curves(d), "percentile", "ret")
         ax.set(title=f"Last-{k} return by task percentile", xlabel="task percentile", ylabel="mean return")
 
     return _per_benchmark(df, "Fig. 3b", "the fast-adaptation protocol (Fig. 3b)", draw)
@@ -335,11 +364,8 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
                 _missing_benchmark(ax, f"the {protocol} protocol", b, df)
             continue
         k = last_k(protocol, d)
-        per_env = results.per_env_last_k(d, k, ["label", "seed", "train_steps"])
         for ax, (name, q) in zip(row, stats):
-            agg = per_env.groupby(["label", "seed", "train_steps"])["return"]
-            s = (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
-            _curves(ax, s, "train_steps", "value")
+            _curves(ax, training_curves(d, protocol, q), "train_steps", "value")
             ax.set(title=f"{title}, {b}: {name} of last-{k}", xlabel="training steps", ylabel="return")
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     return _titled(fig, fig_name.split("_")[0].replace("fig", "Fig. "), df)
@@ -434,9 +460,9 @@ def render_all(root="results", out=None, preset: str = "cpu", log=print) -> list
     of the preset, raises NoResultsError before anything is written."""
     source = results.preset_root(root, preset)
     if not Path(root).is_dir():
-        raise NoResultsError(f"--results {root}: no such directory")
+        raise NoResultsError(f"--results {root}: no such directory; nothing was rendered")
     if not any(f.parent.name in PROTOCOLS for f in source.glob("*/*.parquet")):
-        raise NoResultsError(f"--results {root}: no results of preset {preset!r} under {source}")
+        raise NoResultsError(f"--results {root}: no results of preset {preset!r} under {source}; nothing was rendered")
     _style()
     out = Path(out) if out else Path("figures") / preset
     written = []
@@ -463,12 +489,9 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="output folder (default: figures/<preset>)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    try:
-        render_all(args.results, args.out, args.preset)
-    except NoResultsError as e:
-        ap.exit(2, f"error: {e}; nothing was rendered\n")
+    render_all(args.results, args.out, args.preset)  # NoResultsError: one line, exit 2 (ulee_core.cli)
     print(f"rendered in {time.perf_counter() - t0:.1f}s")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

@@ -10,17 +10,33 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+FILE_MODE = 0o666 & ~_umask()  # what open() would give: a colleague on a shared file system can read results
+
+
 def atomic(path: Path, write) -> Path:
-    """Write through `write(tmp_path)` into a temporary file beside `path`, then rename it into place."""
+    """Write through `write(tmp_path)` into a temporary file beside `path`, then rename it into place, with the
+    umask's file mode (mkstemp's own is 0600). A failed write (full disk, file-size limit, read-only folder)
+    leaves nothing behind and raises one OSError naming `path` and the cause."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        os.chmod(tmp, FILE_MODE)
         write(tmp)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as e:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise OSError(e.errno, f"cannot write: {e.strerror or e}", str(path)) from e
         raise
     return path
 

@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from ulee_core import io, registry
+from ulee_core import cli, io, registry
 from ulee_core import results as results_lib
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,6 +95,9 @@ class Pretraining:
 
 # per preset (config.preset's values; pipeline imports no JAX): steps per batch, and the budget of a training
 # run whose plan says 0 (pre-training / meta-training, fixed-task fine-tuning)
+# environments per PPO minibatch of every training run of a preset (config.preset: num_envs / num_minibatches,
+# tests/test_faults.py checks it against the configs): --devices must divide it
+MINIBATCH_ENVS = {"tiny": 2, "cpu": 16, "paper": 128}
 BATCH_STEPS = {"tiny": 4 * 64, "cpu": 64 * 5120, "paper": 2048 * 5120}
 DEFAULT_BUDGET = {"tiny": (4 * 64 * 3,) * 2, "cpu": (64 * 5120 * 32,) * 2, "paper": (5_000_000_000, 1_000_000_000)}
 
@@ -535,9 +538,13 @@ def listing(plan: Plan, tasks: list[Task], n_shards: int = 1) -> list[str]:
     return lines
 
 
-def claim(records: Path, name: str) -> bool:
+STALE_CLAIM_SECONDS = 3600.0  # a claim its worker has not refreshed for this long is taken over (a dead host)
+
+
+def claim(records: Path, name: str, stale_after: float = STALE_CLAIM_SECONDS) -> bool:
     """Atomically claim a task for this worker (O_CREAT | O_EXCL on a shared file system). A claim left by a
-    dead process of this host is taken over; a live or foreign one is respected."""
+    dead process of this host, or one not refreshed (heartbeat) for stale_after seconds, is taken over; a live
+    one is respected."""
     path = records / f"{name}.claim"
     records.mkdir(parents=True, exist_ok=True)
     me = dict(host=socket.gethostname(), pid=os.getpid(), time=time.time())
@@ -547,10 +554,12 @@ def claim(records: Path, name: str) -> bool:
         except FileExistsError:
             try:
                 other = json.loads(path.read_text() or "{}")
+                age = time.time() - path.stat().st_mtime
             except (OSError, json.JSONDecodeError):
                 return False
-            if other.get("host") == me["host"] and not _alive(int(other.get("pid", -1))):
-                path.unlink(missing_ok=True)  # its worker died: take it over
+            dead_here = other.get("host") == me["host"] and not _alive(int(other.get("pid", -1)))
+            if dead_here or age > stale_after:
+                path.unlink(missing_ok=True)  # its worker died (or its host went silent): take it over
                 continue
             return False
         with os.fdopen(fd, "w") as f:
@@ -663,12 +672,23 @@ def run(
     log=print,
     devices: int = 0,
     shard: tuple[int, int] | None = None,
+    claim_poll: float = 30.0,
+    stale_claim: float = STALE_CLAIM_SECONDS,
 ) -> list[dict]:
-    """Execute the preset's plan (or its share `shard` = (I, N)); returns the markers of the tasks run now."""
+    """Execute the preset's plan (or its share `shard` = (I, N)); returns the markers of the tasks run now.
+    Any number of workers may run one plan at once, started in any order: a task is claimed before it runs and
+    skipped if its marker appeared meanwhile; a task another worker holds is waited for (checked every
+    claim_poll seconds) and taken over if that worker dies (its claim, refreshed while it runs, goes stale)."""
     if preset not in PLANS:
         raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
     if devices < 0:
         raise ValueError(f"devices={devices}: allowed values are 0 (all) or a positive device count")
+    allowed = [d for d in range(1, MINIBATCH_ENVS[preset] + 1) if MINIBATCH_ENVS[preset] % d == 0]
+    if devices and devices not in allowed:
+        raise ValueError(
+            f"--devices {devices}: the {preset} preset's PPO minibatches of {MINIBATCH_ENVS[preset]} environments "
+            f"split evenly over {allowed} devices only"
+        )
     plan = PLANS[preset]
     tasks = tasks_for(plan, runs_dir, results_dir)
     every = [t.name for t in tasks]
@@ -706,12 +726,14 @@ def run(
         os.environ.setdefault(k, v)
     names = {t.name for t in pending}
     done, skipped, markers, t_all = set(), set(), [], time.perf_counter()
+    held: set[str] = set()  # claimed by another worker: waited for (its marker, or its claim taken over)
+    rerun = {t.name for t in pending if is_done(t.name)}  # run again on purpose (--force, a lost run, the figures)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=len(pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
 
     def blocked(t: Task) -> bool:
-        """A dependency another worker holds, or one that cannot run here."""
+        """A dependency that cannot run here."""
         return any(d in skipped for d in t.after)
 
     def ready_to_run(t: Task) -> bool:
@@ -719,11 +741,21 @@ def run(
             return all(is_done(n) for n in every if n != t.name)
         return all(d not in names or d in done for d in t.after)
 
+    def finished_elsewhere(name: str) -> bool:
+        """Another worker ran it since this worker listed its tasks: its marker is there (never with --force)."""
+        if force or name in rerun or not is_done(name):
+            return False
+        done.add(name)
+        held.discard(name)
+        bar.update(1)
+        log(f"  {name}: done by another worker")
+        return True
+
     with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
         running: dict = {}
         while len(done) + len(skipped) < len(pending):
             for t in pending:
-                if t.name in done or t.name in skipped or t.name in running:
+                if t.name in done or t.name in skipped or t.name in running or finished_elsewhere(t.name):
                     continue
                 last = t.notebook == "figures" and shard is not None
                 if last and any(o.name not in done and o.name not in skipped for o in pending if o is not t):
@@ -734,14 +766,26 @@ def run(
                     log(f"  {t.name}: not run here ({why}); run `--only {t.name}` once they are")
                     continue
                 if len(running) < jobs and ready_to_run(t):
-                    if not claim(records, t.name):
-                        skipped.add(t.name)
-                        log(f"  {t.name}: claimed by another worker ({records / (t.name + '.claim')}); skipped")
+                    if not claim(records, t.name, stale_claim):
+                        if t.name not in held:
+                            log(f"  {t.name}: claimed by another worker ({records / (t.name + '.claim')}); waiting")
+                        held.add(t.name)
                         continue
+                    if finished_elsewhere(t.name):  # it ended between the marker check and the claim
+                        (records / f"{t.name}.claim").unlink(missing_ok=True)
+                        continue
+                    held.discard(t.name)
                     running[t.name] = pool.submit(execute, t, records, built, Path(cwd), devices)
             if not running:
+                if held:  # only other workers' tasks (or their dependents) are left: look again in a while
+                    time.sleep(claim_poll)
                 continue
-            finished, _ = cf.wait(running.values(), return_when=cf.FIRST_COMPLETED)
+            finished, _ = cf.wait(running.values(), timeout=claim_poll, return_when=cf.FIRST_COMPLETED)
+            for name in running:  # heartbeat: a claim refreshed while its task runs is never taken as stale
+                try:
+                    os.utime(records / f"{name}.claim")
+                except OSError:
+                    pass
             for name, fut in list(running.items()):
                 if fut in finished:
                     try:
@@ -802,4 +846,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

@@ -12,12 +12,13 @@ draws, as a table.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ulee_core import figures, results
+from ulee_core import cli, figures, results
 
 
 def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
@@ -148,4 +149,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

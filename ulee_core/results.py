@@ -8,13 +8,14 @@ One row = one episode of one evaluation lifetime.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from ulee_core import io, protocols, registry
+from ulee_core import cli, io, protocols, registry
 
 METHODS = tuple(registry.RESULT_METHODS)  # method ids in results: the random policy and each source method
 PROTOCOLS = tuple(protocols.PROTOCOLS)
@@ -194,8 +195,14 @@ def read(path) -> pd.DataFrame:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no results file {path}")
-    df = validate(pd.read_parquet(path), str(path))
-    meta = io.read_parquet_metadata(path)
+    try:
+        raw, meta = pd.read_parquet(path), io.read_parquet_metadata(path)
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a truncated or corrupt file
+        raise SchemaError(
+            f"{path}: not a readable parquet file ({type(e).__name__}: {e}); it is truncated or "
+            "corrupt: run its evaluation again"
+        ) from e
+    df = validate(raw, str(path))
     missing = [k for k in REQUIRED_METADATA if k not in meta]
     if missing:
         raise SchemaError(f"{path}: missing metadata {missing}")
@@ -279,4 +286,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

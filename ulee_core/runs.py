@@ -5,20 +5,24 @@ Run directory layout:
     config.json       the resolved TrainConfig
     metrics.parquet   one row per batch
     checkpoints/      orbax checkpoints of the method's state: the last two batches, plus every keep_every-th
+    checkpoints.sha256.json   a digest of each checkpoint's files, checked before it is restored
+    corrupt-checkpoints/      checkpoints that failed that check or their restore, set aside
     done.json         written when the budget is spent
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
+import time
 from pathlib import Path
 
 import jax
 import orbax.checkpoint as ocp
 
-from ulee_core import benchmarks, registry
+from ulee_core import benchmarks, io, registry
 from ulee_core import config as config_lib
 from ulee_core import envs as envs_lib
 from ulee_core.config import TrainConfig
@@ -41,6 +45,75 @@ def manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
     )
 
 
+DIGESTS = "checkpoints.sha256.json"  # {batch: sha256 of its checkpoint's files}, beside checkpoints/
+SET_ASIDE = "corrupt-checkpoints"  # where a checkpoint that failed its check is moved (kept for inspection)
+
+
+class CorruptCheckpointError(ValueError):
+    """A checkpoint that fails its integrity check or its restore."""
+
+
+def checkpoint_digest(out, step: int) -> str:
+    """sha256 over the relative paths and bytes of every file of checkpoint `step` (sorted)."""
+    root = Path(out) / "checkpoints" / str(step)
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(root)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _digests(out) -> dict:
+    path = Path(out) / DIGESTS
+    return read_json(path) if path.exists() else {}
+
+
+def record_digest(out, step: int) -> None:
+    """Write checkpoint `step`'s digest (after it is saved), forgetting checkpoints orbax has since removed."""
+    out = Path(out)
+    kept = {d.name for d in (out / "checkpoints").iterdir() if d.is_dir()}
+    digests = {k: v for k, v in _digests(out).items() if k in kept}
+    digests[str(step)] = checkpoint_digest(out, step)
+    io.write_json(digests, out / DIGESTS)
+
+
+def restore(mngr: ocp.CheckpointManager, out, step: int, target):
+    """Checkpoint `step` onto `target`, after its digest check (checkpoints written before digests existed are
+    only restored). Raises CorruptCheckpointError naming it if either fails."""
+    where = Path(out) / "checkpoints" / str(step)
+    want = _digests(out).get(str(step))
+    if want is not None and checkpoint_digest(out, step) != want:
+        raise CorruptCheckpointError(f"checkpoint {where}: its files differ from the digest written with it")
+    try:
+        return mngr.restore(step, args=ocp.args.StandardRestore(target))
+    except Exception as e:  # noqa: BLE001 - orbax raises many types for missing or truncated files
+        raise CorruptCheckpointError(f"checkpoint {where} does not restore ({type(e).__name__})") from e
+
+
+def restore_newest_good(out, target, keep_every: int = 0, log=print, set_aside: bool = True):
+    """(manager, batch, state) of the newest checkpoint that passes restore(); each one that fails is named,
+    moved to <out>/corrupt-checkpoints/ (set_aside: so that training can write that batch again) and skipped.
+    (manager, None, None) when the run has no checkpoint; an error when it has some but none is intact."""
+    out = Path(out)
+    mngr = manager(out, keep_every)
+    failed = []
+    for step in sorted(mngr.all_steps(), reverse=True):
+        try:
+            return mngr, step, restore(mngr, out, step, target)
+        except CorruptCheckpointError as e:
+            failed.append(step)
+            log(f"{e}: skipped" + (f", moved to {out / SET_ASIDE}" if set_aside else ""))
+            if set_aside:
+                (out / SET_ASIDE).mkdir(exist_ok=True)
+                os.replace(out / "checkpoints" / str(step), out / SET_ASIDE / f"{step}-{time.time_ns()}")
+                mngr = manager(out, keep_every)  # it lists the steps it found when created
+    if failed:
+        raise CorruptCheckpointError(f"no intact checkpoint in {out / 'checkpoints'} (failed: {failed})")
+    return mngr, None, None
+
+
 def checkpoint_steps(out) -> list[int]:
     """Batches with a kept checkpoint in a run directory, ascending."""
     return sorted(manager(Path(out)).all_steps())
@@ -50,7 +123,17 @@ def load_config(out: str | os.PathLike) -> TrainConfig:
     out = Path(out)
     if not (out / "config.json").exists():
         raise FileNotFoundError(f"{out} is not a training run directory (no config.json)")
-    return config_lib.from_dict(json.loads((out / "config.json").read_text()))
+    return config_lib.from_dict(read_json(out / "config.json"))
+
+
+def read_json(path: Path) -> dict:
+    """A run directory's JSON file; a truncated or corrupt one is a ValueError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"{path}: not valid JSON ({e.msg} at line {e.lineno}); the file is truncated or corrupt"
+        ) from e
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,8 +162,8 @@ def on_one_device(abstract, device=None):
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one), abstract)
 
 
-def load_state(out: str | os.PathLike, step: int | None = None) -> Checkpoint:
-    """The latest checkpoint (or batch `step`) of a run directory."""
+def load_state(out: str | os.PathLike, step: int | None = None, log=print) -> Checkpoint:
+    """The latest intact checkpoint (or batch `step`, which must be intact) of a run directory."""
     out = Path(out)
     cfg = load_config(out)
     train_bench, eval_bench = load_splits(cfg)
@@ -88,11 +171,13 @@ def load_state(out: str | os.PathLike, step: int | None = None) -> Checkpoint:
     steps = sorted(mngr.all_steps())
     if not steps:
         raise FileNotFoundError(f"no checkpoint in {out / 'checkpoints'}")
-    step = steps[-1] if step is None else step
-    if step not in steps:
+    if step is not None and step not in steps:
         raise ValueError(f"no checkpoint for batch {step} in {out}; allowed values: {steps}")
     target = on_one_device(abstract_state(cfg, train_bench, eval_bench))
-    state = mngr.restore(step, args=ocp.args.StandardRestore(target))
+    if step is None:  # the newest intact one (read-only: a corrupt one is named and left where it is)
+        _, step, state = restore_newest_good(out, target, set_aside=False, log=log)
+    else:
+        state = restore(mngr, out, step, target)
     return Checkpoint(config=cfg, state=state, step=step)
 
 

@@ -19,7 +19,7 @@ import sys
 
 # JAX-free at import: the distributed runtime and the CPU device count must be set before any module that
 # starts JAX's backends (xminigrid does at import) is loaded
-from ulee_core import registry
+from ulee_core import cli, registry
 
 
 def parse(argv=None):
@@ -122,4 +122,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

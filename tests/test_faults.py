@@ -1,0 +1,314 @@
+"""Faults, with real files and real processes: corrupt checkpoints are named and skipped, a lost history is
+refused, racing pipeline workers run each task once, failed writes leave nothing and say one line, and every
+command line turns expected failures into `error: <what>: <why>` with exit status 2."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ulee_core import cli, driver, io, pipeline
+from ulee_core import config as C
+from ulee_core import results as RS
+from ulee_core import runs as run_dirs
+
+ROOT = Path(__file__).resolve().parent.parent
+TWO = C.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2)  # checkpoints of batches 1 and 2
+THREE = C.preset("rl2", "tiny", seed=3)  # the same run continued to 3 batches
+
+
+def _cli(module: str, *args, env=None, timeout=600, file_limit_kb: int = 0):
+    """A command line in a real process (file_limit_kb: under `ulimit -f`, SIGXFSZ ignored so that a write
+    past the limit fails as a full disk would); returns (exit status, stderr lines other than JAX's notices)."""
+    cmd = [sys.executable, "-m", f"ulee_core.{module}", *map(str, args)]
+    if file_limit_kb:
+        cmd = ["bash", "-c", f'ulimit -f {file_limit_kb}; trap "" XFSZ; exec "$@"', "limited", *cmd]
+    r = subprocess.run(
+        cmd, cwd=ROOT, env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=timeout
+    )
+    lines = [x for x in r.stderr.splitlines() if x.strip() and not x.startswith(("WARNING:", "I0000", "W0000"))]
+    return r.returncode, lines
+
+
+def _one_error_line(rc, lines, *fragments):
+    assert rc == 2, lines
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+
+
+@pytest.fixture(scope="module")
+def two_batches(tmp_path_factory):
+    """A finished 2-batch tiny run (checkpoints 1 and 2 with their digests) and the reference 3-batch run."""
+    base = tmp_path_factory.mktemp("runs")
+    driver.train(TWO, base / "two", progress=False, log=lambda *_: None)
+    ref = driver.train(THREE, base / "three", progress=False, log=lambda *_: None)
+    return base / "two", ref.drop(columns="chunk_seconds")
+
+
+def _copy(src: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    return out
+
+
+def _largest_file(ckpt: Path) -> Path:
+    return max((p for p in ckpt.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def _truncate(ckpt):
+    f = _largest_file(ckpt)
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def _delete(ckpt):
+    _largest_file(ckpt).unlink()
+
+
+def _flip(ckpt):  # same size, one byte changed: restores "fine" without the digest
+    f = _largest_file(ckpt)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+
+
+# ---- checkpoints ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("damage", [_truncate, _delete, _flip], ids=["truncated", "deleted", "flipped"])
+def test_a_corrupt_latest_checkpoint_is_named_and_skipped_and_the_run_resumes_from_the_one_before(
+    two_batches, tmp_path, damage
+):
+    src, reference = two_batches
+    out = _copy(src, tmp_path)
+    digests = json.loads((out / run_dirs.DIGESTS).read_text())
+    assert sorted(digests) == ["1", "2"] and digests["2"] == run_dirs.checkpoint_digest(out, 2)
+    damage(out / "checkpoints" / "2")
+    said: list = []
+    metrics = driver.train(THREE, out, progress=False, log=said.append)  # continue to 3 batches
+    assert any(f"checkpoint {out / 'checkpoints' / '2'}" in s and "skipped" in s for s in said), said
+    assert any("resuming" in s and "from batch 1/3" in s for s in said), said
+    pd.testing.assert_frame_equal(metrics.drop(columns="chunk_seconds"), reference)  # as if nothing happened
+    assert len(list((out / run_dirs.SET_ASIDE).iterdir())) == 1  # kept for inspection, out of orbax's way
+    assert run_dirs.checkpoint_steps(out) == [2, 3]
+
+
+def test_evaluation_reads_the_newest_intact_checkpoint_and_refuses_a_corrupt_one_asked_by_step(two_batches, tmp_path):
+    src, _ = two_batches
+    out = _copy(src, tmp_path)
+    _flip(out / "checkpoints" / "2")
+    said: list = []
+    assert run_dirs.load_state(out, log=said.append).step == 1 and "skipped" in said[0]
+    assert (out / "checkpoints" / "2").exists()  # evaluation only reads: nothing moved
+    with pytest.raises(run_dirs.CorruptCheckpointError, match="differ from the digest"):
+        run_dirs.load_state(out, step=2)
+    _truncate(out / "checkpoints" / "1")
+    with pytest.raises(run_dirs.CorruptCheckpointError, match=r"no intact checkpoint .*failed: \[2, 1\]"):
+        run_dirs.load_state(out, log=lambda *_: None)
+
+
+def test_a_lost_or_shortened_history_is_refused_not_marked_done(two_batches, tmp_path):
+    src, _ = two_batches
+    out = _copy(src, tmp_path)
+    short = pd.read_parquet(out / "metrics.parquet").iloc[:1]
+    (out / "metrics.parquet").unlink()
+    rc, lines = _cli("train", "--method", "rl2", "--preset", "tiny", "--seed", 3, "--out", out, "--no-progress")
+    _one_error_line(rc, lines, str(out / "metrics.parquet"), "missing", "batch 2")
+    assert not (out / "done.json").exists() or json.loads((out / "done.json").read_text())["batches"] == 2
+    io.write_parquet(short, out / "metrics.parquet")  # only batch 1 of 2
+    with pytest.raises(ValueError, match=r"holds 1 of the 2 batches .*missing \[2\]"):
+        driver.train(THREE, out, progress=False, log=lambda *_: None)
+    (out / "metrics.parquet").write_bytes(b"PAR1 truncated")
+    with pytest.raises(ValueError, match="metrics.parquet: not a readable parquet file"):
+        driver.train(THREE, out, progress=False, log=lambda *_: None)
+
+
+def test_a_truncated_config_or_an_out_that_is_a_file_is_one_line(two_batches, tmp_path):
+    src, _ = two_batches
+    out = _copy(src, tmp_path)
+    text = (out / "config.json").read_text()
+    (out / "config.json").write_text(text[: len(text) // 2])
+    rc, lines = _cli("evaluate", "exploration", "--checkpoint", out, "--out", tmp_path / "x.parquet")
+    _one_error_line(rc, lines, str(out / "config.json"), "not valid JSON")
+    rc, lines = _cli("train", "--method", "rl2", "--preset", "tiny", "--out", out / "config.json")
+    _one_error_line(rc, lines, "is a file, not a run directory")
+
+
+# ---- evaluation and results -----------------------------------------------------------------------------------
+
+
+def test_evaluate_names_a_missing_step_a_missing_run_and_an_unwritable_out(two_batches, tmp_path):
+    src, _ = two_batches
+    rc, lines = _cli("evaluate", "exploration", "--checkpoint", src, "--step", 7, "--out", tmp_path / "x.parquet")
+    _one_error_line(rc, lines, "no checkpoint for batch 7", "allowed values: [1, 2]")
+    rc, lines = _cli("evaluate", "exploration", "--checkpoint", tmp_path / "nowhere", "--out", tmp_path / "x.parquet")
+    _one_error_line(rc, lines, "is not a training run directory")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        args = ("exploration", "--policy", "random", "--preset", "tiny", "--benchmark", "4rooms-small", "--no-progress")
+        rc, lines = _cli("evaluate", *args, "--runs", 2, "--episodes", 1, "--out", locked / "r.parquet")
+        if os.geteuid() != 0:  # root writes anywhere: the read-only case needs an ordinary user
+            _one_error_line(rc, lines, str(locked / "r.parquet"), "cannot write")
+        rc, lines = _cli("evaluate", *args, "--runs", 2, "--episodes", 1, "--out", tmp_path)  # a folder
+        _one_error_line(rc, lines, f"--out {tmp_path}: is a folder")
+    finally:
+        locked.chmod(0o700)
+    assert not list(tmp_path.glob(".*.tmp"))  # nothing half-written
+
+
+def test_a_truncated_results_file_is_one_line_naming_it(tmp_path):
+    ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
+    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
+    path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    path.write_bytes(path.read_bytes()[:100])
+    rc, lines = _cli("report", "--results", tmp_path)
+    _one_error_line(rc, lines, str(path), "not a readable parquet file")
+
+
+def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path):
+    """A file-size limit (as a full disk) while the figures are written."""
+    ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
+    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
+    RS.write(df, tmp_path / "results" / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    assert _cli("figures", "--results", tmp_path / "results", "--out", tmp_path / "warm")[0] == 0  # font cache
+    out = tmp_path / "figs"
+    rc, lines = _cli("figures", "--results", tmp_path / "results", "--out", out, file_limit_kb=10)
+    _one_error_line(rc, lines, str(out / "fig2_exploration.png"), "cannot write", "File too large")
+    assert not out.exists() or not any(out.iterdir())  # nothing half-written
+
+
+def test_files_get_the_umask_mode_and_debug_keeps_the_traceback(tmp_path):
+    umask = os.umask(0o022)
+    os.umask(umask)
+    path = io.write_json({"a": 1}, tmp_path / "x.json")
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask == io.FILE_MODE  # not mkstemp's 0600
+    rc, lines = _cli("figures", "--results", tmp_path / "nowhere", "--debug")
+    assert rc == 1 and lines[0].startswith("Traceback") and "NoResultsError" in lines[-1]
+
+
+# ---- configuration ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["4.7", "1e400", "inf", "nan", "four"])
+def test_an_integer_field_refuses_a_non_integer_or_non_finite_value(value):
+    with pytest.raises(ValueError, match=rf"field 'num_envs' expects an integer, got '{value}'"):
+        C.preset("rl2", "tiny", num_envs=value)
+
+
+def test_integer_fields_written_as_numbers_still_parse():
+    assert C.preset("rl2", "tiny", num_envs="8").num_envs == 8
+    assert C.preset("rl2", "tiny", total_steps="1e6").total_steps == 1_000_000
+    assert C.preset("rl2", "tiny", total_steps=2048.0).total_steps == 2048
+    with pytest.raises(ValueError, match="expects an integer, got '4.5'"):
+        C.preset("rl2", "tiny", num_envs=4.5)
+    with pytest.raises(ValueError, match="'ppo.lr'|field 'lr' expects a finite number"):
+        C.preset("rl2", "tiny", **{"ppo.lr": "inf"})
+
+
+def test_train_and_pipeline_refuse_bad_values_in_one_line():
+    rc, lines = _cli("train", "--method", "rl2", "--preset", "tiny", "--out", "unused", "--set", "num_envs=4.7")
+    _one_error_line(rc, lines, "field 'num_envs' expects an integer, got '4.7'")
+    rc, lines = _cli("pipeline", "--preset", "cpu", "--devices", 3, "--dry-run")
+    _one_error_line(rc, lines, "--devices 3", "[1, 2, 4, 8, 16]")
+
+
+def test_the_pipelines_device_rule_is_the_configs():
+    for preset, envs in pipeline.MINIBATCH_ENVS.items():
+        per_minibatch = set()
+        for method in ("rl2", "ulee", "diayn", "ppo", "rnd", "finetune_meta", "finetune_diayn"):
+            cfg = C.preset(method, preset, **({"init_from": "a-run"} if method.startswith("finetune") else {}))
+            per_minibatch.add(cfg.batch_envs // cfg.ppo.num_minibatches)
+        assert np.gcd.reduce(sorted(per_minibatch)) == envs, (preset, per_minibatch)
+
+
+# ---- racing pipeline workers (real processes) ----------------------------------------------------------------
+
+WORKER = textwrap.dedent(
+    """
+    import json, os, sys, time
+    from pathlib import Path
+    from ulee_core import io, pipeline
+
+    cwd, who, only, seconds = Path(sys.argv[1]), sys.argv[2], sys.argv[3].split(","), json.loads(sys.argv[4])
+
+    def execute(task, records, built, cwd_, devices=0):  # a notebook that takes a while
+        with open(cwd / "ran.log", "a") as f:
+            f.write(f"{who} {task.name}\\n")
+        time.sleep(seconds.get(task.name, 0.1))
+        marker = dict(task=task.name, seconds=0.0)
+        io.write_json(marker, records / f"{task.name}.done.json")
+        return marker
+
+    pipeline.execute = execute
+    pipeline.build_notebook = lambda stem, out: None
+    pipeline.run("tiny", cwd=cwd, only=only, log=lambda *a: print(*a, flush=True), claim_poll=0.2)
+    """
+)
+
+
+def _worker(cwd: Path, who: str, only: list[str], seconds: dict) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", WORKER, str(cwd), who, ",".join(only), json.dumps(seconds)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _ran(cwd: Path) -> list[tuple[str, str]]:
+    return [tuple(line.split()) for line in (cwd / "ran.log").read_text().splitlines()]
+
+
+def _wait_for(cond, timeout=120.0):
+    t0 = time.time()
+    while not cond():
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+
+
+def test_a_task_runs_once_however_the_workers_are_started(tmp_path):
+    t, u = "pretrain-ulee-f_counts-seed0", "evaluate-random-seed0"  # u comes first in the plan
+    a = _worker(tmp_path, "A", [t], {t: 2.0})
+    _wait_for(lambda: (tmp_path / "ran.log").exists())
+    b = _worker(tmp_path, "B", [u, t], {u: 4.0})  # lists t while A runs it, reaches it after A has finished
+    out_a, out_b = a.communicate(timeout=120)[0], b.communicate(timeout=120)[0]
+    assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
+    assert sorted(_ran(tmp_path)) == [("A", t), ("B", u)], _ran(tmp_path)
+    assert f"{t}: done by another worker" in out_b
+
+
+def test_a_dead_workers_task_is_taken_over_before_the_other_worker_exits(tmp_path):
+    t, after = "pretrain-ulee-f_counts-seed0", "evaluate-ulee-f_counts-seed0"
+    a = _worker(tmp_path, "A", [t], {t: 60.0})
+    _wait_for(lambda: (tmp_path / "ran.log").exists())
+    b = _worker(tmp_path, "B", [t, after], {})  # t is A's: B waits for it
+    time.sleep(1.0)
+    assert b.poll() is None
+    a.send_signal(signal.SIGKILL)  # A dies mid-task, its claim left behind
+    a.wait()
+    out_b = b.communicate(timeout=120)[0]
+    assert b.returncode == 0, out_b
+    assert _ran(tmp_path) == [("A", t), ("B", t), ("B", after)], _ran(tmp_path)
+    assert "claimed by another worker" in out_b
+    records = tmp_path / "results" / "records" / "tiny"
+    assert (records / f"{t}.done.json").exists() and not list(records.glob("*.claim"))
+
+
+def test_cli_describes_an_os_error_by_its_file():
+    def boom(argv):
+        raise FileNotFoundError(2, "No such file or directory", "/x/y.parquet")
+
+    assert cli.describe(FileNotFoundError(2, "No such file or directory", "/x/y.parquet")).startswith("/x/y.parquet")
+    assert cli.run(boom, []) == 2

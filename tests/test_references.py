@@ -1,0 +1,232 @@
+"""Independent references for arithmetic that mutation testing (bench/mutation.py) found unguarded: GAE as the
+learner calls it, over episodes longer than one step; advantage normalisation with a non-zero mean; the
+report's mean columns; and the data each figure plots, seed by seed, against plain loops."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from flax import struct
+from xminigrid.types import TimeStep
+
+from ulee_core import envs, figures, ppo, report
+from ulee_core import networks as N
+from ulee_core import results as RS
+from ulee_core import rollout as R
+
+# ---- GAE through learner.run_updates ------------------------------------------------------------------------
+
+
+class _CountState(struct.PyTreeNode):
+    t: jax.Array
+
+
+class ThreeStepEnv:
+    """Episodes of 3 steps; reward 0.1 * (step + 1) + 0.5 if the action is 2: returns and dones vary."""
+
+    def _ts(self, t, reward, last):
+        obs = jnp.zeros((5, 5, 2), jnp.uint8).at[:, :, 0].set((3 + t).astype(jnp.uint8))
+        return TimeStep(
+            state=_CountState(t=t),
+            step_type=jnp.where(last, 2, 0).astype(jnp.uint8),
+            reward=reward,
+            discount=jnp.asarray(1.0),
+            observation=obs,
+        )
+
+    def reset(self, ruleset, key):
+        ts = self._ts(jnp.asarray(0), jnp.asarray(0.0), False)
+        return envs.EnvState(timestep=ts, initial=ts)
+
+    def step(self, ruleset, state, action, goal=None):
+        t = state.timestep.state.t
+        reward = 0.1 * (t + 1) + 0.5 * (action == 2)
+        last = t == 2
+        return state.replace(timestep=self._ts(jnp.where(last, 0, t + 1), reward.astype(jnp.float32), last))
+
+
+def _numpy_gae(r, v, d, last, gamma, lam):
+    """The paper's GAE, one environment and step at a time (T, B)."""
+    T, B = r.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        a_next, v_next = 0.0, last[b]
+        for t in reversed(range(T)):
+            nonterminal = 0.0 if d[t, b] else 1.0
+            delta = r[t, b] + gamma * v_next * nonterminal - v[t, b]
+            a_next = delta + gamma * lam * nonterminal * a_next
+            adv[t, b] = a_next
+            v_next = v[t, b]
+    return adv
+
+
+@pytest.mark.parametrize("method", ["ppo", "rl2"])  # episodic memory (GAE cut at episode ends) / lifetime memory
+def test_run_updates_gae_matches_a_numpy_loop_over_multi_step_episodes(method, monkeypatch):
+    from ulee_core import config as C
+    from ulee_core import learner
+
+    gamma, lam = 0.8, 0.5  # distinct and far from 1: an argument swap or a lost discount changes every value
+    over = {"ppo.gamma": gamma, "ppo.gae_lambda": lam}
+    cfg = C.preset(method, "tiny", steps_per_update=16, lifetime=32, **over)
+    env, n = ThreeStepEnv(), 4
+    pol = learner.policy_of(cfg)
+    ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
+    carry = learner.LifetimeCarry(
+        rulesets=None,
+        env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(1), n)),
+        agent=R.init_agent(cfg.network, n),
+        window=R.empty_window(cfg.network, n),
+    )
+    seen = []
+    real_update, real_boot = ppo.update, R.bootstrap_value
+
+    def boot(*a, **k):  # the values inside the compiled scan reach the test through debug callbacks
+        v = real_boot(*a, **k)
+        jax.debug.callback(lambda x: seen.append({"last": np.asarray(x)}), v, ordered=True)
+        return v
+
+    def update(policy, state, tr, window, advantages, targets, pcfg, key):
+        record = lambda r, d, val, a, t: seen[-1].update(r=r, done=d, value=val, adv=a, tgt=t)
+        jax.debug.callback(record, tr.reward, tr.done, tr.value, advantages, targets, ordered=True)
+        return real_update(policy, state, tr, window, advantages, targets, pcfg, key)
+
+    monkeypatch.setattr(ppo, "update", update)
+    monkeypatch.setattr(R, "bootstrap_value", boot)
+    out = learner.run_updates(learner.learner_of(cfg), ts, carry, jax.random.key(2), 2, env)
+    jax.block_until_ready(out.state)
+    jax.effects_barrier()
+    assert len(seen) == 2
+    episodic = learner.learner_of(cfg).episodic[0]
+    assert episodic == (method == "ppo")
+    for s in seen:
+        r, v = np.asarray(s["r"]), np.asarray(s["value"])[..., 0]
+        done = np.asarray(s["done"])
+        d = done if episodic else np.zeros_like(done)
+        assert done.any() and not done.all()  # episodes of 3 steps inside 16-step windows
+        ref = _numpy_gae(r, v, d, s["last"][:, 0], gamma, lam)
+        np.testing.assert_allclose(np.asarray(s["adv"]), ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(s["tgt"])[..., 0], ref + v, rtol=1e-5, atol=1e-5)
+
+
+# ---- PPO's advantage normalisation ---------------------------------------------------------------------------
+
+
+def test_ppo_loss_normalises_advantages_with_a_nonzero_mean():
+    cfg = ppo.PPOConfig(ent_coef=0.0, clip_eps=0.2)
+    p = np.array([[0.4, 0.6], [0.5, 0.5], [0.9, 0.1], [0.3, 0.7]])
+    logits = jnp.log(jnp.asarray(np.concatenate([p, np.full((4, 4), 1e-12)], axis=1), jnp.float32))
+    actions = jnp.array([1, 0, 0, 1])
+    old = np.array([0.5, 0.25, 0.9, 0.7])  # ratios 1.2, 2.0, 1.0, 1.0
+    adv = np.array([3.0, 1.0, 2.0, 6.0])  # mean 3, not already normalised
+    values = targets = jnp.zeros((4, 1))
+    info = ppo.ppo_loss(logits, values, actions, jnp.log(jnp.asarray(old)), values, jnp.asarray(adv), targets, cfg)
+    ratio = np.array([0.6, 0.5, 0.9, 0.7]) / old
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)  # by hand: [0, -1.069, -0.535, 1.604]
+    expect = -np.mean(np.minimum(ratio * a, np.clip(ratio, 0.8, 1.2) * a))
+    assert float(info.actor) == pytest.approx(expect, abs=1e-5)
+    assert abs(expect - (-np.mean(np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv)))) > 0.5  # it matters
+
+
+# ---- the report's tables and the figures' plotted data ------------------------------------------------------
+
+
+def _results(seeds=(0, 1, 2), methods=("random", "ulee"), protocol="exploration", steps=(0,), E=20, N=7):
+    frames = []
+    for seed in seeds:
+        for m in methods:
+            for st in steps if m != "random" else (0,):
+                rng = np.random.default_rng([seed, len(m), st])
+                success = rng.random((N, E)) < (0.1 if m == "random" else 0.25)
+                ret = np.where(success, rng.uniform(0.2, 1.0, (N, E)), 0.0)
+                ep = dict(returns=ret, success=success, lengths=np.where(success, 9, 16))
+                frames.append(
+                    RS.frame(
+                        ep,
+                        method=m,
+                        ablation="adversarial+bounded" if m == "ulee" else "",
+                        benchmark="" if m == "random" else "4rooms-small",
+                        goal_mapping="" if m == "random" else "f_counts",
+                        seed=seed,
+                        preset="tiny",
+                        train_steps=st,
+                        protocol=protocol,
+                        eval_benchmark="4rooms-small",
+                    )
+                )
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_report_mean_columns_are_the_mean_of_every_seed_column():
+    ex = report.exploration_table(_results(), "4rooms-small", episode=20)
+    ad = report.adaptation_table(_results(protocol="adaptation", E=30), "4rooms-small")
+    for table in (ex, ad):
+        seeds = [c for c in table.columns if isinstance(c, (int, np.integer))]
+        assert seeds == [0, 1, 2]
+        np.testing.assert_allclose(table["mean"], table[seeds].to_numpy().mean(axis=1))
+        np.testing.assert_allclose(table["std"], table[seeds].to_numpy().std(axis=1, ddof=1))
+    df = _results()
+    for seed in (0, 1, 2):  # each seed column by a plain loop: % of environments with any success by episode 20
+        g = df[(df.method == "ulee") & (df.seed == seed)]
+        m = RS.episodes_matrix(g, "success")
+        assert ex.loc["ULEE", seed] == pytest.approx(100 * np.mean([row[:20].any() for row in m]))
+
+
+def test_the_plotted_exploration_and_adaptation_data_hold_every_seed():
+    d = figures.select(_results(), "fig2_exploration")
+    curves = figures.exploration_curves(d)
+    assert sorted(set(zip(curves.label, curves.seed))) == [(lab, s) for lab in ("Random", "ULEE") for s in (0, 1, 2)]
+    for (method, seed), g in _results().groupby(["method", "seed"]):
+        m = RS.episodes_matrix(g, "success")
+        lab = figures.label(method, g.goal_mapping.iloc[0], g.ablation.iloc[0])
+        got = curves[(curves.label == lab) & (curves.seed == seed)].sort_values("episode").reached.to_numpy()
+        expect = [np.mean([row[: j + 1].any() for row in m]) for j in range(m.shape[1])]
+        np.testing.assert_allclose(got, expect)
+    ad = figures.select(_results(protocol="adaptation", E=30), "fig3a_adaptation")
+    per = figures.adaptation_curves(ad)
+    for (lab, seed), g in ad.groupby(["label", "seed"]):
+        m = RS.episodes_matrix(g)
+        got = per[(per.label == lab) & (per.seed == seed)].sort_values("episode")["return"].to_numpy()
+        np.testing.assert_allclose(got, m.mean(axis=0))
+    pc = figures.percentile_curves(ad)
+    for (lab, seed), g in ad.groupby(["label", "seed"]):
+        last = RS.episodes_matrix(g)[:, -10:].mean(axis=1)
+        got = pc[(pc.label == lab) & (pc.seed == seed)].sort_values("percentile").ret.to_numpy()
+        np.testing.assert_allclose(got, [np.percentile(last, q) for q in range(0, 101, 5)])
+
+
+def test_the_plotted_training_curves_hold_every_seed_and_checkpoint():
+    df = _results(methods=("ulee",), protocol="pretrain", steps=(0, 256, 512), E=25)
+    d = figures.select(df, "fig3c_pretraining")
+    for q in (None, 40):
+        tc = figures.training_curves(d, "pretrain", q)
+        assert sorted(set(zip(tc.seed, tc.train_steps))) == [(s, st) for s in (0, 1, 2) for st in (0, 256, 512)]
+        for (seed, st), g in df.groupby(["seed", "train_steps"]):
+            last5 = RS.episodes_matrix(g)[:, -5:].mean(axis=1)
+            expect = last5.mean() if q is None else np.quantile(last5, q / 100)
+            got = tc[(tc.seed == seed) & (tc.train_steps == st)].value.item()
+            assert got == pytest.approx(expect)
+
+
+def test_a_non_curve_figure_draws_each_runs_latest_checkpoint_only():
+    df = _results(steps=(256, 512))
+    d = figures.select(df, "fig2_exploration")
+    assert set(d[d.method == "ulee"].train_steps) == {512} and set(d[d.method == "random"].train_steps) == {0}
+    pt = figures.select(_results(methods=("ulee",), protocol="pretrain", steps=(256, 512), E=25), "fig3c_pretraining")
+    assert set(pt.train_steps) == {256, 512}  # a curve keeps every checkpoint
+
+
+def test_results_helpers_against_plain_loops():
+    rng = np.random.default_rng(5)
+    success = rng.random((6, 9)) < 0.3
+    np.testing.assert_allclose(
+        RS.reached_curve(success), [np.mean([r[: j + 1].any() for r in success]) for j in range(9)]
+    )
+    ret = rng.random((6, 9))
+    np.testing.assert_allclose(RS.last_k_mean(ret, 4), [r[-4:].mean() for r in ret])
+    with pytest.raises(ValueError, match=r"k=10 must lie in \[1, 9\]"):
+        RS.last_k_mean(ret, 10)
+    df = _results(seeds=(0,), methods=("ulee",), protocol="adaptation", E=30, N=3)
+    per = RS.per_env_last_k(df, 10, ["seed"])
+    m = RS.episodes_matrix(df)
+    np.testing.assert_allclose(per.sort_values("env_index")["return"], m[:, -10:].mean(axis=1))

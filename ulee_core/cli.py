@@ -1,0 +1,48 @@
+"""How every command line of the project fails: an expected failure (bad input, a missing, truncated or corrupt
+file, a full disk, a refused configuration) is printed as one line `error: <what>: <why>` with exit status 2;
+the traceback is kept for `--debug` (any position on the command line) or the environment variable ULEE_DEBUG=1.
+
+    if __name__ == "__main__":
+        sys.exit(cli.run(main))
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+class UserError(Exception):
+    """An expected failure a person can act on; its message names the file or field and the cause."""
+
+
+# what a person can cause and mend; anything else is a bug and keeps its traceback. ValueError covers the
+# configuration checks and JSON decoding, OSError every file-system failure, FloatingPointError a diverged run.
+EXPECTED = (UserError, ValueError, OSError, FloatingPointError, KeyError)
+DEBUG_FLAG = "--debug"
+
+
+def describe(e: BaseException) -> str:
+    """One line: an OSError as '<file>: <cause>', anything else as its message's first line."""
+    if isinstance(e, OSError) and e.filename is not None and not isinstance(e, UserError):
+        return f"{e.filename}: {e.strerror or e}"
+    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[0] if lines else type(e).__name__
+
+
+def run(main, argv=None) -> int:
+    """Call main(argv) (argv: sys.argv[1:] by default, without --debug); expected failures -> one line, exit 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = DEBUG_FLAG in argv or os.environ.get("ULEE_DEBUG", "") not in ("", "0")
+    argv = [a for a in argv if a != DEBUG_FLAG]
+    try:
+        return main(argv) or 0
+    except EXPECTED as e:
+        if debug:
+            raise
+        print(f"error: {describe(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
