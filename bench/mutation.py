@@ -116,6 +116,7 @@ SWAP_CMP = {
     ast.Is: ast.IsNot,
     ast.IsNot: ast.Is,
 }
+COMMUTATIVE = {"minimum", "maximum", "min", "max", "add", "multiply", "logical_and", "logical_or", "isclose"}
 SWAP_NAME = {
     "mean": "sum",
     "sum": "mean",
@@ -164,7 +165,9 @@ def mutations(node: ast.AST):
     elif isinstance(node, ast.Attribute) and node.attr in SWAP_NAME:
         out.append(("reduction", ast.Attribute(node.value, SWAP_NAME[node.attr], node.ctx)))
     elif isinstance(node, ast.Call):
-        for i in range(len(node.args) - 1):
+        name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+        commutative = name in COMMUTATIVE  # swapping their arguments changes nothing: no mutant
+        for i in range(len(node.args) - 1 if not commutative else 0):
             a, b = node.args[i], node.args[i + 1]
             if not isinstance(a, ast.Starred) and not isinstance(b, ast.Starred) and ast.dump(a) != ast.dump(b):
                 args = list(node.args)

@@ -25,6 +25,9 @@ def test_goal_mappings_hand_computed():
     counts = goal_mappings.f_counts(grid, jnp.array([1, 1]))
     assert counts.shape == (156,) and int(counts.sum()) == 6
     assert int(counts[2 * 12 + 6]) == 1 and int(counts[3 * 12 + 1]) == 1 and int(counts[0]) == 4
+    assert counts.dtype == jnp.int32
+    seen = goal_mappings.histogram(grid[:, 1:])  # RND's counts of some cells: (0,1),(0,2),(1,1) empty, (1,2)
+    assert seen.dtype == jnp.float32 and seen[0] == 3.0 and seen[3 * 12 + 1] == 1.0 and seen.sum() == 4.0
     full = goal_mappings.f_grid(grid, jnp.array([1, 2]))
     assert full.tolist() == [2, 6, 0, 0, 0, 0, 0, 0, 0, 0, 3, 1, 1, 2]
     assert goal_mappings.goal_dim("f_grid") == 340 and goal_mappings.goal_dim("f_counts") == 156

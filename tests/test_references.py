@@ -230,3 +230,61 @@ def test_results_helpers_against_plain_loops():
     per = RS.per_env_last_k(df, 10, ["seed"])
     m = RS.episodes_matrix(df)
     np.testing.assert_allclose(per.sort_values("env_index")["return"], m[:, -10:].mean(axis=1))
+
+
+def _units(per_seed_rates, n=200, seed=0):
+    """(seed, env_index) x [num, den] of 0/1 outcomes with the given per-seed success rates."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s, (pa, pb) in enumerate(per_seed_rates):
+        a, b = rng.random(n) < pa, rng.random(n) < pb
+        rows += [dict(seed=s, env_index=i, num=float(a[i]), den=float(b[i])) for i in range(n)]
+    return pd.DataFrame(rows).set_index(["seed", "env_index"])
+
+
+def test_the_hierarchical_bootstrap_matches_a_plain_two_level_resampling_loop():
+    units = _units([(0.5, 0.25), (0.6, 0.2), (0.4, 0.25)], n=150)
+    ratio, lo, hi = RS.hierarchical_ratio_ci(units, resamples=4000, seed=1)
+    assert ratio == pytest.approx(units.num.mean() / units.den.mean())
+    rng = np.random.default_rng(7)  # the reference: draw seeds, then each drawn seed's environments, one by one
+    groups = [g.to_numpy() for _, g in units.groupby(level="seed")]
+    ref = []
+    for _ in range(2000):
+        num = den = 0.0
+        for s in rng.integers(0, len(groups), len(groups)):
+            g = groups[s][rng.integers(0, len(groups[s]), len(groups[s]))]
+            num, den = num + g[:, 0].sum(), den + g[:, 1].sum()
+        ref.append(num / den)
+    assert lo == pytest.approx(np.quantile(ref, 0.025), abs=0.06) and hi == pytest.approx(
+        np.quantile(ref, 0.975), abs=0.06
+    )
+
+
+def test_the_hierarchical_interval_widens_with_the_seed_spread_and_the_pooled_one_does_not():
+    alike = _units([(0.5, 0.25)] * 3, n=400)
+    apart = _units([(0.3, 0.25), (0.5, 0.25), (0.7, 0.25)], n=400)
+    for units, wide in ((alike, False), (apart, True)):
+        r, lo, hi = RS.hierarchical_ratio_ci(units, resamples=4000)
+        a, b = units.num.to_numpy(), units.den.to_numpy()
+        pooled = [a[i].mean() / b[i].mean() for i in np.random.default_rng(0).integers(0, len(a), (2000, len(a)))]
+        pooled_width = np.quantile(pooled, 0.975) - np.quantile(pooled, 0.025)
+        assert lo < r < hi
+        assert ((hi - lo) > 1.5 * pooled_width) == wide, (hi - lo, pooled_width)
+
+
+def test_the_lead_figure_plots_each_checkpoint_over_the_same_seeds_random_policy():
+    df = _results(methods=("random", "ulee"), steps=(256, 512))
+    d = figures.select(df, "fig_lead_vs_pretraining")
+    assert set(d[d.method == "ulee"].train_steps) == {256, 512}  # every checkpoint, not the latest only
+    per_seed, pooled = figures.lead_curves(d, episode=20, resamples=500)
+    assert sorted(zip(per_seed.seed, per_seed.train_steps)) == [(s, st) for s in (0, 1, 2) for st in (256, 512)]
+    reached = lambda g: np.mean([row[:20].any() for row in RS.episodes_matrix(g, "success")])
+    for (seed, st), g in df[df.method == "ulee"].groupby(["seed", "train_steps"]):
+        rand = reached(df[(df.method == "random") & (df.seed == seed)])
+        got = per_seed[(per_seed.seed == seed) & (per_seed.train_steps == st)].ratio.item()
+        assert got == pytest.approx(reached(g) / rand)
+    for st, p in pooled.groupby("train_steps"):
+        num = np.mean([reached(df[(df.method == "ulee") & (df.seed == s) & (df.train_steps == st)]) for s in (0, 1, 2)])
+        den = np.mean([reached(df[(df.method == "random") & (df.seed == s)]) for s in (0, 1, 2)])
+        assert p.ratio.item() == pytest.approx(num / den)  # equal environments per seed: the mean of the means
+        assert p.low.item() <= p.ratio.item() <= p.high.item() and p.seeds.item() == 3

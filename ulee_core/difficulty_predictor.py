@@ -55,7 +55,7 @@ class DifficultyPredictor(nn.Module):
         return jax.nn.sigmoid(out[..., 0])
 
 
-def difference(s0_grid: jax.Array, goal_grid: jax.Array, signed: bool = True) -> jax.Array:
+def difference(s0_grid: jax.Array, goal_grid: jax.Array, signed: bool) -> jax.Array:
     """The difference channels s0 - s_g as floats. grids: (..., H, W, 2) uint8.
     signed=False reproduces the authors' uint8 arithmetic, where a negative difference wraps to 256 - |d|."""
     if signed:

@@ -31,6 +31,7 @@ PAPER_HINT = "make reproduce PRESET=paper"
 # colourblind palette, one fixed colour per method label (ulee_core.registry)
 COLORS = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
 FIGURES = (
+    "fig_lead_vs_pretraining",
     "fig2_exploration",
     "fig3a_adaptation",
     "fig3b_percentiles",
@@ -56,6 +57,11 @@ ULEE_VARIANTS = (
 )
 
 
+EVERY_CHECKPOINT = ("fig_lead_vs_pretraining",)  # figures of a one-evaluation protocol that draw every checkpoint
+LEAD_EPISODE = 20  # the lead figure's exploration budget: goals reached by episode 20 (Fig. 2's last point)
+PAPER_LEAD = 2.0  # "more than twice as many goals at the 20-episode mark"
+
+
 @dataclasses.dataclass(frozen=True)
 class Series:
     """One line of a figure (or column of the table): a method as its results files name it."""
@@ -73,6 +79,16 @@ class Series:
 PRETRAINED = (*(Series("ulee", v, "f_counts") for v in ULEE_VARIANTS), Series("diayn", "", "f_counts"))
 NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
     "fig2_exploration": ("exploration", (Series("random"), *PRETRAINED)),
+    # beyond the paper: exploration at every evaluated checkpoint of a pre-training run, over the random policy
+    "fig_lead_vs_pretraining": (
+        "exploration",
+        (
+            Series("random"),
+            Series("ulee", MAIN, "f_counts"),
+            Series("ulee", "adversarial+learning_progress", "f_counts"),
+            Series("diayn", "", "f_counts"),
+        ),
+    ),
     "fig3a_adaptation": ("adaptation", (Series("random"), *PRETRAINED)),
     "fig3b_percentiles": ("adaptation", (Series("random"), *PRETRAINED)),
     "fig3c_pretraining": ("pretrain", PRETRAINED),
@@ -126,7 +142,7 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
             m &= panel.isin(sr.benchmarks).to_numpy()
         keep |= m
     df = df[keep]
-    if not PROTOCOLS[protocol].along_training and len(df):
+    if not PROTOCOLS[protocol].along_training and figure not in EVERY_CHECKPOINT and len(df):
         # a figure of one evaluation per run draws each run's latest evaluated checkpoint, never a mix of two
         run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
         df = df[df.train_steps == df.groupby(run).train_steps.transform("max")]
@@ -286,7 +302,68 @@ def training_curves(d: pd.DataFrame, protocol: str, q: float | None = None) -> p
     return (agg.mean() if q is None else agg.quantile(q / 100)).rename("value").reset_index()
 
 
+def lead_curves(
+    d: pd.DataFrame, episode: int = LEAD_EPISODE, resamples: int = 2000
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The lead figure (beyond the paper), from one benchmark's labelled exploration rows at every checkpoint:
+    (per_seed: label, seed, train_steps, ratio), each checkpoint's fraction of goals reached by `episode` over
+    the random policy's on the same seed's environments; (pooled: label, train_steps, ratio, low, high, seeds),
+    the ratio of the means over every evaluated (seed, environment) with a 95 % hierarchical bootstrap
+    interval (results.hierarchical_ratio_ci: seeds, then environments)."""
+    reached = d[d.episode <= episode].groupby(["label", "seed", "train_steps", "env_index"]).success.any()
+    reached = reached.astype(float)
+    if "Random" not in set(d.label):
+        raise ValueError("the lead over the random policy needs the random policy's exploration results")
+    rand = reached.xs("Random", level="label").droplevel("train_steps")  # (seed, env_index)
+    per_seed, pooled = [], []
+    for (lab, steps), g in reached.drop("Random", level="label").groupby(["label", "train_steps"]):
+        units = pd.DataFrame({"num": g.droplevel(["label", "train_steps"])}).join(rand.rename("den"), how="inner")
+        for seed, u in units.groupby(level="seed"):
+            per_seed.append(dict(label=lab, seed=seed, train_steps=steps, ratio=u.num.mean() / u.den.mean()))
+        r, lo, hi = results.hierarchical_ratio_ci(units, resamples=resamples)
+        seeds = int(units.index.get_level_values("seed").nunique())
+        pooled.append(dict(label=lab, train_steps=steps, ratio=r, low=lo, high=hi, seeds=seeds))
+    return pd.DataFrame(per_seed), pd.DataFrame(pooled)
+
+
 # ---- the figures ------------------------------------------------------------------------------------------------
+
+
+def fig_lead_vs_pretraining(root) -> plt.Figure:
+    """Beyond the paper: ULEE's (and DIAYN's, learning progress's) lead over the random policy as pre-training
+    grows; per seed as faint lines, the pooled ratio with its 95 % hierarchical interval, the paper's 2."""
+    df = select(results.load(root, protocol="exploration"), "fig_lead_vs_pretraining")
+    benches = _panels(df)
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.6 * len(benches), 3.6), squeeze=False)
+    for ax, b in zip(axes[0], benches):
+        d = df[df.eval_benchmark == b] if not df.empty else df
+        if d.empty or set(d.label) <= {"Random"} or "Random" not in set(d.label):
+            _missing_benchmark(ax, "the exploration protocol at pre-training checkpoints", b, df)
+            continue
+        per_seed, pooled = lead_curves(d)
+        labels = sorted(pooled.label.unique())
+        pal, dashes = _palette(labels), _dashes(labels)
+        markers = dict(zip(labels, "osD^v<>"))
+        for lab in labels:
+            style = dict(color=pal[lab], marker=markers[lab])
+            for _, g in per_seed[per_seed.label == lab].groupby("seed"):
+                g = g.sort_values("train_steps")
+                ax.plot(g.train_steps, g.ratio, lw=0.6, ms=2.5, alpha=0.45, **style)
+            p = pooled[pooled.label == lab].sort_values("train_steps")
+            err = np.vstack([p.ratio - p.low, p.high - p.ratio])
+            line = ax.errorbar(p.train_steps, p.ratio, yerr=err, lw=2, ms=4, capsize=3, label=lab, **style)
+            if dashes[lab]:
+                line.lines[0].set_dashes(dashes[lab])
+        ax.axhline(1.0, color="#888888", lw=0.8, ls=":")
+        ax.axhline(PAPER_LEAD, color="#333333", lw=0.8, ls="--", label="paper: more than twice")
+        ax.set_xscale("log")
+        ax.set(
+            title=f"Lead over random on {b}",
+            xlabel="pre-training steps",
+            ylabel=f"goals reached by episode {LEAD_EPISODE} / random's",
+        )
+        ax.legend(title=None)
+    return _titled(fig, "Lead over pre-training (beyond the paper)", df)
 
 
 def fig2_exploration(root) -> plt.Figure:

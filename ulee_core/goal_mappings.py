@@ -21,8 +21,7 @@ def f_counts(grid: jax.Array, agent_pos: jax.Array) -> jax.Array:
     Returns (156,) int32. A held object is absent: its cell became floor when it was picked up.
     """
     del agent_pos
-    ids = grid[..., 0].astype(jnp.int32) * NUM_COLORS + grid[..., 1].astype(jnp.int32)
-    return jnp.zeros(COUNTS_DIM, jnp.int32).at[ids.reshape(-1)].add(1)
+    return histogram(grid, jnp.int32)
 
 
 def f_grid(grid: jax.Array, agent_pos: jax.Array) -> jax.Array:
@@ -48,10 +47,11 @@ def goal_dim(name: str, height: int = 13, width: int = 13) -> int:
     return COUNTS_DIM if name == "f_counts" else height * width * 2 + 2
 
 
-def histogram(cells: jax.Array) -> jax.Array:
-    """f_counts over an arbitrary set of cells, e.g. the 25 observed cells for RND.
+def histogram(cells: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """How many cells hold each (tile, colour) id: f_counts over the whole grid, or over any set of cells (the
+    25 observed cells for RND).
 
-    cells: (..., 2) uint8. Returns (156,) float32 counts.
+    cells: (..., 2) uint8. Returns (156,) counts of `dtype`.
     """
     ids = cells[..., 0].astype(jnp.int32) * NUM_COLORS + cells[..., 1].astype(jnp.int32)
-    return jnp.zeros(COUNTS_DIM, jnp.float32).at[ids.reshape(-1)].add(1.0)
+    return jnp.zeros(COUNTS_DIM, dtype).at[ids.reshape(-1)].add(1)

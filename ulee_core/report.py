@@ -2,7 +2,8 @@
 --preset cpu` reads results/cpu/).
 
 Exploration (Fig. 2): per method and seed, the % of mu_eval goals reached by episode j; and the ratio of two
-methods' means (e.g. ULEE / random) with a 95 % bootstrap confidence interval over (seed, environment) pairs.
+methods' means (e.g. ULEE / random) with two 95 % bootstrap intervals: hierarchical (seeds, then environments
+within each drawn seed; the one that respects seeds) and over pooled (seed, environment) pairs.
 Within a seed every method is evaluated on the same environments (`evaluate.eval_key` ignores the method), so
 the resampling is paired: one draw picks (seed, environment) units and both methods' outcomes on them.
 Fast adaptation (Fig. 3a) and the pre-training curve (Fig. 3c): per method and seed, the statistic each figure
@@ -51,13 +52,7 @@ def exploration_table(source, benchmark: str, episode: int = 20) -> pd.DataFrame
 def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resamples: int = 10_000, seed: int = 0):
     """(ratio, low, high): mean reached(num) / mean reached(den) over paired (seed, environment) units, with a
     95 % percentile bootstrap interval (scipy.stats.bootstrap, paired). source: a results root or a frame."""
-    df = exploration(source)
-    r = reached_by(df[df.eval_benchmark == benchmark], episode)
-    wide = r.pivot_table(index=["seed", "env_index"], columns="label", values="reached", aggfunc="first")
-    for lab in (num, den):
-        if lab not in wide:
-            raise ValueError(f"no exploration results labelled {lab!r}; allowed values: {sorted(wide.columns)}")
-    pairs = wide[[num, den]].dropna().astype(float)
+    pairs = paired_units(source, benchmark, num, den, episode)
     a, b = pairs[num].to_numpy(), pairs[den].to_numpy()
     ratio = a.mean() / b.mean()
     res = stats.bootstrap(
@@ -71,6 +66,17 @@ def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resa
     )
     ci = [float(np.ravel(v)[0]) for v in (res.confidence_interval.low, res.confidence_interval.high)]
     return float(ratio), ci[0], ci[1]
+
+
+def paired_units(source, benchmark: str, num: str, den: str, episode: int = 20) -> pd.DataFrame:
+    """One row per (seed, env_index) evaluated by both labels: reached by `episode` under num and under den."""
+    df = exploration(source)
+    r = reached_by(df[df.eval_benchmark == benchmark], episode)
+    wide = r.pivot_table(index=["seed", "env_index"], columns="label", values="reached", aggfunc="first")
+    for lab in (num, den):
+        if lab not in wide:
+            raise ValueError(f"no exploration results labelled {lab!r}; allowed values: {sorted(wide.columns)}")
+    return wide[[num, den]].dropna().astype(float)
 
 
 def adaptation_table(source, benchmark: str) -> pd.DataFrame:
@@ -134,7 +140,14 @@ def main(argv=None):
     for num, den in (("ULEE", "Random"), ("ULEE", "DIAYN"), ("ULEE", "ULEE (adversarial+uniform)")):
         if {num, den} <= labels:
             r, lo, hi = ratio_ci(args.results, args.benchmark, num, den, args.episode)
-            print(f"\n{num} / {den}: {r:.2f} (95% bootstrap CI {lo:.2f}-{hi:.2f})")
+            units = paired_units(args.results, args.benchmark, num, den, args.episode)
+            _, hlo, hhi = results.hierarchical_ratio_ci(units)
+            per_seed = units.groupby(level="seed").mean()
+            seeds = ", ".join(f"{x:.2f}" for x in per_seed[num] / per_seed[den])
+            print(
+                f"\n{num} / {den}: {r:.2f}; 95% CI {hlo:.2f}-{hhi:.2f} (hierarchical bootstrap: seeds, then "
+                f"environments), {lo:.2f}-{hi:.2f} (pooled (seed, environment) pairs); per seed {seeds}"
+            )
     for title, fn in (
         ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table),
         ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table),

@@ -267,6 +267,35 @@ def per_env_last_k(df: pd.DataFrame, k: int, keys) -> pd.DataFrame:
     return tail.groupby(list(keys) + ["env_index"], as_index=False)["return"].mean()
 
 
+def hierarchical_ratio_ci(units: pd.DataFrame, resamples: int = 10_000, seed: int = 0, level: float = 0.95):
+    """(ratio, low, high) of mean(column 0) / mean(column 1) with a two-level percentile bootstrap: seeds drawn
+    with replacement, then each drawn seed's environments with replacement (paired: both columns of a drawn
+    environment). Unlike a bootstrap over pooled (seed, environment) pairs, it counts the seed-to-seed spread:
+    with 3 seeds its interval spans roughly the per-seed ratios and cannot exclude any value between them.
+    units: rows (seed, env_index), two columns. Drawn exactly as counts: a seed's environments fall in a few
+    distinct (num, den) outcomes (4 for reached / not), and n draws with replacement are multinomial over them."""
+    rng = np.random.default_rng(seed)
+    num, den = units.columns[:2]
+    per_seed = []
+    for _, g in units.groupby(level="seed"):
+        outcomes, counts = np.unique(g[[num, den]].to_numpy(), axis=0, return_counts=True)
+        per_seed.append((outcomes, counts / counts.sum(), len(g)))
+    S = len(per_seed)
+    drawn = rng.integers(0, S, size=(resamples, S))  # the seeds of each resample
+    sums = np.zeros((resamples, 2))
+    for s, (outcomes, p, n) in enumerate(per_seed):
+        times = (drawn == s).sum(axis=1)  # how often resample r drew seed s
+        for k in range(1, S + 1):
+            rows = np.flatnonzero(times == k)
+            if len(rows):
+                c = rng.multinomial(n * k, p, size=len(rows))  # k independent draws of n environments, summed
+                sums[rows] += c @ outcomes
+    ratios = sums[:, 0] / np.maximum(sums[:, 1], 1e-12)
+    a, b = units[num].to_numpy(), units[den].to_numpy()
+    q = (1 - level) / 2
+    return float(a.mean() / b.mean()), float(np.quantile(ratios, q)), float(np.quantile(ratios, 1 - q))
+
+
 def episodes_matrix(df: pd.DataFrame, column: str = "return") -> np.ndarray:
     """Rows of one evaluation -> (N, E) array ordered by env_index and episode."""
     p = df.pivot(index="env_index", columns="episode", values=column).sort_index(axis=0).sort_index(axis=1)
