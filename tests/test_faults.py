@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import cli, driver, io, pipeline
+from ulee_core import cli, driver, figures, io, pipeline
 from ulee_core import config as C
 from ulee_core import results as RS
 from ulee_core import runs as run_dirs
@@ -184,8 +184,20 @@ def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path)
     assert _cli("figures", "--results", tmp_path / "results", "--out", tmp_path / "warm")[0] == 0  # font cache
     out = tmp_path / "figs"
     rc, lines = _cli("figures", "--results", tmp_path / "results", "--out", out, file_limit_kb=10)
-    _one_error_line(rc, lines, str(out / "fig2_exploration.png"), "cannot write", "File too large")
+    _one_error_line(rc, lines, str(out / f"{figures.FIGURES[0]}.png"), "cannot write", "File too large")
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
+
+
+def test_a_failed_checkpoint_write_is_one_line_naming_the_checkpoint(tmp_path):
+    # the tiny benchmark from the tests' cache; no compilation cache (its own writes would meet the limit first)
+    env = {"ULEE_DATA_DIR": str(ROOT / ".pytest_cache" / "data"), "JAX_ENABLE_COMPILATION_CACHE": "false"}
+    run_dirs.load_splits(C.preset("rl2", "tiny"))  # its cache is written here first, without a limit
+    out = tmp_path / "run"
+    rc, lines = _cli(
+        "train", "--method", "rl2", "--preset", "tiny", "--out", out, "--no-progress", env=env, file_limit_kb=40
+    )
+    _one_error_line(rc, lines, str(out / "checkpoints"), "cannot write checkpoint 1", "File too large")
+    assert not (out / "done.json").exists() and run_dirs.checkpoint_steps(out) == []  # nothing half-written
 
 
 def test_files_get_the_umask_mode_and_debug_keeps_the_traceback(tmp_path):

@@ -8,6 +8,7 @@ the traceback is kept for `--debug` (any position on the command line) or the en
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 
@@ -33,15 +34,24 @@ def describe(e: BaseException) -> str:
 
 def run(main, argv=None) -> int:
     """Call main(argv) (argv: sys.argv[1:] by default, without --debug); expected failures -> one line, exit 2."""
+    entry_point = argv is None  # the process's own command line: it may leave at once (below)
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = DEBUG_FLAG in argv or os.environ.get("ULEE_DEBUG", "") not in ("", "0")
     argv = [a for a in argv if a != DEBUG_FLAG]
+    if not debug:  # orbax logs a failed write from its own thread with a full traceback: the line below says it
+        logging.getLogger("absl").setLevel(logging.CRITICAL)
     try:
         return main(argv) or 0
     except EXPECTED as e:
         if debug:
             raise
         print(f"error: {describe(e)}", file=sys.stderr)
+        if entry_point:
+            # leave at once: background threads of a failed checkpoint write (orbax's event loops) would print
+            # pages of "Event loop is closed" at interpreter shutdown; every output is already written atomically
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)

@@ -14,8 +14,11 @@ Run directory layout (`out`, see ulee_core.runs):
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
+import resource
+import shutil
 import signal
 import sys
 import time
@@ -262,9 +265,26 @@ def train(
 
 
 def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:
-    """Every process writes its shards; the primary then records the checkpoint's digest."""
-    mngr.save(step, args=ocp.args.StandardSave(state))
-    mngr.wait_until_finished()
+    """Every process writes its shards; the primary then records the checkpoint's digest. A failed write (full
+    disk, file-size limit) is an OSError naming the checkpoint: checked before orbax starts (a write that fails
+    inside orbax's threads leaves their event loops printing tracebacks), and whatever orbax raised after."""
+    where = str(out / "checkpoints")
+    need = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and limit < need:
+        why = f"File too large (the file-size limit, {limit // 1024:,} KiB, is below its {need // 1024:,} KiB)"
+        raise OSError(errno.EFBIG, f"cannot write checkpoint {step}: {why}", where)
+    free = shutil.disk_usage(out).free
+    if free < need:
+        why = f"No space left on device ({free // 2**20:,} MiB free, it needs {need // 2**20:,} MiB)"
+        raise OSError(errno.ENOSPC, f"cannot write checkpoint {step}: {why}", where)
+    try:
+        mngr.save(step, args=ocp.args.StandardSave(state))
+        mngr.wait_until_finished()
+    except Exception as e:  # noqa: BLE001 - orbax / tensorstore report write failures as ValueError and others
+        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        cause = next((c for c in ("No space left on device", "File too large", "Permission denied") if c in why), why)
+        raise OSError(errno.EIO, f"cannot write checkpoint {step}: {cause}", where) from e
     if primary:
         runs.record_digest(out, step)
 
