@@ -297,6 +297,23 @@ def _split(spec: str) -> list[str]:
     return shlex.split(spec)
 
 
+def summary(reports: list[dict]) -> str:
+    """A markdown table of modules, mutants, killed and score, and the survivors by module."""
+    merged = {m: r for rep in reports for m, r in rep.items()}
+    lines = ["| module | mutants | killed | score | measured |", "|---|---|---|---|---|"]
+    total = killed = 0
+    for m in TARGETS:
+        if m in merged and "mutants" in merged[m]:
+            r = merged[m]
+            total, killed = total + r["mutants"], killed + r["killed"]
+            lines.append(f"| {m} | {r['mutants']} | {r['killed']} | {100 * r['score']:.0f} % | {r['when']} |")
+    lines.append(f"| all | {total} | {killed} | {100 * killed / max(1, total):.1f} % | |")
+    for m in TARGETS:
+        for sv in merged.get(m, {}).get("survivors", []):
+            lines.append(f"- {m}:{sv['line']} {sv['operator']}: `{sv['before']}` -> `{sv['after']}` ({sv['status']})")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--modules", nargs="*", default=list(TARGETS), choices=list(TARGETS))
@@ -304,7 +321,11 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant's tests (beyond: killed)")
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "mutation.json"))
     ap.add_argument("--list", action="store_true", help="print the mutants and exit")
+    ap.add_argument("--summary", nargs="*", metavar="REPORT", help="print the score table of these reports and exit")
     args = ap.parse_args(argv)
+    if args.summary is not None:
+        print(summary([json.loads(Path(f).read_text()) for f in args.summary or [args.out]]))
+        return 0
     report = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
     for module in args.modules:
         functions, tests = TARGETS[module]

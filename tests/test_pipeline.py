@@ -125,7 +125,7 @@ def test_figures_of_a_missing_or_empty_results_root_overwrite_nothing(tmp_path, 
 
 
 def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
-    key = dict(protocol="exploration", method="random", seed=0)
+    key = dict(protocol="exploration", method="random", seed=0, train_steps=0)
     tiny = RS.file_name(preset="tiny", eval_benchmark="4rooms-small", **key)
     cpu = RS.file_name(preset="cpu", eval_benchmark="4rooms-trivial", **key)
     other = RS.file_name(preset="cpu", eval_benchmark="4rooms-small", **key)
@@ -137,7 +137,7 @@ def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
     same = RS.file_name(**ulee, eval_benchmark="4rooms-trivial", train_steps=32)
     assert "_on-" not in same  # evaluated where it trained: no suffix
     with pytest.raises(ValueError, match="preset='cpux'.*allowed values"):
-        RS.file_name(protocol="exploration", preset="cpux", method="random", seed=0)
+        RS.file_name(protocol="exploration", preset="cpux", method="random", seed=0, train_steps=0)
 
 
 def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):

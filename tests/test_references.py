@@ -107,6 +107,16 @@ def test_run_updates_gae_matches_a_numpy_loop_over_multi_step_episodes(method, m
         ref = _numpy_gae(r, v, d, s["last"][:, 0], gamma, lam)
         np.testing.assert_allclose(np.asarray(s["adv"]), ref, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(s["tgt"])[..., 0], ref + v, rtol=1e-5, atol=1e-5)
+    # the second window continues the first (16 steps = 5 episodes + 1 step: its episodes end one step earlier)
+    first, second = (np.flatnonzero(np.asarray(s["done"])[:, 0]) for s in seen)
+    np.testing.assert_array_equal(first, [2, 5, 8, 11, 14])
+    np.testing.assert_array_equal(second, [1, 4, 7, 10, 13])
+    # what run_updates returns: the trained state, per-update losses, the summed statistics, the carried hook value
+    assert int(out.state.step) == 2 * cfg.ppo.num_minibatches * cfg.ppo.update_epochs
+    assert out.infos.total.shape == (2,) and out.aux is None
+    assert int(out.stats.episodes) == sum(int(np.asarray(s["done"]).sum()) for s in seen) == 2 * 5 * n
+    assert float(out.stats.reward) == pytest.approx(sum(float(np.asarray(s["r"]).sum()) for s in seen), rel=1e-5)
+    assert int(out.carry.env.timestep.state.t[0]) == 32 % 3  # the environments after both windows
 
 
 # ---- PPO's advantage normalisation ---------------------------------------------------------------------------
@@ -288,3 +298,140 @@ def test_the_lead_figure_plots_each_checkpoint_over_the_same_seeds_random_policy
         den = np.mean([reached(df[(df.method == "random") & (df.seed == s)]) for s in (0, 1, 2)])
         assert p.ratio.item() == pytest.approx(num / den)  # equal environments per seed: the mean of the means
         assert p.low.item() <= p.ratio.item() <= p.high.item() and p.seeds.item() == 3
+
+
+def test_the_results_key_of_a_frame_by_hand():
+    df = _results(seeds=(1,), methods=("random",))
+    assert RS.key_of(df) == "tiny/exploration/random_none_none_on-4rooms-small_seed1.parquet"
+    ulee = _results(seeds=(2,), methods=("ulee",), steps=(512,))
+    assert RS.key_of(ulee) == "tiny/exploration/ulee-adversarial-bounded_4rooms-small_f_counts_seed2_step512.parquet"
+    mg = ulee.assign(protocol="minigrid", eval_benchmark=np.where(ulee.env_index % 2, "Empty-8x8", "DoorKey-5x5"))
+    assert RS.key_of(mg) == "tiny/minigrid/ulee-adversarial-bounded_4rooms-small_f_counts_seed2_step512.parquet"
+    with pytest.raises(RS.SchemaError, match=r"one results file holds one seed, found \['0', '1'\]"):
+        RS.key_of(_results(seeds=(0, 1), methods=("random",)))
+
+
+def test_last_k_mean_takes_nested_lists_too():
+    assert RS.last_k_mean([[0.0, 1.0, 3.0], [2.0, 2.0, 4.0]], 2).tolist() == [2.0, 3.0]
+
+
+def test_ppo_value_loss_clips_and_sums_its_heads_by_hand():
+    """Two value heads (RND's), the clipped branch decisive, logits with a leading (2, 2) batch."""
+    cfg = ppo.PPOConfig(ent_coef=0.0, clip_eps=0.2)
+    lg = np.random.default_rng(3).normal(size=(2, 2, 6))
+    logits, actions = jnp.asarray(lg, jnp.float32), jnp.array([[0, 3], [5, 1]])
+    old_logp = jnp.full((2, 2), np.log(1 / 6))
+    adv = jnp.array([[1.0, -1.0], [1.0, -1.0]])
+    old_v = np.array([[[0.0, 1.0], [0.0, 0.0]], [[2.0, 0.0], [0.0, -1.0]]])
+    new_v = np.array([[[1.0, 1.1], [0.1, 0.0]], [[1.0, 0.0], [0.0, -1.5]]])
+    targets = np.array([[[1.0, 0.0], [0.0, 0.0]], [[1.0, 1.0], [0.5, 0.0]]])
+    info = ppo.ppo_loss(
+        logits, jnp.asarray(new_v), actions, old_logp, jnp.asarray(old_v), adv, jnp.asarray(targets), cfg
+    )
+    clipped = old_v + np.clip(new_v - old_v, -0.2, 0.2)  # e.g. 0 -> 1 clipped to 0.2; 2 -> 1 clipped to 1.8
+    per_head = np.maximum((new_v - targets) ** 2, (clipped - targets) ** 2).mean(axis=(0, 1))
+    assert float(info.value) == pytest.approx(0.5 * per_head.sum(), abs=1e-6)
+    assert 0.5 * per_head.sum() != pytest.approx(0.5 * ((new_v - targets) ** 2).mean(axis=(0, 1)).sum())  # clip matters
+    logp_all = lg - np.log(np.exp(lg).sum(axis=-1, keepdims=True))
+    ratio = np.exp(np.take_along_axis(logp_all, np.asarray(actions)[..., None], -1)[..., 0] - np.log(1 / 6))
+    a = np.asarray(adv) / np.asarray(adv).std()
+    actor = -np.mean(np.minimum(ratio * a, np.clip(ratio, 0.8, 1.2) * a))
+    assert float(info.actor) == pytest.approx(actor, abs=1e-5)  # the action's log-probability on the last axis
+    entropy = -(np.exp(logp_all) * logp_all).sum(axis=-1).mean()
+    assert float(info.entropy) == pytest.approx(entropy, abs=1e-5)  # over the last axis of a 3-D batch
+    assert float(info.approx_kl) == pytest.approx(np.mean((ratio - 1) - np.log(ratio)), abs=1e-5)
+    assert float(info.total) == pytest.approx(actor + 0.5 * 0.5 * per_head.sum(), abs=1e-5)
+
+
+def _two_benchmarks():
+    other = _results(seeds=(0, 1, 2)).assign(eval_benchmark="6rooms-small")
+    other["success"] = ~other["success"]  # a very different benchmark: must never leak into 4rooms-small's numbers
+    return pd.concat([_results(), other], ignore_index=True)
+
+
+def test_report_ratio_and_tables_by_hand_on_one_benchmark_of_two():
+    df = _two_benchmarks()
+    reached = lambda g, j: np.mean([row[:j].any() for row in RS.episodes_matrix(g, "success")])
+    mine = df[df.eval_benchmark == "4rooms-small"]
+    for episode in (3, 20):
+        a = [reached(mine[(mine.method == "ulee") & (mine.seed == s)], episode) for s in (0, 1, 2)]
+        b = [reached(mine[(mine.method == "random") & (mine.seed == s)], episode) for s in (0, 1, 2)]
+        r, lo, hi = report.ratio_ci(df, "4rooms-small", "ULEE", "Random", episode=episode, resamples=2000)
+        assert r == pytest.approx(np.mean(a) / np.mean(b)) and lo < r < hi  # equal environments per seed
+        inv, _, _ = report.ratio_ci(df, "4rooms-small", "Random", "ULEE", episode=episode, resamples=200)
+        assert inv == pytest.approx(1 / r)
+        table = report.exploration_table(df, "4rooms-small", episode=episode)
+        np.testing.assert_allclose(table.loc["ULEE", [0, 1, 2]], 100 * np.asarray(a))
+        np.testing.assert_allclose(table.loc["Random", [0, 1, 2]], 100 * np.asarray(b))
+    assert 1.2 < report.ratio_ci(df, "4rooms-small", "ULEE", "Random", episode=3, resamples=200)[0]
+    default = report.exploration_table(df, "4rooms-small")  # the paper's budget: episode 20
+    pd.testing.assert_frame_equal(default, report.exploration_table(df, "4rooms-small", episode=20))
+    units = report.paired_units(df, "4rooms-small", "ULEE", "Random")
+    assert list(units.columns) == ["ULEE", "Random"] and len(units) == 3 * 7
+
+
+def test_report_adaptation_and_pretraining_tables_by_hand_on_one_benchmark_of_two():
+    ad = _results(protocol="adaptation", E=30)
+    both = pd.concat([ad, ad.assign(eval_benchmark="6rooms-small", **{"return": 1.0})], ignore_index=True)
+    t = report.adaptation_table(both, "4rooms-small")
+    for s in (0, 1, 2):
+        g = ad[(ad.method == "ulee") & (ad.seed == s)]
+        assert t.loc["ULEE", s] == pytest.approx(RS.episodes_matrix(g).mean())
+    ulee = ad[ad.method == "ulee"]
+    by_ep = [np.mean([RS.episodes_matrix(ulee[ulee.seed == s])[:, j].mean() for s in (0, 1, 2)]) for j in (0, 29)]
+    assert t.loc["ULEE", "episode 1"] == pytest.approx(by_ep[0]) and t.loc["ULEE", "episode 30"] == pytest.approx(
+        by_ep[1]
+    )
+    np.testing.assert_allclose(t["mean"], t[[0, 1, 2]].to_numpy().mean(axis=1))
+    pt = _results(methods=("ulee",), protocol="pretrain", steps=(0, 256), E=25)
+    both = pd.concat([pt, pt.assign(eval_benchmark="6rooms-small", **{"return": 1.0})], ignore_index=True)
+    table = report.pretraining_table(both, "4rooms-small")
+    for (s, st), g in pt.groupby(["seed", "train_steps"]):
+        assert table.loc[("ULEE", s), st] == pytest.approx(RS.episodes_matrix(g)[:, -5:].mean())
+
+
+def test_episodes_matrix_orders_shuffled_rows_and_last_k_refuses_zero():
+    df = _results(seeds=(0,), methods=("ulee",), protocol="adaptation", E=30, N=4)
+    shuffled = df.sample(frac=1.0, random_state=0)
+    np.testing.assert_array_equal(RS.episodes_matrix(shuffled), RS.episodes_matrix(df))
+    m = RS.episodes_matrix(df)
+    assert m[2, 5] == df[(df.env_index == 2) & (df.episode == 6)]["return"].item()
+    with pytest.raises(ValueError, match=r"k=0 must lie in \[1, 30\]"):
+        RS.last_k_mean(m, 0)
+
+
+def test_run_updates_passes_its_hooks_the_carried_value_the_window_and_the_env_state():
+    from ulee_core import config as C
+    from ulee_core import learner
+
+    cfg = C.preset("ppo", "tiny", steps_per_update=16, lifetime=32)
+    env, n = ThreeStepEnv(), 4
+    ts = ppo.create_train_state(learner.policy_of(cfg), N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
+    carry = learner.LifetimeCarry(
+        rulesets=None,
+        env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(1), n)),
+        agent=R.init_agent(cfg.network, n),
+        window=R.empty_window(cfg.network, n),
+    )
+
+    def reward_fn(aux, tr, es):  # a doubled reward; counts its calls; sees the env state after the window
+        assert tr.reward.shape == (16, n) and es.timestep.state.t.shape == (n,)
+        return aux + jnp.array([1.0, 0.0]), 2.0 * tr.reward[..., None]
+
+    def observe(aux, tr, es):  # folds each window's completed episodes into the carried value
+        return aux + jnp.array([0.0, 1.0]) * tr.done.sum()
+
+    out = learner.run_updates(
+        learner.learner_of(cfg),
+        ts,
+        carry,
+        jax.random.key(2),
+        2,
+        env,
+        reward_fn=reward_fn,
+        observe=observe,
+        aux=jnp.zeros(2),
+    )
+    np.testing.assert_allclose(np.asarray(out.aux), [2.0, 2 * 5 * n])  # 2 windows; 5 episodes per env each
+    rewards = 2 * n * sum(0.1 * (t % 3 + 1) for t in range(32))  # twice the rewards without the action bonus
+    assert float(out.stats.reward) >= rewards - 1e-4  # the stats count the hook's rewards (bonus >= 0)

@@ -180,7 +180,7 @@ def train(
     layout = Layout(mesh, abstract) if n_dev > 1 or jax.process_count() > 1 else None
     if layout is None:
         target = runs.on_one_device(abstract)
-        place = lambda tree: jax.device_put(tree, jax.devices()[0])
+        place = lambda tree: jax.device_put(tree, jax.local_devices()[0])
     else:
         target = layout.abstract(abstract)
         place = lambda tree: sharding.put(tree, layout.state)

@@ -108,11 +108,11 @@ def file_name(
     preset: str,
     method: str,
     seed: int,
+    train_steps: int,
     benchmark: str = "",
     goal_mapping: str = "",
     ablation: str = "",
     eval_benchmark: str = "",
-    train_steps: int = 0,
 ) -> str:
     """A results file's path under the results root: the whole key of the evaluation, so that no two
     evaluations (of different presets, checkpoints or evaluation benchmarks) ever share a file.

@@ -156,9 +156,10 @@ def abstract_state(cfg: TrainConfig, train_bench, eval_bench):
 
 
 def on_one_device(abstract, device=None):
-    """A restore target on one device (default: the first): checkpoints written on any number of devices or
+    """A restore target on one device (default: this process's first; in a multi-process run jax.devices()[0]
+    is process 0's, which no other process can address): checkpoints written on any number of devices or
     processes restore onto it."""
-    one = jax.sharding.SingleDeviceSharding(device or jax.devices()[0])
+    one = jax.sharding.SingleDeviceSharding(device or jax.local_devices()[0])
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one), abstract)
 
 
