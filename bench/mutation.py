@@ -42,10 +42,10 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ("gae", "ppo_loss"),
         (
             "tests/test_agent_core.py -k 'gae or ppo_loss'",
-            f"{REF} -k normalises",
+            f"{REF} -k 'normalises or value_loss'",
         ),
     ),
-    "learner": (("run_updates",), (f"{REF} -k gae",)),
+    "learner": (("run_updates",), (f"{REF} -k 'gae or hooks'",)),
     "curriculum": (
         (
             "valid_candidates",
@@ -58,7 +58,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "nontrivial",
             "nontrivial_goal_stats",
         ),
-        (f"{U} -k '{CURRICULUM_TESTS}'",),
+        (f"{U} -k '{CURRICULUM_TESTS}'", f"{REF} -k own_episodes"),
     ),
     "difficulty_predictor": (
         ("difference", "push", "masked_loss"),
@@ -66,20 +66,28 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
     ),
     "goal_mappings": (("f_counts", "f_grid", "histogram"), ("tests/test_envs.py -k goal_mappings_hand_computed",)),
     "results": (
-        ("reached_curve", "last_k_mean", "per_env_last_k", "episodes_matrix", "file_name", "key_of"),
         (
-            f"{REF} -k 'results_helpers or plotted'",
+            "reached_curve",
+            "last_k_mean",
+            "per_env_last_k",
+            "episodes_matrix",
+            "file_name",
+            "key_of",
+            "hierarchical_ratio_ci",
+        ),
+        (
+            f"{REF} -k 'results_helpers or plotted or key_of or nested or shuffled or hierarchical'",
             f"{E} -k 'reached_curve or last_k or schema'",
             f"{P} -k 'results_key or migrates'",
         ),
     ),
     "report": (
-        ("reached_by", "exploration_table", "ratio_ci", "adaptation_table", "pretraining_table"),
-        (f"{REF} -k report", f"{P} -k report"),
+        ("reached_by", "exploration_table", "ratio_ci", "paired_units", "adaptation_table", "pretraining_table"),
+        (f"{REF} -k 'report or by_hand'", f"{P} -k report"),
     ),
     "episodes": (
         ("best_skill", "exploration_skills", "concat_episodes", "fold_episodes"),
-        (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'",),
+        (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'", f"{REF} -k first_state"),
     ),
     "figures": (
         (
@@ -91,7 +99,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "percentile_curves",
             "training_curves",
         ),
-        (f"{REF} -k 'plotted or non_curve'", f"{P} -k 'paper_plan_writes'"),
+        (f"{REF} -k 'plotted or non_curve or needs_by_hand or lead_figure'", f"{P} -k 'paper_plan_writes'"),
     ),
 }
 

@@ -435,3 +435,62 @@ def test_run_updates_passes_its_hooks_the_carried_value_the_window_and_the_env_s
     np.testing.assert_allclose(np.asarray(out.aux), [2.0, 2 * 5 * n])  # 2 windows; 5 episodes per env each
     rewards = 2 * n * sum(0.1 * (t % 3 + 1) for t in range(32))  # twice the rewards without the action bonus
     assert float(out.stats.reward) >= rewards - 1e-4  # the stats count the hook's rewards (bonus >= 0)
+
+
+def test_figure_selection_and_needs_by_hand():
+    extra = _results(seeds=(0,), methods=("ppo",))  # PPO is no series of Fig. 2: selected out
+    d = figures.select(pd.concat([_results(seeds=(0,)), extra], ignore_index=True), "fig2_exploration")
+    assert set(d.method) == {"random", "ulee"} and set(d.label) == {"Random", "ULEE"}
+    need = figures.needs(("4rooms-small", "6rooms-small"), (0,), "4rooms-small")
+    assert ("exploration", "random", "", "", "6rooms-small", 0) in need  # every benchmark, the random policy too
+    assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "4rooms-small", 0) in need
+    assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "6rooms-small", 0) not in need  # 4R-Small only
+    assert ("minigrid", "random", "", "", "", 0) in need and (
+        "minigrid",
+        "ulee",
+        "adversarial+bounded",
+        "f_grid",
+        "4rooms-small",
+        0,
+    ) in need
+    curves = figures.exploration_curves(d)
+    assert sorted(set(curves.episode)) == list(range(1, 21))  # episodes are 1-based, as Fig. 2's x axis
+
+
+def test_fold_episodes_records_each_episodes_first_state_against_a_plain_loop():
+    import types
+
+    from ulee_core import episodes as EP
+
+    rng = np.random.default_rng(1)
+    T, B, Ep, H = 40, 3, 4, 3
+    done = rng.random((T, B)) < 0.2
+    reward = np.where(done, 0.5, 0.0).astype(np.float32)
+    grid = rng.integers(0, 9, (T, B, H, H, 2)).astype(np.uint8)
+    pos, direction = rng.integers(0, H, (T, B, 2)).astype(np.int32), rng.integers(0, 4, (T, B)).astype(np.int32)
+    log = EP.empty_log(B, Ep, grid_shape=(H, H))
+    for lo, hi in ((0, 17), (17, T)):  # two windows, an episode spanning both
+        tr = types.SimpleNamespace(
+            grid=jnp.asarray(grid[lo:hi]), agent_pos=jnp.asarray(pos[lo:hi]), agent_dir=jnp.asarray(direction[lo:hi])
+        )
+        log = EP.fold_episodes(log, jnp.asarray(reward[lo:hi]), jnp.asarray(done[lo:hi]), tr)
+    for b in range(B):
+        first = [0]  # the first step of each episode: step 0, and the step after each done
+        for t in range(T):
+            if done[t, b]:
+                first.append(t + 1)
+        for e, t in enumerate(first[:Ep]):
+            if t >= T:
+                break
+            np.testing.assert_array_equal(np.asarray(log.starts.grid[b, e]), grid[t, b])
+            np.testing.assert_array_equal(np.asarray(log.starts.pos[b, e]), pos[t, b])
+            assert int(log.starts.direction[b, e]) == direction[t, b]
+
+
+def test_first_episode_success_counts_each_environments_own_episodes():
+    from ulee_core import curriculum
+
+    # both environments end an episode at step 0: env 0 failed it, env 1 succeeded (its first episode)
+    done = jnp.array([[True, True], [False, False]])
+    success = jnp.array([[False, True], [False, False]])
+    np.testing.assert_array_equal(curriculum.first_episode_success(done, success), [False, True])

@@ -11,8 +11,10 @@ itself also resumes from its last checkpoint). Independent tasks run in parallel
 
 Many machines: `--shard I/N` runs the I-th of N deterministic shares of the plan (shares are whole dependency
 groups, so no share waits for another; balanced by estimated device-hours), with runs/ and results/ on a shared
-file system. A task is claimed atomically (an exclusive-create claim file beside its marker) before it runs, so
-two workers never run the same task. The figures task runs in the share that finds every other marker present;
+file system. A task is claimed atomically (an exclusive-create claim file beside its marker) before it runs, and
+skipped if its marker appeared meanwhile, so workers started in any order run each task once; a task another
+worker holds is waited for, and taken over if that worker dies (a dead pid on this host, or a claim whose
+heartbeat has stopped for an hour). The figures task runs in the share that finds every other marker present;
 otherwise run `--only figures` once the shares are done. `--list` prints every task with its dependencies,
 share and estimated device-hours.
 """
