@@ -40,6 +40,7 @@ _COSTLIEST_FIRST = (
     "test_multidevice.py",
     "test_driver.py",
     "test_faults.py",
+    "test_references.py",
     "test_agent_core.py",
     "test_evaluate.py",
     "test_envs.py",

@@ -494,3 +494,75 @@ def test_first_episode_success_counts_each_environments_own_episodes():
     done = jnp.array([[True, True], [False, False]])
     success = jnp.array([[False, True], [False, False]])
     np.testing.assert_array_equal(curriculum.first_episode_success(done, success), [False, True])
+
+
+def test_concat_episodes_puts_the_second_phase_after_the_first_field_by_field():
+    from ulee_core import episodes as EP
+
+    def log(returns, starts):
+        r = np.asarray(returns, np.float32)
+        grid = np.full((*r.shape, 2, 2, 2), starts, np.uint8)
+        return EP.EpisodeLog(
+            returns=r,
+            success=r > 0.5,
+            lengths=(10 * r).astype(np.int32),
+            count=np.full(r.shape[0], r.shape[1]),
+            starts=EP.EpisodeStarts(grid=grid, pos=np.full((*r.shape, 2), starts), direction=np.full(r.shape, starts)),
+        )
+
+    a, b = log([[0.2, 0.9]], 1), log([[0.7, 0.1, 0.6]], 2)
+    both = EP.concat_episodes(a, b)
+    np.testing.assert_allclose(both.returns, [[0.2, 0.9, 0.7, 0.1, 0.6]])
+    np.testing.assert_array_equal(both.success, [[False, True, True, False, True]])
+    np.testing.assert_array_equal(both.lengths, [[2, 9, 7, 1, 6]])
+    assert both.count.tolist() == [5]
+    assert both.starts.direction.tolist() == [[1, 1, 2, 2, 2]] and both.starts.grid.shape == (1, 5, 2, 2, 2)
+    plain = EP.concat_episodes(a.replace(starts=None), b.replace(starts=None))
+    assert plain.starts is None
+
+
+def _exploration_frame(successes: dict) -> pd.DataFrame:
+    """method -> (N, E) success matrix of seed 0 on 4rooms-small."""
+    frames = []
+    for m, s in successes.items():
+        ep = dict(returns=s * 0.5, success=s, lengths=np.full(s.shape, 16))
+        frames.append(
+            RS.frame(
+                ep,
+                method=m,
+                ablation="adversarial+bounded" if m == "ulee" else "",
+                benchmark="" if m == "random" else "4rooms-small",
+                goal_mapping="" if m == "random" else "f_counts",
+                seed=0,
+                preset="tiny",
+                train_steps=0,
+                protocol="exploration",
+                eval_benchmark="4rooms-small",
+            )
+        )
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_report_defaults_to_episode_20_and_pairs_its_bootstrap():
+    late = np.zeros((8, 25), bool)
+    late[:4, 22] = True  # reached only in episode 23: counted by a budget of 25, not of 20
+    late[4:6, 1] = True
+    rand = np.zeros((8, 25), bool)
+    rand[4:7, 1] = True
+    long = _exploration_frame({"random": rand, "ulee": late})
+    t20, t25 = (report.exploration_table(long, "4rooms-small", episode=e) for e in (20, 25))
+    pd.testing.assert_frame_equal(report.exploration_table(long, "4rooms-small"), t20)
+    assert t20.loc["ULEE", 0] == 25.0 and t25.loc["ULEE", 0] == 75.0
+    assert report.ratio_ci(long, "4rooms-small", "ULEE", "Random", resamples=300)[0] == pytest.approx(2 / 3)
+    assert report.paired_units(long, "4rooms-small", "ULEE", "Random").ULEE.sum() == 2
+    # paired: ULEE reaches a goal wherever the random policy does, and a few more; an unpaired bootstrap would
+    # see two independent samples and a much wider interval
+    rng = np.random.default_rng(0)
+    rand = rng.random((400, 20)) < 0.02
+    more = rand | (rng.random((400, 20)) < 0.004)
+    df = _exploration_frame({"random": rand, "ulee": more})
+    r, lo, hi = report.ratio_ci(df, "4rooms-small", "ULEE", "Random", resamples=2000)
+    a, b = more.any(1).astype(float), rand.any(1).astype(float)
+    idx = np.random.default_rng(1).integers(0, 400, (2000, 400))
+    ref = a[idx].mean(1) / b[idx].mean(1)  # the plain paired bootstrap: one draw picks both outcomes
+    assert hi - lo == pytest.approx(np.quantile(ref, 0.975) - np.quantile(ref, 0.025), rel=0.25)
