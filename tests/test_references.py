@@ -545,7 +545,7 @@ def _exploration_frame(successes: dict) -> pd.DataFrame:
 
 def test_report_defaults_to_episode_20_and_pairs_its_bootstrap():
     late = np.zeros((8, 25), bool)
-    late[:4, 22] = True  # reached only in episode 23: counted by a budget of 25, not of 20
+    late[:4, 20] = True  # reached only in episode 21: counted by a budget of 21 or more, not of 20
     late[4:6, 1] = True
     rand = np.zeros((8, 25), bool)
     rand[4:7, 1] = True
@@ -566,3 +566,17 @@ def test_report_defaults_to_episode_20_and_pairs_its_bootstrap():
     idx = np.random.default_rng(1).integers(0, 400, (2000, 400))
     ref = a[idx].mean(1) / b[idx].mean(1)  # the plain paired bootstrap: one draw picks both outcomes
     assert hi - lo == pytest.approx(np.quantile(ref, 0.975) - np.quantile(ref, 0.025), rel=0.25)
+
+
+def test_best_skill_is_the_highest_mean_return_of_the_skills_tried_against_a_plain_loop():
+    from ulee_core import episodes as EP
+
+    rng = np.random.default_rng(4)
+    S, N, E = 5, 40, 7  # 7 episodes over 5 skills: unequal counts, and some skills never tried
+    skills = rng.integers(0, S, (N, E))
+    returns = np.round(rng.random((N, E)) * 4) / 4 - 0.5  # ties and negative means (a never-tried skill is not 0)
+    got = EP.best_skill(skills, returns, S)
+    for n in range(N):
+        means = {s: returns[n][skills[n] == s].mean() for s in range(S) if (skills[n] == s).any()}
+        best = max(means.values())
+        assert got[n] == min(s for s, m in means.items() if m == best), (n, means)
