@@ -141,6 +141,22 @@ def test_ppo_loss_normalises_advantages_with_a_nonzero_mean():
 # ---- the report's tables and the figures' plotted data ------------------------------------------------------
 
 
+def _frame(ep, method, seed, protocol="exploration", train_steps=0):
+    """A schema frame of one run (ULEE's main variant or the random policy) on 4rooms-small."""
+    return RS.frame(
+        ep,
+        method=method,
+        ablation="adversarial+bounded" if method == "ulee" else "",
+        benchmark="" if method == "random" else "4rooms-small",
+        goal_mapping="" if method == "random" else "f_counts",
+        seed=seed,
+        preset="tiny",
+        train_steps=train_steps,
+        protocol=protocol,
+        eval_benchmark="4rooms-small",
+    )
+
+
 def _results(seeds=(0, 1, 2), methods=("random", "ulee"), protocol="exploration", steps=(0,), E=20, N=7):
     frames = []
     for seed in seeds:
@@ -150,20 +166,7 @@ def _results(seeds=(0, 1, 2), methods=("random", "ulee"), protocol="exploration"
                 success = rng.random((N, E)) < (0.1 if m == "random" else 0.25)
                 ret = np.where(success, rng.uniform(0.2, 1.0, (N, E)), 0.0)
                 ep = dict(returns=ret, success=success, lengths=np.where(success, 9, 16))
-                frames.append(
-                    RS.frame(
-                        ep,
-                        method=m,
-                        ablation="adversarial+bounded" if m == "ulee" else "",
-                        benchmark="" if m == "random" else "4rooms-small",
-                        goal_mapping="" if m == "random" else "f_counts",
-                        seed=seed,
-                        preset="tiny",
-                        train_steps=st,
-                        protocol=protocol,
-                        eval_benchmark="4rooms-small",
-                    )
-                )
+                frames.append(_frame(ep, m, seed, protocol, st))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -526,20 +529,7 @@ def _exploration_frame(successes: dict) -> pd.DataFrame:
     frames = []
     for m, s in successes.items():
         ep = dict(returns=s * 0.5, success=s, lengths=np.full(s.shape, 16))
-        frames.append(
-            RS.frame(
-                ep,
-                method=m,
-                ablation="adversarial+bounded" if m == "ulee" else "",
-                benchmark="" if m == "random" else "4rooms-small",
-                goal_mapping="" if m == "random" else "f_counts",
-                seed=0,
-                preset="tiny",
-                train_steps=0,
-                protocol="exploration",
-                eval_benchmark="4rooms-small",
-            )
-        )
+        frames.append(_frame(ep, m, 0))
     return pd.concat(frames, ignore_index=True)
 
 
