@@ -87,7 +87,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
     ),
     "episodes": (
         ("best_skill", "exploration_skills", "concat_episodes", "fold_episodes"),
-        (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'", f"{REF} -k 'first_state or concat'"),
+        (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'", f"{REF} -k 'first_state or concat or best_skill'"),
     ),
     "figures": (
         (
