@@ -160,15 +160,9 @@ def test_gae_matches_python_loop():
     d = rng.random((T, B)) < 0.3
     last = rng.normal(size=B).astype(np.float32)
     adv, tgt = ppo.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), g, lam)
-    ref = np.zeros((T, B))
-    for b in range(B):
-        a_next, v_next = 0.0, last[b]
-        for t in reversed(range(T)):
-            nt = 0.0 if d[t, b] else 1.0
-            delta = r[t, b] + g * v_next * nt - v[t, b]
-            a_next = delta + g * lam * nt * a_next
-            ref[t, b] = a_next
-            v_next = v[t, b]
+    from test_references import _numpy_gae  # the one plain-Python GAE of the suite (tests/ is on sys.path)
+
+    ref = _numpy_gae(r, v, d, last, g, lam)
     np.testing.assert_allclose(adv, ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(tgt, ref + v, rtol=1e-5, atol=1e-5)
 
