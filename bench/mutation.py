@@ -60,6 +60,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ),
         (f"{U} -k '{CURRICULUM_TESTS}'", f"{REF} -k own_episodes"),
     ),
+    "methods/ulee": (("learning_progress",), (f"{U} -k 'window_ago or learning_progress_sampling'",)),
     "difficulty_predictor": (
         ("difference", "push", "masked_loss"),
         (f"{U} -k 'difference_channel or buffer_fifo or masked_loss'",),
@@ -343,7 +344,7 @@ def main(argv=None) -> int:
             for m, _ in mutants:
                 print(f"  #{m.index} line {m.line} {m.operator}: {m.before} -> {m.after}")
             continue
-        work = Path(tempfile.mkdtemp(prefix=f"mutation-{module}-"))
+        work = Path(tempfile.mkdtemp(prefix=f"mutation-{module.replace('/', '-')}-"))
         copies = [scratch_copy(work / f"w{i}") for i in range(args.jobs)]
         for c in copies:
             (c / "ulee_core" / f"{module}.py").write_text(baseline)

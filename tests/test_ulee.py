@@ -143,6 +143,8 @@ def test_learning_progress_compares_with_the_predictor_of_exactly_a_window_ago()
         np.testing.assert_allclose(np.asarray(lp), np.abs(diff), atol=1e-6)
         signs |= set(np.sign(diff[np.abs(diff) > 1e-4]).tolist())
         assert float(stats["lp_window_batches"]) == min(t, 3)
+        assert float(stats["lp_mean"]) == pytest.approx(np.abs(diff).mean(), abs=1e-6)
+        assert float(stats["lp_max"]) == pytest.approx(np.abs(diff).max(), abs=1e-6)
         if t == 0:
             assert float(jnp.abs(lp).max()) == 0.0  # no progress yet: uniform sampling
         state = ulee._with_history(state, history)
