@@ -82,15 +82,23 @@ class PretrainedRuns:
     def run(self, method: str):
         import fcntl
 
-        from ulee_core import config, driver
+        from ulee_core import driver
 
         out = self.root / method
         with open(self.root / f"{method}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if training raises
             if not (out / "done.json").exists():
-                cfg = config.preset(method, "tiny", total_steps=TINY_STEPS)
-                driver.train(cfg, out, progress=False, log=lambda *_: None)
+                driver.train(self.config(method), out, progress=False, log=lambda *_: None)
         return out
+
+    def config(self, method: str):
+        """The tiny two-batch config of `method`; a fine-tuning method starts from this session's run of its
+        source method (finetune_meta from ulee, finetune_diayn from diayn), trained first if need be."""
+        from ulee_core import config, registry
+
+        spec = registry.method(method)
+        sets = dict(init_from=str(self.run(spec.init_from[0]))) if spec.requires_init else {}
+        return config.preset(method, "tiny", total_steps=TINY_STEPS, **sets)
 
 
 @pytest.fixture(scope="session")

@@ -136,18 +136,14 @@ def test_ulee_checkpoint_initialises_rl2_and_evaluates_identically(runs):
         C.preset("finetune_meta", "tiny")
 
 
-def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
-    m = driver.train(
-        C.preset("finetune_diayn", "tiny", init_from=str(runs / "diayn"), **TINY),
-        tmp_path / "fd",
-        progress=False,
-        log=lambda *_: None,
-    )
-    assert len(m) == 2
-    who = E.from_checkpoint(tmp_path / "fd")
+def test_finetune_runs_and_diayn_best_skill(runs, pretrained):
+    fd = pretrained.run("finetune_diayn")  # from runs / "diayn"; shared with test_multidevice's 1-process reference
+    assert run_dirs.load_config(fd).init_from == str(runs / "diayn")
+    assert len(pd.read_parquet(fd / "metrics.parquet")) == 2
+    who = E.from_checkpoint(fd)
     assert who.ident["method"] == "diayn" and who.fixed_skills.shape == (4,)
     # the fine-tuned skill is the argmax of the selection episodes (recomputed here from the same rollouts)
-    cfg = run_dirs.load_config(tmp_path / "fd")
+    cfg = run_dirs.load_config(fd)
     train_b, eval_b = run_dirs.load_splits(cfg)
     k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
     carry = learner.fixed_tasks(cfg, eval_b)
@@ -168,13 +164,8 @@ def test_finetune_runs_and_diayn_best_skill(runs, tmp_path):
     per_skill = ep.returns.reshape(4, S, k).mean(-1)
     expect = np.array([int(np.flatnonzero(row == row.max())[0]) for row in per_skill])
     np.testing.assert_array_equal(who.fixed_skills, expect)
-    m = driver.train(
-        C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), **TINY),
-        tmp_path / "fm",
-        progress=False,
-        log=lambda *_: None,
-    )
-    assert len(m) == 2 and E.from_checkpoint(tmp_path / "fm").ident["method"] == "ulee"
+    fm = pretrained.run("finetune_meta")
+    assert len(pd.read_parquet(fm / "metrics.parquet")) == 2 and E.from_checkpoint(fm).ident["method"] == "ulee"
 
 
 @pytest.mark.parametrize("method", ["rnd", "diayn"])

@@ -1,6 +1,8 @@
 """One run over several devices and processes: the environment axis split over 2 virtual CPU devices (one
 process: ulee, diayn, ppo) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo
-collectives: rl2) gives the one-device run's metrics and parameters; a 2-device checkpoint resumes on 1 device.
+collectives: rl2, and the fine-tuning runs finetune_meta and finetune_diayn, which restore their source's
+checkpoint on each process) gives the one-device run's metrics and parameters; a 2-device checkpoint resumes on 1
+device.
 
 The 2-device runs need their own processes (the device count is fixed when JAX starts): one subprocess trains
 ulee, diayn and ppo on 2 virtual devices while the two distributed processes train rl2 beside it (rl2's 2-device
@@ -9,6 +11,7 @@ run is the 2-process one: each program compiled once, the suite's costliest fixt
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -22,11 +25,12 @@ from conftest import TINY_STEPS
 from jax.sharding import PartitionSpec as P
 
 from ulee_core import config as C
-from ulee_core import driver, runs, sharding
+from ulee_core import driver, registry, runs, sharding
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("rl2", "ulee", "diayn", "ppo")  # ppo: a fixed-task run, whose carried environments are split
 ONE_PROCESS = METHODS[1:]  # rl2 runs over 2 processes instead
+FINETUNING = ("finetune_meta", "finetune_diayn")  # over 2 processes too, each from a checkpoint of one process
 TOL = 1e-5  # sums over the split environment axis add in another order (measured: at most 4e-6)
 
 
@@ -36,42 +40,59 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _start(args, **env_extra) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), **env_extra)
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _two_processes(out, runs, **env_extra) -> list[subprocess.Popen]:
+    """The 2 jax.distributed processes of tests/multiprocess_runs.py training `runs` into `out`;
+    env_extra[i] (a dict) goes to process i only."""
+    port = str(_free_port())
+    script = str(ROOT / "tests" / "multiprocess_runs.py")
+    return [
+        _start([sys.executable, script, port, "2", str(i), str(out), *runs], **env_extra.get(f"p{i}", {}))
+        for i in range(2)
+    ]
+
+
+def _finish(procs, timeout=900) -> list[str]:
+    outs = []
+    for proc in procs:
+        try:
+            outs.append(proc.communicate(timeout=timeout)[0])
+        except subprocess.TimeoutExpired:
+            for p in procs:
+                p.kill()
+            raise
+    return outs
+
+
 @pytest.fixture(scope="module")
-def multidevice_runs(tmp_path_factory):
-    """{method: 2-device run dir} (rl2's is the 2-process run) and the processes' outputs, all trained at once."""
+def multidevice_runs(tmp_path_factory, pretrained):
+    """{method: 2-device run dir} (rl2's and the fine-tuning runs' are 2-process runs) and the processes'
+    outputs, all trained at once."""
     root = tmp_path_factory.mktemp("multidevice")
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    worker = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests" / "multidevice_runs.py"), str(root / "two_devices"), *ONE_PROCESS],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    worker = _start(
+        [sys.executable, str(ROOT / "tests" / "multidevice_runs.py"), str(root / "two_devices"), *ONE_PROCESS]
     )
     port = _free_port()
     dist = [
-        subprocess.Popen(
+        _start(
             [sys.executable, "-m", "ulee_core.train", "--method", "rl2", "--preset", "tiny", "--no-progress"]
             + ["--set", f"total_steps={TINY_STEPS}", "--out", str(root / "two_processes")]
-            + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
+            + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)]
         )
         for i in range(2)
     ]
-    outs = []
-    for proc in [worker, *dist]:
-        try:
-            outs.append(proc.communicate(timeout=900)[0])
-        except subprocess.TimeoutExpired:
-            for p in [worker, *dist]:
-                p.kill()
-            raise
-    for proc, text in zip([worker, *dist], outs):
+    # the fine-tuning runs start from this session's tiny ULEE and DIAYN runs (trained here while the others run)
+    sources = [f"{m}={pretrained.run(registry.method(m).init_from[0])}" for m in FINETUNING]
+    procs = [worker, *dist, *_two_processes(root / "finetuning", sources)]
+    outs = _finish(procs)
+    for proc, text in zip(procs, outs):
         assert proc.returncode == 0, text[-3000:]
-    return {"rl2": root / "two_processes", **{m: root / "two_devices" / m for m in ONE_PROCESS}}, outs
+    dirs = {"rl2": root / "two_processes", **{m: root / "two_devices" / m for m in ONE_PROCESS}}
+    return dict(dirs, **{m: root / "finetuning" / m for m in FINETUNING}), outs
 
 
 def _metrics(out) -> pd.DataFrame:
@@ -83,7 +104,7 @@ def _max_param_diff(a, b) -> float:
     return max(jax.tree.leaves(diffs))
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", METHODS + FINETUNING)
 def test_two_devices_match_one(method, multidevice_runs, pretrained):
     two = multidevice_runs[0][method]
     one = pretrained.run(method)  # the same config on this process's one device
@@ -119,6 +140,31 @@ def test_two_device_checkpoint_resumes_on_one(multidevice_runs, pretrained, tmp_
     ref = pretrained.run("ppo")
     np.testing.assert_allclose(m.drop(columns=["chunk_seconds"]).to_numpy(), _metrics(ref).to_numpy(), rtol=0, atol=TOL)
     assert _max_param_diff(runs.load_state(run).state.policy.params, runs.load_state(ref).state.policy.params) < TOL
+
+
+def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretrained, tmp_path):
+    """Process 1 of a 2-process run is killed (SIGKILL) after batch 1 of 2; the survivor is stopped by the
+    runtime (or killed by this test after 3 minutes); both restarted, the run resumes from batch 1 and ends with
+    the uninterrupted 2-process run's metrics and parameters (and the 1-device run's)."""
+    out = tmp_path / "lost"
+    first = _two_processes(out, ["rl2"], p1={"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
+    lost = _finish(first[1:])
+    assert first[1].returncode == -signal.SIGKILL, lost[0][-3000:]
+    try:
+        first[0].communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        first[0].kill()
+        first[0].communicate()
+    assert max(runs.checkpoint_steps(out / "rl2")) == 1 and not (out / "rl2" / "done.json").exists()
+    again = _two_processes(out, ["rl2"])
+    said = _finish(again)
+    assert [p.returncode for p in again] == [0, 0], said[0][-3000:] + said[1][-3000:]
+    assert "resuming" in said[0] and "batch 1/2" in said[0], said[0][-3000:]
+    m = _metrics(out / "rl2")
+    for ref in (multidevice_runs[0]["rl2"], pretrained.run("rl2")):
+        np.testing.assert_allclose(m.to_numpy(), _metrics(ref).to_numpy(), rtol=0, atol=TOL)
+        p_ref = runs.load_state(ref).state.policy.params
+        assert _max_param_diff(runs.load_state(out / "rl2").state.policy.params, p_ref) < TOL
 
 
 def test_layout_splits_only_per_environment_arrays(small_benchmark):
