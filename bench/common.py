@@ -9,6 +9,15 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+def peak_device_gib() -> float:
+    """Peak memory in use on this process's first device so far (GPU/TPU allocator statistics); nan where the
+    backend keeps none (CPU)."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use", float("nan")) / 2**30
+
+
 def timed(fn, *args, repeats: int = 3):
     """(first-call seconds, median seconds of `repeats` further calls, last result); blocks on results."""
     import jax

@@ -4,7 +4,7 @@ For ULEE the batch includes goal search (512 collect + 768 training steps per en
 Difficulty Predictor training; policy steps/s counts the Pre-trained Policy's lifetime steps only, as the paper.
 
 Also measures random-policy environment steps/s with the same number of environments in the same run, so the
-ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z>.
+ratio is machine-independent. Last line: policy_sps=<x> compile_s=<y> peak_rss_gib=<z> peak_device_gib=<w> (nan on CPU).
 
 `--account` adds a FLOP account of the batch's phases: each phase jitted alone on the batch's own shapes and
 timed after compiling (the rollout of one update window, the PPO update's minibatch gathers, its forward and
@@ -20,26 +20,17 @@ import os
 import sys
 import time
 
-import jax
+from ulee_core import cli, sharding
 
+# --devices, read before JAX starts (xminigrid starts the backends at import): on a CPU host it makes that many
+# virtual CPU devices
+sharding.start_cpu_devices(cli.devices_in(sys.argv[1:]))
 
-def _devices_flag() -> int:
-    """--devices, read before JAX starts (xminigrid starts the backends at import): on a CPU host it makes that
-    many virtual CPU devices."""
-    for i, arg in enumerate(sys.argv):
-        if arg == "--devices" and i + 1 < len(sys.argv):
-            return int(sys.argv[i + 1])
-        if arg.startswith("--devices="):
-            return int(arg.split("=", 1)[1])
-    return 1
-
-
-if _devices_flag() > 1:
-    jax.config.update("jax_num_cpu_devices", _devices_flag())
+import jax  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 import flops  # noqa: E402
-from common import peak_rss_gib, timed  # noqa: E402
+from common import peak_device_gib, peak_rss_gib, timed  # noqa: E402
 from env_steps import measure  # noqa: E402
 
 from ulee_core import config as config_lib  # noqa: E402
@@ -138,7 +129,10 @@ def main():
             f"{args.devices} devices: batch in {dt_n:.1f}s (1 device: {dt:.1f}s), compile {compile_n:.1f}s; "
             f"policy_sps={sps_n:.0f} scaling={sps_n / sps:.3f}"
         )
-    print(f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f}")
+    print(
+        f"policy_sps={sps:.0f} compile_s={compile_s:.1f} peak_rss_gib={peak_rss_gib():.2f} "
+        f"peak_device_gib={peak_device_gib():.2f}"
+    )
 
 
 def matmul_peak(n: int, repeats: int = 20) -> float:

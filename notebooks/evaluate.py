@@ -15,8 +15,13 @@ minigrid_envs = ["Empty-8x8", "DoorKey-5x5"]  # [] for all 14
 num_rulesets = 0  # 0: the run's (random: 1M unless set)
 results_dir = "results"
 progress = True
+devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
 
 # %%
+import jax
+
+if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
+    jax.config.update("jax_num_cpu_devices", devices)
 import time
 
 import matplotlib.pyplot as plt
@@ -47,6 +52,7 @@ for step in steps or [None]:  # checkpoint batches (None: the latest)
             progress=progress,
             minigrid_envs=minigrid_envs or None,
             num_rulesets=num_rulesets or None,
+            devices=devices or None,
         )
         written.append(
             evaluate.save(
@@ -55,7 +61,7 @@ for step in steps or [None]:  # checkpoint batches (None: the latest)
                 who,
                 protocol,
                 time.perf_counter() - t0,
-                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes),
+                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes, devices=devices or jax.device_count()),
             )
         )
         frames[protocol] = df

@@ -51,10 +51,11 @@ written = []
 for step in runs.checkpoint_steps(run_dir):
     who = evaluate.from_checkpoint(run_dir, step)
     t0 = time.perf_counter()
-    df = evaluate.evaluate(protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress)
-    written.append(
-        evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0, dict(run_dir=str(run_dir), step=step))
+    df = evaluate.evaluate(
+        protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress, devices=devices or None
     )
+    meta = dict(run_dir=str(run_dir), step=step, devices=devices or jax.device_count())
+    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0, meta))
 written
 
 # %%

@@ -71,7 +71,7 @@ plt.show()
 written = []
 if cfg.method in config.PRETRAINING_METHODS:  # Fig. 3c (ULEE and DIAYN): a fresh mu_eval set per kept checkpoint
     written = evaluate.pretraining_curve(
-        run_dir, results_dir, runs=curve_runs, episodes=curve_episodes, progress=progress
+        run_dir, results_dir, runs=curve_runs, episodes=curve_episodes, progress=progress, devices=devices or None
     )
 curve = results.load(results_dir, protocol="pretrain", preset=preset, method=method, seed=seed) if written else None
 written

@@ -167,6 +167,48 @@ def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretr
         assert _max_param_diff(runs.load_state(out / "rl2").state.policy.params, p_ref) < TOL
 
 
+# every evaluation protocol, on the runs it is used for (DIAYN: both phases of its adaptation protocol)
+EVAL_JOBS = {
+    "ulee": ("exploration", "adaptation", "pretrain", "meta_finetune", "minigrid"),
+    "diayn": ("exploration", "adaptation", "minigrid"),
+    "finetune_meta": ("finetune",),
+    "finetune_diayn": ("finetune",),  # a fixed skill per task
+}
+
+
+@pytest.fixture(scope="module")
+def two_device_evaluations(pretrained, tmp_path_factory):
+    """The protocols at 1 and 2 virtual devices in one process, and the command line's --devices 2."""
+    out = tmp_path_factory.mktemp("evaluations")
+    jobs = [f"{pretrained.run(m)}:{','.join(p)}" for m, p in EVAL_JOBS.items()]
+    cli = [sys.executable, "-m", "ulee_core.evaluate", "exploration", "--checkpoint", str(pretrained.run("ulee"))]
+    cli += ["--runs", "4", "--episodes", "3", "--devices", "2", "--no-progress", "--out", str(out / "cli.parquet")]
+    procs = [_start([sys.executable, str(ROOT / "tests" / "multidevice_eval.py"), str(out), *jobs]), _start(cli)]
+    for proc, text in zip(procs, _finish(procs)):
+        assert proc.returncode == 0, text[-3000:]
+    return out
+
+
+@pytest.mark.parametrize("method,protocol", [(m, p) for m, ps in EVAL_JOBS.items() for p in ps])
+def test_evaluation_on_two_devices_equals_one(method, protocol, two_device_evaluations):
+    one = pd.read_parquet(two_device_evaluations / f"{method}-{protocol}-1.parquet")
+    two = pd.read_parquet(two_device_evaluations / f"{method}-{protocol}-2.parquet")
+    assert one.env_index.nunique() == 4 and len(one) == 4 * one.episode.max()
+    pd.testing.assert_frame_equal(two, one)  # environments never interact: the same episodes, bit for bit
+
+
+def test_evaluation_devices_from_the_command_line(two_device_evaluations):
+    from ulee_core import results
+
+    cli = results.read(two_device_evaluations / "cli.parquet")
+    one = pd.read_parquet(two_device_evaluations / "ulee-exploration-1.parquet")
+    cols = ["env_index", "episode", "return", "success", "length"]
+    np.testing.assert_array_equal(cli[cols].to_numpy(), one[cols].to_numpy())
+    assert results.metadata(two_device_evaluations / "cli.parquet")["config"]["devices"] == 2
+    refused = (two_device_evaluations / "refused.txt").read_text()
+    assert "runs=3" in refused and "devices=2" in refused
+
+
 def test_layout_splits_only_per_environment_arrays(small_benchmark):
     """Per-environment arrays of a carried lifetime (env axis first) are split; parameters, optimiser state,
     rng, counters, the K/V ring's slot times and the lifetime step are replicated."""

@@ -527,3 +527,18 @@ def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve()
         dataclasses.replace(plan, lead_steps=(12,))
     with pytest.raises(ValueError, match="must ascend"):
         dataclasses.replace(plan, pretraining=(pipeline.Pretraining("ulee", extend_to=(16,)),))
+
+
+def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypatch):
+    """--devices N is a parameter of every notebook that runs environments (training and evaluation), not of
+    the figures; the marker records it."""
+    import papermill
+
+    seen = {}
+    monkeypatch.setattr(papermill, "execute_notebook", lambda nb, out, parameters, **kw: seen.update({nb: parameters}))
+    tasks = {t.notebook: t for t in pipeline.tasks_for(pipeline.PLANS["tiny"])}
+    assert set(tasks) == {"evaluate", "pretrain", "finetune", "figures"}
+    for notebook, task in tasks.items():
+        marker = pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path, devices=2)
+        expect = 2 if notebook != "figures" else None
+        assert seen[tmp_path / f"{notebook}.ipynb"].get("devices") == expect == marker["params"].get("devices")

@@ -56,3 +56,17 @@ def run(main, argv=None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+
+
+def devices_in(argv) -> int | None:
+    """The value of `--devices N` / `--devices=N` on a command line, read before argparse runs (a command must
+    ask for N virtual CPU devices before JAX starts); None when absent or not a number (argparse then says why)."""
+    argv = list(argv)
+    for i, a in enumerate(argv):
+        value = argv[i + 1] if a == "--devices" and i + 1 < len(argv) else a.partition("=")[2]
+        if a == "--devices" or a.startswith("--devices="):
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None

@@ -4,7 +4,10 @@ host-side preparation step (DIAYN's skill choice before fine-tuning) runs episod
 
 Rollouts are vmapped over environments, in chunks of `env_chunk` environments and `step_chunk` steps (one
 jitted function per (policy, environment, sizes), shared by every chunk and call), until every environment has
-completed its episodes.
+completed its episodes. Given a mesh of several devices (`sharding.env_mesh`), each chunk's environments are
+split over them: the per-environment inputs are placed split along the mesh's env axis, the policy's
+variables replicated, and XLA's partitioner splits the whole step chunk (environments never interact, so no
+collective is needed). Random draws do not depend on the split, so N devices run the same episodes as one.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 from flax import struct
 
 from ulee_core import envs as envs_lib
-from ulee_core import rollout
+from ulee_core import rollout, sharding
 from ulee_core.networks import NetworkConfig
 
 # ---- the one evaluation rollout -------------------------------------------------------------------------------
@@ -142,6 +145,7 @@ def run_lifetimes(
     goals=None,
     first_episode: int = 0,
     record_starts: bool = False,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> EpisodeLog:
     """num_envs fresh lifetimes of `episodes` episodes each.
 
@@ -151,8 +155,19 @@ def run_lifetimes(
     EnvState) starts from given states instead. first_episode: the lifetime's episode the run starts at (a
     later phase of a lifetime; only per-episode s0 environments start elsewhere than s0). goals:
     (num_envs, goal_dim) for a self_goal environment (ULEE's intrinsic-success probe).
+    mesh: split each chunk's environments over its devices (every chunk's size must divide evenly).
     Returns an EpisodeLog of numpy arrays (returns/success/lengths (num_envs, episodes)); with record_starts
     its `starts` hold each episode's initial state."""
+    shards = 1 if mesh is None else int(mesh.devices.size)
+    sizes = sorted({min(env_chunk, num_envs - s) for s in range(0, num_envs, env_chunk)})
+    if any(n % shards for n in sizes):
+        raise ValueError(
+            f"runs={num_envs} in chunks of env_chunk={env_chunk} (sizes {sizes}) do not split evenly over "
+            f"devices={shards}; use a number of runs (and env_chunk) divisible by {shards}"
+        )
+    split = (lambda tree: tree) if shards == 1 else functools.partial(_split_envs, mesh)
+    if shards > 1 and variables is not None:  # a checkpoint's variables sit on one device: copy them to every one
+        variables = sharding.put(variables, jax.tree.map(lambda _: sharding.replicated(mesh), variables))
     logs = []
     net = policy.net if policy is not None else None
     max_steps = episodes * env.max_steps  # every episode ends by max_steps
@@ -172,21 +187,19 @@ def run_lifetimes(
         if sched is not None:
             agent = agent.replace(skill=sched[:, 0])
         log = empty_log(n, episodes, grid_shape)
+        sched_in = sched if sched is not None else jnp.zeros((n, 1), jnp.int32)
+        goals_in = None if goals is None else goals[sl]
+        rs, env_state, log, sched_in, goals_in = split((rs, env_state, log, sched_in, goals_in))
+        if shards > 1:  # the agent's K/V slot times and lifetime step are shared by all environments
+            agent = sharding.put(
+                agent, agent.map_env(lambda _: sharding.env_sharded(mesh), lambda _: sharding.replicated(mesh))
+            )
         fn = _advance_fn(policy, env, min(step_chunk, max_steps), sched is not None, record_starts)
         k = jax.random.fold_in(keys[-1], start)
         done_before, t = 0, 0
         while t < max_steps:
             k, sub = jax.random.split(k)
-            env_state, agent, log = fn(
-                variables,
-                rs,
-                env_state,
-                agent,
-                log,
-                sub,
-                sched if sched is not None else jnp.zeros((n, 1), jnp.int32),
-                None if goals is None else goals[sl],
-            )
+            env_state, agent, log = fn(variables, rs, env_state, agent, log, sub, sched_in, goals_in)
             t += min(step_chunk, max_steps)
             finished = int(jnp.minimum(log.count, episodes).sum())
             if bar is not None:
@@ -198,6 +211,11 @@ def run_lifetimes(
     if bar is not None:
         bar.close()
     return jax.tree.map(lambda *xs: np.concatenate(xs), *logs)
+
+
+def _split_envs(mesh: jax.sharding.Mesh, tree):
+    """Per-environment arrays (env axis first) placed split over the mesh's env axis."""
+    return sharding.put(tree, jax.tree.map(lambda _: sharding.env_sharded(mesh), tree))
 
 
 def concat_episodes(first: EpisodeLog, then: EpisodeLog) -> EpisodeLog:

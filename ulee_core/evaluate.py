@@ -19,18 +19,27 @@ the same set for every method at that point. mu_eval is that of the evaluated ru
 
 from __future__ import annotations
 
+import sys
+
+if __name__ == "__main__":
+    # `python -m ulee_core.evaluate --devices N`: N virtual CPU devices exist only if asked for before xminigrid
+    # (imported below) starts JAX's backends
+    from ulee_core import cli as _cli
+    from ulee_core import sharding as _sharding
+
+    _sharding.start_cpu_devices(_cli.devices_in(sys.argv[1:]))
+
 import argparse
 import dataclasses
 import functools
 import os
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from ulee_core import benchmarks, cli, config, io, registry, results, rollout
+from ulee_core import benchmarks, cli, config, io, registry, results, rollout, sharding
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core import runs as run_dirs
@@ -224,10 +233,14 @@ def evaluate(
     episode_steps: int | None = None,
     log=print,
     minigrid_s0: str = "per_episode",
+    devices: int | None = None,
 ):
     """Run a protocol; returns the results frame (schema of ulee_core.results), its s0 mode in
     `df.attrs["s0"]` ("fixed" on XLand; minigrid_s0 on MiniGrid). num_rulesets and episode_steps default to
-    the evaluated run's own; mu_eval is the run's split."""
+    the evaluated run's own; mu_eval is the run's split. devices: split the environments over that many
+    devices (None: all this process sees; the same episodes on any count)."""
+    mesh = sharding.env_mesh(devices)
+    mesh = mesh if mesh.devices.size > 1 else None
     num_rulesets = num_rulesets or who.num_rulesets
     episode_steps = episode_steps or who.episode_steps
     spec = protocol_spec(protocol)
@@ -242,7 +255,7 @@ def evaluate(
         names = list(minigrid_envs or envs_lib.MINIGRID_ENVS)
         for i, name in enumerate(names):
             env = _minigrid_env(name, minigrid_horizon, minigrid_s0)
-            ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name)
+            ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name, mesh=mesh)
             frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=name))
             k = min(spec.last_k, episodes)
             log(
@@ -252,7 +265,7 @@ def evaluate(
     else:
         bench = benchmark or who.ident["benchmark"]
         env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
-        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol, reset_keys)
+        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol, reset_keys, mesh=mesh)
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
         log(
             f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
@@ -277,11 +290,14 @@ def _run(
     desc,
     reset_keys=None,
     record_starts: bool = False,
+    mesh=None,
 ) -> EpisodeLog:
     k_roll, k_skill = jax.random.split(key)
     if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so both DIAYN phases share them
         reset_keys = jax.random.split(k_roll, runs + 1)[:runs]
-    kw = dict(env_chunk=env_chunk, progress=progress, desc=desc, reset_keys=reset_keys, record_starts=record_starts)
+    kw = dict(
+        env_chunk=env_chunk, progress=progress, desc=desc, reset_keys=reset_keys, record_starts=record_starts, mesh=mesh
+    )
     if who.fixed_skills is not None:  # a fine-tuned DIAYN policy keeps each task's selected skill
         if len(who.fixed_skills) != runs:
             raise ValueError(
@@ -327,7 +343,13 @@ def _run(
 
 
 def pretraining_curve(
-    run_dir, results_dir, runs: int | None = None, episodes: int | None = None, progress: bool = False, log=print
+    run_dir,
+    results_dir,
+    runs: int | None = None,
+    episodes: int | None = None,
+    progress: bool = False,
+    log=print,
+    devices: int | None = None,
 ) -> list[Path]:
     """Fig. 3c for a pre-training run (ULEE or DIAYN): the "pretrain" protocol at every kept checkpoint, each
     on its own fresh mu_eval set; one results file per checkpoint (a checkpoint whose file exists is skipped:
@@ -345,10 +367,9 @@ def pretraining_curve(
             log(f"batch {step}: {results_path(results_dir, who, 'pretrain')} exists; not evaluated again")
             continue
         t0 = time.perf_counter()
-        df = evaluate("pretrain", who, runs=runs, episodes=episodes, progress=progress, log=log)
-        written.append(
-            save(df, results_dir, who, "pretrain", time.perf_counter() - t0, dict(run_dir=str(run_dir), step=step))
-        )
+        df = evaluate("pretrain", who, runs=runs, episodes=episodes, progress=progress, log=log, devices=devices)
+        meta = dict(run_dir=str(run_dir), step=step, devices=devices or jax.device_count())
+        written.append(save(df, results_dir, who, "pretrain", time.perf_counter() - t0, meta))
     return written
 
 
@@ -425,10 +446,16 @@ def main(argv=None):
         default="per_episode",
         help="MiniGrid: a fresh s0 every episode (xminigrid's default, the paper) or one per lifetime",
     )
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="devices the environments are split over (default: all; on a CPU host N > 1 makes N virtual devices)",
+    )
     ap.add_argument("--out", required=True, help="output parquet file")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    for name in ("runs", "episodes", "env_chunk"):
+    for name in ("runs", "episodes", "env_chunk", "devices"):
         v = getattr(args, name)
         if v is not None and v < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
@@ -445,15 +472,16 @@ def main(argv=None):
     df = evaluate(
         args.protocol,
         who,
-        args.benchmark,
-        args.runs,
-        args.episodes,
-        args.env_chunk,
-        not args.no_progress,
-        args.num_rulesets,
-        args.minigrid_envs,
-        args.minigrid_horizon,
+        benchmark=args.benchmark,
+        runs=args.runs,
+        episodes=args.episodes,
+        env_chunk=args.env_chunk,
+        progress=not args.no_progress,
+        num_rulesets=args.num_rulesets,
+        minigrid_envs=args.minigrid_envs,
+        minigrid_horizon=args.minigrid_horizon,
         minigrid_s0=args.minigrid_s0,
+        devices=args.devices,
     )
     wall = time.perf_counter() - t0
     results.write(

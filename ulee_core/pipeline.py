@@ -601,12 +601,12 @@ def relativize_record(path: Path, cwd: Path) -> None:
     io.write_text(path, text)
 
 
-TRAINING_NOTEBOOKS = ("pretrain", "finetune")  # the notebooks that take `devices`
+DEVICE_NOTEBOOKS = ("pretrain", "finetune", "evaluate")  # the notebooks that take `devices`
 
 
 def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0) -> dict:
     """Run one task's notebook; returns its marker (raises on failure, leaving no marker). devices > 0: the
-    training notebooks split their environments over that many devices (0: all)."""
+    training and evaluation notebooks split their environments over that many devices (0: all)."""
     import papermill as pm
 
     records.mkdir(parents=True, exist_ok=True)
@@ -615,7 +615,7 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     # beside the markers, its machine paths made relative, whether it succeeded or not
     running = records / ".running" / f"{task.name}.ipynb"
     running.parent.mkdir(parents=True, exist_ok=True)
-    params = dict(task.params, devices=devices) if devices and task.notebook in TRAINING_NOTEBOOKS else task.params
+    params = dict(task.params, devices=devices) if devices and task.notebook in DEVICE_NOTEBOOKS else task.params
     t0 = time.perf_counter()
     try:
         pm.execute_notebook(
@@ -820,7 +820,7 @@ def main(argv=None):
     ap.add_argument("--dry-run", action="store_true", help="list the tasks that would run")
     ap.add_argument("--results", default="results")
     ap.add_argument("--runs", default="runs")
-    ap.add_argument("--devices", type=int, default=0, help="devices each training notebook uses (0: all)")
+    ap.add_argument("--devices", type=int, default=0, help="devices each training and evaluation notebook uses (0: all)")
     ap.add_argument("--shard", default=None, metavar="I/N", help="run the I-th of N shares of the plan (0-based)")
     ap.add_argument("--list", action="store_true", help="print every task, its dependencies, share and device-hours")
     args = ap.parse_args(argv)

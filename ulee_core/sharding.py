@@ -19,6 +19,13 @@ from jax.sharding import NamedSharding, PartitionSpec
 ENV_AXIS = "envs"
 
 
+def start_cpu_devices(devices: int | None) -> None:
+    """Before JAX's backends start (xminigrid starts them at import): provide `devices` virtual CPU devices
+    where the host is a CPU (harmless where an accelerator is the default backend). None or 1: nothing."""
+    if devices and devices > 1:
+        jax.config.update("jax_num_cpu_devices", int(devices))
+
+
 def env_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
     """A 1-D mesh over the first num_devices devices of every process (None: all of them)."""
     available = jax.device_count()
