@@ -2,18 +2,21 @@
 # # Fine-tuning
 # Fig. 4 (`kind="fixed"`): PPO / RND from scratch, or ULEE / DIAYN initialisations, trained on the seed's fixed
 # task set from mu_eval. Fig. 5 (`kind="meta"`): RL² from scratch or from a ULEE checkpoint on fresh mu_train
-# lifetimes. Every kept checkpoint (from batch 0) is evaluated and written through `ulee_core.results`.
+# lifetimes. Every kept checkpoint (from batch 0), or the `eval_steps` ones, is evaluated and written through
+# `ulee_core.results`, keyed by the pre-training checkpoint it started from (`init_steps`).
 
 # %% tags=["parameters"]
 kind = "fixed"  # fixed | meta
 method = "ppo"  # fixed: ppo | rnd | finetune_meta | finetune_diayn; meta: rl2
 init_from = ""  # pre-trained run directory (finetune_*; rl2 for meta fine-tuning from ULEE)
+init_step = -1  # batch of init_from's checkpoint to start from (-1: its latest)
 benchmark = "4rooms-small"
 seed = 0
 preset = "tiny"
 overrides = {}
 total_steps = 0  # 0: the preset's budget
 keep_every = 1
+eval_steps = []  # batches evaluated ([]: every kept checkpoint, from batch 0)
 runs_dir = "runs"
 results_dir = "results"
 eval_runs = 4  # fixed: the task-set size, i.e. fixed_tasks; meta: fresh mu_eval environments
@@ -38,18 +41,28 @@ if total_steps:
     sets["total_steps"] = total_steps
 if init_from:
     sets["init_from"] = init_from
+if init_step >= 0:
+    sets["init_step"] = init_step
 if kind == "fixed":
     sets["fixed_tasks"] = eval_runs
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-tag = Path(init_from).name if init_from else "scratch"
+tag = (Path(init_from).name + (f"-b{init_step}" if init_step >= 0 else "")) if init_from else "scratch"
 run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-{benchmark}-seed{seed}"
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 
 # %%
 protocol = "finetune" if kind == "fixed" else "meta_finetune"
 written = []
-for step in runs.checkpoint_steps(run_dir):
+kept = runs.checkpoint_steps(run_dir)
+missing = sorted(set(eval_steps) - set(kept))
+if missing:
+    raise ValueError(f"eval_steps {missing} are not kept checkpoints of {run_dir} (kept: {kept})")
+for step in eval_steps or kept:
     who = evaluate.from_checkpoint(run_dir, step)
+    path = evaluate.results_path(results_dir, who, protocol)
+    if path.exists():  # evaluated already (a run continued to a larger budget): kept as it is
+        print(f"{path} exists; not evaluated again")
+        continue
     t0 = time.perf_counter()
     df = evaluate.evaluate(
         protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress, devices=devices or None

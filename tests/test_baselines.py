@@ -223,3 +223,31 @@ def test_ulee_resumes_from_checkpoint(runs, tmp_path):
     mb = driver.train(cfg, b, progress=False, log=lambda *_: None)
     cols = [c for c in ma.columns if c != "chunk_seconds"]
     pd.testing.assert_frame_equal(ma[cols], mb[cols])
+
+
+def test_finetuning_starts_from_the_chosen_checkpoint_and_records_it(runs, pretrained):
+    """init_step picks init_from's checkpoint (-1: the latest); the run's init.json records which one, and its
+    evaluations carry it as init_steps (the key that keeps a 32- and a 96-batch start apart)."""
+    kept = run_dirs.checkpoint_steps(runs / "ulee")
+    assert len(kept) >= 2
+    older = C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), init_step=kept[0], **TINY)
+    st = driver.initial_state(older, *run_dirs.load_splits(older))
+    want = run_dirs.load_state(runs / "ulee", step=kept[0]).state.policy.params
+    latest = run_dirs.load_state(runs / "ulee").state.policy.params
+    for a, b in zip(jax.tree.leaves(st.policy.params), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(latest)))
+    fm = pretrained.run("finetune_meta")  # init_step -1: the latest checkpoint, recorded as such
+    spb = run_dirs.load_config(runs / "ulee").steps_per_batch
+    assert json.loads((fm / run_dirs.INIT_FILE).read_text()) == dict(
+        init_from=str(runs / "ulee"), step=kept[-1], train_steps=kept[-1] * spb
+    )
+    assert E.from_checkpoint(fm).ident["init_steps"] == kept[-1] * spb
+    assert E.from_checkpoint(runs / "ulee").ident["init_steps"] == 0  # trained from scratch
+    (fm_legacy := pretrained.root / "legacy-finetune").mkdir(exist_ok=True)
+    (fm_legacy / "config.json").write_text((fm / "config.json").read_text())
+    assert run_dirs.init_steps(fm_legacy) == -1  # a run from before init.json: not recorded
+    with pytest.raises(ValueError, match="init_step=3: a checkpoint batch"):
+        C.preset("rl2", "tiny", init_step=3)
+    with pytest.raises(ValueError, match="no checkpoint for batch 7"):
+        run_dirs.pretrained_variables(C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), init_step=7))

@@ -172,7 +172,7 @@ def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
 
     def fake_execute(task, records, built, cwd, devices=0):
         calls.append(task.name)
-        if task.name == "finetune-ppo-seed0" and not crashed:
+        if task.name == "finetune-ppo-ft1-seed0" and not crashed:
             crashed.append(task.name)
             raise RuntimeError("simulated crash")
         _leave_run_dir(task, cwd)
@@ -190,8 +190,8 @@ def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
     assert "figures" not in first  # the figures wait for every run
     calls.clear()
     pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
-    assert "finetune-ppo-seed0" in calls and "figures" in calls
-    done_before = set(first) - {"finetune-ppo-seed0"}
+    assert "finetune-ppo-ft1-seed0" in calls and "figures" in calls
+    done_before = set(first) - {"finetune-ppo-ft1-seed0"}
     assert not done_before & set(calls)  # finished tasks are skipped
     assert set(first) | set(calls) == set(names)
     calls.clear()
@@ -204,11 +204,36 @@ def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
 
 
 def test_dependencies_point_at_pretraining_runs():
-    tasks = {t.name: t for t in pipeline.tasks_for(pipeline.PLANS["cpu"])}
-    ft = tasks["finetune-finetune_meta-seed0"]
-    assert ft.after == ("pretrain-ulee-f_counts-seed0",)
-    assert ft.params["init_from"] == pipeline.run_dir_of(pipeline.PLANS["cpu"], "runs", "ulee", "f_counts", 0)
+    """Figs. 4 and 5 at CPU scale: every seed fine-tunes for 8 batches from the 96-batch ULEE and DIAYN
+    checkpoints (after the task that trained them there), evaluated at batches 0, 1, 2, 4 and 8; tiny starts
+    from its runs' own budget."""
+    plan = pipeline.PLANS["cpu"]
+    tasks = {t.name: t for t in pipeline.tasks_for(plan)}
+    for seed in plan.seeds:
+        for name, src, mapping in (
+            (f"finetune-finetune_meta-b96-ft8-seed{seed}", "ulee", "f_counts"),
+            (f"finetune-finetune_diayn-b96-ft8-seed{seed}", "diayn", "f_counts"),
+            (f"meta-rl2-ulee-b96-ft8-seed{seed}", "ulee", "f_counts"),
+        ):
+            ft = tasks[name]
+            assert ft.after == (f"pretrain-{src}-{mapping}-b96-seed{seed}",)
+            assert ft.params["init_from"] == pipeline.run_dir_of(plan, "runs", src, mapping, seed)
+            assert ft.params["init_step"] == 96 and ft.params["total_steps"] == 8 * 64 * 5120
+            assert ft.params["eval_steps"] == [0, 1, 2, 4, 8] and ft.params["keep_every"] == 1
+        for scratch in (
+            f"finetune-ppo-ft8-seed{seed}",
+            f"finetune-rnd-ft8-seed{seed}",
+            f"meta-rl2-scratch-ft8-seed{seed}",
+        ):
+            assert tasks[scratch].after == () and tasks[scratch].params["init_from"] == ""
+    tiny = {t.name: t for t in pipeline.tasks_for(pipeline.PLANS["tiny"])}
+    ft = tiny["finetune-finetune_meta-ft1-seed0"]
+    assert ft.after == ("pretrain-ulee-f_counts-seed0",) and "init_step" not in ft.params
     assert set(tasks["figures"].after) == set(tasks) - {"figures"}
+    with pytest.raises(ValueError, match="finetune_from=40 is not a budget of ulee-f_counts"):
+        dataclasses.replace(plan, finetune_from=40)
+    with pytest.raises(ValueError, match=r"finetune_eval \[16\] lies past"):
+        dataclasses.replace(plan, finetune_eval=(0, 16))
 
 
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
@@ -235,7 +260,7 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
 # ---- every notebook under papermill at tiny parameters -----------------------------------------------------------
 
 # one task per notebook (benchmark inspection below): pretrain, evaluate, finetune, figures
-NOTEBOOK_TASKS = ["evaluate-random-seed0", "pretrain-ulee-f_counts-seed0", "finetune-ppo-seed0"]
+NOTEBOOK_TASKS = ["evaluate-random-seed0", "pretrain-ulee-f_counts-seed0", "finetune-ppo-ft1-seed0"]
 
 
 def _committed_outputs() -> list[str]:
@@ -415,7 +440,7 @@ def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
     other.join()
     ran = [name for name, _ in calls]
     assert held not in ran and any(f"{held}: done by another worker" in s for s in said)
-    assert "evaluate-ulee-f_counts-seed0" in ran and "meta-rl2-ulee-seed0" in ran and ran[-1] == "figures"
+    assert "evaluate-ulee-f_counts-seed0" in ran and "meta-rl2-ulee-ft1-seed0" in ran and ran[-1] == "figures"
     assert ran.index("pretrain-diayn-f_counts-seed0") < ran.index("evaluate-ulee-f_counts-seed0")
 
 
@@ -485,7 +510,7 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
     monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
     records = tmp_path / "results" / "records" / "tiny"
     records.mkdir(parents=True)
-    waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-seed0"}
+    waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-ft1-seed0"}
     for t in pipeline.tasks_for(pipeline.PLANS["tiny"]):
         if t.name not in waiting:
             (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name)))

@@ -142,13 +142,14 @@ def test_ppo_loss_normalises_advantages_with_a_nonzero_mean():
 
 
 def _frame(ep, method, seed, protocol="exploration", train_steps=0):
-    """A schema frame of one run (ULEE's main variant or the random policy) on 4rooms-small."""
+    """A schema frame of one run (ULEE's main variant, a method without a goal mapping (ppo), or the random
+    policy) on 4rooms-small."""
     return RS.frame(
         ep,
         method=method,
         ablation="adversarial+bounded" if method == "ulee" else "",
         benchmark="" if method == "random" else "4rooms-small",
-        goal_mapping="" if method == "random" else "f_counts",
+        goal_mapping="f_counts" if method in ("ulee", "diayn") else "",
         seed=seed,
         preset="tiny",
         train_steps=train_steps,
@@ -312,6 +313,34 @@ def test_the_results_key_of_a_frame_by_hand():
     assert RS.key_of(mg) == "tiny/minigrid/ulee-adversarial-bounded_4rooms-small_f_counts_seed2_step512.parquet"
     with pytest.raises(RS.SchemaError, match=r"one results file holds one seed, found \['0', '1'\]"):
         RS.key_of(_results(seeds=(0, 1), methods=("random",)))
+
+
+def test_a_finetuning_result_is_keyed_by_its_pretrained_checkpoint():
+    """Fine-tuning from the 32- and from the 96-batch checkpoint of one ULEE run: two files, not one; files
+    written before `init_steps` existed read as -1 (not recorded) where a pre-trained start was possible, else 0;
+    Fig. 4 draws each run's longest recorded start."""
+    ft = _results(seeds=(0,), methods=("ulee", "ppo"), steps=(0, 256)).assign(protocol="finetune")
+    ulee = ft[(ft.method == "ulee") & (ft.train_steps == 256)]
+    short, long = ulee.assign(init_steps=32 * 256), ulee.assign(init_steps=96 * 256)
+    stem = "tiny/finetune/ulee-adversarial-bounded_4rooms-small_f_counts_seed0"
+    assert (
+        RS.key_of(short) == f"{stem}_from8192_step256.parquet"
+        and RS.key_of(long) == f"{stem}_from24576_step256.parquet"
+    )
+    assert RS.key_of(ulee.assign(init_steps=-1)) == f"{stem}_step256.parquet"  # a legacy file keeps its name
+    legacy = RS.validate(ft.drop(columns=["init_steps"]))
+    assert set(legacy[legacy.method == "ulee"].init_steps) == {-1} and set(
+        legacy[legacy.method == "ppo"].init_steps
+    ) == {0}
+    explore = RS.validate(_results(seeds=(0,), methods=("ulee",), steps=(256,)).drop(columns=["init_steps"]))
+    assert set(explore.init_steps) == {0}  # a pre-training run's own evaluation never starts from another run
+    both = pd.concat([ft[ft.method == "ppo"], short, long, ulee.assign(init_steps=-1)], ignore_index=True)
+    drawn = figures.select(both, "fig4_finetuning")
+    assert (
+        set(drawn[drawn.method == "ulee"].init_steps) == {96 * 256}
+        and (drawn.method == "ppo").sum() == (ft.method == "ppo").sum()
+    )
+    assert "fine-tuned from its checkpoints of 24,576 steps" in figures._provenance(drawn)
 
 
 def test_last_k_mean_takes_nested_lists_too():

@@ -233,8 +233,11 @@ class TrainConfig:
     rnd: RNDConfig = RNDConfig()
     """RND (method "rnd")."""
     init_from: str = ""
-    """Run directory whose latest checkpoint initialises the policy (fresh optimiser): required by the
-    finetune_* methods, optional for rl2 (meta fine-tuning from ULEE)."""
+    """Run directory whose checkpoint initialises the policy (fresh optimiser): required by the finetune_*
+    methods, optional for rl2 (meta fine-tuning from ULEE)."""
+    init_step: int = -1
+    """Batch of init_from's checkpoint to start from (-1: its latest intact one). The run records the batch it
+    started from in its init.json either way."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -282,6 +285,11 @@ class TrainConfig:
         if self.init_from and not spec.init_from:
             users = [n for n, m in registry.METHODS.items() if m.init_from]
             raise ValueError(f"TrainConfig.init_from is only used by methods {users}, not {self.method!r}")
+        if self.init_step < -1 or (self.init_step >= 0 and not self.init_from):
+            raise ValueError(
+                f"TrainConfig.init_step={self.init_step!r}: a checkpoint batch (>= 0) of init_from, or -1 for its "
+                f"latest; it needs init_from"
+            )
         if self.method == "diayn" and (self.steps_per_update * envs) % self.diayn.discriminator_minibatches:
             raise ValueError(
                 f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "

@@ -5,6 +5,7 @@ clean stop on non-finite losses.
 Run directory layout (`out`, see ulee_core.runs):
     config.json       the resolved TrainConfig (a different config in the same directory is refused; the same
                       one with a larger total_steps continues the run)
+    init.json         (runs with init_from) the batch and training steps of the checkpoint it started from
     metrics.parquet   one row per batch, rewritten atomically after each chunk (a resume refuses a shortened one)
     checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
                       each with its digest in checkpoints.sha256.json; a corrupt one is set aside and skipped
@@ -117,12 +118,15 @@ def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
         )
 
 
-def initial_state(cfg: TrainConfig, train_bench, eval_bench):
-    """A fresh run's state: the method's pure init from key(seed) (with init_from's policy variables), then
-    its host-side preparation step, if it has one (DIAYN fine-tuning picks each task's skill)."""
+def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: runs.Checkpoint | None = None):
+    """A fresh run's state: the method's pure init from key(seed) (with the policy variables of init_from's
+    checkpoint, `source` if already loaded), then its host-side preparation step, if it has one (DIAYN
+    fine-tuning picks each task's skill)."""
     impl = registry.implementation(cfg.method)
     key = jax.random.key(cfg.seed)
-    pretrained = runs.pretrained_variables(cfg) if cfg.init_from else None
+    if cfg.init_from and source is None:
+        source = runs.pretrained_checkpoint(cfg)
+    pretrained = source.state.policy.variables if source is not None else None
     state = impl.init_state(cfg, train_bench, eval_bench, key, pretrained=pretrained)
     if hasattr(impl, "prepare"):
         state = impl.prepare(cfg, state, eval_bench, key)
@@ -193,7 +197,10 @@ def train(
         log(f"resuming {out} from batch {step}/{cfg.num_batches}" + (f" on {n_dev} devices" if layout else ""))
     else:
         # committed to the devices like a restored checkpoint, so fresh and resumed runs share one compile
-        state = place(initial_state(cfg, train_bench, eval_bench))
+        source = runs.pretrained_checkpoint(cfg) if cfg.init_from else None
+        state = place(initial_state(cfg, train_bench, eval_bench, source))
+        if source is not None and primary:  # which checkpoint it was: its results are keyed by it
+            io.write_json(runs.init_record(cfg, source), out / runs.INIT_FILE)
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
             save_checkpoint(mngr, out, 0, state, primary)
 

@@ -143,6 +143,7 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
         seed=cfg.seed,
         preset=cfg.preset,
         train_steps=batch * cfg.steps_per_batch,
+        init_steps=run_dirs.init_steps(run_dir),
     )
     fixed = None
     if cfg.fixed_task_run and cfg.network.encoder == "skill":  # a fine-tuned DIAYN policy keeps its skill per task
@@ -392,6 +393,7 @@ def results_path(results_dir, who: Evaluated, protocol: str, benchmark: str | No
         ablation=i["ablation"],
         eval_benchmark=(benchmark or i["benchmark"]) if xland else "",
         train_steps=i["train_steps"],
+        init_steps=i.get("init_steps", 0),
     )
 
 

@@ -142,6 +142,10 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
             m &= panel.isin(sr.benchmarks).to_numpy()
         keep |= m
     df = df[keep]
+    if protocol in results.INITIALISED and len(df):
+        # a fine-tuning curve starts from one pre-training checkpoint: the longest recorded one (-1: not recorded)
+        run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
+        df = df[df.init_steps == df.groupby(run).init_steps.transform("max")]
     if not PROTOCOLS[protocol].along_training and figure not in EVERY_CHECKPOINT and len(df):
         # a figure of one evaluation per run draws each run's latest evaluated checkpoint, never a mix of two
         run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
@@ -210,6 +214,10 @@ def _provenance(df: pd.DataFrame) -> str:
     # a method with fewer seeds than the others says so: the header's n is the largest
     per_label = df.groupby("label").seed.nunique() if "label" in df else pd.Series(dtype=int)
     fewer = "; ".join(f"{lab}: n = {n}" for lab, n in per_label.items() if n < len(seeds))
+    inits = sorted(set(df.init_steps[df.init_steps != 0].tolist())) if "init_steps" in df else []
+    if inits:  # fine-tuning curves: the pre-training checkpoint they started from
+        said = ", ".join("not recorded" if x < 0 else f"{x:,}" for x in inits)
+        benches += f" (fine-tuned from its checkpoints of {said} steps)"
     return (
         f"preset {presets}{scale}; pre-trained on {benches}; budget {budget:,} training steps per run;\n"
         f"{_span(runs)} envs x {eps} episodes per evaluation; n = {len(seeds)} seed{'s' * (len(seeds) > 1)} {seeds}"

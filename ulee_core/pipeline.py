@@ -125,6 +125,16 @@ class Plan:
     keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
     budget_note: str = ""  # what the plan's sizes mean (shown by --list)
     lead_steps: tuple[int, ...] = ()  # batches at which an extended run's exploration is measured (the lead curve)
+    finetune_from: int = 0  # pre-training batch Figs. 4 and 5 start from (0: the plan's budget, pretrain_batches)
+    finetune_eval: tuple[int, ...] = ()  # fine-tuning batches evaluated (() = every kept checkpoint)
+
+    @property
+    def finetune_batches(self) -> int:
+        return max(1, round(self.finetune_steps / BATCH_STEPS[self.preset]))
+
+    @property
+    def meta_batches(self) -> int:
+        return max(1, round((self.meta_steps or self.finetune_steps) / BATCH_STEPS[self.preset]))
 
     @property
     def pretrain_batches(self) -> int:
@@ -152,6 +162,17 @@ class Plan:
             unknown = set(p.benchmarks) - set(self.benchmarks)
             if unknown:
                 raise ValueError(f"Plan {self.preset}: {p.name} names benchmarks {sorted(unknown)} not in the plan")
+        sources = [p for p in self.pretraining if (p.method, p.variant, p.mapping) in FINETUNE_SOURCES]
+        for p in sources + [q for q in self.pretraining for m in self.meta_from if q.name == m.name]:
+            stages = (self.pretrain_batches, *p.extend_to)
+            if self.finetune_from and self.finetune_from not in stages:
+                raise ValueError(
+                    f"Plan {self.preset}: finetune_from={self.finetune_from} is not a budget of {p.name} "
+                    f"(allowed values: {list(stages)})"
+                )
+        late = [b for b in self.finetune_eval if b > min(self.finetune_batches, self.meta_batches)]
+        if late:
+            raise ValueError(f"Plan {self.preset}: finetune_eval {late} lies past the fine-tuning runs' budget")
         if self.minigrid_benchmark not in self.benchmarks:
             raise ValueError(
                 f"Plan {self.preset}: minigrid_benchmark={self.minigrid_benchmark!r} not in its benchmarks"
@@ -162,6 +183,14 @@ class Plan:
 
 
 PAPER_BENCHMARKS = ("4rooms-trivial", "4rooms-small", "6rooms-small")
+# Fig. 4's runs: (method, the pre-training run it starts from (method, variant, mapping), or None: from scratch)
+FINETUNE_METHODS = (
+    ("ppo", None),
+    ("rnd", None),
+    ("finetune_meta", ("ulee", MAIN_ULEE, "f_counts")),
+    ("finetune_diayn", ("diayn", "", "f_counts")),
+)
+FINETUNE_SOURCES = {src for _, src in FINETUNE_METHODS if src}
 ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
 
 PLANS = {
@@ -192,7 +221,7 @@ PLANS = {
         ("4rooms-trivial",),
         (0, 1, 2),
         64 * 5120 * 32,
-        64 * 5120 * 2,
+        64 * 5120 * 8,
         64,
         {
             "exploration": [1024, 20],
@@ -210,8 +239,10 @@ PLANS = {
         ),
         "4rooms-trivial",
         keep_every=8,
-        finetune_seeds=(0,),  # Figs. 4 and 5 at a smaller budget: 2 batches, seed 0 (their titles say so)
         lead_steps=(8, 16, 32, 48, 64),  # with the 96-batch evaluation: the lead over pre-training (3x budget)
+        # Figs. 4 and 5 at CPU scale: 8 batches (2.6M steps) from the 96-batch pre-training runs, every seed
+        finetune_from=96,
+        finetune_eval=(0, 1, 2, 4, 8),
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
     # learning-progress sampling scheme the paper proposes as future work
@@ -280,6 +311,15 @@ def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
         if t.name not in placed:
             out += [t, *readers.get(t.name, [])]
     return out
+
+
+def _stage_task(pretrain_task: str, batches: int, plan_batches: int) -> str:
+    """The task that trains a pre-training run to `batches` (0 or the plan's budget: the run's own task; a
+    larger count: the task that continued it there)."""
+    if not batches or batches == plan_batches:
+        return pretrain_task
+    stem, _, seed = pretrain_task.rpartition("-")
+    return f"{stem}-b{batches}-{seed}"
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
@@ -356,6 +396,15 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                         Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out)
                     )
             tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
+            # Figs. 4 and 5: task names carry their budget (-ft<batches>) and, from a longer pre-training run than
+            # the plan's, its batch (-b<n>), so that a plan whose fine-tuning changed never skips them as done
+            from_b = f"-b{plan.finetune_from}" if plan.finetune_from else ""
+            init = dict(init_step=plan.finetune_from) if plan.finetune_from else {}
+            evals = dict(eval_steps=list(plan.finetune_eval), keep_every=1) if plan.finetune_eval else {}
+
+            def source(key):  # (the task that trains the pre-training run to finetune_from, its run directory)
+                return _stage_task(pre[key][0], plan.finetune_from, plan.pretrain_batches), pre[key][1]
+
             if plan.finetune and tuned:
                 runs, eps = plan.sizes["finetune"]
                 ft = dict(
@@ -364,30 +413,21 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                     kind="fixed",
                     seed=seed,
                     total_steps=plan.finetune_steps,
-                    keep_every=plan.keep_every,
                     eval_runs=runs,
                     eval_episodes=eps,
+                    **{"keep_every": plan.keep_every, **evals},
                 )
-                sources = (
-                    ("ppo", None, Output("finetune", "ppo", "", "", bench, seed)),
-                    ("rnd", None, Output("finetune", "rnd", "", "", bench, seed)),
-                    ("finetune_meta", ("ulee", MAIN_ULEE, "f_counts"), None),
-                    ("finetune_diayn", ("diayn", "", "f_counts"), None),
-                )
-                for method, src, out in sources:
+                ft_b = f"-ft{plan.finetune_batches}"
+                for method, src in FINETUNE_METHODS:
                     if src and src not in pre:
                         continue
-                    dep, rd = pre[src] if src else (None, "")
-                    out = out or Output("finetune", src[0], src[1], src[2], bench, seed)
-                    tasks.append(
-                        Task(
-                            f"finetune-{method}{b}-{s}",
-                            "finetune",
-                            dict(ft, method=method, init_from=rd),
-                            (dep,) if dep else (),
-                            (out,),
-                        )
-                    )
+                    out = Output("finetune", *(src or (method, "", "")), bench, seed)
+                    if src:
+                        dep, rd = source(src)
+                        name, params = f"finetune-{method}{from_b}{ft_b}{b}-{s}", dict(ft, init_from=rd, **init)
+                    else:
+                        dep, name, params = None, f"finetune-{method}{ft_b}{b}-{s}", dict(ft, init_from="")
+                    tasks.append(Task(name, "finetune", dict(params, method=method), (dep,) if dep else (), (out,)))
             runs, eps = plan.sizes["meta_finetune"]
             mf = dict(
                 common,
@@ -396,19 +436,22 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 method="rl2",
                 seed=seed,
                 total_steps=plan.meta_steps or plan.finetune_steps,
-                keep_every=plan.keep_every,
                 eval_runs=runs,
                 eval_episodes=eps,
+                **{"keep_every": plan.keep_every, **evals},
             )
+            mt_b = f"-ft{plan.meta_batches}"
             meta = [p for p in plan.meta_from if (not p.benchmarks or bench in p.benchmarks) and tuned]
             if meta:
                 out = Output("meta_finetune", "rl2", "", "", bench, seed)
-                tasks.append(Task(f"meta-rl2-scratch{b}-{s}", "finetune", dict(mf, init_from=""), (), (out,)))
+                params = dict(mf, init_from="")
+                tasks.append(Task(f"meta-rl2-scratch{mt_b}{b}-{s}", "finetune", params, (), (out,)))
             for p in meta:
-                dep, rd = pre[(p.method, p.variant, p.mapping)]
+                dep, rd = source((p.method, p.variant, p.mapping))
                 out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
                 suffix = "ulee" if p.mapping == "f_counts" and p.variant == MAIN_ULEE else p.name
-                tasks.append(Task(f"meta-rl2-{suffix}{b}-{s}", "finetune", dict(mf, init_from=rd), (dep,), (out,)))
+                name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
+                tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))
     tasks = _readers_follow_their_run(tasks)
     tasks.append(
         Task(
@@ -820,7 +863,7 @@ def main(argv=None):
     ap.add_argument("--dry-run", action="store_true", help="list the tasks that would run")
     ap.add_argument("--results", default="results")
     ap.add_argument("--runs", default="runs")
-    ap.add_argument("--devices", type=int, default=0, help="devices each training and evaluation notebook uses (0: all)")
+    ap.add_argument("--devices", type=int, default=0, help="devices each training or evaluation notebook uses (0: all)")
     ap.add_argument("--shard", default=None, metavar="I/N", help="run the I-th of N shares of the plan (0-based)")
     ap.add_argument("--list", action="store_true", help="print every task, its dependencies, share and device-hours")
     args = ap.parse_args(argv)

@@ -30,6 +30,11 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "seed": ("int64", "training seed (the evaluation seed is derived from it, identical across methods)"),
     "preset": ("object", f"preset of the evaluated run, one of {PRESETS}"),
     "train_steps": ("int64", "training steps of the evaluated checkpoint (0 for random)"),
+    "init_steps": (
+        "int64",
+        "training steps of the pre-trained checkpoint a fine-tuning run started from (0: trained from scratch; "
+        "-1: not recorded, files written before the column existed)",
+    ),
     "protocol": ("object", f"evaluation protocol, one of {PROTOCOLS}"),
     "eval_benchmark": ("object", "benchmark or MiniGrid environment the evaluation ran on"),
     "env_index": ("int64", "index of the evaluation environment (lifetime) within the file"),
@@ -46,8 +51,23 @@ class SchemaError(ValueError):
     """A results frame or file does not follow docs/results-schema.md."""
 
 
+INITIALISED = ("finetune", "meta_finetune")  # the protocols of runs that may start from a pre-trained checkpoint
+
+
+def _legacy_init_steps(df: pd.DataFrame) -> pd.DataFrame:
+    """A frame written before `init_steps` existed: 0 where the run cannot have been initialised (every
+    protocol but fine-tuning, and the methods fine-tuned from scratch), -1 (not recorded) elsewhere."""
+    df = df.copy()
+    from_pretrained = df.protocol.isin(INITIALISED) & df.method.isin(registry.pretraining_methods())
+    df["init_steps"] = np.where(from_pretrained, -1, 0).astype(np.int64)
+    return df
+
+
 def validate(df: pd.DataFrame, where: str = "results") -> pd.DataFrame:
-    """Check columns, dtypes and categorical values; returns the frame with the schema's column order."""
+    """Check columns, dtypes and categorical values; returns the frame with the schema's column order. A frame
+    without `init_steps` (written before it existed) gets it by the legacy rule (_legacy_init_steps)."""
+    if "init_steps" not in df.columns and {"protocol", "method"} <= set(df.columns):
+        df = _legacy_init_steps(df)
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
         raise SchemaError(f"{where}: missing column(s) {missing}; the schema's columns are {list(COLUMNS)}")
@@ -90,6 +110,7 @@ def frame(episodes, **ident) -> pd.DataFrame:
             "seed": np.int64(ident["seed"]),
             "preset": ident["preset"],
             "train_steps": np.int64(ident.get("train_steps", 0)),
+            "init_steps": np.int64(ident.get("init_steps", 0)),
             "protocol": ident["protocol"],
             "eval_benchmark": eb,
             "env_index": np.repeat(np.arange(N, dtype=np.int64), E),
@@ -113,14 +134,16 @@ def file_name(
     goal_mapping: str = "",
     ablation: str = "",
     eval_benchmark: str = "",
+    init_steps: int = 0,
 ) -> str:
     """A results file's path under the results root: the whole key of the evaluation, so that no two
-    evaluations (of different presets, checkpoints or evaluation benchmarks) ever share a file.
+    evaluations (of different presets, checkpoints, initialisations or evaluation benchmarks) ever share a file.
 
-        <preset>/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>[_on-<eval_benchmark>]_seed<seed>[_step<steps>].parquet
+        <preset>/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>[_on-<eval_benchmark>]_seed<seed>[_from<init_steps>][_step<steps>].parquet
 
     `_on-<eval_benchmark>` is written when an XLand evaluation ran on another benchmark than the training one
-    (always for the random policy, which trained nowhere); `_step<steps>` for every trained policy (the random
+    (always for the random policy, which trained nowhere); `_from<init_steps>` for a fine-tuning run whose
+    starting checkpoint is recorded (init_steps > 0); `_step<steps>` for every trained policy (the random
     policy has no checkpoint)."""
     for field, value, allowed in (("preset", preset, PRESETS), ("protocol", protocol, PROTOCOLS)):
         if value not in allowed:
@@ -129,6 +152,8 @@ def file_name(
     if eval_benchmark and eval_benchmark != benchmark and protocols.PROTOCOLS[protocol].source != "minigrid":
         parts.append(f"on-{eval_benchmark}")
     parts.append(f"seed{seed}")
+    if init_steps > 0:
+        parts.append(f"from{init_steps}")
     if method != "random":
         parts.append(f"step{train_steps}")
     return f"{preset}/{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
@@ -138,7 +163,17 @@ def key_of(df: pd.DataFrame, where: str = "results") -> str:
     """file_name of the evaluation a schema frame holds (one value per key column; MiniGrid files hold many
     environments)."""
     one = {}
-    for col in ("preset", "protocol", "method", "seed", "benchmark", "goal_mapping", "ablation", "train_steps"):
+    for col in (
+        "preset",
+        "protocol",
+        "method",
+        "seed",
+        "benchmark",
+        "goal_mapping",
+        "ablation",
+        "train_steps",
+        "init_steps",
+    ):
         values = df[col].unique()
         if len(values) != 1:
             raise SchemaError(f"{where}: one results file holds one {col}, found {sorted(map(str, values))}")

@@ -182,10 +182,33 @@ def load_state(out: str | os.PathLike, step: int | None = None, log=print) -> Ch
     return Checkpoint(config=cfg, state=state, step=step)
 
 
+INIT_FILE = "init.json"  # the checkpoint of init_from a run started from (batch and training steps)
+
+
+def init_record(cfg: TrainConfig, src: Checkpoint) -> dict:
+    """What a run initialised from `src` (its pretrained_checkpoint) writes in its INIT_FILE."""
+    return dict(init_from=cfg.init_from, step=int(src.step), train_steps=int(src.step) * src.config.steps_per_batch)
+
+
+def init_steps(run_dir) -> int:
+    """Training steps of the checkpoint a run started from: 0 for a run trained from scratch, -1 for an
+    initialised run that predates its INIT_FILE (not recorded)."""
+    cfg = load_config(run_dir)
+    if not cfg.init_from:
+        return 0
+    path = Path(run_dir) / INIT_FILE
+    return int(read_json(path)["train_steps"]) if path.exists() else -1
+
+
 def pretrained_variables(cfg: TrainConfig):
-    """The policy variables of cfg.init_from's latest checkpoint, checked against cfg's method, network and
-    data split."""
-    src = load_state(cfg.init_from)
+    """The policy variables of cfg.init_from's checkpoint (pretrained_checkpoint)."""
+    return pretrained_checkpoint(cfg).state.policy.variables
+
+
+def pretrained_checkpoint(cfg: TrainConfig) -> Checkpoint:
+    """cfg.init_from's checkpoint of batch cfg.init_step (-1: the latest intact one), checked against cfg's
+    method, network and data split."""
+    src = load_state(cfg.init_from, step=None if cfg.init_step < 0 else cfg.init_step)
     src_cfg = src.config
     allowed = registry.method(cfg.method).init_from
     if src_cfg.method not in allowed:
@@ -209,4 +232,4 @@ def pretrained_variables(cfg: TrainConfig):
             f"init_from={cfg.init_from!r}: network fields {diff} differ from this config's; use the "
             f"pre-training run's preset"
         )
-    return src.state.policy.variables
+    return src
