@@ -20,7 +20,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 METHODS = ("rl2", "ppo", "rnd", "diayn", "ulee", "finetune_meta", "finetune_diayn")
 INIT_FROM = {"finetune_meta": "ulee", "finetune_diayn": "diayn"}
-WALL_CLOCK = {"chunk_seconds"}  # metrics columns that measure time, not behaviour
 
 
 def snapshot(out: Path):
@@ -46,6 +45,8 @@ def compare(a: Path, b: Path) -> int:
     import numpy as np
     import pandas as pd
 
+    from ulee_core.driver import HOST_COLUMNS
+
     fa, fb = _files(a), _files(b)
     problems = [f"only in {a}: {n}" for n in sorted(set(fa) - set(fb))]
     problems += [f"only in {b}: {n}" for n in sorted(set(fb) - set(fa))]
@@ -57,7 +58,7 @@ def compare(a: Path, b: Path) -> int:
             )
             continue
         for col in x.columns:
-            if col in WALL_CLOCK:
+            if col in HOST_COLUMNS:  # how long and on how many devices, not what was learned
                 continue
             u, v = x[col].to_numpy(), y[col].to_numpy()
             same = np.array_equal(u, v, equal_nan=True) if u.dtype.kind == "f" else np.array_equal(u, v)

@@ -51,7 +51,7 @@ def smoke(tmp: Path) -> tuple[int, int, str]:
         try:
             cfg = config.preset(method, "tiny", total_steps=TINY_STEPS, **sets)
             m = driver.train(cfg, tmp / method, progress=False, log=lambda *_: None, devices=1)
-            ok = len(m) == 2 and bool(np.isfinite(m.drop(columns=["chunk_seconds"]).to_numpy(float)).all())
+            ok = len(m) == 2 and bool(np.isfinite(driver.learning_metrics(m).to_numpy(float)).all())
         except Exception as e:  # a smoke test reports every method, then fails the summary
             ok = False
             say(f"  {method}: FAILED: {type(e).__name__}: {e}")
@@ -64,9 +64,7 @@ def smoke(tmp: Path) -> tuple[int, int, str]:
     cfg = config.preset("rl2", "tiny", total_steps=TINY_STEPS, num_envs=4 * n)
     one = driver.train(cfg, tmp / "rl2-one", progress=False, log=lambda *_: None, devices=1)
     all_ = driver.train(cfg, tmp / "rl2-all", progress=False, log=lambda *_: None, devices=n)
-    diff = float(
-        np.abs(one.drop(columns=["chunk_seconds"]).to_numpy() - all_.drop(columns=["chunk_seconds"]).to_numpy()).max()
-    )
+    diff = float(np.abs(driver.learning_metrics(one).to_numpy() - driver.learning_metrics(all_).to_numpy()).max())
     who = E.from_checkpoint(tmp / "ulee")
     kw = dict(runs=4 * n, episodes=3, progress=False, log=lambda *_: None)
     same = E.evaluate("exploration", who, devices=1, **kw).equals(E.evaluate("exploration", who, devices=n, **kw))

@@ -29,6 +29,7 @@ import matplotlib.pyplot as plt
 from ulee_core import evaluate, results
 
 written, frames = [], {}
+n_devices = devices or jax.device_count()  # recorded in each results file's metadata
 for step in steps or [None]:  # checkpoint batches (None: the latest)
     if checkpoint == "random":
         who = evaluate.random_policy(seed, preset)
@@ -61,7 +62,7 @@ for step in steps or [None]:  # checkpoint batches (None: the latest)
                 who,
                 protocol,
                 time.perf_counter() - t0,
-                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes, devices=devices or jax.device_count()),
+                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes, devices=n_devices),
             )
         )
         frames[protocol] = df

@@ -116,10 +116,10 @@ def _check_tiny_ulee_run(cfg, out, metrics):
     import jax
     import numpy as np
 
+    from ulee_core import driver, runs
     from ulee_core import networks as N
-    from ulee_core import runs
 
-    assert len(metrics) == 2 and np.all(np.isfinite(metrics.drop(columns=["chunk_seconds"]).to_numpy()))
+    assert len(metrics) == 2 and np.all(np.isfinite(driver.learning_metrics(metrics).to_numpy()))
     assert list(metrics.train_steps) == [4 * 64, 2 * 4 * 64]
     assert metrics.env_steps.iloc[0] == cfg.env_steps_per_batch
     assert ((metrics.frac_goals_in_bounds >= 0) & (metrics.frac_goals_in_bounds <= 1)).all()

@@ -221,7 +221,7 @@ def test_ulee_resumes_from_checkpoint(runs, tmp_path):
     shutil.rmtree(b / "checkpoints" / "2")
     (b / "done.json").unlink()
     mb = driver.train(cfg, b, progress=False, log=lambda *_: None)
-    cols = [c for c in ma.columns if c != "chunk_seconds"]
+    cols = list(driver.learning_metrics(ma).columns)
     pd.testing.assert_frame_equal(ma[cols], mb[cols])
 
 

@@ -55,7 +55,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     resumed = []
     driver.train(cfg, b, progress=False, log=resumed.append)
     assert any("resum" in line for line in resumed), resumed
-    ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (a, b))
+    ma, mb = (driver.learning_metrics(pd.read_parquet(p / "metrics.parquet")) for p in (a, b))
     pd.testing.assert_frame_equal(ma, mb)
     sa, sb = run_dirs.load_state(a).state.policy, run_dirs.load_state(b).state.policy
     for x, y in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
@@ -93,7 +93,7 @@ def test_a_finished_run_continued_to_a_larger_budget_equals_one_trained_to_it(tm
     said = []
     driver.train(cfg, extended, progress=False, log=said.append)
     assert any("continuing its 2-batch run to 3 batches" in line for line in said), said
-    ma, mb = (pd.read_parquet(p / "metrics.parquet").drop(columns="chunk_seconds") for p in (full, extended))
+    ma, mb = (driver.learning_metrics(pd.read_parquet(p / "metrics.parquet")) for p in (full, extended))
     pd.testing.assert_frame_equal(ma, mb)  # the history of batches 1-2 kept, batch 3 as in the full run
     assert run_dirs.load_config(extended) == cfg
     with pytest.raises(ValueError, match=r"different config \(fields \['total_steps'\]\)"):
@@ -142,7 +142,7 @@ def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
     shutil.rmtree(tmp_path / "b" / "checkpoints" / "2")
     (tmp_path / "b" / "done.json").unlink()
     resumed = driver.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None)
-    cols = [c for c in metrics.columns if c != "chunk_seconds"]
+    cols = list(driver.learning_metrics(metrics).columns)
     pd.testing.assert_frame_equal(resumed[cols], metrics[cols])
     assert driver._chunk_fn(cfg)._cache_size() == 1
     # the fixed tasks come from mu_eval of the run's split, identically for the same seed

@@ -52,7 +52,7 @@ def two_batches(tmp_path_factory):
     base = tmp_path_factory.mktemp("runs")
     driver.train(TWO, base / "two", progress=False, log=lambda *_: None)
     ref = driver.train(THREE, base / "three", progress=False, log=lambda *_: None)
-    return base / "two", ref.drop(columns="chunk_seconds")
+    return base / "two", driver.learning_metrics(ref)
 
 
 def _copy(src: Path, tmp_path: Path) -> Path:
@@ -97,7 +97,7 @@ def test_a_corrupt_latest_checkpoint_is_named_and_skipped_and_the_run_resumes_fr
     metrics = driver.train(THREE, out, progress=False, log=said.append)  # continue to 3 batches
     assert any(f"checkpoint {out / 'checkpoints' / '2'}" in s and "skipped" in s for s in said), said
     assert any("resuming" in s and "from batch 1/3" in s for s in said), said
-    pd.testing.assert_frame_equal(metrics.drop(columns="chunk_seconds"), reference)  # as if nothing happened
+    pd.testing.assert_frame_equal(driver.learning_metrics(metrics), reference)  # as if nothing happened
     assert len(list((out / run_dirs.SET_ASIDE).iterdir())) == 1  # kept for inspection, out of orbax's way
     assert run_dirs.checkpoint_steps(out) == [2, 3]
 

@@ -567,3 +567,15 @@ def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypat
         marker = pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path, devices=2)
         expect = 2 if notebook != "figures" else None
         assert seen[tmp_path / f"{notebook}.ipynb"].get("devices") == expect == marker["params"].get("devices")
+
+
+def test_the_cpu_plan_splits_over_2_devices_unless_told(tmp_path, monkeypatch):
+    """The cpu plan's measured choice (2 virtual CPU devices) reaches every task without --devices; --devices 1
+    overrides it; tiny keeps all devices (0)."""
+    calls: list = []
+    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    assert pipeline.PLANS["cpu"].devices == 2 and pipeline.PLANS["tiny"].devices == 0
+    pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed0"], log=lambda *_: None)
+    pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed1"], devices=1, log=lambda *_: None)
+    assert calls == [("evaluate-random-seed0", 2), ("evaluate-random-seed1", 1)]

@@ -6,7 +6,8 @@ Run directory layout (`out`, see ulee_core.runs):
     config.json       the resolved TrainConfig (a different config in the same directory is refused; the same
                       one with a larger total_steps continues the run)
     init.json         (runs with init_from) the batch and training steps of the checkpoint it started from
-    metrics.parquet   one row per batch, rewritten atomically after each chunk (a resume refuses a shortened one)
+    metrics.parquet   one row per batch, rewritten atomically after each chunk (a resume refuses a shortened one);
+                      its chunk_seconds and devices columns say how long and on how many devices each batch ran
     checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
                       each with its digest in checkpoints.sha256.json; a corrupt one is set aside and skipped
     done.json         written when the budget is spent
@@ -239,6 +240,7 @@ def train(
                     train_steps=done * cfg.steps_per_batch,
                     env_steps=done * cfg.env_steps_per_batch,
                     chunk_seconds=dt,
+                    devices=n_dev,
                     **{k: float(v[i]) for k, v in m.items()},
                 )
             )
@@ -294,6 +296,16 @@ def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:
         raise OSError(errno.EIO, f"cannot write checkpoint {step}: {cause}", where) from e
     if primary:
         runs.record_digest(out, step)
+
+
+# metrics columns that describe the host a batch ran on, not what it learned: a run on N devices (or resumed on
+# another count) equals the one-device run in every other column
+HOST_COLUMNS = ("chunk_seconds", "devices")
+
+
+def learning_metrics(metrics: pd.DataFrame) -> pd.DataFrame:
+    """A run's metrics without HOST_COLUMNS (files from before a column existed lack it)."""
+    return metrics.drop(columns=[c for c in HOST_COLUMNS if c in metrics.columns])
 
 
 def read_metrics(path: Path) -> pd.DataFrame:

@@ -127,6 +127,7 @@ class Plan:
     lead_steps: tuple[int, ...] = ()  # batches at which an extended run's exploration is measured (the lead curve)
     finetune_from: int = 0  # pre-training batch Figs. 4 and 5 start from (0: the plan's budget, pretrain_batches)
     finetune_eval: tuple[int, ...] = ()  # fine-tuning batches evaluated (() = every kept checkpoint)
+    devices: int = 0  # devices the notebooks split environments over unless --devices says (0: all they see)
 
     @property
     def finetune_batches(self) -> int:
@@ -243,6 +244,9 @@ PLANS = {
         # Figs. 4 and 5 at CPU scale: 8 batches (2.6M steps) from the 96-batch pre-training runs, every seed
         finetune_from=96,
         finetune_eval=(0, 1, 2, 4, 8),
+        # 2 virtual CPU devices: 1.68x evaluation, 1.20x RL2 and 1.16x ULEE training on a 2-core host
+        # (docs/performance.md, "Step 15")
+        devices=2,
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
     # learning-progress sampling scheme the paper proposes as future work
@@ -715,7 +719,7 @@ def run(
     runs_dir: str = "runs",
     cwd: Path = ROOT,
     log=print,
-    devices: int = 0,
+    devices: int | None = None,
     shard: tuple[int, int] | None = None,
     claim_poll: float = 30.0,
     stale_claim: float = STALE_CLAIM_SECONDS,
@@ -726,6 +730,8 @@ def run(
     claim_poll seconds) and taken over if that worker dies (its claim, refreshed while it runs, goes stale)."""
     if preset not in PLANS:
         raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
+    if devices is None:  # the plan's own choice (measured per preset)
+        devices = PLANS[preset].devices
     if devices < 0:
         raise ValueError(f"devices={devices}: allowed values are 0 (all) or a positive device count")
     allowed = [d for d in range(1, MINIBATCH_ENVS[preset] + 1) if MINIBATCH_ENVS[preset] % d == 0]
@@ -863,7 +869,12 @@ def main(argv=None):
     ap.add_argument("--dry-run", action="store_true", help="list the tasks that would run")
     ap.add_argument("--results", default="results")
     ap.add_argument("--runs", default="runs")
-    ap.add_argument("--devices", type=int, default=0, help="devices each training or evaluation notebook uses (0: all)")
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="devices each training or evaluation notebook uses (0: all; default: the plan's, 2 for cpu)",
+    )
     ap.add_argument("--shard", default=None, metavar="I/N", help="run the I-th of N shares of the plan (0-based)")
     ap.add_argument("--list", action="store_true", help="print every task, its dependencies, share and device-hours")
     args = ap.parse_args(argv)
