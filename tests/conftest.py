@@ -68,6 +68,14 @@ def trivial_benchmark():
 
 
 TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset (4 environments x 64-step lifetimes)
+# named variants a run can be asked for as `pretrained.run(name)`: (method, config overrides); the multi-device
+# tests train the same ones on 2 devices (tests/multidevice_runs.py reads this table)
+VARIANTS = {
+    "ulee-sed": ("ulee", {"ulee.difficulty": "sed"}),
+    "ulee-learning_progress": ("ulee", {"ulee.sampling": "learning_progress"}),
+    "ulee-f_grid": ("ulee", {"goal_mapping": "f_grid"}),
+    "diayn-f_grid": ("diayn", {"goal_mapping": "f_grid"}),
+}
 
 
 class PretrainedRuns:
@@ -91,14 +99,23 @@ class PretrainedRuns:
                 driver.train(self.config(method), out, progress=False, log=lambda *_: None)
         return out
 
-    def config(self, method: str):
-        """The tiny two-batch config of `method`; a fine-tuning method starts from this session's run of its
-        source method (finetune_meta from ulee, finetune_diayn from diayn), trained first if need be."""
-        from ulee_core import config, registry
+    def config(self, name: str):
+        """The tiny two-batch config of a method or a VARIANTS name; a fine-tuning method starts from this
+        session's run of its source method (finetune_meta from ulee, finetune_diayn from diayn), trained first
+        if need be."""
+        return tiny_config(name, self.run)
 
-        spec = registry.method(method)
-        sets = dict(init_from=str(self.run(spec.init_from[0]))) if spec.requires_init else {}
-        return config.preset(method, "tiny", total_steps=TINY_STEPS, **sets)
+
+def tiny_config(name: str, source_run=None):
+    """The tiny two-batch config of a method or a VARIANTS name (source_run(method) -> the run directory a
+    fine-tuning method starts from)."""
+    from ulee_core import config, registry
+
+    method, sets = VARIANTS.get(name, (name, {}))
+    spec = registry.method(method)
+    if spec.requires_init:
+        sets = dict(sets, init_from=str(source_run(spec.init_from[0])))
+    return config.preset(method, "tiny", total_steps=TINY_STEPS, **sets)
 
 
 @pytest.fixture(scope="session")

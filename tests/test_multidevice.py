@@ -1,5 +1,5 @@
 """One run over several devices and processes: the environment axis split over 2 virtual CPU devices (one
-process: ulee, diayn, ppo) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo
+process: ulee, diayn, ppo, rnd and ULEE's SED, learning-progress and f_grid variants, DIAYN with f_grid) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo
 collectives: rl2, and the fine-tuning runs finetune_meta and finetune_diayn, which restore their source's
 checkpoint on each process) gives the one-device run's metrics and parameters; a 2-device checkpoint resumes on 1
 device.
@@ -21,15 +21,16 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import TINY_STEPS
+from conftest import TINY_STEPS, VARIANTS
 from jax.sharding import PartitionSpec as P
 
 from ulee_core import config as C
 from ulee_core import driver, registry, runs, sharding
 
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = ("rl2", "ulee", "diayn", "ppo")  # ppo: a fixed-task run, whose carried environments are split
-ONE_PROCESS = METHODS[1:]  # rl2 runs over 2 processes instead
+METHODS = ("rl2", "ulee", "diayn", "ppo", "rnd")  # ppo, rnd: fixed-task runs, whose carried environments are split
+# and the variants with phases of their own: SED's extra episodes, learning-progress sampling, f_grid goals
+ONE_PROCESS = METHODS[1:] + tuple(VARIANTS)  # rl2 runs over 2 processes instead
 FINETUNING = ("finetune_meta", "finetune_diayn")  # over 2 processes too, each from a checkpoint of one process
 TOL = 1e-5  # sums over the split environment axis add in another order (measured: at most 4e-6)
 
@@ -104,7 +105,7 @@ def _max_param_diff(a, b) -> float:
     return max(jax.tree.leaves(diffs))
 
 
-@pytest.mark.parametrize("method", METHODS + FINETUNING)
+@pytest.mark.parametrize("method", METHODS + tuple(VARIANTS) + FINETUNING)
 def test_two_devices_match_one(method, multidevice_runs, pretrained):
     two = multidevice_runs[0][method]
     one = pretrained.run(method)  # the same config on this process's one device
@@ -145,15 +146,16 @@ def test_two_device_checkpoint_resumes_on_one(multidevice_runs, pretrained, tmp_
 
 
 def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretrained, tmp_path):
-    """Process 1 of a 2-process run is killed (SIGKILL) after batch 1 of 2; the survivor is stopped by the
-    runtime (or killed by this test after 3 minutes); both restarted, the run resumes from batch 1 and ends with
-    the uninterrupted 2-process run's metrics and parameters (and the 1-device run's)."""
+    """Process 1 of a 2-process run is killed (SIGKILL) after batch 1 of 2; the survivor, stuck at its next
+    collective or stopped by the runtime, is killed after 20 s (an operator restarting the job); both
+    restarted, the run resumes from batch 1 and ends with the uninterrupted 2-process run's metrics and
+    parameters (and the 1-device run's)."""
     out = tmp_path / "lost"
     first = _two_processes(out, ["rl2"], p1={"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
     lost = _finish(first[1:])
     assert first[1].returncode == -signal.SIGKILL, lost[0][-3000:]
     try:
-        first[0].communicate(timeout=180)
+        first[0].communicate(timeout=20)
     except subprocess.TimeoutExpired:
         first[0].kill()
         first[0].communicate()

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import optim
+from ulee_core import optim, sharding
 from ulee_core.curriculum import FullState
 from ulee_core.networks import Conv, Dense, TileEmbedding
 
@@ -80,9 +80,16 @@ def create_state(model: DifficultyPredictor, key: jax.Array, lr: float, size: in
 def predict(model: DifficultyPredictor, params, s0: FullState, goal: FullState, chunk: int) -> jax.Array:
     """d_hat of N (s0, goal) pairs in chunks of `chunk` pairs (the first activation is N x 13 x 13 x 68 floats).
 
-    s0, goal: FullState with leading (N,) -> (N,)."""
+    s0, goal: FullState with leading (N,) -> (N,). Over S devices (a mesh's env axis) the N pairs are S
+    blocks, one per device (env-major pairs: each device scores its own environments' candidates), each scored
+    in chunks of chunk // S; on one device the plain chunked map."""
     one = lambda pair: model.apply({"params": params}, *jax.tree.map(lambda x: x[None], pair))[0]
-    return jax.lax.map(one, (s0, goal), batch_size=chunk)
+    n, shards = goal.pos.shape[0], sharding.num_shards()
+    if shards == 1 or n % shards:
+        return jax.lax.map(one, (s0, goal), batch_size=chunk)
+    blocks = jax.tree.map(lambda x: sharding.constrain(x.reshape(shards, n // shards, *x.shape[1:])), (s0, goal))
+    per_device = jax.vmap(lambda pair: jax.lax.map(one, pair, batch_size=max(1, chunk // shards)))
+    return sharding.constrain(per_device(blocks)).reshape(n)
 
 
 # ------------------------------------------------------------------------------------------------------------

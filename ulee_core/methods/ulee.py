@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import curriculum, goal_mappings, networks, ppo, rollout
+from ulee_core import curriculum, goal_mappings, networks, ppo, rollout, sharding
 from ulee_core import difficulty_predictor as dp_lib
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
@@ -328,10 +328,11 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     key = jax.random.wrap_key_data(state.rng)
     key, k_env, k_search, k_select, k_life, k_sed, k_dp, k_gs = jax.random.split(key, 8)
 
-    envs = sample_environments(cfg, train_bench, k_env)
-    xi = initial_states(cfg, envs)
-    candidates = search_goals(cfg, state.goal_search, envs, k_search)
-    d_hat = predict_difficulties(cfg, state.predictor, xi, candidates)
+    # every per-environment array of the batch is split over the devices' env axis (identity on one device)
+    envs = sharding.constrain_tree(sample_environments(cfg, train_bench, k_env))
+    xi = sharding.constrain_tree(initial_states(cfg, envs))
+    candidates = sharding.constrain_tree(search_goals(cfg, state.goal_search, envs, k_search))
+    d_hat = sharding.constrain(predict_difficulties(cfg, state.predictor, xi, candidates))
     lp, lp_history, lp_metrics = learning_progress(cfg, state, xi, candidates, d_hat)
     chosen = select_goals(cfg, candidates, d_hat, k_select, lp)
     goal_states, goals, idx = chosen.states, chosen.goals, chosen.index
