@@ -50,6 +50,8 @@ def test_discriminator_reward_is_log_q_plus_log_z():
     r = diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), scale=1.0)
     np.testing.assert_allclose(r, np.log(probs[np.arange(3), skill]) + np.log(3), rtol=1e-5)
     assert abs(float(r[2])) < 1e-6  # a uniform discriminator pays nothing
+    # the authors divide the reward by 256 at every preset (the training batch passes cfg.diayn.reward_scale)
+    assert {C.preset("diayn", p).diayn.reward_scale for p in ("tiny", "cpu", "paper")} == {1 / 256}
     np.testing.assert_allclose(
         diayn.skill_reward(jnp.log(jnp.asarray(probs)), jnp.asarray(skill), 1 / 256), np.asarray(r) / 256, rtol=1e-5
     )
@@ -251,3 +253,15 @@ def test_finetuning_starts_from_the_chosen_checkpoint_and_records_it(runs, pretr
         C.preset("rl2", "tiny", init_step=3)
     with pytest.raises(ValueError, match="no checkpoint for batch 7"):
         run_dirs.pretrained_variables(C.preset("finetune_meta", "tiny", init_from=str(runs / "ulee"), init_step=7))
+
+
+def test_rnd_on_f_grid_uses_the_appendix_settings():
+    """Appendix "RND target and predictor": 256-d output and lr 1e-4 with f_counts, 64-d and 1e-5 with f_grid
+    (an explicit setting wins)."""
+    for preset in ("tiny", "cpu", "paper"):
+        counts, grid = C.preset("rnd", preset), C.preset("rnd", preset, goal_mapping="f_grid")
+        assert (counts.rnd.output_dim, counts.rnd.predictor_lr) == (256, 1e-4)
+        assert (grid.rnd.output_dim, grid.rnd.predictor_lr) == (64, 1e-5)
+    mine = C.preset("rnd", "paper", goal_mapping="f_grid", **{"rnd.output_dim": 32})
+    assert (mine.rnd.output_dim, mine.rnd.predictor_lr) == (32, 1e-5)
+    assert C.preset("diayn", "paper", goal_mapping="f_grid").rnd == C.RNDConfig()  # only RND's own runs

@@ -361,6 +361,32 @@ def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     assert all(d in names for t in pipeline.tasks_for(plan) for d in t.after)
 
 
+# The paper's figures and table, read off its text (§4, the captions, Table 2): the lines each one draws, and
+# where a line is drawn on 4Rooms-Small only (f_grid: "we evaluate f_grid exclusively on 4Rooms-Small").
+ABLATIONS = {f"ULEE ({a})" for a in pipeline.ULEE_ABLATIONS} | {"ULEE (adversarial+learning_progress)"}
+PAPER_FIGURES = {
+    "fig2_exploration": ({"Random", "ULEE", "DIAYN"} | ABLATIONS, set()),
+    "fig3a_adaptation": ({"Random", "ULEE", "DIAYN"} | ABLATIONS, {"ULEE (f_grid)"}),
+    "fig3b_percentiles": ({"Random", "ULEE", "DIAYN"} | ABLATIONS, {"ULEE (f_grid)"}),
+    "fig3c_pretraining": ({"ULEE", "DIAYN"} | ABLATIONS, {"ULEE (f_grid)"}),  # "across all views ... f_grid"
+    "fig4_finetuning": ({"PPO", "RND", "ULEE", "DIAYN"}, set()),
+    "fig5_meta_finetuning": ({"RL2", "ULEE"}, {"ULEE (f_grid)"}),
+    "minigrid_table": ({"Random", "DIAYN", "DIAYN (f_grid)", "ULEE", "ULEE (f_grid)"}, set()),
+}
+
+
+def test_the_figures_draw_the_papers_lines():
+    """figures.NEEDS against the paper's own list: a line missing from NEEDS (and so from the plan) fails here,
+    which the plan-covers-NEEDS test cannot see."""
+    assert set(figures.NEEDS) - set(figures.EVERY_CHECKPOINT) == set(PAPER_FIGURES)
+    for fig, (everywhere, small_only) in PAPER_FIGURES.items():
+        series = figures.NEEDS[fig][1]
+        drawn = {figures.label(s.method, s.mapping, s.ablation): s.benchmarks for s in series}
+        assert set(drawn) == everywhere | small_only, fig
+        assert all(drawn[lab] == ("4rooms-small",) for lab in small_only), fig
+        assert all(drawn[lab] == () for lab in everywhere if fig != "minigrid_table"), fig
+
+
 def test_shares_are_whole_dependency_groups_covering_the_plan():
     plan = pipeline.PLANS["paper"]
     tasks = pipeline.tasks_for(plan)

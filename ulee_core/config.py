@@ -2,7 +2,8 @@
 
 Presets:
 - `tiny`: seconds on a CPU; a toy network, 4 environments, 16-step episodes. For tests and notebook defaults.
-- `cpu`: the paper network and lifetimes on a 2-core machine: 64 environments per batch, small budgets.
+- `cpu`: the paper's lifetimes and a smaller network (hidden 128, 4 heads, memory 64: docs/deviations.md 27) on
+  a 2-core machine: 64 environments per batch, 4 PPO minibatches, 32 batches (docs/cpu-scale.md).
 - `paper`: the paper's values unchanged (2048 environments x 5120-step lifetimes, 5e9 steps); one GPU.
 """
 
@@ -65,11 +66,11 @@ class RNDConfig:
     """Random network distillation from scratch (paper Appendix "RND target and predictor", authors' RND)."""
 
     output_dim: int = 256
-    """Target/predictor output size: 256 with f_counts; the paper uses 64 with f_grid."""
+    """Target/predictor output size: 256 with f_counts; `preset` sets the paper's 64 with f_grid."""
     hidden: int = 256
     """Width of the two hidden layers."""
     predictor_lr: float = 1e-4
-    """Predictor Adam learning rate; the paper uses 1e-5 with f_grid."""
+    """Predictor Adam learning rate; `preset` sets the paper's 1e-5 with f_grid."""
     predictor_epochs: int = 1
     """Passes over each update window."""
     predictor_minibatches: int = 64
@@ -420,7 +421,13 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     overrides = dict(overrides)
     if "init_from" in overrides:  # validated together with the method
         base["init_from"] = str(overrides.pop("init_from"))
-    return apply_overrides(TrainConfig(**base), overrides)
+    cfg = apply_overrides(TrainConfig(**base), overrides)
+    if cfg.method == "rnd" and cfg.goal_mapping == "f_grid":
+        # the appendix's RND for f_grid benchmarks (64-d output, predictor lr 1e-5), unless set explicitly
+        given = {k.split(".", 1)[1] for k in overrides if k.startswith("rnd.")}
+        grid = {k: v for k, v in (("output_dim", 64), ("predictor_lr", 1e-5)) if k not in given}
+        cfg = dataclasses.replace(cfg, rnd=dataclasses.replace(cfg.rnd, **grid))
+    return cfg
 
 
 def apply_overrides(cfg, overrides: dict):

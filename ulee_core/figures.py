@@ -77,6 +77,7 @@ class Series:
 
 
 PRETRAINED = (*(Series("ulee", v, "f_counts") for v in ULEE_VARIANTS), Series("diayn", "", "f_counts"))
+ULEE_GRID = Series("ulee", MAIN, "f_grid", ("4rooms-small",))  # the paper's f_grid runs: 4Rooms-Small only
 NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
     "fig2_exploration": ("exploration", (Series("random"), *PRETRAINED)),
     # beyond the paper: exploration at every evaluated checkpoint of a pre-training run, over the random policy
@@ -89,16 +90,18 @@ NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
             Series("diayn", "", "f_counts"),
         ),
     ),
-    "fig3a_adaptation": ("adaptation", (Series("random"), *PRETRAINED)),
-    "fig3b_percentiles": ("adaptation", (Series("random"), *PRETRAINED)),
-    "fig3c_pretraining": ("pretrain", PRETRAINED),
+    # Fig. 3a-c also compare ULEE's f_grid pre-training on 4Rooms-Small ("across all views, using f_counts over
+    # f_grid during pre-training yields better results for ULEE")
+    "fig3a_adaptation": ("adaptation", (Series("random"), *PRETRAINED, ULEE_GRID)),
+    "fig3b_percentiles": ("adaptation", (Series("random"), *PRETRAINED, ULEE_GRID)),
+    "fig3c_pretraining": ("pretrain", (*PRETRAINED, ULEE_GRID)),
     "fig4_finetuning": (
         "finetune",
         (Series("ppo"), Series("rnd"), Series("ulee", MAIN, "f_counts"), Series("diayn", "", "f_counts")),
     ),
     "fig5_meta_finetuning": (
         "meta_finetune",
-        (Series("rl2"), Series("ulee", MAIN, "f_counts"), Series("ulee", MAIN, "f_grid", ("4rooms-small",))),
+        (Series("rl2"), Series("ulee", MAIN, "f_counts"), ULEE_GRID),
     ),
     # the table's benchmark is the one its pre-training ran on (the paper: 4Rooms-Small)
     "minigrid_table": (

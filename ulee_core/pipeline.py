@@ -518,6 +518,7 @@ def estimate_hours(task: Task, plan: Plan) -> float:
     train = int(p.get("total_steps") or DEFAULT_BUDGET[plan.preset][int(fixed)])
     rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates[p["method"]])
     points = train // BATCH_STEPS[plan.preset] // max(1, int(p.get("keep_every", 1))) + 1
+    points = len(p["eval_steps"]) if p.get("eval_steps") else points  # fine-tuning evaluated at chosen batches
     if task.notebook == "pretrain":
         runs, eps = p.get("curve_runs", 0), p.get("curve_episodes", 0)
     else:
