@@ -1,12 +1,13 @@
 """One run over several devices and processes: the environment axis split over 2 virtual CPU devices (one
-process: ulee, diayn, ppo, rnd and ULEE's SED, learning-progress and f_grid variants, DIAYN with f_grid) and over 2 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo
-collectives: rl2, and the fine-tuning runs finetune_meta and finetune_diayn, which restore their source's
-checkpoint on each process) gives the one-device run's metrics and parameters; a 2-device checkpoint resumes on 1
-device.
+process: ulee, diayn, ppo, rnd, ULEE's SED, learning-progress and f_grid variants, DIAYN with f_grid) and over 2
+processes of one CPU device each (jax.distributed on 127.0.0.1, gloo collectives: rl2, and the fine-tuning runs
+finetune_meta and finetune_diayn, which restore their source's checkpoint on each process) gives the one-device
+run's metrics and parameters; a 2-device checkpoint resumes on 1 device; a 2-process run survives a lost process;
+every evaluation protocol gives the same episodes on 1 and 2 devices.
 
 The 2-device runs need their own processes (the device count is fixed when JAX starts): one subprocess trains
-ulee, diayn and ppo on 2 virtual devices while the two distributed processes train rl2 beside it (rl2's 2-device
-run is the 2-process one: each program compiled once, the suite's costliest fixture kept short)."""
+the one-process methods and variants on 2 virtual devices while two pairs of distributed processes train rl2
+and the fine-tuning runs beside it (rl2's 2-device run is the 2-process one: each program compiled once)."""
 
 import json
 import os
