@@ -599,3 +599,29 @@ def test_best_skill_is_the_highest_mean_return_of_the_skills_tried_against_a_pla
         means = {s: returns[n][skills[n] == s].mean() for s in range(S) if (skills[n] == s).any()}
         best = max(means.values())
         assert got[n] == min(s for s, m in means.items() if m == best), (n, means)
+
+
+def test_a_small_presets_figure_draws_only_its_benchmarks_and_names_the_rest(tmp_path):
+    """A tiny/cpu figure is as wide as its results (4Rooms-Small here) and its caption names the paper's other
+    benchmarks; the paper preset keeps all three panels; steps read as the paper writes them; an all-zero panel
+    says so."""
+    df = figures.select(_results(seeds=(0,), steps=(2_621_440,)), "fig2_exploration")
+    assert figures._panels(df) == ["4rooms-small"]
+    assert figures.missing_benchmarks(df) == ["4rooms-trivial", "6rooms-small"]
+    assert figures._panels(df.assign(preset="paper")) == list(figures.BENCHMARKS)
+    assert figures._panels(df.iloc[:0]) == list(figures.BENCHMARKS)  # nothing at all: every panel says what is missing
+    root = tmp_path / "tiny" / "exploration"
+    root.mkdir(parents=True)
+    for _, g in _results(seeds=(0,), steps=(2_621_440,)).groupby(["method"]):
+        RS.write(g, tmp_path / RS.key_of(g), code_version="test", config={}, wall_seconds=0.0)
+    fig = figures.fig2_exploration(tmp_path / "tiny")
+    assert len(fig.axes) == 1 and "not run at this preset: 4rooms-trivial, 6rooms-small" in fig._suptitle.get_text()
+    assert [figures.millions(x) for x in (0, 2_621_440, 10_485_760, 1e9)] == ["0", "2.62M", "10.5M", "1B"]
+    ft = _results(seeds=(0,), methods=("ppo",), steps=(0, 256), protocol="finetune").assign(
+        success=False, **{"return": 0.0}
+    )
+    for _, g in ft.groupby("train_steps"):
+        (tmp_path / "tiny" / "finetune").mkdir(exist_ok=True)
+        RS.write(g, tmp_path / RS.key_of(g), code_version="test", config={}, wall_seconds=0.0)
+    fig4 = figures.fig4_finetuning(tmp_path / "tiny")
+    assert all("every value is 0 at this budget" in [t.get_text() for t in ax.texts] for ax in fig4.axes)

@@ -19,6 +19,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import seaborn as sns  # noqa: E402
@@ -157,9 +158,42 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
 
 
 def _panels(df: pd.DataFrame) -> list[str]:
-    """The paper's three benchmarks, then any other benchmark with data."""
-    extra = sorted(set(df.eval_benchmark) - set(BENCHMARKS)) if not df.empty else []
-    return list(BENCHMARKS) + extra
+    """The panels a figure draws: at the paper preset (or with no data at all) the paper's three benchmarks,
+    then any other benchmark with data; at a smaller preset only the benchmarks it has results for (a cpu
+    figure is one benchmark wide; the caption names the others, `missing_benchmarks`)."""
+    have = set(df.eval_benchmark) if not df.empty else set()
+    extra = sorted(have - set(BENCHMARKS))
+    if not have or "paper" in set(df.preset):
+        return list(BENCHMARKS) + extra
+    return [b for b in BENCHMARKS if b in have] + extra
+
+
+def missing_benchmarks(df: pd.DataFrame) -> list[str]:
+    """The paper's benchmarks a figure of a smaller preset leaves out (no results at that preset)."""
+    return [b for b in BENCHMARKS if b not in _panels(df)]
+
+
+def millions(x, _pos=None) -> str:
+    """Training steps as the paper writes them: 10.5M, 1B, 0."""
+    if x == 0:
+        return "0"
+    if abs(x) >= 1e9:
+        return f"{x / 1e9:.3g}B"
+    return f"{x / 1e6:.3g}M"
+
+
+def _steps_axis(ax) -> None:
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(millions))
+
+
+def _episode_axis(ax) -> None:
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+
+
+def _note_if_flat(ax, data: pd.DataFrame, y: str) -> None:
+    """A panel whose every plotted value is 0 says so (Fig. 4's percentiles at CPU scale)."""
+    if len(data) and np.allclose(data[y].to_numpy(float), 0.0):
+        ax.text(0.5, 0.55, "every value is 0 at this budget", ha="center", transform=ax.transAxes, fontsize=8)
 
 
 def _missing_benchmark(ax, what: str, bench: str, df: pd.DataFrame):
@@ -212,8 +246,9 @@ def _provenance(df: pd.DataFrame) -> str:
     scale = " (CPU-scale results)" if "paper" not in presets else ""
     benches = ",".join(sorted(b for b in df.benchmark.unique() if b)) or "-"  # '' = the random policy
     seeds = sorted(df.seed.unique().tolist())
-    trained = df.train_steps[df.method != "random"]
-    budget = int(trained.max()) if len(trained) else 0  # curves: their last evaluation point
+    trained = df[df.method != "random"]
+    # each run's budget (curves: their last evaluation point); runs of different budgets show the span
+    per_run = trained.groupby(["label", "seed"]).train_steps.max() if len(trained) else pd.Series([0])
     # a method with fewer seeds than the others says so: the header's n is the largest
     per_label = df.groupby("label").seed.nunique() if "label" in df else pd.Series(dtype=int)
     fewer = "; ".join(f"{lab}: n = {n}" for lab, n in per_label.items() if n < len(seeds))
@@ -222,7 +257,7 @@ def _provenance(df: pd.DataFrame) -> str:
         said = ", ".join("not recorded" if x < 0 else f"{x:,}" for x in inits)
         benches += f" (fine-tuned from its checkpoints of {said} steps)"
     return (
-        f"preset {presets}{scale}; pre-trained on {benches}; budget {budget:,} training steps per run;\n"
+        f"preset {presets}{scale}; pre-trained on {benches}; budget {_span(per_run)} training steps per run;\n"
         f"{_span(runs)} envs x {eps} episodes per evaluation; n = {len(seeds)} seed{'s' * (len(seeds) > 1)} {seeds}"
         + (f" ({fewer})" if fewer else "")
     )
@@ -368,6 +403,11 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
         ax.axhline(1.0, color="#888888", lw=0.8, ls=":")
         ax.axhline(PAPER_LEAD, color="#333333", lw=0.8, ls="--", label="paper: more than twice")
         ax.set_xscale("log")
+        ticks = sorted(t for t in pooled.train_steps.unique() if t > 0)  # the evaluated checkpoints (log axis)
+        if ticks:
+            ax.set_xticks(ticks)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        _steps_axis(ax)
         ax.set(
             title=f"Lead over random on {b}",
             xlabel="pre-training steps",
@@ -386,8 +426,10 @@ def fig2_exploration(root) -> plt.Figure:
         if d.empty:
             _missing_benchmark(ax, "the exploration protocol (Fig. 2)", b, df)
             continue
-        _curves(ax, exploration_curves(d), "episode", "reached", seeds_as_lines=True)
-        ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="fraction of goals reached")
+        curves = exploration_curves(d)
+        _curves(ax, curves.assign(reached=100 * curves.reached), "episode", "reached", seeds_as_lines=True)
+        ax.set(title=f"Exploration on {b}", xlabel="episode", ylabel="% of goals reached")
+        _episode_axis(ax)
     return _titled(fig, "Fig. 2", df)
 
 
@@ -414,6 +456,9 @@ def title_lines(text: str, width_inches: float, fontsize: float = 8) -> list[str
 
 def _titled(fig, fig_name: str, df: pd.DataFrame) -> plt.Figure:
     text = f"{fig_name} — " + (_provenance(df) if not df.empty else "no data")
+    left_out = missing_benchmarks(df)
+    if left_out:
+        text += f"\nnot run at this preset: {', '.join(left_out)} ({PAPER_HINT})"
     fig.suptitle("\n".join(title_lines(text, fig.get_figwidth())), fontsize=8)
     fig.tight_layout()
     return fig
@@ -425,6 +470,7 @@ def fig3a_adaptation(root) -> plt.Figure:
     def draw(ax, d):
         _curves(ax, adaptation_curves(d), "episode", "return")
         ax.set(title="Return per episode", xlabel="episode", ylabel="mean return")
+        _episode_axis(ax)
 
     return _per_benchmark(df, "Fig. 3a", "the fast-adaptation protocol (Fig. 3a)", draw)
 
@@ -453,9 +499,11 @@ def _stat_curves(root, protocol, title, fig_name, stats=(("mean", None), ("40th 
             continue
         k = last_k(protocol, d)
         for ax, (name, q) in zip(row, stats):
-            _curves(ax, training_curves(d, protocol, q), "train_steps", "value")
+            curves = training_curves(d, protocol, q)
+            _curves(ax, curves, "train_steps", "value")
             ax.set(title=f"{title}, {b}: {name} of last-{k}", xlabel="training steps", ylabel="return")
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+            _steps_axis(ax)
+            _note_if_flat(ax, curves, "value")
     return _titled(fig, fig_name.split("_")[0].replace("fig", "Fig. "), df)
 
 
