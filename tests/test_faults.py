@@ -271,7 +271,7 @@ WORKER = textwrap.dedent(
 
 def _worker(cwd: Path, who: str, only: list[str], seconds: dict) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-c", WORKER, str(cwd), who, ",".join(only), json.dumps(seconds)],
+        [sys.executable, "-u", "-c", WORKER, str(cwd), who, ",".join(only), json.dumps(seconds)],  # unbuffered log
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -306,11 +306,15 @@ def test_a_dead_workers_task_is_taken_over_before_the_other_worker_exits(tmp_pat
     a = _worker(tmp_path, "A", [t], {t: 60.0})
     _wait_for(lambda: (tmp_path / "ran.log").exists())
     b = _worker(tmp_path, "B", [t, after], {})  # t is A's: B waits for it
-    time.sleep(1.0)
-    assert b.poll() is None
+    seen = []
+    for line in b.stdout:  # B's log until it has found A's claim (on a loaded machine B may start late)
+        seen.append(line)
+        if "claimed by another worker" in line:
+            break
+    assert b.poll() is None and a.poll() is None, "".join(seen)
     a.send_signal(signal.SIGKILL)  # A dies mid-task, its claim left behind
     a.wait()
-    out_b = b.communicate(timeout=120)[0]
+    out_b = "".join(seen) + b.communicate(timeout=120)[0]
     assert b.returncode == 0, out_b
     assert _ran(tmp_path) == [("A", t), ("B", t), ("B", after)], _ran(tmp_path)
     assert "claimed by another worker" in out_b

@@ -281,18 +281,22 @@ def tiny_sweep(tmp_path_factory):
     """The tiny plan's notebooks (one task each, the random policy's evaluation among them) run in a copy of the
     repository's committed results and figures."""
     cwd = tmp_path_factory.mktemp("sweep")
+    copied = {}  # what was copied, as copied (a background run may add files to the checkout meanwhile)
     for rel in _committed_outputs():
         if (pipeline.ROOT / rel).is_file():
             (cwd / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(pipeline.ROOT / rel, cwd / rel)
+            copied[rel] = hashlib.sha256((cwd / rel).read_bytes()).hexdigest()
+    (cwd / "copied.json").write_text(json.dumps(copied))
     pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
     return cwd
 
 
 def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(tiny_sweep):
-    committed = [r for r in _committed_outputs() if (pipeline.ROOT / r).is_file()]
+    committed = json.loads((tiny_sweep / "copied.json").read_text())
     assert any(r.startswith("results/cpu/exploration/random_") for r in committed)  # the file it used to rewrite
-    changed = [r for r in committed if (tiny_sweep / r).read_bytes() != (pipeline.ROOT / r).read_bytes()]
+    digest = lambda r: hashlib.sha256((tiny_sweep / r).read_bytes()).hexdigest()
+    changed = [r for r, before in committed.items() if digest(r) != before]
     assert changed == []
     tiny = sorted(str(p.relative_to(tiny_sweep)) for p in (tiny_sweep / "results" / "tiny").rglob("*.parquet"))
     assert tiny and all(RS.read(tiny_sweep / p).preset.eq("tiny").all() for p in tiny)
