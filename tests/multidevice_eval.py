@@ -12,7 +12,10 @@ import jax
 
 jax.config.update("jax_num_cpu_devices", 2)
 
-from ulee_core import evaluate  # noqa: E402  (after the device count)
+import numpy as np  # noqa: E402
+
+from ulee_core import evaluate, registry, runs, sharding  # noqa: E402  (after the device count)
+from ulee_core.methods import rl2  # noqa: E402
 
 SIZES = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
 
@@ -30,6 +33,18 @@ def main(out: str, jobs: list[str]) -> None:
             for devices in (1, 2):
                 df = evaluate.evaluate(protocol, who, devices=devices, **dict(SIZES, **extra))
                 df.to_parquet(out / f"{Path(run).name}-{protocol}-{devices}.parquet")
+    # DIAYN's best-skill choice before fine-tuning, its selection episodes on 1 and on 2 devices
+    tuned = next(Path(j.partition(":")[0]) for j in jobs if Path(j.partition(":")[0]).name == "finetune_diayn")
+    cfg = runs.load_config(tuned)
+    train_b, eval_b = runs.load_splits(cfg)
+    start = registry.implementation(cfg.method).init_state(
+        cfg, train_b, eval_b, jax.random.key(cfg.seed), pretrained=runs.pretrained_variables(cfg)
+    )
+    k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
+    for devices in (1, 2):
+        mesh = sharding.env_mesh(devices) if devices > 1 else None
+        skills = rl2.select_skills(cfg, start.policy, start.carry, k_aux, mesh)
+        np.save(out / f"skills-{devices}.npy", np.asarray(skills))
     try:
         first = evaluate.from_checkpoint(jobs[0].partition(":")[0])
         evaluate.evaluate("exploration", first, devices=2, **dict(SIZES, runs=3))

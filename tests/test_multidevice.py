@@ -202,7 +202,7 @@ def test_evaluation_on_two_devices_equals_one(method, protocol, two_device_evalu
     pd.testing.assert_frame_equal(two, one)  # environments never interact: the same episodes, bit for bit
 
 
-def test_evaluation_devices_from_the_command_line(two_device_evaluations):
+def test_evaluation_devices_from_the_command_line(two_device_evaluations, pretrained):
     from ulee_core import results
 
     cli = results.read(two_device_evaluations / "cli.parquet")
@@ -210,6 +210,11 @@ def test_evaluation_devices_from_the_command_line(two_device_evaluations):
     cols = ["env_index", "episode", "return", "success", "length"]
     np.testing.assert_array_equal(cli[cols].to_numpy(), one[cols].to_numpy())
     assert results.metadata(two_device_evaluations / "cli.parquet")["config"]["devices"] == 2
+    # DIAYN's best skill per task before fine-tuning: the same choice from its episodes on 2 devices
+    one, two = (np.load(two_device_evaluations / f"skills-{d}.npy") for d in (1, 2))
+    assert one.shape == (4,) and np.array_equal(one, two)
+    fixed = runs.load_state(pretrained.run("finetune_diayn")).state.carry.agent.skill  # the 1-device run's own
+    assert np.array_equal(one, np.asarray(fixed))
     refused = (two_device_evaluations / "refused.txt").read_text()
     assert "runs=3" in refused and "devices=2" in refused
 

@@ -119,10 +119,10 @@ def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
         )
 
 
-def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: runs.Checkpoint | None = None):
+def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: runs.Checkpoint | None = None, mesh=None):
     """A fresh run's state: the method's pure init from key(seed) (with the policy variables of init_from's
     checkpoint, `source` if already loaded), then its host-side preparation step, if it has one (DIAYN
-    fine-tuning picks each task's skill)."""
+    fine-tuning picks each task's skill, its episodes split over `mesh` when given)."""
     impl = registry.implementation(cfg.method)
     key = jax.random.key(cfg.seed)
     if cfg.init_from and source is None:
@@ -130,7 +130,7 @@ def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: runs.Checkp
     pretrained = source.state.policy.variables if source is not None else None
     state = impl.init_state(cfg, train_bench, eval_bench, key, pretrained=pretrained)
     if hasattr(impl, "prepare"):
-        state = impl.prepare(cfg, state, eval_bench, key)
+        state = impl.prepare(cfg, state, eval_bench, key, mesh=mesh)
     return state
 
 
@@ -199,7 +199,10 @@ def train(
     else:
         # committed to the devices like a restored checkpoint, so fresh and resumed runs share one compile
         source = runs.pretrained_checkpoint(cfg) if cfg.init_from else None
-        state = place(initial_state(cfg, train_bench, eval_bench, source))
+        # the preparation's episodes over this process's devices (their log is read back on the host, which a
+        # multi-process mesh cannot do)
+        prep_mesh = layout.mesh if layout is not None and jax.process_count() == 1 else None
+        state = place(initial_state(cfg, train_bench, eval_bench, source, mesh=prep_mesh))
         if source is not None and primary:  # which checkpoint it was: its results are keyed by it
             io.write_json(runs.init_record(cfg, source), out / runs.INIT_FILE)
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)

@@ -51,18 +51,20 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
     )
 
 
-def prepare(cfg: TrainConfig, state: TrainerState, eval_bench, key: jax.Array) -> TrainerState:
-    """finetune_diayn: fix each task's best skill before training (other methods: unchanged)."""
+def prepare(cfg: TrainConfig, state: TrainerState, eval_bench, key: jax.Array, mesh=None) -> TrainerState:
+    """finetune_diayn: fix each task's best skill before training (other methods: unchanged). mesh: split the
+    selection episodes' tasks over its devices (the same skills on any count)."""
     if not cfg.network.encoder == "skill":
         return state
     k_aux = jax.random.split(key, 4)[1]  # the key init_state reserves for this step
-    skills = select_skills(cfg, state.policy, state.carry, k_aux)
+    skills = select_skills(cfg, state.policy, state.carry, k_aux, mesh)
     return state.replace(carry=state.carry.replace(agent=state.carry.agent.replace(skill=skills)))
 
 
-def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, key) -> jax.Array:
+def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, key, mesh=None) -> jax.Array:
     """DIAYN fine-tuning: the best skill per task from diayn.skill_episodes episodes of every skill, run on the
-    tasks' own s0 with fresh memory (not training, not counted). (B,) int32."""
+    tasks' own s0 with fresh memory (not training, not counted), split over `mesh`'s devices if given.
+    (B,) int32."""
     S, k = cfg.network.num_skills, cfg.diayn.skill_episodes
     B = cfg.batch_envs
     sched = np.repeat(np.arange(S), k)[None].repeat(B, 0)  # each skill k times in a row
@@ -76,6 +78,7 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
         S * k,
         skills=sched,
         initial=carry.env,
+        mesh=mesh,
     )
     return jnp.asarray(episodes.best_skill(sched, ep.returns, S), jnp.int32)
 
