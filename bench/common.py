@@ -31,3 +31,17 @@ def timed(fn, *args, repeats: int = 3):
         out = jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return first, sorted(times)[len(times) // 2], out
+
+
+def paper_size_policy(benchmark: str):
+    """A randomly initialised paper-size meta-learner as an evaluate.Evaluated (evaluation speed does not
+    depend on the weights), labelled as a ULEE checkpoint of the paper preset on `benchmark`."""
+    import jax
+
+    from ulee_core import evaluate, networks, rollout
+
+    net = networks.NetworkConfig()
+    ident = dict(
+        method="ulee", ablation="", benchmark=benchmark, goal_mapping="f_counts", seed=0, preset="paper", train_steps=0
+    )
+    return evaluate.Evaluated(rollout.Policy(net, "lifetime"), networks.init_params(net, jax.random.key(0)), ident)

@@ -19,31 +19,14 @@ sharding.start_cpu_devices(cli.devices_in(sys.argv[1:]))  # before xminigrid sta
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from common import peak_rss_gib  # noqa: E402
+from common import paper_size_policy, peak_rss_gib  # noqa: E402
 
 from ulee_core import evaluate as E  # noqa: E402
-from ulee_core import networks, rollout  # noqa: E402
 
 
-def timed(who, args):
-    kw = dict(
-        benchmark=args.benchmark,
-        episodes=args.episodes,
-        env_chunk=args.num_envs,
-        progress=False,
-        num_rulesets=args.num_rulesets,
-        log=lambda *_: None,
-    )
-    E.evaluate("adaptation", who, runs=args.num_envs, **kw)  # compile
-    t0 = time.perf_counter()
-    df = E.evaluate("adaptation", who, runs=args.num_envs, **kw)
-    dt = time.perf_counter() - t0
-    return len(df) / dt, int(df.length.sum()) / dt
-
-
-def scaling(who, args):
-    """Exploration episodes/s on 1 device and on args.devices, alternated args.repeats times (medians)."""
-    kw = dict(
+def _sizes(args) -> dict:
+    """The evaluate() sizes of this bench's command line."""
+    return dict(
         benchmark=args.benchmark,
         runs=args.num_envs,
         episodes=args.episodes,
@@ -52,6 +35,20 @@ def scaling(who, args):
         num_rulesets=args.num_rulesets,
         log=lambda *_: None,
     )
+
+
+def timed(who, args):
+    kw = _sizes(args)
+    E.evaluate("adaptation", who, **kw)  # compile
+    t0 = time.perf_counter()
+    df = E.evaluate("adaptation", who, **kw)
+    dt = time.perf_counter() - t0
+    return len(df) / dt, int(df.length.sum()) / dt
+
+
+def scaling(who, args):
+    """Exploration episodes/s on 1 device and on args.devices, alternated args.repeats times (medians)."""
+    kw = _sizes(args)
     first = {d: E.evaluate("exploration", who, devices=d, **kw) for d in (1, args.devices)}  # compile both
     same = first[1].equals(first[args.devices])
     rates = {1: [], args.devices: []}
@@ -78,20 +75,7 @@ def main():
     ap.add_argument("--devices", type=int, default=1, help="N > 1: time the exploration protocol on 1 and N devices")
     ap.add_argument("--repeats", type=int, default=3, help="(--devices) timed runs per device count")
     args = ap.parse_args()
-    net = networks.NetworkConfig()
-    who = E.Evaluated(
-        rollout.Policy(net, "lifetime"),
-        networks.init_params(net, jax.random.key(0)),
-        dict(
-            method="ulee",
-            ablation="",
-            benchmark=args.benchmark,
-            goal_mapping="f_counts",
-            seed=0,
-            preset="paper",
-            train_steps=0,
-        ),
-    )
+    who = paper_size_policy(args.benchmark)
     if args.devices > 1:
         return scaling(who, args)
     r_eps, r_sps = timed(E.random_policy(0), args)

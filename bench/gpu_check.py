@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from common import peak_device_gib  # noqa: E402
+from common import paper_size_policy, peak_device_gib  # noqa: E402
 
-from ulee_core import config, driver, networks, registry, rollout  # noqa: E402
+from ulee_core import config, driver, registry  # noqa: E402
 from ulee_core import evaluate as E  # noqa: E402
 
 TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset
@@ -90,20 +90,7 @@ def train_batch(method: str, envs: int, lifetime: int, minibatches: int, preset:
 
 
 def exploration(envs: int, episodes: int, benchmark: str, num_rulesets: int) -> dict:
-    net = networks.NetworkConfig()
-    who = E.Evaluated(
-        rollout.Policy(net, "lifetime"),
-        networks.init_params(net, jax.random.key(0)),
-        dict(
-            method="ulee",
-            ablation="",
-            benchmark=benchmark,
-            goal_mapping="f_counts",
-            seed=0,
-            preset="paper",
-            train_steps=0,
-        ),
-    )
+    who = paper_size_policy(benchmark)
     kw = dict(runs=envs, env_chunk=envs, progress=False, num_rulesets=num_rulesets, log=lambda *_: None)
     t0 = time.perf_counter()
     E.evaluate("exploration", who, episodes=1, **kw)  # compiles the step chunk every episode count shares

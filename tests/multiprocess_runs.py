@@ -3,7 +3,7 @@ collectives) training tiny runs one after another, each over all P processes' de
 
     python tests/multiprocess_runs.py PORT NUM_PROCESSES PROCESS_ID OUT_DIR METHOD[=INIT_FROM] [...]
 
-A fine-tuning method names the run directory it starts from (`finetune_meta=/tmp/.../ulee`): every process
+A fine-tuning method names the run directory it starts from (`finetune_meta=runs/tiny/ulee`): every process
 restores that checkpoint onto a device of its own before the run's state is laid out over the processes."""
 
 import sys
