@@ -328,7 +328,9 @@ def test_a_finetuning_result_is_keyed_by_its_pretrained_checkpoint():
         and RS.key_of(long) == f"{stem}_from24576_step256.parquet"
     )
     assert RS.key_of(ulee.assign(init_steps=-1)) == f"{stem}_step256.parquet"  # a legacy file keeps its name
-    legacy = RS.validate(ft.drop(columns=["init_steps"]))
+    raw = ft.drop(columns=["init_steps"])
+    legacy = RS.validate(raw)
+    assert "init_steps" not in raw.columns  # the reader's frame is filled in, not the caller's
     assert set(legacy[legacy.method == "ulee"].init_steps) == {-1} and set(
         legacy[legacy.method == "ppo"].init_steps
     ) == {0}
