@@ -182,7 +182,7 @@ def run_lifetimes(
         sl = slice(start, start + n)
         rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
         env_state = reset(rs, keys[sl]) if initial is None else jax.tree.map(lambda x: x[sl], initial)
-        agent = rollout.init_agent(net, n) if net is not None else _random_agent(n)
+        agent = rollout.init_agent(net, n) if net is not None else random_agent(n)
         sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
         if sched is not None:
             agent = agent.replace(skill=sched[:, 0])
@@ -231,7 +231,7 @@ def concat_episodes(first: EpisodeLog, then: EpisodeLog) -> EpisodeLog:
     )
 
 
-def _random_agent(n: int) -> rollout.AgentState:
+def random_agent(n: int) -> rollout.AgentState:
     # the random policy has no network: a minimal memory that collect carries untouched
     return rollout.init_agent(NetworkConfig(hidden=4, num_heads=1, memory_len=1, num_layers=1), n)
 

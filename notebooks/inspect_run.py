@@ -1,0 +1,106 @@
+# %% [markdown]
+# # Inspect a run
+# Watch one lifetime of a trained policy (or the random policy) as an animation, see where it goes in its first
+# and last episode, and, for a ULEE run, the goals its curriculum proposes and whether its Difficulty Predictor
+# knows what it predicts. Every picture comes from `ulee_core.inspection` (data) and
+# `ulee_core.inspection_views` (drawing); this notebook only calls and shows them.
+
+# %% tags=["parameters"]
+run_dir = "random"  # a training run directory (runs/<preset>/<run>), or "random"
+step = -1  # checkpoint batch to inspect (-1: the newest intact one)
+benchmark = ""  # evaluation benchmark ("": the run's own; required for the random policy)
+env_index = 0  # which of the exploration protocol's mu_eval environments to watch
+episodes = 3  # episodes of the lifetime to record
+seed = 0  # (random policy) the training seed whose environments are used
+preset = "cpu"  # (random policy) the preset whose episode horizon and benchmark size are used
+tile_size = 16  # pixels per grid cell in the animation
+fps = 12  # animation frames (= environment steps) per second
+animation = "inspect_lifetime.gif"  # where the animation is written (.gif or .mp4)
+curriculum_envs = 2  # ULEE: fresh environments whose candidate goals are drawn
+calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the calibration
+
+# %%
+import matplotlib.pyplot as plt
+from IPython.display import Image, display
+
+from ulee_core import evaluate, inspection
+from ulee_core import inspection_views as views
+
+if run_dir == "random":
+    who = evaluate.random_policy(seed, preset)
+    checkpoint = None
+else:
+    checkpoint = inspection.load_checkpoint(run_dir, None if step < 0 else step)
+    who = evaluate.from_checkpoint(run_dir, checkpoint.step)
+record = inspection.record_lifetime(who, benchmark or None, env_index=env_index, episodes=episodes)
+print(f"{record.label}: {record.num_steps} steps, {record.num_episodes} episodes")
+print("goal:", inspection.describe_goal(record.goal))
+print("episode returns:", record.episode_returns().round(3).tolist())
+
+# %% [markdown]
+# ## The lifetime, one frame per step
+# Left: the grid (the agent's field of view lightened); right: what the agent sees. A green frame marks a step
+# that reaches the goal.
+
+# %%
+frames = views.frame_images(record, tile_size=tile_size)
+path = views.write_animation(frames, animation, fps=fps)
+print(f"{len(frames)} frames -> {path}")
+if path.suffix == ".gif":
+    display(Image(data=path.read_bytes(), format="gif"))
+
+# %% [markdown]
+# ## The first step of each episode
+# With a fixed s0 every episode starts from the same state: what changes is what the agent does.
+
+# %%
+views.episode_strip(record)
+plt.show()
+
+# %% [markdown]
+# ## Where it goes
+# Steps per cell in the first and the last recorded episode (does it explore first and exploit later?), and for
+# DIAYN one map per skill.
+
+# %%
+counts = inspection.episode_visitation(record)
+views.heatmaps(counts[[0, -1]], record.grid[0], ["first episode", "last episode"], suptitle=record.label)
+plt.show()
+if who.num_skills:
+    per_skill = inspection.skill_visitation(record, who.num_skills)
+    used = [s for s in range(who.num_skills) if per_skill[s].any()]
+    views.heatmaps(per_skill[used], record.grid[0], [f"skill {s}" for s in used], suptitle="DIAYN: steps per skill")
+    plt.show()
+
+# %% [markdown]
+# ## ULEE's curriculum
+# For fresh environments: every candidate goal of the checkpoint's goal search, framed in the colour of its
+# predicted difficulty (faded outside [LB, UB]), the goal the sampling scheme drew, and how often each
+# candidate is drawn.
+
+# %%
+is_ulee = checkpoint is not None and checkpoint.config.method == "ulee"
+if is_ulee:
+    sample = inspection.curriculum_sample(checkpoint, num_envs=curriculum_envs)
+    for e in range(curriculum_envs):
+        views.curriculum_figure(sample, e)
+        plt.show()
+else:
+    print("the curriculum belongs to ULEE runs; this is", who.ident["method"])
+
+# %% [markdown]
+# ## Is the Difficulty Predictor right?
+# Goals drawn uniformly from the candidates, their d_hat against the failure rate over the last K episodes of a
+# lifetime under them (the protocol the predictor is trained on), at batch 0 and at the inspected checkpoint.
+
+# %%
+if is_ulee:
+    cals = {
+        "batch 0": inspection.calibration(inspection.load_checkpoint(run_dir, 0), rounds=calibration_rounds),
+        f"batch {checkpoint.step}": inspection.calibration(checkpoint, rounds=calibration_rounds),
+    }
+    for name, cal in cals.items():
+        print(f"{name}: {len(cal.d_hat)} goals, mean |d_hat - d_tilde| = {cal.mean_abs_error:.3f}")
+    views.calibration_figure(cals)
+    plt.show()
+    display(cals[f"batch {checkpoint.step}"].table)

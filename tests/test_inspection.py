@@ -1,0 +1,150 @@
+"""Inspecting a run (ulee_core.inspection, inspection_views, notebooks/inspect_run.py) on the tiny preset."""
+
+import numpy as np
+import pytest
+
+from ulee_core import evaluate, inspection
+from ulee_core import inspection_views as views
+
+EPISODES = 3
+
+
+@pytest.fixture(scope="module")
+def random_record():
+    return inspection.record_lifetime(evaluate.random_policy(0, "tiny"), "4rooms-trivial", env_index=1, episodes=3)
+
+
+def test_a_lifetime_record_has_its_episodes_and_one_frame_per_step(random_record, tmp_path):
+    rec = random_record
+    assert rec.num_episodes == EPISODES and int(rec.done.sum()) == EPISODES and rec.done[-1]
+    lengths = np.bincount(rec.episode)
+    assert lengths.sum() == rec.num_steps and (lengths <= 16).all()  # tiny episodes end by 16 steps
+    # the per-episode returns are the plain sums of each episode's rewards
+    plain = [sum(r for r, e in zip(rec.reward, rec.episode) if e == k) for k in range(EPISODES)]
+    np.testing.assert_allclose(rec.episode_returns(), plain, rtol=1e-6)
+    # fixed s0 (the paper's XLand lifetimes): every episode starts from the lifetime's first state
+    for t in rec.first_steps():
+        np.testing.assert_array_equal(rec.grid[t], rec.grid[0])
+        np.testing.assert_array_equal(rec.pos[t], rec.pos[0])
+    # within an episode the agent moves at most one cell per step
+    inside = ~np.r_[True, rec.done[:-1]]
+    assert (np.abs(np.diff(rec.pos, axis=0)).sum(1)[inside[1:]] <= 1).all()
+    frames = views.frame_images(rec, tile_size=8)
+    assert len(frames) == rec.num_steps and len({f.shape for f in frames}) == 1
+    path = views.write_animation(frames, tmp_path / "lifetime.gif", fps=20)
+    import imageio.v3 as iio
+
+    assert iio.imread(path, index=None).shape[0] == rec.num_steps  # every step a frame, none merged
+    with pytest.raises(ValueError, match="allowed suffixes"):
+        views.write_animation(frames, tmp_path / "lifetime.avi")
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_visitation_counts_match_a_plain_loop(random_record):
+    rec = random_record
+    counts = inspection.episode_visitation(rec)
+    plain = np.zeros_like(counts)
+    for (r, c), e in zip(rec.pos, rec.episode):
+        plain[e, r, c] += 1
+    np.testing.assert_array_equal(counts, plain)
+    assert counts.sum() == rec.num_steps
+    views.heatmaps(counts[[0, -1]], rec.grid[0], ["first", "last"])
+    views.episode_strip(rec)
+
+
+def test_goal_sentences_read_xminigrid_encodings():
+    assert inspection.describe_goal(np.array([4, 11, 3, 3, 2])) == "put blue hexagon next to green ball"
+    assert inspection.describe_goal(np.array([1, 7, 5, 0, 0])) == "hold yellow key"
+    assert inspection.describe_goal(np.array([3, 5, 1, 0, 0])) == "go next to red pyramid"
+    assert inspection.describe_goal(np.array([99, 0, 0])) == "goal [99, 0, 0]"
+
+
+def test_calibration_bins_match_a_plain_loop():
+    rng = np.random.default_rng(0)
+    d_hat = np.r_[rng.uniform(0, 1, 200), 0.0, 1.0, 0.3]  # the edges: 0 in the first bin, 1 in the last
+    d_tilde = rng.uniform(0, 1, d_hat.size)
+    table = inspection.calibration_table(d_hat, d_tilde, bins=5)
+    for i, row in table.iterrows():
+        lo, hi = i / 5, (i + 1) / 5
+        members = [j for j, d in enumerate(d_hat) if lo <= d < hi or (i == 4 and d == 1.0)]
+        assert row.goals == len(members)
+        assert row.mean_predicted == pytest.approx(np.mean(d_hat[members]))
+        assert row.realised == pytest.approx(np.mean(d_tilde[members]))
+    assert table.goals.sum() == d_hat.size
+    empty = inspection.calibration_table(np.array([0.05]), np.array([1.0]), bins=2)
+    assert empty.goals.tolist() == [1, 0] and np.isnan(empty.realised[1])
+    with pytest.raises(ValueError, match="bins=0"):
+        inspection.calibration_table(d_hat, d_tilde, bins=0)
+
+
+def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
+    run = pretrained.run("ulee")
+    ck = inspection.load_checkpoint(run)
+    u = ck.config.ulee
+    s = inspection.curriculum_sample(ck, num_envs=3, draws=64)
+    B, C = s.d_hat.shape
+    assert B == 3 and s.grid.shape[:2] == (B, C)
+    np.testing.assert_array_equal(s.grid[:, 0], s.s0_grid)  # s0 is always candidate 0 (paper §3.2.1)
+    np.testing.assert_array_equal(s.pos[:, 0], s.s0_pos)
+    np.testing.assert_allclose(s.picks.sum(1), 1.0, rtol=1e-6)
+    inside = (s.d_hat >= u.lower_bound) & (s.d_hat <= u.upper_bound)
+    for b in range(B):  # bounded sampling never draws outside [LB, UB] while a candidate lies inside
+        assert s.picks[b, s.chosen[b]] > 0
+        if inside[b].any():
+            assert s.picks[b][~inside[b]].sum() == 0
+    views.curriculum_figure(s, 0)
+
+    cal = inspection.calibration(ck, rounds=2, bins=4)
+    n = 2 * ck.config.num_envs
+    assert cal.d_hat.shape == cal.d_tilde.shape == (n,) and cal.table.goals.sum() == n
+    assert ((cal.d_hat > 0) & (cal.d_hat < 1)).all()  # a sigmoid
+    # d_tilde is 1 - (successes / episodes) over at most K episodes: a fraction with denominator <= K
+    K = u.success_episodes
+    assert all(any(abs(d * m - round(d * m)) < 1e-5 for m in range(1, K + 1)) for d in cal.d_tilde)
+    assert cal.mean_abs_error == pytest.approx(np.abs(cal.d_hat - cal.d_tilde).mean())
+    zero = inspection.load_checkpoint(run, 0)  # the tiny run keeps its last two checkpoints: a fresh state
+    assert zero.step == 0 and int(zero.state.batch) == 0
+    views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
+    with pytest.raises(ValueError, match="sampling='gaussian'"):
+        inspection.calibration(ck, sampling="gaussian")
+
+
+def test_a_diayn_lifetime_runs_every_skill_and_counts_steps_per_skill(pretrained):
+    who = evaluate.from_checkpoint(pretrained.run("diayn"))
+    S = who.num_skills
+    rec = inspection.record_lifetime(who, episodes=S)
+    first = rec.skill[rec.first_steps()]
+    assert sorted(first.tolist()) == list(range(S))  # each skill once in the first S episodes
+    per_skill = inspection.skill_visitation(rec, S)
+    assert per_skill.sum() == rec.num_steps
+    for k in range(S):
+        assert per_skill[k].sum() == (rec.skill == k).sum()
+    with pytest.raises(ValueError, match="the curriculum belongs to ULEE runs"):
+        inspection.curriculum_sample(inspection.load_checkpoint(pretrained.run("diayn")))
+
+
+def test_bad_inspection_arguments_name_the_field():
+    who = evaluate.random_policy(0, "tiny")
+    with pytest.raises(ValueError, match="benchmark=''"):
+        inspection.record_lifetime(who)
+    with pytest.raises(ValueError, match="episodes=0"):
+        inspection.record_lifetime(who, "4rooms-trivial", episodes=0)
+
+
+def test_the_inspect_run_notebook_shows_a_ulee_run(pretrained, tmp_path):
+    import nbformat
+    import papermill as pm
+
+    from ulee_core import pipeline
+
+    built = pipeline.build_notebook("inspect_run", tmp_path)
+    out = tmp_path / "out.ipynb"
+    params = dict(run_dir=str(pretrained.run("ulee")), episodes=2, calibration_rounds=1, curriculum_envs=1)
+    pm.execute_notebook(
+        built, out, parameters=params, kernel_name=pipeline.KERNEL, cwd=str(tmp_path), progress_bar=False
+    )
+    nb = nbformat.read(out, as_version=4)
+    shown = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "display_data"]
+    assert any("image/gif" in o["data"] for o in shown)  # the animation, inline
+    assert sum("image/png" in o["data"] for o in shown) >= 4  # strip, heat maps, curriculum, calibration
+    assert (tmp_path / "inspect_lifetime.gif").exists()
