@@ -29,7 +29,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from ulee_core import config, driver, evaluate, registry, results
+from ulee_core import config, driver, evaluate, registry, results, training_results
 
 sets = dict(overrides)
 if total_steps:
@@ -44,24 +44,24 @@ run_dir = (
 )
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
+# the per-batch metrics as training results (run directories stay out of git; figures cite these)
+print("wrote", evaluate.export_training(run_dir, results_dir))
 
 # %%
-cols = [
-    c
-    for c in (
-        "episode_return",
-        "success_rate",
-        "frac_goals_in_bounds",
-        "dp_heldout_mse",
-        "skill_reward",
-        "discriminator_loss",
-        "entropy",
-    )
-    if c in metrics
+names = {training_results.namespaced(c): c for c in metrics.columns if c not in training_results.INDEX}
+shown = [
+    "episodes/return",
+    "episodes/success_rate",
+    "curriculum/frac_goals_in_bounds",
+    "predictor/heldout_mse",
+    "skills/reward",
+    "discriminator/loss",
+    "ppo/entropy",
 ]
+cols = [n for n in shown if n in names]
 fig, axes = plt.subplots(1, len(cols), figsize=(3.2 * len(cols), 2.8), squeeze=False)
 for ax, c in zip(axes[0], cols):
-    ax.plot(metrics.train_steps, metrics[c], marker="o")
+    ax.plot(metrics.train_steps, metrics[names[c]], marker="o")
     ax.set(title=c, xlabel="training steps")
 fig.suptitle(f"{method} on {benchmark}, preset {preset}, seed {seed}")
 fig.tight_layout()

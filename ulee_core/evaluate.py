@@ -38,8 +38,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pandas as pd
 
-from ulee_core import benchmarks, cli, config, io, registry, results, rollout, sharding
+from ulee_core import benchmarks, cli, config, io, registry, results, rollout, sharding, training_results
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core import runs as run_dirs
@@ -134,17 +135,7 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
     is labelled with that run's method (fine-tuned ULEE / DIAYN; RL² initialised from ULEE is "ulee")."""
     run = run_dirs.load_state(run_dir, step=step)
     cfg, state, batch = run.config, run.state, run.step
-    src = run_dirs.load_config(cfg.init_from) if cfg.init_from else cfg
-    ident = dict(
-        method=src.method,
-        ablation=src.ulee.ablation if src.method == "ulee" else "",
-        benchmark=cfg.benchmark,
-        goal_mapping=src.goal_mapping if registry.method(src.method).pretraining else "",
-        seed=cfg.seed,
-        preset=cfg.preset,
-        train_steps=batch * cfg.steps_per_batch,
-        init_steps=run_dirs.init_steps(run_dir),
-    )
+    ident = dict(run_ident(run_dir, cfg), train_steps=batch * cfg.steps_per_batch)
     fixed = None
     if cfg.fixed_task_run and cfg.network.encoder == "skill":  # a fine-tuned DIAYN policy keeps its skill per task
         fixed = np.asarray(state.carry.agent.skill)
@@ -157,6 +148,36 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
         episode_steps=cfg.episode_steps,
         num_rulesets=cfg.num_rulesets,
         split_seed=cfg.resolved_split_seed,
+    )
+
+
+def run_ident(run_dir, cfg: config.TrainConfig | None = None) -> dict:
+    """A run's identity in the results (method, ablation, benchmark, goal_mapping, seed, preset, init_steps): a
+    run initialised from another carries that run's method, ablation and goal mapping."""
+    cfg = cfg or run_dirs.load_config(run_dir)
+    src = run_dirs.load_config(cfg.init_from) if cfg.init_from else cfg
+    return dict(
+        method=src.method,
+        ablation=src.ulee.ablation if src.method == "ulee" else "",
+        benchmark=cfg.benchmark,
+        goal_mapping=src.goal_mapping if registry.method(src.method).pretraining else "",
+        seed=cfg.seed,
+        preset=cfg.preset,
+        init_steps=run_dirs.init_steps(run_dir),
+    )
+
+
+def export_training(run_dir, results_dir) -> Path:
+    """Write a run's per-batch metrics (its metrics.parquet) as training results under
+    <results_dir>/<preset>/training/ (training_results); returns the path."""
+    run_dir = Path(run_dir)
+    path = run_dir / "metrics.parquet"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: the run has no metrics yet (train it first)")
+    cfg = run_dirs.load_config(run_dir)
+    df = training_results.frame(pd.read_parquet(path), **run_ident(run_dir, cfg), trainer=cfg.method)
+    return training_results.write(
+        df, results_dir, code_version=io.code_version(), config=dataclasses.asdict(cfg), run_dir=run_dir.name
     )
 
 
@@ -416,12 +437,28 @@ def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, co
 # ---- command line --------------------------------------------------------------------------------------------------
 
 
+def export_main(argv) -> None:
+    """`python -m ulee_core.evaluate training RUN_DIR... [--results DIR]`: runs' metrics as training results."""
+    ap = argparse.ArgumentParser(
+        prog="python -m ulee_core.evaluate training",
+        description="Write training runs' per-batch metrics as training results (<results>/<preset>/training/).",
+    )
+    ap.add_argument("run_dirs", nargs="+", help="training run directories")
+    ap.add_argument("--results", default="results", help="results root (default: results)")
+    args = ap.parse_args(argv)
+    for run_dir in args.run_dirs:
+        print(f"wrote {export_training(run_dir, args.results)}")
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["training"]:
+        return export_main(argv[1:])
     ap = argparse.ArgumentParser(
         prog="python -m ulee_core.evaluate",
         description="Run an evaluation protocol of the paper and write its results parquet (docs/results-schema.md).",
     )
-    ap.add_argument("protocol", choices=list(PROTOCOLS))
+    ap.add_argument("protocol", choices=list(PROTOCOLS), help="(or `training RUN_DIR...`: export runs' metrics)")
     who = ap.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
     who.add_argument("--policy", choices=["random"], help="evaluate the uniform random policy")

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import seaborn as sns  # noqa: E402
 
-from ulee_core import cli, io, registry, results  # noqa: E402
+from ulee_core import cli, io, registry, results, training_results  # noqa: E402
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
@@ -39,6 +39,7 @@ FIGURES = (
     "fig3c_pretraining",
     "fig4_finetuning",
     "fig5_meta_finetuning",
+    "curriculum_dynamics",
 )
 
 
@@ -415,6 +416,61 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
         )
         ax.legend(title=None)
     return _titled(fig, "Lead over pre-training (beyond the paper)", df)
+
+
+# curriculum_dynamics: the ULEE variants it compares, and its panels (training metric, title)
+DYNAMICS_VARIANTS = (MAIN, "adversarial+uniform", "adversarial+learning_progress")
+DYNAMICS_PANELS = (
+    ("ppo/entropy", "Pre-trained Policy's entropy (nats)"),
+    ("episodes/success_rate", "intrinsic success rate (all episodes)"),
+    ("curriculum/nontrivial_success", "success on goals with f(s_g) != f(s0)"),
+    ("curriculum/frac_goals_in_bounds", "goals with LB <= d\u0303 <= UB"),
+    ("predictor/heldout_mse", "predictor's held-out error (MSE)"),
+)
+
+
+def curriculum_dynamics(root) -> plt.Figure:
+    """Beyond the paper: why bounded sampling works (or does not), per training batch, for ULEE bounded, uniform
+    and learning progress: policy entropy, intrinsic success, goals inside the bounds and the Difficulty
+    Predictor's held-out error; seeds as faint lines, their mean bold (training results, training_results)."""
+    root = Path(root)
+    df = training_results.load(root.parent, root.name, method="ulee", metric=[m for m, _ in DYNAMICS_PANELS])
+    df = df[df.ablation.isin(DYNAMICS_VARIANTS) & (df.goal_mapping == "f_counts")]
+    df = df.assign(label=[label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)])
+    fig, axes = plt.subplots(1, len(DYNAMICS_PANELS), figsize=(3.3 * len(DYNAMICS_PANELS), 3.3), squeeze=False)
+    labels = sorted(df.label.unique())
+    pal, dashes = _palette(labels), _dashes(labels)
+    for ax, (metric, title) in zip(axes[0], DYNAMICS_PANELS):
+        d = df[df.metric == metric]
+        if d.empty:
+            ax.text(0.5, 0.5, f"no training results\nfor {metric}", ha="center", va="center", transform=ax.transAxes)
+            ax.set(title=title, xticks=[], yticks=[])
+            continue
+        for lab in labels:
+            dl = d[d.label == lab]
+            for _, g in dl.groupby("seed"):
+                ax.plot(g.train_steps, g.value, color=pal[lab], lw=0.6, alpha=0.35)
+            mean = dl.groupby("train_steps").value.mean()
+            line = ax.plot(
+                mean.index, mean.to_numpy(), color=pal[lab], lw=1.8, label=f"{lab} (n = {dl.seed.nunique()})"
+            )
+            if dashes[lab]:
+                line[0].set_dashes(dashes[lab])
+        _steps_axis(ax)
+        ax.set(title=title, xlabel="pre-training steps")
+    axes[0][0].legend(title=None)
+    missing = [v for v in DYNAMICS_VARIANTS if v not in set(df.ablation)]
+    budget = df.groupby(["label", "seed"]).train_steps.max() if len(df) else pd.Series([0])
+    presets = ",".join(sorted(df.preset.unique())) or root.name
+    scale = " (CPU-scale results)" if "paper" not in presets else ""
+    caption = (
+        f"ULEE's curriculum during pre-training (beyond the paper); preset {presets}{scale}; "
+        f"{','.join(sorted(df.benchmark.unique())) or '-'}; budget {_span(budget)} training steps per run"
+        + (f"; no training results yet for {', '.join(missing)}" if missing else "")
+    )
+    fig.suptitle("\n".join(title_lines(caption, 3.3 * len(DYNAMICS_PANELS))), fontsize=8)
+    fig.tight_layout()
+    return fig
 
 
 def fig2_exploration(root) -> plt.Figure:

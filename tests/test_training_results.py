@@ -1,0 +1,104 @@
+"""Training dynamics as results (ulee_core.training_results, evaluate.export_training, the
+curriculum_dynamics figure)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import VARIANTS
+
+from ulee_core import evaluate, figures, registry
+from ulee_core import training_results as TR
+from ulee_core.results import SchemaError
+
+EVERY_RUN = tuple(registry.METHODS) + tuple(VARIANTS)
+
+
+@pytest.mark.parametrize("name", EVERY_RUN)
+def test_every_methods_metrics_export_as_training_results(pretrained, name, tmp_path):
+    run = pretrained.run(name)
+    wide = pd.read_parquet(run / "metrics.parquet")
+    path = evaluate.export_training(run, tmp_path)
+    assert path.parent == tmp_path / "tiny" / "training"
+    long = TR.read(path)
+    assert set(long.preset) == {"tiny"} and set(long.seed) == {0}
+    # every cell of the run's table is one row, under its namespaced name, with its value (a plain loop)
+    got = {(m, b): v for m, b, v in zip(long.metric, long.batch, long.value)}
+    for _, row in wide.iterrows():
+        for col in wide.columns:
+            if col in TR.INDEX or pd.isna(row[col]):
+                continue
+            assert got[(TR.namespaced(col), int(row.batch))] == pytest.approx(float(row[col]), rel=0, abs=0)
+    cells = int(wide.drop(columns=list(TR.INDEX)).notna().sum().sum())
+    assert len(long) == cells
+    ident = evaluate.run_ident(run)
+    assert long.method.iloc[0] == ident["method"] and long.ablation.iloc[0] == ident["ablation"]
+    assert set(long.trainer) == {VARIANTS.get(name, (name,))[0]}
+
+
+def test_metric_names_are_one_table_read_in_either_form():
+    assert TR.namespaced("dp_heldout_mse") == TR.namespaced("predictor/heldout_mse") == "predictor/heldout_mse"
+    assert TR.namespaced("entropy") == "ppo/entropy" and TR.namespaced("search_reward") == "goal_search/reward"
+    flats = [flat for flat, _ in TR.METRICS.values()]
+    assert len(set(flats)) == len(flats)  # no two names read from one flat column
+    with pytest.raises(SchemaError, match="unknown training metric 'mystery'.*training_results.METRICS"):
+        TR.namespaced("mystery")
+
+
+def _rows(ablation, seed, metric, values, method="ulee", preset="cpu"):
+    n = len(values)
+    return pd.DataFrame(
+        dict(
+            method=method,
+            ablation=ablation,
+            benchmark="4rooms-trivial",
+            goal_mapping="f_counts",
+            seed=np.int64(seed),
+            preset=preset,
+            init_steps=np.int64(0),
+            trainer=method,
+            batch=np.arange(1, n + 1, dtype=np.int64),
+            train_steps=np.arange(1, n + 1, dtype=np.int64) * 1000,
+            env_steps=np.arange(1, n + 1, dtype=np.int64) * 1200,
+            metric=metric,
+            value=np.asarray(values, float),
+        )
+    )
+
+
+def test_training_results_refuse_unknown_values():
+    good = _rows("adversarial+bounded", 0, "ppo/entropy", [1.0, 0.5])
+    TR.validate(good)
+    with pytest.raises(SchemaError, match="unknown metric value"):
+        TR.validate(good.assign(metric="loss"))  # files hold namespaced names only
+    with pytest.raises(SchemaError, match="unknown preset value.*allowed values"):
+        TR.validate(good.assign(preset="laptop"))
+    with pytest.raises(SchemaError, match="unknown column"):
+        TR.validate(good.assign(extra=1))
+    with pytest.raises(SchemaError, match="unknown trainer value"):
+        TR.validate(good.assign(trainer="sgd"))
+    # a policy fine-tuned from ULEE and ULEE's own pre-training are two files
+    tuned = good.assign(trainer="finetune_meta")
+    assert TR.key_of(tuned) != TR.key_of(good) and "finetune_meta-from-ulee" in TR.key_of(tuned)
+    with pytest.raises(SchemaError, match="one seed"):
+        TR.key_of(pd.concat([good, good.assign(seed=np.int64(1))]))
+
+
+def test_curriculum_dynamics_draws_seeds_faint_and_their_mean(tmp_path):
+    root = tmp_path / "results"
+    per_seed = {0: [1.6, 1.0, 0.6], 1: [1.7, 1.2, 1.0]}
+    for seed, values in per_seed.items():
+        df = _rows("adversarial+bounded", seed, "ppo/entropy", values)
+        TR.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
+    TR.write(
+        _rows("adversarial+uniform", 0, "ppo/entropy", [1.7, 0.2, 0.1]), root, code_version="t", config={}, run_dir="u"
+    )
+    figures._style()
+    fig = figures.curriculum_dynamics(root / "cpu")
+    ax = fig.axes[0]
+    bold = {line.get_label(): line.get_ydata() for line in ax.lines if line.get_linewidth() > 1}
+    np.testing.assert_allclose(bold["ULEE (n = 2)"], np.mean([per_seed[0], per_seed[1]], axis=0))
+    np.testing.assert_allclose(bold["ULEE (adversarial+uniform) (n = 1)"], [1.7, 0.2, 0.1])
+    assert sum(line.get_linewidth() < 1 for line in ax.lines) == 3  # one faint line per (variant, seed)
+    title = fig.texts[0].get_text() if fig.texts else fig._suptitle.get_text()
+    assert "CPU-scale" in title and "adversarial+learning_progress" in title  # the variant without results is named
+    assert "no training results" in " ".join(t.get_text() for t in fig.axes[1].texts)  # a metric with no rows

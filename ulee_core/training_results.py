@@ -1,0 +1,191 @@
+"""Training dynamics as results: a run's per-batch metrics as one tidy, validated parquet file under
+<results>/<preset>/training/, so that reports and figures (`curriculum_dynamics.png`) cite them from git
+(run directories are not committed). One row = one metric of one batch of one run.
+
+Metric names are namespaced by the part of the method that produced them (`ppo/entropy`,
+`predictor/heldout_mse`, `goal_search/reward`, ...); `METRICS` is the one table of every name, its meaning
+and the flat name run directories write in their metrics.parquet (`namespaced` maps either form to the
+namespaced one, so run directories of any age are read the same way).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ulee_core import io, registry, results
+
+# namespaced name -> (flat name in a run's metrics.parquet, meaning)
+METRICS: dict[str, tuple[str, str]] = {
+    "ppo/loss": ("loss", "total PPO loss of the batch's updates"),
+    "ppo/actor_loss": ("actor_loss", "clipped policy-gradient loss"),
+    "ppo/value_loss": ("value_loss", "value loss"),
+    "ppo/entropy": ("entropy", "mean policy entropy (nats; log 6 = 1.79 is uniform over the actions)"),
+    "ppo/approx_kl": ("approx_kl", "approximate KL between behaviour and updated policy"),
+    "episodes/return": ("episode_return", "mean return of the batch's completed episodes"),
+    "episodes/success_rate": ("success_rate", "share of completed episodes that reached their goal"),
+    "episodes/per_env": ("episodes_per_env", "completed episodes per environment in the batch"),
+    "curriculum/difficulty_mean": ("difficulty_mean", "mean empirical difficulty d_tilde of the batch's goals"),
+    "curriculum/frac_goals_in_bounds": ("frac_goals_in_bounds", "share of the batch's goals with LB <= d_tilde <= UB"),
+    "curriculum/frac_nontrivial_goals": ("frac_nontrivial_goals", "share of goals with f(s_g) != f(s0)"),
+    "curriculum/nontrivial_success": ("nontrivial_success", "post-adaptation success on the non-trivial goals"),
+    "curriculum/nontrivial_frac_in_bounds": (
+        "nontrivial_frac_in_bounds",
+        "share of the non-trivial goals with d_tilde in bounds",
+    ),
+    "curriculum/frac_envs_with_valid_candidate": (
+        "frac_envs_with_valid_candidate",
+        "share of environments with a candidate whose d_hat lies in [LB, UB]",
+    ),
+    "curriculum/candidate_difficulty_mean": ("candidate_difficulty_mean", "mean d_hat over all candidates"),
+    "predictor/loss": ("dp_loss", "Difficulty Predictor's mean minibatch loss (Eq. 5) in its fit"),
+    "predictor/heldout_mse": ("dp_heldout_mse", "(d_hat - d_tilde)^2 of the batch's goals, predicted before the fit"),
+    "predictor/batch_constant_mse": ("dp_batch_constant_mse", "variance of d_tilde: the best constant's error"),
+    "predictor/prior_constant_mse": ("dp_prior_constant_mse", "error of the buffer's mean d_tilde as a prediction"),
+    "goal_search/reward": ("search_reward", "Goal-search Policy's mean reward per step (scaled d_hat)"),
+    "goal_search/loss": ("search_loss", "Goal-search Policy's PPO loss"),
+    "goal_search/entropy": ("search_entropy", "Goal-search Policy's entropy"),
+    "learning_progress/mean": ("lp_mean", "mean learning-progress score of the candidates"),
+    "learning_progress/max": ("lp_max", "largest learning-progress score"),
+    "learning_progress/chosen_mean": ("lp_chosen_mean", "mean score of the sampled goals"),
+    "learning_progress/window_batches": ("lp_window_batches", "batches between the two predictors compared"),
+    "skills/reward": ("skill_reward", "DIAYN's skill reward per step"),
+    "discriminator/loss": ("discriminator_loss", "DIAYN's discriminator loss"),
+    "host/chunk_seconds": ("chunk_seconds", "wall seconds of the jitted chunk (the host, not the learning)"),
+    "host/devices": ("devices", "devices the batch ran on"),
+}
+_FLAT = {flat: name for name, (flat, _) in METRICS.items()}
+INDEX = ("batch", "train_steps", "env_steps")  # per-batch columns that are not metrics
+
+# column -> (pandas dtype, meaning)
+COLUMNS: dict[str, tuple[str, str]] = {
+    **{c: results.COLUMNS[c] for c in ("method", "ablation", "benchmark", "goal_mapping", "seed", "preset")},
+    "init_steps": results.COLUMNS["init_steps"],
+    "trainer": ("object", "the method that trained the run (registry.METHODS; finetune_meta trains a ULEE policy)"),
+    "batch": ("int64", "batches completed after this one (1-based)"),
+    "train_steps": ("int64", "training steps after this batch"),
+    "env_steps": ("int64", "environment steps after this batch (ULEE adds its goal search)"),
+    "metric": ("object", "namespaced metric name, a key of training_results.METRICS"),
+    "value": ("float64", "the metric's value for the batch"),
+}
+
+
+def namespaced(name: str) -> str:
+    """The namespaced name of a metric given either form; an unknown name is an error naming the table."""
+    if name in METRICS:
+        return name
+    if name in _FLAT:
+        return _FLAT[name]
+    raise results.SchemaError(
+        f"unknown training metric {name!r}: add it to ulee_core.training_results.METRICS (known: {sorted(METRICS)})"
+    )
+
+
+def frame(metrics: pd.DataFrame, **ident) -> pd.DataFrame:
+    """A run's per-batch metrics (a metrics.parquet frame: INDEX columns plus one column per metric, flat or
+    namespaced names) as schema rows, identified by ident (method, ablation, benchmark, goal_mapping, seed,
+    preset, init_steps, trainer: default the method). Missing values (a metric a batch did not report) are dropped."""
+    missing = [c for c in INDEX if c not in metrics.columns]
+    if missing:
+        raise results.SchemaError(f"training metrics: missing column(s) {missing}")
+    long = metrics.melt(id_vars=list(INDEX), var_name="metric", value_name="value").dropna(subset=["value"])
+    long["metric"] = long.metric.map(namespaced)
+    for col in ("method", "ablation", "benchmark", "goal_mapping", "seed", "preset", "init_steps", "trainer"):
+        long[col] = ident.get(col, "" if COLUMNS[col][0] == "object" else 0)
+    long["trainer"] = long.trainer.where(long.trainer != "", long.method)
+    for col in ("seed", "init_steps", *INDEX):
+        long[col] = long[col].astype(np.int64)
+    long["value"] = long["value"].astype(np.float64)
+    return validate(long.sort_values(["metric", "batch"], kind="stable").reset_index(drop=True), "training metrics")
+
+
+def validate(df: pd.DataFrame, where: str = "training results") -> pd.DataFrame:
+    """Columns, dtypes, known presets, methods and metric names; returns the frame in schema column order."""
+    missing = [c for c in COLUMNS if c not in df.columns]
+    extra = [c for c in df.columns if c not in COLUMNS]
+    if missing or extra:
+        raise results.SchemaError(
+            f"{where}: missing column(s) {missing}, unknown column(s) {extra}; the columns are {list(COLUMNS)}"
+        )
+    for col, (dtype, _) in COLUMNS.items():
+        got = df[col].dtype
+        ok = (pd.api.types.is_string_dtype(got) or got == object) if dtype == "object" else str(got) == dtype  # noqa: E721
+        if not ok:
+            raise results.SchemaError(f"{where}: column {col!r} has dtype {got}, expected {dtype}")
+    known = (
+        ("preset", results.PRESETS),
+        ("method", results.METHODS),
+        ("trainer", tuple(registry.METHODS)),
+        ("metric", tuple(METRICS)),
+    )
+    for col, allowed in known:
+        bad = sorted(set(df[col].unique()) - set(allowed))
+        if bad:
+            raise results.SchemaError(f"{where}: unknown {col} value(s) {bad}; allowed values: {list(allowed)}")
+    df = df[list(COLUMNS)].copy()
+    for col, (dtype, _) in COLUMNS.items():
+        if dtype == "object":
+            df[col] = df[col].astype("str")
+    return df
+
+
+def file_name(*, preset: str, method: str, seed: int, benchmark: str, goal_mapping: str = "", ablation: str = "",
+              init_steps: int = 0, trainer: str = "") -> str:  # fmt: skip
+    """<preset>/training/[<trainer>-from-]<method>[-<ablation>]_<benchmark>_<mapping>_seed<seed>[_from<init_steps>]
+    .parquet: one file per run (a run continued to a larger budget rewrites its file with every batch); the
+    trainer is named when it is not the method (fine-tuning a pre-trained policy)."""
+    results.preset_root(".", preset)  # validates the preset
+    who = method + (f"-{ablation}" if ablation else "")
+    if trainer and trainer != method:
+        who = f"{trainer}-from-{who}"
+    parts = [who, benchmark or "none", goal_mapping or "none", f"seed{seed}"]
+    if init_steps > 0:
+        parts.append(f"from{init_steps}")
+    return f"{preset}/training/{'_'.join(parts)}.parquet".replace("+", "-")
+
+
+def key_of(df: pd.DataFrame) -> str:
+    cols = ("preset", "method", "seed", "benchmark", "goal_mapping", "ablation", "init_steps", "trainer")
+    one = {}
+    for col in cols:
+        values = df[col].unique()
+        if len(values) != 1:
+            raise results.SchemaError(f"one training results file holds one {col}, found {sorted(map(str, values))}")
+        one[col] = values[0].item() if hasattr(values[0], "item") else values[0]
+    return file_name(**one)
+
+
+def write(df: pd.DataFrame, root, *, code_version: str, config: dict, run_dir: str) -> Path:
+    """Validate and write a run's training rows at their key under the results root (atomically)."""
+    df = validate(df, "new training results")
+    meta = dict(code_version=code_version, config=config, run_dir=run_dir, batches=int(df.batch.max()))
+    return io.write_parquet(df, Path(root) / key_of(df), metadata=meta)
+
+
+def read(path) -> pd.DataFrame:
+    path = Path(path)
+    try:
+        raw = pd.read_parquet(path)
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a damaged file
+        raise results.SchemaError(f"{path}: not a readable parquet file ({type(e).__name__}); export it again") from e
+    return validate(raw, str(path))
+
+
+def load(root, preset: str, **select) -> pd.DataFrame:
+    """Every training results file of one preset's root (<root>/<preset>/training/), filtered by column
+    values, e.g. load("results", "cpu", method="ulee", metric="ppo/entropy")."""
+    bad = [k for k in select if k not in COLUMNS]
+    if bad:
+        raise ValueError(f"unknown selection {bad}; allowed values: {list(COLUMNS)}")
+    files = sorted((results.preset_root(root, preset) / "training").glob("*.parquet"))
+    frames = []
+    for f in files:
+        df = read(f)
+        for k, v in select.items():
+            df = df[df[k].isin(np.atleast_1d(v))]
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame({c: pd.Series(dtype=d) for c, (d, _) in COLUMNS.items()})
+    return pd.concat(frames, ignore_index=True)
