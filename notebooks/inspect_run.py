@@ -14,7 +14,7 @@ episodes = 3  # episodes of the lifetime to record
 seed = 0  # (random policy) the training seed whose environments are used
 preset = "cpu"  # (random policy) the preset whose episode horizon and benchmark size are used
 tile_size = 16  # pixels per grid cell in the animation
-fps = 12  # animation frames (= environment steps) per second
+fps = 12  # animation frames per second (one frame per environment step)
 animation = "inspect_lifetime.gif"  # where the animation is written (.gif or .mp4)
 curriculum_envs = 2  # ULEE: fresh environments whose candidate goals are drawn
 calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the calibration
