@@ -222,7 +222,7 @@ def main(argv=None) -> int:
          f"--ServerApp.root_dir={ROOT}", "--LabApp.expose_app_in_browser=True", "--allow-root",
          f"--LabApp.workspaces_dir={workspaces}", "--LabApp.check_for_updates_class="
          "jupyterlab.NeverCheckForUpdate"],
-        cwd=ROOT, stdout=open(out / "lab.log", "w"), stderr=subprocess.STDOUT,
+        cwd=ROOT, stdout=open(SCRATCH / "lab.log", "w"), stderr=subprocess.STDOUT,
     )  # fmt: skip
     profile = Path(tempfile.mkdtemp(prefix="lab-check-chromium-"))
     results = []
@@ -234,12 +234,15 @@ def main(argv=None) -> int:
 
         browser.goto(f"{base}/lab/workspaces/lab-check?reset&token={token}")
         ok = browser.wait_for(SHELL, 120)
+        browser.wait_for("document.querySelectorAll('.jp-DirListing-content li').length > 3", 30)
+        time.sleep(2)  # let the listing paint
         browser.screenshot(out / "lab.png")
         results.append(("the lab loads (shell and file browser)", bool(ok), f"{time.time() - t0:.0f}s"))
 
         rec = str(copy.relative_to(ROOT))
         browser.js(open_js(rec))
         st = browser.wait_for(f"(s => s && s.outputs > 0 && s)({state_js(rec)})", 120)
+        browser.js("document.querySelector('.jp-OutputArea-output img')?.scrollIntoView({block: 'center'})")
         time.sleep(2)
         browser.screenshot(out / "record.png")
         n = st["outputs"] if st else 0
