@@ -257,7 +257,14 @@ WORKER = textwrap.dedent(
     def execute(task, records, built, cwd_, devices=0):  # a notebook that takes a while
         with open(cwd / "ran.log", "a") as f:
             f.write(f"{who} {task.name}\\n")
-        time.sleep(seconds.get(task.name, 0.1))
+        wait = seconds.get(task.name, 0.1)
+        if isinstance(wait, str):  # "after:<worker>": until that worker runs a task (it has listed its plan)
+            end = time.time() + 120
+            while not any(l.startswith(wait[6:] + " ") for l in (cwd / "ran.log").read_text().splitlines()):
+                assert time.time() < end
+                time.sleep(0.05)
+            wait = 0.2
+        time.sleep(wait)
         marker = dict(task=task.name, seconds=0.0)
         io.write_json(marker, records / f"{task.name}.done.json")
         return marker
@@ -292,9 +299,11 @@ def _wait_for(cond, timeout=120.0):
 
 def test_a_task_runs_once_however_the_workers_are_started(tmp_path):
     t, u = "pretrain-ulee-f_counts-seed0", "evaluate-random-seed0"  # u comes first in the plan
-    a = _worker(tmp_path, "A", [t], {t: 2.0})
+    # A runs t until B has listed its plan (B is running u), so B lists t while A runs it whatever the load;
+    # B reaches t after A has finished it
+    a = _worker(tmp_path, "A", [t], {t: "after:B"})
     _wait_for(lambda: (tmp_path / "ran.log").exists())
-    b = _worker(tmp_path, "B", [u, t], {u: 4.0})  # lists t while A runs it, reaches it after A has finished
+    b = _worker(tmp_path, "B", [u, t], {u: 4.0})
     out_a, out_b = a.communicate(timeout=120)[0], b.communicate(timeout=120)[0]
     assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
     assert sorted(_ran(tmp_path)) == [("A", t), ("B", u)], _ran(tmp_path)

@@ -16,6 +16,7 @@ import pytest
 
 from ulee_core import cli, figures, pipeline
 from ulee_core import results as RS
+from ulee_core import training_results as TR
 
 # ---- figures from a fixture results set ----------------------------------------------------------------------
 
@@ -299,7 +300,9 @@ def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(t
     changed = [r for r, before in committed.items() if digest(r) != before]
     assert changed == []
     tiny = sorted(str(p.relative_to(tiny_sweep)) for p in (tiny_sweep / "results" / "tiny").rglob("*.parquet"))
-    assert tiny and all(RS.read(tiny_sweep / p).preset.eq("tiny").all() for p in tiny)
+    read = lambda p: (TR.read if Path(p).parent.name == "training" else RS.read)(tiny_sweep / p)
+    assert tiny and all(read(p).preset.eq("tiny").all() for p in tiny)
+    assert any(Path(p).parent.name == "training" for p in tiny)  # the pretrain notebook wrote its metrics
     assert {p.name for p in (tiny_sweep / "figures" / "tiny").iterdir()} >= {f"{f}.png" for f in figures.FIGURES}
 
 
