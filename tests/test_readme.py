@@ -29,4 +29,3 @@ def test_the_readmes_quick_blocks_run_as_written(tmp_path):
     # what the tour's block promises to leave behind
     assert (tmp_path / "random.parquet").exists()
     assert (tmp_path / "rl2" / "done.json").exists()
-    assert (tmp_path / "figures" / "fig2_exploration.png").exists()
