@@ -60,6 +60,14 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ),
         (f"{U} -k '{CURRICULUM_TESTS}'", f"{REF} -k own_episodes"),
     ),
+    "inspection": (
+        ("calibration_table", "visitation"),
+        ("tests/test_inspection.py -k 'calibration_bins or visitation_counts'",),
+    ),
+    "training_results": (
+        ("namespaced", "frame"),
+        ("tests/test_training_results.py -k 'one_table or every_methods[rl2]'",),
+    ),
     "methods/ulee": (("learning_progress",), (f"{U} -k 'window_ago or learning_progress_sampling'",)),
     "difficulty_predictor": (
         ("difference", "push", "masked_loss"),

@@ -71,6 +71,11 @@ def test_calibration_bins_match_a_plain_loop():
         assert row.mean_predicted == pytest.approx(np.mean(d_hat[members]))
         assert row.realised == pytest.approx(np.mean(d_tilde[members]))
     assert table.goals.sum() == d_hat.size
+    np.testing.assert_allclose(table.lo, [0.0, 0.2, 0.4, 0.6, 0.8])
+    np.testing.assert_allclose(table.hi, [0.2, 0.4, 0.6, 0.8, 1.0])
+    assert len(inspection.calibration_table(d_hat, d_tilde)) == 10  # ten bins unless told
+    one = inspection.calibration_table(d_hat, d_tilde, bins=1)  # a single bin holds every goal
+    assert one.goals.tolist() == [d_hat.size] and one.realised[0] == pytest.approx(d_tilde.mean())
     empty = inspection.calibration_table(np.array([0.05]), np.array([1.0]), bins=2)
     assert empty.goals.tolist() == [1, 0] and np.isnan(empty.realised[1])
     with pytest.raises(ValueError, match="bins=0"):

@@ -22,7 +22,7 @@ def test_the_readmes_quick_blocks_run_as_written(tmp_path):
     assert blocks, "the README has no ```bash quick block"
     for block in blocks:
         # the same commands, with this interpreter (the project's venv under `make test`) and a scratch folder
-        script = block.replace(".venv/bin/python", sys.executable).replace("/tmp/ulee-quick", str(tmp_path))
+        script = block.replace(".venv/bin/python", sys.executable).replace("runs/quick", str(tmp_path))
         done = subprocess.run(["bash", "-eo", "pipefail", "-c", script], cwd=ROOT, capture_output=True, text=True)
         assert done.returncode == 0, f"{block}\n{done.stderr[-3000:]}"
         assert done.stdout.strip()

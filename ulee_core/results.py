@@ -264,13 +264,21 @@ def load(root="results", **select) -> pd.DataFrame:
         if "preset" in select and f.parent.parent.name in PRESETS:
             if f.parent.parent.name not in np.atleast_1d(select["preset"]):
                 continue  # another preset's root
-        df = read(f)
+        frames.append(read(f))
+    return selected(frames, select, COLUMNS)
+
+
+def selected(frames, select: dict, columns: dict) -> pd.DataFrame:
+    """The rows of `frames` whose columns take the selected values (column -> a value or a list), as one frame;
+    an empty frame with the schema's `columns` (name -> (dtype, meaning)) when nothing is left."""
+    kept = []
+    for df in frames:
         for k, v in select.items():
             df = df[df[k].isin(np.atleast_1d(v))]
-        frames.append(df)
-    if not frames:
-        return pd.DataFrame({c: pd.Series(dtype=d) for c, (d, _) in COLUMNS.items()})
-    return pd.concat(frames, ignore_index=True)
+        kept.append(df)
+    if not kept:
+        return pd.DataFrame({c: pd.Series(dtype=d) for c, (d, _) in columns.items()})
+    return pd.concat(kept, ignore_index=True)
 
 
 # ---- aggregations (figures, notebooks, benches) ----------------------------------------------------------------

@@ -180,12 +180,4 @@ def load(root, preset: str, **select) -> pd.DataFrame:
     if bad:
         raise ValueError(f"unknown selection {bad}; allowed values: {list(COLUMNS)}")
     files = sorted((results.preset_root(root, preset) / "training").glob("*.parquet"))
-    frames = []
-    for f in files:
-        df = read(f)
-        for k, v in select.items():
-            df = df[df[k].isin(np.atleast_1d(v))]
-        frames.append(df)
-    if not frames:
-        return pd.DataFrame({c: pd.Series(dtype=d) for c, (d, _) in COLUMNS.items()})
-    return pd.concat(frames, ignore_index=True)
+    return results.selected((read(f) for f in files), select, COLUMNS)
