@@ -38,9 +38,9 @@ def paper_size_policy(benchmark: str):
     depend on the weights), labelled as a ULEE checkpoint of the paper preset on `benchmark`."""
     import jax
 
-    from ulee_core import evaluate, networks, rollout
+    from ulee_core import config, evaluate, networks, rollout
 
-    net = networks.NetworkConfig()
+    net = config.NetworkConfig()
     ident = dict(
         method="ulee", ablation="", benchmark=benchmark, goal_mapping="f_counts", seed=0, preset="paper", train_steps=0
     )

@@ -45,14 +45,14 @@ def main():
     ap.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--rulesets", type=int, default=100_000, help="rulesets of small-1m to sample from")
     args = ap.parse_args()
-    bench = benchmarks.load_benchmark("small-1m", num=args.rulesets)
+    bench = envs.load_benchmark("small-1m", num=args.rulesets)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; small-1m rulesets (R=4, T=10)")
     results = {}
     for benchmark in ("4rooms-small", "6rooms-small"):
         for n in args.num_envs:
             sps, first = measure(benchmark, n, bench)
             results[(benchmark, n)] = sps
-            env_id = envs.BENCHMARKS[benchmark].env_id
+            env_id = benchmarks.BENCHMARKS[benchmark].env_id
             print(f"{env_id:26s} envs={n:5d}  {sps:10,.0f} steps/s  (first call {first:.1f}s)")
     key = ("4rooms-small", 1024) if ("4rooms-small", 1024) in results else next(iter(results))
     print(f"env_sps={results[key]:.0f}")

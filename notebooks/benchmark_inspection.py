@@ -4,7 +4,7 @@
 # their initial state s0, with their goal and rules listed.
 
 # %% tags=["parameters"]
-benchmark = "4rooms-small"  # one of ulee_core.envs.BENCHMARKS
+benchmark = "4rooms-small"  # one of ulee_core.benchmarks.BENCHMARKS
 num_rulesets = 4000  # 1_000_000 for the paper's files (generated once, cached)
 split_seed = 100  # the 90/10 mu_train / mu_eval split
 num_show = 4  # environments to render
@@ -19,9 +19,9 @@ from xminigrid.rendering.rgb_render import render as rgb_render
 
 from ulee_core import benchmarks, envs
 
-spec = envs.benchmark_spec(benchmark)
-bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets)
-mu_train, mu_eval = benchmarks.split(bench, split_seed)
+spec = benchmarks.benchmark_spec(benchmark)
+bench = envs.load_benchmark(spec.benchmark, num=num_rulesets)
+mu_train, mu_eval = envs.split(bench, split_seed)
 print(
     f"{spec.name}: {bench.num_rulesets():,} rulesets -> mu_train {mu_train.num_rulesets():,}, "
     f"mu_eval {mu_eval.num_rulesets():,}"

@@ -57,16 +57,16 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def small_benchmark():
-    from ulee_core import benchmarks
+    from ulee_core import envs
 
-    return benchmarks.load_benchmark("small-1m", num=4000, verbose=False)
+    return envs.load_benchmark("small-1m", num=4000, verbose=False)
 
 
 @pytest.fixture(scope="session")
 def trivial_benchmark():
-    from ulee_core import benchmarks
+    from ulee_core import envs
 
-    return benchmarks.load_benchmark("trivial-1m", num=4000, verbose=False)
+    return envs.load_benchmark("trivial-1m", num=4000, verbose=False)
 
 
 TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset (4 environments x 64-step lifetimes)

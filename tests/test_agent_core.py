@@ -9,7 +9,7 @@ import pytest
 from flax import struct
 from xminigrid.types import TimeStep
 
-from ulee_core import envs, ppo
+from ulee_core import config, envs, ppo
 from ulee_core import networks as N
 from ulee_core import rollout as R
 from ulee_core.config import TINY_NET
@@ -19,10 +19,10 @@ def test_parameter_counts_match_the_authors():
     # reference: ulee-authors-code.md §3.5 (flax init of the authors' networks); shapes only (jax.eval_shape):
     # the paper-size orthogonal initialisers would otherwise run eagerly, ~10 s of the suite for four counts
     count = lambda cfg: N.count_params(jax.eval_shape(lambda k: N.init_params(cfg, k), jax.random.key(0))["params"])
-    assert count(N.NetworkConfig()) == 1_704_103
-    assert count(N.NetworkConfig(encoder="standard")) == 1_708_823
-    assert count(N.NetworkConfig(encoder="standard", num_critics=2)) == 1_824_280
-    assert count(N.NetworkConfig(gate2_order="authors")) == 1_704_103
+    assert count(config.NetworkConfig()) == 1_704_103
+    assert count(config.NetworkConfig(encoder="standard")) == 1_708_823
+    assert count(config.NetworkConfig(encoder="standard", num_critics=2)) == 1_824_280
+    assert count(config.NetworkConfig(gate2_order="authors")) == 1_704_103
 
 
 @pytest.mark.parametrize("k,padding", [(1, "SAME"), (2, "VALID"), (3, "VALID")])
@@ -52,13 +52,13 @@ def test_patch_conv_rejects_same_padding_beyond_1x1():
 
 def test_gate_order_switch_changes_the_function():
     x = N.dummy_input((1, 3)).replace(obs=jnp.ones((1, 3, 5, 5, 2), jnp.uint8))
-    cfg_a, cfg_b = TINY_NET, N.NetworkConfig(**{**TINY_NET.__dict__, "gate2_order": "authors"})
+    cfg_a, cfg_b = TINY_NET, config.NetworkConfig(**{**TINY_NET.__dict__, "gate2_order": "authors"})
     v = N.init_params(cfg_a, jax.random.key(0))
     la, _ = N.ActorCritic(cfg_a).apply(v, x)
     lb, _ = N.ActorCritic(cfg_b).apply(v, x)
     assert not np.allclose(la, lb)
     with pytest.raises(ValueError, match="allowed values"):
-        N.NetworkConfig(gate2_order="sideways")
+        config.NetworkConfig(gate2_order="sideways")
 
 
 def test_attention_mask_rule():
@@ -168,7 +168,7 @@ def test_gae_matches_python_loop():
 
 
 def test_ppo_loss_hand_computed():
-    cfg = ppo.PPOConfig(ent_coef=0.01)
+    cfg = config.PPOConfig(ent_coef=0.01)
     logits = jnp.log(jnp.array([[0.5, 0.5, 1e-9, 1e-9, 1e-9, 1e-9], [0.25, 0.75, 1e-9, 1e-9, 1e-9, 1e-9]]))
     actions = jnp.array([0, 1])
     old_logp = jnp.log(jnp.array([0.25, 0.75]))  # ratios 2.0 and 1.0

@@ -180,10 +180,10 @@ def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
 
 def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_path):
     """Fig. 3c: DIAYN as well as ULEE, one results file per kept checkpoint, each point on its own environments."""
-    from ulee_core import pipeline
+    from ulee_core import plans
     from ulee_core import results as RS
 
-    pre = {t.params["method"] for t in pipeline.tasks_for(pipeline.PLANS["paper"]) if t.notebook == "pretrain"}
+    pre = {t.params["method"] for t in plans.tasks_for(plans.PLANS["paper"]) if t.notebook == "pretrain"}
     assert pre == {"ulee", "diayn"} and pre <= set(C.PRETRAINING_METHODS)
     for method in ("ulee", "diayn"):
         paths = E.pretraining_curve(runs / method, tmp_path, runs=4, episodes=25, log=lambda *_: None)

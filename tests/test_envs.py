@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ulee_core import envs, goal_mappings
+from ulee_core import benchmarks, envs, goal_mappings
 
 R_STEP1 = 1.0 - 0.9 / 256
 
@@ -117,7 +117,7 @@ def test_extrinsic_reward_formula_and_reset(small_benchmark):
                 assert length == 256
 
 
-@pytest.mark.parametrize("name", list(envs.MINIGRID_ENVS))
+@pytest.mark.parametrize("name", list(benchmarks.MINIGRID_ENVS))
 def test_minigrid_envs(name):
     env = envs.LifetimeEnv.minigrid(name)
     st = env.reset(None, jax.random.key(0))

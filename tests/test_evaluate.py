@@ -218,7 +218,7 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
             "--policy",
             "random",
             "--runs",
-            "4",  # the tiny plan's MiniGrid size (pipeline.PLANS["tiny"]): the notebook test's programs
+            "4",  # the tiny plan's MiniGrid size (plans.PLANS["tiny"]): the notebook test's programs
             "--episodes",
             "3",
             "--seed",

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import cli, driver, figures, io, pipeline
+from ulee_core import cli, driver, figures, io, plans
 from ulee_core import config as C
 from ulee_core import results as RS
 from ulee_core import runs as run_dirs
@@ -236,7 +236,8 @@ def test_train_and_pipeline_refuse_bad_values_in_one_line():
 
 
 def test_the_pipelines_device_rule_is_the_configs():
-    for preset, envs in pipeline.MINIBATCH_ENVS.items():
+    for preset in C.PRESETS:
+        envs = plans.minibatch_envs(preset)
         per_minibatch = set()
         for method in ("rl2", "ulee", "diayn", "ppo", "rnd", "finetune_meta", "finetune_diayn"):
             cfg = C.preset(method, preset, **({"init_from": "a-run"} if method.startswith("finetune") else {}))

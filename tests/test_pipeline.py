@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ulee_core import cli, figures, pipeline
+from ulee_core import cli, figures, pipeline, plans
 from ulee_core import results as RS
 from ulee_core import training_results as TR
 
@@ -161,7 +161,7 @@ def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):
 
 def _leave_run_dir(task, cwd):
     """What a finished pre-training leaves besides its marker: the run directory its dependents read."""
-    for t in pipeline.tasks_for(pipeline.PLANS["tiny"]):
+    for t in plans.tasks_for(plans.PLANS["tiny"]):
         path = t.params.get("checkpoint") or t.params.get("init_from")
         if task.name in t.after and path:
             (Path(cwd) / path).mkdir(parents=True, exist_ok=True)
@@ -184,7 +184,7 @@ def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "execute", fake_execute)
     monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
     (tmp_path / "results" / "records" / "tiny").mkdir(parents=True)
-    names = [t.name for t in pipeline.tasks_for(pipeline.PLANS["tiny"])]
+    names = [t.name for t in plans.tasks_for(plans.PLANS["tiny"])]
     with pytest.raises(RuntimeError, match="simulated crash"):
         pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
     first = list(calls)
@@ -208,8 +208,8 @@ def test_dependencies_point_at_pretraining_runs():
     """Figs. 4 and 5 at CPU scale: every seed fine-tunes for 8 batches from the 96-batch ULEE and DIAYN
     checkpoints (after the task that trained them there), evaluated at batches 0, 1, 2, 4 and 8; tiny starts
     from its runs' own budget."""
-    plan = pipeline.PLANS["cpu"]
-    tasks = {t.name: t for t in pipeline.tasks_for(plan)}
+    plan = plans.PLANS["cpu"]
+    tasks = {t.name: t for t in plans.tasks_for(plan)}
     for seed in plan.seeds:
         for name, src, mapping in (
             (f"finetune-finetune_meta-b96-ft8-seed{seed}", "ulee", "f_counts"),
@@ -218,7 +218,7 @@ def test_dependencies_point_at_pretraining_runs():
         ):
             ft = tasks[name]
             assert ft.after == (f"pretrain-{src}-{mapping}-b96-seed{seed}",)
-            assert ft.params["init_from"] == pipeline.run_dir_of(plan, "runs", src, mapping, seed)
+            assert ft.params["init_from"] == plans.run_dir_of(plan, "runs", src, mapping, seed)
             assert ft.params["init_step"] == 96 and ft.params["total_steps"] == 8 * 64 * 5120
             assert ft.params["eval_steps"] == [0, 1, 2, 4, 8] and ft.params["keep_every"] == 1
         for scratch in (
@@ -227,7 +227,7 @@ def test_dependencies_point_at_pretraining_runs():
             f"meta-rl2-scratch-ft8-seed{seed}",
         ):
             assert tasks[scratch].after == () and tasks[scratch].params["init_from"] == ""
-    tiny = {t.name: t for t in pipeline.tasks_for(pipeline.PLANS["tiny"])}
+    tiny = {t.name: t for t in plans.tasks_for(plans.PLANS["tiny"])}
     ft = tiny["finetune-finetune_meta-ft1-seed0"]
     assert ft.after == ("pretrain-ulee-f_counts-seed0",) and "init_step" not in ft.params
     assert set(tasks["figures"].after) == set(tasks) - {"figures"}
@@ -242,7 +242,7 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
     """One worker runs the first ready task in plan order, so a sweep stopped part-way leaves evaluated runs: the
     random policy leads its seed and benchmark, and every pretraining is followed by its own evaluation, then by
     the fine-tuning runs that start from it."""
-    tasks = pipeline.tasks_for(pipeline.PLANS[preset])
+    tasks = plans.tasks_for(plans.PLANS[preset])
     names = [t.name for t in tasks]
     for i, name in enumerate(names):
         if name.startswith("pretrain-"):
@@ -254,7 +254,7 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
     first = {}  # each seed and benchmark's first task
     for name in names[:-1]:  # the figures last
         first.setdefault(re.search(r"(-\drooms-[a-z]+)?-seed\d+$", name).group(0), name)
-    assert len(first) == len(pipeline.PLANS[preset].seeds) * len(pipeline.PLANS[preset].benchmarks)
+    assert len(first) == len(plans.PLANS[preset].seeds) * len(plans.PLANS[preset].benchmarks)
     assert all(n.startswith("evaluate-random") for n in first.values()), first
 
 
@@ -350,12 +350,11 @@ def _fake_worker(calls: list):
 
 def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     """The needs come from the figures' own selection (figures.NEEDS); the plan's tasks declare what they write."""
-    plan = pipeline.PLANS["paper"]
-    written = {tuple(dataclasses.astuple(o)) for t in pipeline.tasks_for(plan) for o in t.outputs}
+    plan = plans.PLANS["paper"]
+    written = {tuple(dataclasses.astuple(o)) for t in plans.tasks_for(plan) for o in t.outputs}
     need = figures.needs(plan.benchmarks, plan.seeds, plan.minigrid_benchmark)
     assert need - written == set()
     assert set(plan.benchmarks) == set(figures.BENCHMARKS) and plan.seeds == (0, 1, 2, 3)
-    assert figures.CPU_BENCHMARKS == pipeline.PLANS["cpu"].benchmarks  # the missing panels' hints
     # every ablation of the paper (and learning progress) on every benchmark, f_grid runs on 4Rooms-Small only
     for v in figures.ULEE_VARIANTS:
         for b in figures.BENCHMARKS:
@@ -364,13 +363,13 @@ def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     assert grid == {("ulee", "4rooms-small"), ("diayn", "4rooms-small")}
     assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "4rooms-small", 0) in written
     # the dependencies name tasks of the plan, and every output's producer depends on its checkpoint
-    names = {t.name for t in pipeline.tasks_for(plan)}
-    assert all(d in names for t in pipeline.tasks_for(plan) for d in t.after)
+    names = {t.name for t in plans.tasks_for(plan)}
+    assert all(d in names for t in plans.tasks_for(plan) for d in t.after)
 
 
 # The paper's figures and table, read off its text (§4, the captions, Table 2): the lines each one draws, and
 # where a line is drawn on 4Rooms-Small only (f_grid: "we evaluate f_grid exclusively on 4Rooms-Small").
-ABLATIONS = {f"ULEE ({a})" for a in pipeline.ULEE_ABLATIONS} | {"ULEE (adversarial+learning_progress)"}
+ABLATIONS = {f"ULEE ({a})" for a in plans.ULEE_ABLATIONS} | {"ULEE (adversarial+learning_progress)"}
 PAPER_FIGURES = {
     "fig2_exploration": ({"Random", "ULEE", "DIAYN"} | ABLATIONS, set()),
     "fig3a_adaptation": ({"Random", "ULEE", "DIAYN"} | ABLATIONS, {"ULEE (f_grid)"}),
@@ -395,11 +394,11 @@ def test_the_figures_draw_the_papers_lines():
 
 
 def test_shares_are_whole_dependency_groups_covering_the_plan():
-    plan = pipeline.PLANS["paper"]
-    tasks = pipeline.tasks_for(plan)
+    plan = plans.PLANS["paper"]
+    tasks = plans.tasks_for(plan)
     for n in (1, 3, 4, 7):
         where = pipeline.shares(tasks, plan, n)
-        assert where == pipeline.shares(pipeline.tasks_for(plan), plan, n)  # deterministic
+        assert where == pipeline.shares(plans.tasks_for(plan), plan, n)  # deterministic
         assert set(where) == {t.name for t in tasks if t.notebook != "figures"}
         assert set(where.values()) <= set(range(n))
         for t in tasks:  # no share waits for another
@@ -423,7 +422,7 @@ def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path,
     assert "figures" not in first and any("figures: not run here" in s for s in said)
     pipeline.run("tiny", cwd=tmp_path, shard=(1, 2), log=said.append)
     names = [name for name, _ in calls]
-    every = [t.name for t in pipeline.tasks_for(pipeline.PLANS["tiny"])]
+    every = [t.name for t in plans.tasks_for(plans.PLANS["tiny"])]
     assert sorted(names) == sorted(every) and names[-1] == "figures"  # each task once
     assert all(d == 2 for name, d in calls if name in first)  # --devices reaches the share's tasks
     assert not list((tmp_path / "results" / "records" / "tiny").glob("*.claim"))  # claims released
@@ -480,7 +479,7 @@ def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
 def test_list_prints_every_task_with_dependencies_and_hours(capsys):
     pipeline.main(["--preset", "paper", "--list"])
     out = capsys.readouterr().out
-    for t in pipeline.tasks_for(pipeline.PLANS["paper"]):
+    for t in plans.tasks_for(plans.PLANS["paper"]):
         assert t.name in out
     assert "after: pretrain-ulee-f_counts-4rooms-small-seed0" in out and "device-hours" in out
     # ULEE's 5e9 pre-training steps at 4,000 steps/s are ~347 h before evaluation
@@ -544,7 +543,7 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
     records = tmp_path / "results" / "records" / "tiny"
     records.mkdir(parents=True)
     waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-ft1-seed0"}
-    for t in pipeline.tasks_for(pipeline.PLANS["tiny"]):
+    for t in plans.tasks_for(plans.PLANS["tiny"]):
         if t.name not in waiting:
             (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name)))
     said: list = []
@@ -553,7 +552,7 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
     assert [name for name, _ in calls] == ["pretrain-ulee-f_counts-seed0", *sorted(waiting), "figures"]
     assert any("runs/tiny/ulee" in s and "is gone" in s for s in said), said
     calls.clear()  # with the run directory there (the retraining left it), nothing is trained again
-    ulee_dir = tmp_path / pipeline.run_dir_of(pipeline.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
+    ulee_dir = tmp_path / plans.run_dir_of(plans.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
     assert (ulee_dir / "done.json").exists()
     (records / "evaluate-ulee-f_counts-seed0.done.json").unlink()
     pipeline.run("tiny", cwd=tmp_path, log=said.append)
@@ -561,8 +560,8 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
 
 
 def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve():
-    plan = pipeline.PLANS["cpu"]
-    tasks = {t.name: t for t in pipeline.tasks_for(plan)}
+    plan = plans.PLANS["cpu"]
+    tasks = {t.name: t for t in plans.tasks_for(plan)}
     for run in ("ulee-f_counts", "diayn-f_counts"):
         base, longer = tasks[f"pretrain-{run}-seed1"], tasks[f"pretrain-{run}-b96-seed1"]
         assert base.params["total_steps"] == 32 * 64 * 5120 and longer.params["total_steps"] == 96 * 64 * 5120
@@ -584,7 +583,7 @@ def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve()
     with pytest.raises(ValueError, match=r"lead_steps \[12\] are not kept checkpoints"):
         dataclasses.replace(plan, lead_steps=(12,))
     with pytest.raises(ValueError, match="must ascend"):
-        dataclasses.replace(plan, pretraining=(pipeline.Pretraining("ulee", extend_to=(16,)),))
+        dataclasses.replace(plan, pretraining=(plans.Pretraining("ulee", extend_to=(16,)),))
 
 
 def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypatch):
@@ -594,7 +593,7 @@ def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypat
 
     seen = {}
     monkeypatch.setattr(papermill, "execute_notebook", lambda nb, out, parameters, **kw: seen.update({nb: parameters}))
-    tasks = {t.notebook: t for t in pipeline.tasks_for(pipeline.PLANS["tiny"])}
+    tasks = {t.notebook: t for t in plans.tasks_for(plans.PLANS["tiny"])}
     assert set(tasks) == {"evaluate", "pretrain", "finetune", "figures"}
     for notebook, task in tasks.items():
         marker = pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path, devices=2)
@@ -608,7 +607,7 @@ def test_the_cpu_plan_splits_over_2_devices_unless_told(tmp_path, monkeypatch):
     calls: list = []
     monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
     monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
-    assert pipeline.PLANS["cpu"].devices == 2 and pipeline.PLANS["tiny"].devices == 0
+    assert plans.PLANS["cpu"].devices == 2 and plans.PLANS["tiny"].devices == 0
     pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed0"], log=lambda *_: None)
     pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed1"], devices=1, log=lambda *_: None)
     assert calls == [("evaluate-random-seed0", 2), ("evaluate-random-seed1", 1)]

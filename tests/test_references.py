@@ -10,7 +10,7 @@ import pytest
 from flax import struct
 from xminigrid.types import TimeStep
 
-from ulee_core import envs, figures, ppo, report
+from ulee_core import config, envs, figures, ppo, report
 from ulee_core import networks as N
 from ulee_core import results as RS
 from ulee_core import rollout as R
@@ -123,7 +123,7 @@ def test_run_updates_gae_matches_a_numpy_loop_over_multi_step_episodes(method, m
 
 
 def test_ppo_loss_normalises_advantages_with_a_nonzero_mean():
-    cfg = ppo.PPOConfig(ent_coef=0.0, clip_eps=0.2)
+    cfg = config.PPOConfig(ent_coef=0.0, clip_eps=0.2)
     p = np.array([[0.4, 0.6], [0.5, 0.5], [0.9, 0.1], [0.3, 0.7]])
     logits = jnp.log(jnp.asarray(np.concatenate([p, np.full((4, 4), 1e-12)], axis=1), jnp.float32))
     actions = jnp.array([1, 0, 0, 1])
@@ -351,7 +351,7 @@ def test_last_k_mean_takes_nested_lists_too():
 
 def test_ppo_value_loss_clips_and_sums_its_heads_by_hand():
     """Two value heads (RND's), the clipped branch decisive, logits with a leading (2, 2) batch."""
-    cfg = ppo.PPOConfig(ent_coef=0.0, clip_eps=0.2)
+    cfg = config.PPOConfig(ent_coef=0.0, clip_eps=0.2)
     lg = np.random.default_rng(3).normal(size=(2, 2, 6))
     logits, actions = jnp.asarray(lg, jnp.float32), jnp.array([[0, 3], [5, 1]])
     old_logp = jnp.full((2, 2), np.log(1 / 6))

@@ -115,6 +115,57 @@ PRESETS: dict[str, GeneratorConfig] = {
         num_distractor_objects=2,
     ),
 }
+# The paper benchmarks the methods train and are evaluated on (a layout and a ruleset distribution each), in
+# the paper's order; the environments themselves are built by ulee_core.envs.
+EPISODE_MAX_STEPS = 256  # the paper's horizon for 13x13 XLand grids (xminigrid's default would be 507)
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkSpec:
+    """A paper benchmark: an XLand layout plus a ruleset distribution."""
+
+    name: str
+    """Paper name, e.g. "4Rooms-Small"."""
+    env_id: str
+    """xminigrid environment id."""
+    benchmark: str
+    """Ruleset distribution (a PRESETS key)."""
+
+
+BENCHMARKS: dict[str, BenchmarkSpec] = {
+    "4rooms-trivial": BenchmarkSpec("4Rooms-Trivial", "XLand-MiniGrid-R4-13x13", "trivial-1m"),
+    "4rooms-small": BenchmarkSpec("4Rooms-Small", "XLand-MiniGrid-R4-13x13", "small-1m"),
+    "6rooms-small": BenchmarkSpec("6Rooms-Small", "XLand-MiniGrid-R6-13x13", "small-1m"),
+}
+
+# The 14 MiniGrid environments of the paper's table: stable name -> xminigrid id.
+MINIGRID_ENVS: dict[str, str] = {
+    name: f"MiniGrid-{name}"
+    for name in (
+        "BlockedUnlockPickUp",
+        "DoorKey-5x5",
+        "DoorKey-8x8",
+        "DoorKey-16x16",
+        "Empty-8x8",
+        "Empty-16x16",
+        "EmptyRandom-8x8",
+        "EmptyRandom-16x16",
+        "FourRooms",
+        "LockedRoom",
+        "MemoryS8",
+        "MemoryS16",
+        "Unlock",
+        "UnlockPickUp",
+    )
+}
+
+
+def benchmark_spec(name: str) -> BenchmarkSpec:
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r}; allowed values: {sorted(BENCHMARKS)}")
+    return BENCHMARKS[name]
+
+
 # File names xminigrid 0.9.1 uses for these benchmarks in its data directory (the paper-era `_v2` files).
 OFFICIAL_FILENAMES = {"trivial-1m": "trivial_1m_v2", "small-1m": "small_1m_v2"}
 DEFAULT_NUM = 1_000_000
@@ -377,25 +428,6 @@ def _generation_config(name: str, num: int, seed: int, dedup: bool) -> dict:
     cfg = dataclasses.asdict(PRESETS[name])
     cfg.update(total_rulesets=num, random_seed=seed, dedup=dedup, generator="ulee_core.benchmarks")
     return cfg
-
-
-def load_benchmark(name: str, num: int = DEFAULT_NUM, seed: int = DEFAULT_SEED, dedup: bool = False, verbose=True):
-    """An `xminigrid.benchmarks.Benchmark` for `name` (jax arrays)."""
-    import jax.numpy as jnp
-    from xminigrid.benchmarks import Benchmark
-
-    a = load_arrays(name, num=num, seed=seed, dedup=dedup, verbose=verbose)
-    return Benchmark(**{k: jnp.asarray(v) for k, v in a.items()})
-
-
-def split(benchmark, split_seed: int, train_fraction: float = 0.9):
-    """The paper's split: shuffle with key(split_seed), then the first 90% are mu_train/mu_unsup and the rest
-    mu_eval. Returns (train, eval)."""
-    import jax
-
-    if not 0.0 < train_fraction < 1.0:
-        raise ValueError(f"train_fraction must lie in (0, 1), got {train_fraction!r}")
-    return benchmark.shuffle(jax.random.key(split_seed)).split(train_fraction)
 
 
 def _progress(total: int, enabled: bool):

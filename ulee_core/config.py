@@ -1,4 +1,6 @@
-"""Training configurations and the named presets.
+"""Training configurations and the named presets: every configuration type (network, PPO, ULEE, DIAYN, RND,
+the run) and the facts derived from them, at the JAX-free bottom of the package, so that the plan, the results
+and the figures read them instead of restating them.
 
 Presets:
 - `tiny`: seconds on a CPU; a toy network, 4 environments, 16-step episodes. For tests and notebook defaults.
@@ -13,12 +15,11 @@ import collections.abc
 import dataclasses
 import math
 import typing
+from collections.abc import Sequence
 
 from ulee_core import registry
-from ulee_core.envs import BENCHMARKS
-from ulee_core.goal_mappings import MAPPINGS
-from ulee_core.networks import NetworkConfig
-from ulee_core.ppo import PPOConfig
+from ulee_core.benchmarks import BENCHMARKS
+from ulee_core.registry import ENCODERS
 
 METHODS = tuple(registry.METHODS)
 # unsupervised pre-training methods: their pre-training curve is evaluated (paper Fig. 3c: ULEE and DIAYN)
@@ -26,6 +27,106 @@ PRETRAINING_METHODS = registry.pretraining_methods()
 GOAL_SEARCH = ("adversarial", "random")
 GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights", "learning_progress")
 DIFFICULTY = ("post_adaptation", "sed")
+MAPPINGS = ("f_counts", "f_grid")  # goal mappings f (ulee_core.goal_mappings implements them)
+
+
+GATE2_ORDERS = ("gtrxl", "authors")
+OUTPUT_INITS = ("orthogonal", "fan_in_uniform")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Architecture of every policy (paper Appendix "Architectures")."""
+
+    encoder: str = "meta"
+    """Input encoder: "meta" (obs + d_t + a_{t-1} + r_{t-1}: RL², ULEE), "standard" (obs only: PPO, goal search,
+    RND) or "skill" (obs + DIAYN skill)."""
+    num_layers: int = 2
+    """Transformer blocks."""
+    hidden: int = 192
+    """Residual width."""
+    num_heads: int = 4
+    """Attention heads (head size = hidden / num_heads = 48)."""
+    memory_len: int = 128
+    """Cached steps each layer attends to (effective horizon memory_len * num_layers = 256)."""
+    gating_bias: float = 2.0
+    """Initial bias b_g of the GRU gates' update gate (keeps blocks near the identity at init)."""
+    gate2_order: str = "gtrxl"
+    """Second gate of each block: "gtrxl" = Gate2(h, ReLU(f)) as published; "authors" = Gate2(f, ReLU(h)), the
+    swapped order of the authors' code (see docs/deviations.md)."""
+    head_hidden: Sequence[int] = (256, 256)
+    """Actor and critic MLP hidden sizes."""
+    embed_dim: int = 16
+    """Tile, colour, action and skill embedding size."""
+    num_critics: int = 1
+    """Value heads (RND uses 2: extrinsic and intrinsic)."""
+    num_skills: int = 0
+    """DIAYN skills (encoder "skill"); with skill_bias_scale > 0 a frozen per-skill logit bias is added."""
+    skill_bias_scale: float = 0.0
+    """Scale of DIAYN's frozen orthogonal per-skill logit bias (8 in the paper; 0 disables it)."""
+    output_init: str = "orthogonal"
+    """Initialiser of the actor and critic output layers: "orthogonal" (actor 0.01, critic 1.0: every policy
+    of the authors but DIAYN's) or "fan_in_uniform" (variance_scaling(1.0, fan_in, uniform): the authors' DIAYN
+    policy, which sets the logits' scale against the frozen x8 skill bias)."""
+
+    def __post_init__(self):
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"NetworkConfig.encoder={self.encoder!r}; allowed values: {list(ENCODERS)}")
+        if self.output_init not in OUTPUT_INITS:
+            raise ValueError(f"NetworkConfig.output_init={self.output_init!r}; allowed values: {list(OUTPUT_INITS)}")
+        if self.gate2_order not in GATE2_ORDERS:
+            raise ValueError(f"NetworkConfig.gate2_order={self.gate2_order!r}; allowed values: {list(GATE2_ORDERS)}")
+        if self.hidden % self.num_heads:
+            raise ValueError(f"NetworkConfig.hidden={self.hidden} must be divisible by num_heads={self.num_heads}")
+        for name in ("num_layers", "hidden", "num_heads", "memory_len", "embed_dim", "num_critics"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.encoder == "skill" and self.num_skills < 1:
+            raise ValueError("NetworkConfig.num_skills must be >= 1 with encoder='skill'")
+        object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden // self.num_heads
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's table; ent_coef differs per method)."""
+
+    lr: float = 2e-4
+    """Adam learning rate."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_eps: float = 0.2
+    """Policy ratio clip (also the value clip range)."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    ent_coef: float = 0.005
+    """Entropy bonus coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    update_epochs: int = 1
+    """Passes over each update window."""
+    num_minibatches: int = 16
+    """Minibatches over the environment axis (whole sequences)."""
+    chunk_len: int = 64
+    """Steps per recomputed chunk (gradient window)."""
+
+    def __post_init__(self):
+        for name in ("lr", "adam_eps", "clip_eps", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"PPOConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        for name in ("update_epochs", "num_minibatches", "chunk_len"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,6 +286,13 @@ class ULEEConfig:
 
 
 PRESETS = ("tiny", "cpu", "paper")
+MAIN_ULEE = ULEEConfig().ablation  # "adversarial+bounded": ULEE itself; every other ULEEConfig is an ablation
+SPLIT_SEED_OFFSET = 100  # the authors' notebooks split mu_train/mu_eval with seed + 100
+
+
+def resolve_split_seed(seed: int, split_seed: int = -1) -> int:
+    """The seed of a run's mu_train/mu_eval split: `split_seed`, or seed + 100 when it is negative (default)."""
+    return seed + SPLIT_SEED_OFFSET if split_seed < 0 else split_seed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,11 +308,11 @@ class TrainConfig:
     preset: str = "paper"
     """Name of the preset these values came from (recorded in results)."""
     benchmark: str = "4rooms-small"
-    """Paper benchmark (ulee_core.envs.BENCHMARKS)."""
+    """Paper benchmark (ulee_core.benchmarks.BENCHMARKS)."""
     seed: int = 0
     """Training seed."""
     split_seed: int = -1
-    """Seed of the 90/10 mu_train/mu_eval split; -1 means seed + 100 (the authors' notebooks)."""
+    """Seed of the 90/10 mu_train/mu_eval split; -1 means seed + 100 (resolve_split_seed)."""
     num_rulesets: int = 1_000_000
     """Rulesets generated for the benchmark (the paper uses 1M; tiny uses fewer to generate instantly)."""
     num_envs: int = 2048
@@ -325,7 +433,7 @@ class TrainConfig:
 
     @property
     def resolved_split_seed(self) -> int:
-        return self.seed + 100 if self.split_seed < 0 else self.split_seed
+        return resolve_split_seed(self.seed, self.split_seed)
 
     @property
     def batch_envs(self) -> int:
@@ -361,10 +469,10 @@ class TrainConfig:
 # one layer: a tiny program traces and compiles ~14 % faster (the suite is compile-bound); the network tests
 # that check memory passing between layers use the paper's two (tests/test_agent_core.py, test_fidelity.py)
 TINY_NET = NetworkConfig(num_layers=1, hidden=32, num_heads=2, memory_len=16, head_hidden=(32, 32))
-# the cpu preset's network (step 11's sweep, docs/cpu-scale.md: at equal CPU time on 4Rooms-Trivial it reached
-# 53.1 % of the goals by episode 20 against the paper network's 37.7 %; random 26.2 %). CPU-scale deviation 27.
+# the cpu preset's smaller network: at equal CPU time on 4Rooms-Trivial it explores better than the paper's
+# (docs/cpu-scale.md, the network sweep; docs/deviations.md 27)
 CPU_NET = NetworkConfig(hidden=128, num_heads=4, memory_len=64, head_hidden=(128, 128))
-CPU_BATCHES = 32  # the cpu preset's budget: 32 batches x 64 envs x 5120 steps (step 11's 8 CPU-hour plan)
+CPU_BATCHES = 32  # the cpu preset's budget: 32 batches x 64 envs x 5120 steps (docs/cpu-scale.md)
 
 
 def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig:

@@ -17,7 +17,6 @@ is the same state and cheaper under vmap, where a regenerating reset would run o
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import importlib
 
@@ -25,12 +24,14 @@ import jax
 import jax.numpy as jnp
 import xminigrid
 from flax import struct
+from xminigrid.benchmarks import Benchmark
 from xminigrid.core.actions import take_action
 from xminigrid.core.observation import transparent_field_of_view
 from xminigrid.core.rules import check_rule
 from xminigrid.types import StepType, TimeStep
 
-from ulee_core import goal_mappings
+from ulee_core import benchmarks, goal_mappings
+from ulee_core.benchmarks import EPISODE_MAX_STEPS, MINIGRID_ENVS, benchmark_spec
 
 # xminigrid imports environment modules lazily inside `make`. Their module-level jnp constants would become
 # leaked tracers if that first import happened while tracing a jitted function, so import them all now.
@@ -48,56 +49,27 @@ for _mod in (
     importlib.import_module(f"xminigrid.envs.{_mod}")
 
 REWARD_MODES = ("extrinsic", "no_goal", "self_goal")
-EPISODE_MAX_STEPS = 256  # the paper's horizon for 13x13 XLand grids (xminigrid's default would be 507)
 VIEW_SIZE = 5
 
 
-@dataclasses.dataclass(frozen=True)
-class BenchmarkSpec:
-    """A paper benchmark: an XLand layout plus a ruleset distribution."""
-
-    name: str
-    """Paper name, e.g. "4Rooms-Small"."""
-    env_id: str
-    """xminigrid environment id."""
-    benchmark: str
-    """Ruleset distribution (see ulee_core.benchmarks.PRESETS)."""
-
-
-BENCHMARKS: dict[str, BenchmarkSpec] = {
-    "4rooms-trivial": BenchmarkSpec("4Rooms-Trivial", "XLand-MiniGrid-R4-13x13", "trivial-1m"),
-    "4rooms-small": BenchmarkSpec("4Rooms-Small", "XLand-MiniGrid-R4-13x13", "small-1m"),
-    "6rooms-small": BenchmarkSpec("6Rooms-Small", "XLand-MiniGrid-R6-13x13", "small-1m"),
-}
-
-# The 14 MiniGrid environments of the paper's table: stable name -> xminigrid id.
-MINIGRID_ENVS: dict[str, str] = {
-    name: f"MiniGrid-{name}"
-    for name in (
-        "BlockedUnlockPickUp",
-        "DoorKey-5x5",
-        "DoorKey-8x8",
-        "DoorKey-16x16",
-        "Empty-8x8",
-        "Empty-16x16",
-        "EmptyRandom-8x8",
-        "EmptyRandom-16x16",
-        "FourRooms",
-        "LockedRoom",
-        "MemoryS8",
-        "MemoryS16",
-        "Unlock",
-        "UnlockPickUp",
-    )
-}
 MINIGRID_HORIZONS = ("default", "authors")
 S0_MODES = ("fixed", "per_episode")
 
 
-def benchmark_spec(name: str) -> BenchmarkSpec:
-    if name not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {name!r}; allowed values: {sorted(BENCHMARKS)}")
-    return BENCHMARKS[name]
+def load_benchmark(
+    name: str, num: int = benchmarks.DEFAULT_NUM, seed: int = benchmarks.DEFAULT_SEED, dedup: bool = False, verbose=True
+):
+    """An `xminigrid.benchmarks.Benchmark` for `name` (jax arrays), generated offline by ulee_core.benchmarks."""
+    a = benchmarks.load_arrays(name, num=num, seed=seed, dedup=dedup, verbose=verbose)
+    return Benchmark(**{k: jnp.asarray(v) for k, v in a.items()})
+
+
+def split(benchmark, split_seed: int, train_fraction: float = 0.9):
+    """The paper's split: shuffle with key(split_seed), then the first 90% are mu_train/mu_unsup and the rest
+    mu_eval. Returns (train, eval)."""
+    if not 0.0 < train_fraction < 1.0:
+        raise ValueError(f"train_fraction must lie in (0, 1), got {train_fraction!r}")
+    return benchmark.shuffle(jax.random.key(split_seed)).split(train_fraction)
 
 
 class EnvState(struct.PyTreeNode):

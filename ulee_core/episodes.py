@@ -22,7 +22,7 @@ from flax import struct
 
 from ulee_core import envs as envs_lib
 from ulee_core import rollout, sharding
-from ulee_core.networks import NetworkConfig
+from ulee_core.config import NetworkConfig
 
 # ---- the one evaluation rollout -------------------------------------------------------------------------------
 

@@ -112,7 +112,7 @@ class Evaluated:
 
     @property
     def resolved_split_seed(self) -> int:
-        return self.ident["seed"] + 100 if self.split_seed < 0 else self.split_seed
+        return config.resolve_split_seed(self.ident["seed"], self.split_seed)
 
 
 def random_policy(seed: int, preset: str = "cpu", split_seed: int = -1) -> Evaluated:
@@ -194,7 +194,8 @@ def evaluation_environments(
     """(env, rulesets (runs, ...), reset keys (runs,) or None) of an XLand protocol: fresh mu_eval draws, or the
     seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on). split_seed: the
     evaluated run's (None: seed + 100); train_steps: the checkpoint's (curve protocols draw a set per point)."""
-    mu_eval = _mu_eval(benchmark, num_rulesets, seed + 100 if split_seed is None else split_seed)
+    split = config.resolve_split_seed(seed, -1 if split_seed is None else split_seed)
+    mu_eval = _mu_eval(benchmark, num_rulesets, split)
     keys = None
     if protocol_spec(protocol).source == "fixed":
         tasks = learner_lib.fixed_task_set(mu_eval, seed, runs)
@@ -216,7 +217,7 @@ def protocol_environments(
     seed, benchmark size, horizon and (curve protocols) checkpoint steps."""
     bench = benchmark or who.ident["benchmark"]
     if not bench:
-        raise ValueError(f"protocol {protocol!r} needs --benchmark (allowed values: {sorted(envs_lib.BENCHMARKS)})")
+        raise ValueError(f"protocol {protocol!r} needs --benchmark (allowed values: {sorted(benchmarks.BENCHMARKS)})")
     return evaluation_environments(
         protocol,
         bench,
@@ -232,9 +233,9 @@ def protocol_environments(
 @functools.lru_cache(maxsize=4)
 def _mu_eval(benchmark: str, num_rulesets: int, split_seed: int):
     """mu_eval of a benchmark split, loaded once per process (decompressing 1M rulesets takes seconds)."""
-    spec = envs_lib.benchmark_spec(benchmark)
-    bench = benchmarks.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
-    return benchmarks.split(bench, split_seed)[1]
+    spec = benchmarks.benchmark_spec(benchmark)
+    bench = envs_lib.load_benchmark(spec.benchmark, num=num_rulesets, verbose=num_rulesets >= 100_000)
+    return envs_lib.split(bench, split_seed)[1]
 
 
 def _xland_env(benchmark: str, episode_steps: int) -> envs_lib.LifetimeEnv:
@@ -274,7 +275,7 @@ def evaluate(
     key = eval_key(seed, protocol, who.ident["train_steps"])
     frames = []
     if spec.source == "minigrid":
-        names = list(minigrid_envs or envs_lib.MINIGRID_ENVS)
+        names = list(minigrid_envs or benchmarks.MINIGRID_ENVS)
         for i, name in enumerate(names):
             env = _minigrid_env(name, minigrid_horizon, minigrid_s0)
             ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name, mesh=mesh)
@@ -463,7 +464,7 @@ def main(argv=None):
     who.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
     who.add_argument("--policy", choices=["random"], help="evaluate the uniform random policy")
     ap.add_argument("--step", type=int, default=None, help="checkpoint batch to load (default: the latest)")
-    ap.add_argument("--benchmark", default=None, help=f"XLand benchmark, one of {sorted(envs_lib.BENCHMARKS)}")
+    ap.add_argument("--benchmark", default=None, help=f"XLand benchmark, one of {sorted(benchmarks.BENCHMARKS)}")
     ap.add_argument("--runs", type=int, default=None, help="environments (default: the protocol's paper size)")
     ap.add_argument("--episodes", type=int, default=None, help="episodes per environment (default: the protocol's)")
     ap.add_argument("--seed", type=int, default=0, help="training seed the evaluation belongs to (random policy)")

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import seaborn as sns  # noqa: E402
 
-from ulee_core import cli, io, registry, results, training_results  # noqa: E402
+from ulee_core import benchmarks, cli, config, io, plans, registry, results, training_results  # noqa: E402
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
@@ -46,9 +46,9 @@ FIGURES = (
 # ---- what each figure draws: the selection below is the figures' code, and the pipeline's plans are tested
 # against it (tests/test_pipeline.py: the paper plan writes every series every figure needs) ------------------
 
-BENCHMARKS = ("4rooms-trivial", "4rooms-small", "6rooms-small")  # one panel each, in the paper's order
-CPU_BENCHMARKS = ("4rooms-trivial",)  # pipeline.PLANS["cpu"].benchmarks (tested): the others need the paper plan
-MAIN = "adversarial+bounded"  # ULEE itself
+BENCHMARKS = tuple(benchmarks.BENCHMARKS)  # one panel each, in the paper's order
+CPU_BENCHMARKS = plans.PLANS["cpu"].benchmarks  # the others need the paper plan
+MAIN = config.MAIN_ULEE  # ULEE itself
 ULEE_VARIANTS = (
     MAIN,
     "random+bounded",
@@ -225,7 +225,7 @@ def label(method: str, goal_mapping: str, ablation: str = "") -> str:
     name = registry.RESULT_METHODS[method].label
     if goal_mapping == "f_grid":
         name += " (f_grid)"
-    if ablation and ablation != "adversarial+bounded":
+    if ablation and ablation != MAIN:
         name += f" ({ablation})"
     return name
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ulee_core.config import MAPPINGS
+
 NUM_TILES, NUM_COLORS = 13, 12
 COUNTS_DIM = NUM_TILES * NUM_COLORS  # 156 bins: id = tile * 12 + colour
-MAPPINGS = ("f_counts", "f_grid")
 
 
 def f_counts(grid: jax.Array, agent_pos: jax.Array) -> jax.Array:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from ulee_core import curriculum, driver, evaluate, rollout, runs
+from ulee_core import benchmarks, curriculum, driver, evaluate, rollout, runs
 from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
 from ulee_core.methods import ulee
@@ -118,8 +118,8 @@ def record_lifetime(
     if env_index < 0:
         raise ValueError(f"env_index={env_index}; allowed values: >= 0")
     bench = benchmark or who.ident["benchmark"]
-    if bench not in envs_lib.BENCHMARKS:
-        raise ValueError(f"benchmark={bench!r}; allowed values: {sorted(envs_lib.BENCHMARKS)}")
+    if bench not in benchmarks.BENCHMARKS:
+        raise ValueError(f"benchmark={bench!r}; allowed values: {sorted(benchmarks.BENCHMARKS)}")
     env, rulesets, _ = evaluate.protocol_environments(protocol, who, env_index + 1, bench)
     ruleset = jax.tree.map(lambda x: x[env_index], rulesets)
     key = jax.random.key(who.ident["seed"]) if key is None else key

@@ -11,10 +11,9 @@ from flax import struct
 
 from ulee_core import envs as envs_lib
 from ulee_core import ppo, rollout, sharding
-from ulee_core.config import TrainConfig
+from ulee_core.config import NetworkConfig, PPOConfig, TrainConfig
 from ulee_core.envs import EnvBatch, EnvState
-from ulee_core.networks import NetworkConfig
-from ulee_core.ppo import AgentTrainState, LossInfo, PPOConfig
+from ulee_core.ppo import AgentTrainState, LossInfo
 from ulee_core.rollout import AgentState
 
 FINETUNE_SEED_OFFSET = 200  # the paper draws a separate fine-tuning seed per training seed

@@ -15,76 +15,16 @@ with `relative_shift`, which is exact because a chunk's tokens are consecutive s
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Sequence
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ulee_core.config import NetworkConfig
+
 NUM_ACTIONS = 6
 NUM_TILES, NUM_COLORS = 13, 12
-ENCODERS = ("meta", "standard", "skill")
-GATE2_ORDERS = ("gtrxl", "authors")
-OUTPUT_INITS = ("orthogonal", "fan_in_uniform")
-
-
-@dataclasses.dataclass(frozen=True)
-class NetworkConfig:
-    """Architecture of every policy (paper Appendix "Architectures")."""
-
-    encoder: str = "meta"
-    """Input encoder: "meta" (obs + d_t + a_{t-1} + r_{t-1}: RL², ULEE), "standard" (obs only: PPO, goal search,
-    RND) or "skill" (obs + DIAYN skill)."""
-    num_layers: int = 2
-    """Transformer blocks."""
-    hidden: int = 192
-    """Residual width."""
-    num_heads: int = 4
-    """Attention heads (head size = hidden / num_heads = 48)."""
-    memory_len: int = 128
-    """Cached steps each layer attends to (effective horizon memory_len * num_layers = 256)."""
-    gating_bias: float = 2.0
-    """Initial bias b_g of the GRU gates' update gate (keeps blocks near the identity at init)."""
-    gate2_order: str = "gtrxl"
-    """Second gate of each block: "gtrxl" = Gate2(h, ReLU(f)) as published; "authors" = Gate2(f, ReLU(h)), the
-    swapped order of the authors' code (see docs/deviations.md)."""
-    head_hidden: Sequence[int] = (256, 256)
-    """Actor and critic MLP hidden sizes."""
-    embed_dim: int = 16
-    """Tile, colour, action and skill embedding size."""
-    num_critics: int = 1
-    """Value heads (RND uses 2: extrinsic and intrinsic)."""
-    num_skills: int = 0
-    """DIAYN skills (encoder "skill"); with skill_bias_scale > 0 a frozen per-skill logit bias is added."""
-    skill_bias_scale: float = 0.0
-    """Scale of DIAYN's frozen orthogonal per-skill logit bias (8 in the paper; 0 disables it)."""
-    output_init: str = "orthogonal"
-    """Initialiser of the actor and critic output layers: "orthogonal" (actor 0.01, critic 1.0: every policy
-    of the authors but DIAYN's) or "fan_in_uniform" (variance_scaling(1.0, fan_in, uniform): the authors' DIAYN
-    policy, which sets the logits' scale against the frozen x8 skill bias)."""
-
-    def __post_init__(self):
-        if self.encoder not in ENCODERS:
-            raise ValueError(f"NetworkConfig.encoder={self.encoder!r}; allowed values: {list(ENCODERS)}")
-        if self.output_init not in OUTPUT_INITS:
-            raise ValueError(f"NetworkConfig.output_init={self.output_init!r}; allowed values: {list(OUTPUT_INITS)}")
-        if self.gate2_order not in GATE2_ORDERS:
-            raise ValueError(f"NetworkConfig.gate2_order={self.gate2_order!r}; allowed values: {list(GATE2_ORDERS)}")
-        if self.hidden % self.num_heads:
-            raise ValueError(f"NetworkConfig.hidden={self.hidden} must be divisible by num_heads={self.num_heads}")
-        for name in ("num_layers", "hidden", "num_heads", "memory_len", "embed_dim", "num_critics"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.encoder == "skill" and self.num_skills < 1:
-            raise ValueError("NetworkConfig.num_skills must be >= 1 with encoder='skill'")
-        object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
-
-    @property
-    def head_dim(self) -> int:
-        return self.hidden // self.num_heads
 
 
 class PolicyInput(struct.PyTreeNode):

@@ -7,7 +7,6 @@ cached per-layer inputs (constants), so gradients flow through at most chunk_len
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -18,47 +17,9 @@ import optax
 from flax.training.train_state import TrainState
 
 from ulee_core import sharding
+from ulee_core.config import PPOConfig
 from ulee_core.networks import ActorCritic, PolicyInput
 from ulee_core.rollout import Policy, Transition
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-    """PPO hyperparameters (defaults: the paper's table; ent_coef differs per method)."""
-
-    lr: float = 2e-4
-    """Adam learning rate."""
-    adam_eps: float = 1e-5
-    """Adam epsilon."""
-    gamma: float = 0.99
-    """Discount factor."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
-    clip_eps: float = 0.2
-    """Policy ratio clip (also the value clip range)."""
-    vf_coef: float = 0.5
-    """Value loss coefficient."""
-    ent_coef: float = 0.005
-    """Entropy bonus coefficient."""
-    max_grad_norm: float = 0.5
-    """Global gradient-norm clip."""
-    update_epochs: int = 1
-    """Passes over each update window."""
-    num_minibatches: int = 16
-    """Minibatches over the environment axis (whole sequences)."""
-    chunk_len: int = 64
-    """Steps per recomputed chunk (gradient window)."""
-
-    def __post_init__(self):
-        for name in ("lr", "adam_eps", "clip_eps", "max_grad_norm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("gamma", "gae_lambda"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"PPOConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
-        for name in ("update_epochs", "num_minibatches", "chunk_len"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)!r}")
 
 
 class AgentTrainState(TrainState):

@@ -16,16 +16,16 @@ import numpy as np
 import pandas as pd
 
 from ulee_core import cli, io, protocols, registry
+from ulee_core.config import PRESETS
 
 METHODS = tuple(registry.RESULT_METHODS)  # method ids in results: the random policy and each source method
 PROTOCOLS = tuple(protocols.PROTOCOLS)
-PRESETS = ("tiny", "cpu", "paper")
 
 # column -> (pandas dtype, meaning)
 COLUMNS: dict[str, tuple[str, str]] = {
     "method": ("object", f"training method, one of {METHODS}"),
     "ablation": ("object", "variant within the method, e.g. 'adversarial+bounded' for ULEE; '' when none"),
-    "benchmark": ("object", "training benchmark (ulee_core.envs.BENCHMARKS key); '' for the random policy"),
+    "benchmark": ("object", "training benchmark (ulee_core.benchmarks.BENCHMARKS key); '' for the random policy"),
     "goal_mapping": ("object", "goal mapping of the method ('f_counts' / 'f_grid'); '' when unused"),
     "seed": ("int64", "training seed (the evaluation seed is derived from it, identical across methods)"),
     "preset": ("object", f"preset of the evaluated run, one of {PRESETS}"),

@@ -18,9 +18,9 @@ from flax import struct
 
 from ulee_core import envs as envs_lib
 from ulee_core import sharding
-from ulee_core.networks import ActorCritic, KVCache, NetworkConfig, PolicyInput, empty_cache
-
-MEMORY_MODES = ("lifetime", "episodic")
+from ulee_core.config import NetworkConfig
+from ulee_core.networks import ActorCritic, KVCache, PolicyInput, empty_cache
+from ulee_core.registry import MEMORY_MODES
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,9 +30,9 @@ from ulee_core.config import TrainConfig
 
 def load_splits(cfg: TrainConfig):
     """(mu_train, mu_eval) for the run's benchmark and split seed."""
-    spec = envs_lib.benchmark_spec(cfg.benchmark)
-    bench = benchmarks.load_benchmark(spec.benchmark, num=cfg.num_rulesets, verbose=cfg.num_rulesets >= 100_000)
-    return benchmarks.split(bench, cfg.resolved_split_seed)
+    spec = benchmarks.benchmark_spec(cfg.benchmark)
+    bench = envs_lib.load_benchmark(spec.benchmark, num=cfg.num_rulesets, verbose=cfg.num_rulesets >= 100_000)
+    return envs_lib.split(bench, cfg.resolved_split_seed)
 
 
 def manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
@@ -216,7 +216,7 @@ def pretrained_checkpoint(cfg: TrainConfig) -> Checkpoint:
             f"init_from={cfg.init_from!r} holds a {src_cfg.method!r} run; method {cfg.method!r} "
             f"starts from one of {list(allowed)}"
         )
-    split = lambda c: (envs_lib.benchmark_spec(c.benchmark).benchmark, c.num_rulesets, c.resolved_split_seed)
+    split = lambda c: (benchmarks.benchmark_spec(c.benchmark).benchmark, c.num_rulesets, c.resolved_split_seed)
     if split(src_cfg) != split(cfg):
         # fine-tuning tasks come from mu_eval: another split could hold tasks the policy pre-trained on
         (src_rs, src_n, src_seed), (rs, n, seed) = split(src_cfg), split(cfg)

@@ -26,7 +26,7 @@ def parse(argv=None):
     ap = argparse.ArgumentParser(prog="python -m ulee_core.train", description=__doc__.split("\n")[0])
     ap.add_argument("--method", required=True, help=f"one of {list(registry.METHODS)}")
     ap.add_argument("--preset", default="cpu", help="tiny, cpu or paper (ulee_core.config.PRESETS)")
-    ap.add_argument("--benchmark", default=None, help="an XLand benchmark of ulee_core.envs.BENCHMARKS")
+    ap.add_argument("--benchmark", default=None, help="an XLand benchmark of ulee_core.benchmarks.BENCHMARKS")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="run directory (checkpoints, metrics.parquet)")
     ap.add_argument(

@@ -28,7 +28,7 @@ from ulee_core import curriculum, goal_mappings, networks, ppo, rollout, shardin
 from ulee_core import difficulty_predictor as dp_lib
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
-from ulee_core.config import TrainConfig
+from ulee_core.config import NetworkConfig, TrainConfig
 from ulee_core.curriculum import FullState
 from ulee_core.difficulty_predictor import GoalBuffer
 from ulee_core.envs import EnvBatch
@@ -70,7 +70,7 @@ def _with_history(state: ULEEState, lp_history) -> ULEEState:
 # ---- the parts of a ULEE run ---------------------------------------------------------------------------------
 
 
-def search_network(cfg: TrainConfig) -> networks.NetworkConfig:
+def search_network(cfg: TrainConfig) -> NetworkConfig:
     """pi_gs: the standard (observation-only) encoder on the policy's architecture."""
     return dataclasses.replace(cfg.network, encoder="standard")
 

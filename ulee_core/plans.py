@@ -1,0 +1,459 @@
+"""What the batch reproduction runs: each preset's plan (its benchmarks, seeds, budgets, evaluation sizes and
+pre-training runs) and the notebook tasks it expands into, with their dependencies and the results series each
+writes. No JAX, no execution: ulee_core.pipeline runs these tasks; ulee_core.figures' needs are tested
+against them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+from ulee_core import benchmarks, config, registry
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One notebook execution."""
+
+    name: str
+    """Unique id (file names of the record and marker)."""
+    notebook: str
+    """Notebook stem in notebooks/."""
+    params: dict
+    """papermill parameters (literals only)."""
+    after: tuple[str, ...] = ()
+    """Tasks that must finish first (their checkpoints are inputs)."""
+    outputs: tuple = ()
+    """The results series it writes (Output), which the figures' needs are checked against."""
+
+
+MAIN_ULEE = config.MAIN_ULEE
+
+
+def ulee_overrides(ablation: str) -> dict:
+    """Config overrides of a ULEE variant named as ULEEConfig.ablation ("goal_search+sampling[+sed]")."""
+    parts = ablation.split("+")
+    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "sed"):
+        raise ValueError(f"ULEE variant {ablation!r}: expected goal_search+sampling[+sed], e.g. random+uniform")
+    out = {"ulee.goal_search": parts[0], "ulee.sampling": parts[1]}
+    if len(parts) == 3:
+        out["ulee.difficulty"] = "sed"
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Pretraining:
+    """One pre-training run per benchmark and seed of a plan."""
+
+    method: str
+    """"ulee" or "diayn"."""
+    mapping: str = "f_counts"
+    """Goal mapping."""
+    ablation: str = ""
+    """ULEE variant (ULEEConfig.ablation; "" = the main method); "" for DIAYN."""
+    benchmarks: tuple[str, ...] = ()
+    """Only on these benchmarks (() = every benchmark of the plan)."""
+    extend_to: tuple[int, ...] = ()
+    """Continue the same run past the plan's budget to these batch counts, ascending: one task each, evaluated
+    at its end (the plan's protocols) and, at the plan's lead_steps, with the exploration protocol."""
+
+    @property
+    def variant(self) -> str:
+        return (self.ablation or MAIN_ULEE) if self.method == "ulee" else ""
+
+    @property
+    def name(self) -> str:
+        v = self.variant.replace("+", "-")
+        return f"{self.method}{'-' + v if v and v != MAIN_ULEE.replace('+', '-') else ''}-{self.mapping}"
+
+
+def preset_facts(preset: str, method: str = "rl2") -> config.TrainConfig:
+    """The preset's training configuration (a method's; the plan's sizes are read from it, never restated)."""
+    return _preset(preset, method)
+
+
+@functools.cache
+def _preset(preset: str, method: str) -> config.TrainConfig:
+    return config.preset(method, preset)
+
+
+def batch_steps(preset: str) -> int:
+    """Environment steps of one batch of a preset's runs (its pre-training and its fixed-task runs alike)."""
+    return preset_facts(preset).steps_per_batch
+
+
+def default_budget(preset: str, fixed_tasks: bool) -> int:
+    """The budget of a preset's training run whose plan says 0: pre-training / meta-training, or fixed-task."""
+    return preset_facts(preset, "ppo" if fixed_tasks else "ulee").total_steps
+
+
+def minibatch_envs(preset: str) -> int:
+    """Environments per PPO minibatch of every training run of a preset: --devices must divide it."""
+    c = preset_facts(preset)
+    return c.batch_envs // c.ppo.num_minibatches
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What a preset reproduces, and at which sizes."""
+
+    preset: str
+    benchmarks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    pretrain_steps: int  # per pre-training run (0: the preset's budget)
+    finetune_steps: int  # per fine-tuning run
+    fixed_tasks: int  # Fig. 4 task-set size
+    sizes: dict  # protocol -> [runs, episodes]
+    pretraining: tuple[Pretraining, ...]
+    minigrid_benchmark: str  # whose pre-training runs (and the random policy) the MiniGrid table evaluates
+    minigrid_envs: tuple[str, ...] = ()  # () = all 14
+    meta_steps: int = 0  # per meta fine-tuning run (0: = finetune_steps)
+    meta_from: tuple[Pretraining, ...] = (Pretraining("ulee"),)  # Fig. 5: RL2 from these (and from scratch)
+    finetune: bool = True  # Fig. 4 runs (PPO, RND, from ULEE and from DIAYN (f_counts))
+    finetune_seeds: tuple[int, ...] = ()  # seeds of the Fig. 4 and Fig. 5 runs (() = every seed)
+    keep_every: int = 1  # evaluation points: every n-th batch's checkpoint (and batch 0)
+    budget_note: str = ""  # what the plan's sizes mean (shown by --list)
+    lead_steps: tuple[int, ...] = ()  # batches at which an extended run's exploration is measured (the lead curve)
+    finetune_from: int = 0  # pre-training batch Figs. 4 and 5 start from (0: the plan's budget, pretrain_batches)
+    finetune_eval: tuple[int, ...] = ()  # fine-tuning batches evaluated (() = every kept checkpoint)
+    devices: int = 0  # devices the notebooks split environments over unless --devices says (0: all they see)
+
+    @property
+    def finetune_batches(self) -> int:
+        return max(1, round(self.finetune_steps / batch_steps(self.preset)))
+
+    @property
+    def meta_batches(self) -> int:
+        return max(1, round((self.meta_steps or self.finetune_steps) / batch_steps(self.preset)))
+
+    @property
+    def pretrain_batches(self) -> int:
+        """Batches of a pre-training run at the plan's budget (config.TrainConfig.num_batches' rounding)."""
+        return max(1, round((self.pretrain_steps or default_budget(self.preset, False)) / batch_steps(self.preset)))
+
+    def __post_init__(self):
+        for p in self.pretraining:
+            stages = (self.pretrain_batches, *p.extend_to)
+            if list(stages) != sorted(set(stages)):
+                raise ValueError(
+                    f"Plan {self.preset}: {p.name} extend_to={p.extend_to} must ascend past the "
+                    f"plan's {self.pretrain_batches} batches"
+                )
+            kept = {0, *stages} | set(range(0, stages[-1] + 1, self.keep_every))
+            missing = sorted(set(self.lead_steps) - kept) if p.extend_to else []
+            if missing:
+                raise ValueError(
+                    f"Plan {self.preset}: lead_steps {missing} are not kept checkpoints of {p.name} "
+                    f"(keep_every={self.keep_every})"
+                )
+        for p in self.pretraining + self.meta_from:
+            if p.method == "ulee":
+                ulee_overrides(p.variant)
+            unknown = set(p.benchmarks) - set(self.benchmarks)
+            if unknown:
+                raise ValueError(f"Plan {self.preset}: {p.name} names benchmarks {sorted(unknown)} not in the plan")
+        sources = [p for p in self.pretraining if (p.method, p.variant, p.mapping) in FINETUNE_SOURCES]
+        for p in sources + [q for q in self.pretraining for m in self.meta_from if q.name == m.name]:
+            stages = (self.pretrain_batches, *p.extend_to)
+            if self.finetune_from and self.finetune_from not in stages:
+                raise ValueError(
+                    f"Plan {self.preset}: finetune_from={self.finetune_from} is not a budget of {p.name} "
+                    f"(allowed values: {list(stages)})"
+                )
+        late = [b for b in self.finetune_eval if b > min(self.finetune_batches, self.meta_batches)]
+        if late:
+            raise ValueError(f"Plan {self.preset}: finetune_eval {late} lies past the fine-tuning runs' budget")
+        if self.minigrid_benchmark not in self.benchmarks:
+            raise ValueError(
+                f"Plan {self.preset}: minigrid_benchmark={self.minigrid_benchmark!r} not in its benchmarks"
+            )
+
+    def pretraining_on(self, benchmark: str) -> tuple[Pretraining, ...]:
+        return tuple(p for p in self.pretraining if not p.benchmarks or benchmark in p.benchmarks)
+
+
+PAPER_BENCHMARKS = tuple(benchmarks.BENCHMARKS)  # in the paper's order
+# Fig. 4's runs: (method, the pre-training run it starts from (method, variant, mapping), or None: from scratch)
+FINETUNE_METHODS = (
+    ("ppo", None),
+    ("rnd", None),
+    ("finetune_meta", ("ulee", MAIN_ULEE, "f_counts")),
+    ("finetune_diayn", ("diayn", "", "f_counts")),
+)
+FINETUNE_SOURCES = {src for _, src in FINETUNE_METHODS if src}
+ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
+
+PLANS = {
+    # seconds per task: the notebook tests and a smoke run of the whole pipeline
+    "tiny": Plan(
+        "tiny",
+        ("4rooms-small",),
+        (0,),
+        4 * 64 * 2,
+        4 * 64,
+        4,
+        {
+            "exploration": [8, 20],
+            "adaptation": [8, 30],
+            "minigrid": [4, 3],
+            "pretrain": [4, 25],  # the size of tests/test_baselines.py's curve: one compiled program for both
+            "finetune": [4, 30],
+            "meta_finetune": [8, 25],
+        },
+        (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn"), Pretraining("diayn", "f_grid")),
+        "4rooms-small",
+        ("Empty-8x8", "DoorKey-5x5"),
+    ),
+    # step 11's CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE, its uniform-sampling
+    # ablation, DIAYN and the random policy at the sizes an 8 CPU-hour budget on 2 cores allows
+    "cpu": Plan(
+        "cpu",
+        ("4rooms-trivial",),
+        (0, 1, 2),
+        64 * 5120 * 32,
+        64 * 5120 * 8,
+        64,
+        {
+            "exploration": [1024, 20],
+            "adaptation": [1024, 30],
+            "minigrid": [16, 30],
+            "pretrain": [256, 25],
+            "finetune": [64, 30],
+            "meta_finetune": [64, 25],
+        },
+        (
+            Pretraining("ulee", extend_to=(96,)),
+            Pretraining("ulee", ablation="adversarial+uniform"),
+            Pretraining("diayn", extend_to=(96,)),
+            Pretraining("ulee", ablation="adversarial+learning_progress"),
+        ),
+        "4rooms-trivial",
+        keep_every=8,
+        lead_steps=(8, 16, 32, 48, 64),  # with the 96-batch evaluation: the lead over pre-training (3x budget)
+        # Figs. 4 and 5 at CPU scale: 8 batches (2.6M steps) from the 96-batch pre-training runs, every seed
+        finetune_from=96,
+        finetune_eval=(0, 1, 2, 4, 8),
+        # 2 virtual CPU devices: 1.68x evaluation, 1.20x RL2 and 1.16x ULEE training on a 2-core host
+        # (docs/performance.md, "Step 15")
+        devices=2,
+    ),
+    # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
+    # learning-progress sampling scheme the paper proposes as future work
+    "paper": Plan(
+        "paper",
+        PAPER_BENCHMARKS,
+        (0, 1, 2, 3),
+        0,
+        1_000_000_000,
+        2048,
+        {
+            "exploration": [16_384, 20],
+            "adaptation": [16_384, 30],
+            "minigrid": [2048, 30],
+            "pretrain": [1024, 25],
+            "finetune": [2048, 30],
+            "meta_finetune": [1024, 25],
+        },
+        (
+            Pretraining("ulee"),
+            *(Pretraining("ulee", ablation=a) for a in ULEE_ABLATIONS),
+            Pretraining("ulee", ablation="adversarial+learning_progress"),
+            Pretraining("diayn"),
+            Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",)),
+            Pretraining("diayn", "f_grid", benchmarks=("4rooms-small",)),
+        ),
+        "4rooms-small",
+        meta_steps=5_000_000_000,
+        meta_from=(Pretraining("ulee"), Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",))),
+        keep_every=10,
+    ),
+}
+
+
+def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int, benchmark: str = "", ablation=""):
+    """The pre-training notebook's run directory (registry.run_dir_name; ULEE's variant, main by default)."""
+    abl = (ablation or MAIN_ULEE) if method == "ulee" else ""
+    bench = benchmark or plan.benchmarks[0]
+    return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, bench, seed))
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """One results series a task writes: what the figures select on (ulee_core.figures.Series)."""
+
+    protocol: str
+    method: str  # results method id ("random", "ulee", "diayn", "ppo", "rnd", "rl2")
+    ablation: str
+    mapping: str
+    benchmark: str  # where it was trained (the random policy: where it was evaluated; "" for its MiniGrid runs)
+    seed: int
+
+
+def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
+    """Each pre-training run followed at once by the tasks that read only its checkpoint (its evaluation first,
+    then fine-tuning from it). One worker runs the first ready task in plan order, so a sweep stopped part-way
+    (a session's end) leaves evaluated runs, and a run's checkpoint, which git does not keep, is used while the
+    machine still has it."""
+    readers: dict[str, list[Task]] = {}
+    for t in tasks:
+        if len(t.after) == 1:
+            readers.setdefault(t.after[0], []).append(t)
+    placed = {r.name for rs in readers.values() for r in rs}
+    out = []
+    for t in tasks:
+        if t.name not in placed:
+            out += [t, *readers.get(t.name, [])]
+    return out
+
+
+def _stage_task(pretrain_task: str, batches: int, plan_batches: int) -> str:
+    """The task that trains a pre-training run to `batches` (0 or the plan's budget: the run's own task; a
+    larger count: the task that continued it there)."""
+    if not batches or batches == plan_batches:
+        return pretrain_task
+    stem, _, seed = pretrain_task.rpartition("-")
+    return f"{stem}-b{batches}-{seed}"
+
+
+def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
+    common = dict(preset=plan.preset, runs_dir=runs_dir, results_dir=results_dir, progress=False)
+    tasks: list[Task] = []
+    mg = list(plan.minigrid_envs)
+    xland = ["exploration", "adaptation"]
+    for seed in plan.seeds:
+        s = f"seed{seed}"
+        for bench in plan.benchmarks:
+            b = "" if len(plan.benchmarks) == 1 else f"-{bench}"
+            with_mg = lambda protos: protos + (["minigrid"] if bench == plan.minigrid_benchmark else [])
+            ev = dict(
+                results_dir=results_dir,
+                benchmark=bench,
+                sizes=plan.sizes,
+                minigrid_envs=mg,
+                progress=False,
+                seed=seed,
+                preset=plan.preset,
+            )
+            protos = with_mg(list(xland))
+            rand_out = tuple(Output(pr, "random", "", "", bench if pr != "minigrid" else "", seed) for pr in protos)
+            # the random policy first (minutes): each run's evaluation below has its baseline once it ends
+            tasks.append(
+                Task(
+                    f"evaluate-random{b}-{s}", "evaluate", dict(ev, checkpoint="random", protocols=protos), (), rand_out
+                )
+            )
+            pre = {}
+            for p in plan.pretraining_on(bench):
+                name = f"pretrain-{p.name}{b}-{s}"
+                runs, eps = plan.sizes["pretrain"]
+                over = ulee_overrides(p.variant) if p.method == "ulee" and p.variant != MAIN_ULEE else {}
+                out = Output("pretrain", p.method, p.variant, p.mapping, bench, seed)
+                tasks.append(
+                    Task(
+                        name,
+                        "pretrain",
+                        dict(
+                            common,
+                            benchmark=bench,
+                            method=p.method,
+                            goal_mapping=p.mapping,
+                            overrides=over,
+                            seed=seed,
+                            total_steps=plan.pretrain_steps,
+                            keep_every=plan.keep_every,
+                            curve_runs=runs,
+                            curve_episodes=eps,
+                        ),
+                        outputs=(out,),
+                    )
+                )
+                rd = run_dir_of(plan, runs_dir, p.method, p.mapping, seed, bench, p.variant)
+                pre[(p.method, p.variant, p.mapping)] = (name, rd)
+                for batches in p.extend_to:  # the same run continued: a task of its own, right after it
+                    params = dict(tasks[-1].params, total_steps=batches * batch_steps(plan.preset))
+                    tasks.append(Task(f"pretrain-{p.name}{b}-b{batches}-{s}", "pretrain", params, outputs=(out,)))
+            for p in plan.pretraining_on(bench):
+                dep, rd = pre[(p.method, p.variant, p.mapping)]
+                outs = tuple(Output(pr, p.method, p.variant, p.mapping, bench, seed) for pr in protos)
+                ev_run = dict(ev, checkpoint=rd, protocols=protos)
+                stages = [(dep, plan.pretrain_batches)]
+                stages += [(f"pretrain-{p.name}{b}-b{n}-{s}", n) for n in p.extend_to]
+                for stage, batches in stages:  # each budget evaluated at its own checkpoint
+                    label = stage.removeprefix("pretrain-")
+                    tasks.append(Task(f"evaluate-{label}", "evaluate", dict(ev_run, steps=[batches]), (stage,), outs))
+                if p.extend_to and plan.lead_steps:  # the lead curve: exploration at the earlier checkpoints
+                    steps = [x for x in plan.lead_steps if x < p.extend_to[-1]]
+                    lead_out = (Output("exploration", p.method, p.variant, p.mapping, bench, seed),)
+                    lead_params = dict(ev, checkpoint=rd, protocols=["exploration"], steps=steps)
+                    tasks.append(
+                        Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out)
+                    )
+            tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
+            # Figs. 4 and 5: task names carry their budget (-ft<batches>) and, from a longer pre-training run than
+            # the plan's, its batch (-b<n>), so that a plan whose fine-tuning changed never skips them as done
+            from_b = f"-b{plan.finetune_from}" if plan.finetune_from else ""
+            init = dict(init_step=plan.finetune_from) if plan.finetune_from else {}
+            evals = dict(eval_steps=list(plan.finetune_eval), keep_every=1) if plan.finetune_eval else {}
+
+            def source(key):  # (the task that trains the pre-training run to finetune_from, its run directory)
+                return _stage_task(pre[key][0], plan.finetune_from, plan.pretrain_batches), pre[key][1]
+
+            if plan.finetune and tuned:
+                runs, eps = plan.sizes["finetune"]
+                ft = dict(
+                    common,
+                    benchmark=bench,
+                    kind="fixed",
+                    seed=seed,
+                    total_steps=plan.finetune_steps,
+                    eval_runs=runs,
+                    eval_episodes=eps,
+                    **{"keep_every": plan.keep_every, **evals},
+                )
+                ft_b = f"-ft{plan.finetune_batches}"
+                for method, src in FINETUNE_METHODS:
+                    if src and src not in pre:
+                        continue
+                    out = Output("finetune", *(src or (method, "", "")), bench, seed)
+                    if src:
+                        dep, rd = source(src)
+                        name, params = f"finetune-{method}{from_b}{ft_b}{b}-{s}", dict(ft, init_from=rd, **init)
+                    else:
+                        dep, name, params = None, f"finetune-{method}{ft_b}{b}-{s}", dict(ft, init_from="")
+                    tasks.append(Task(name, "finetune", dict(params, method=method), (dep,) if dep else (), (out,)))
+            runs, eps = plan.sizes["meta_finetune"]
+            mf = dict(
+                common,
+                benchmark=bench,
+                kind="meta",
+                method="rl2",
+                seed=seed,
+                total_steps=plan.meta_steps or plan.finetune_steps,
+                eval_runs=runs,
+                eval_episodes=eps,
+                **{"keep_every": plan.keep_every, **evals},
+            )
+            mt_b = f"-ft{plan.meta_batches}"
+            meta = [p for p in plan.meta_from if (not p.benchmarks or bench in p.benchmarks) and tuned]
+            if meta:
+                out = Output("meta_finetune", "rl2", "", "", bench, seed)
+                params = dict(mf, init_from="")
+                tasks.append(Task(f"meta-rl2-scratch{mt_b}{b}-{s}", "finetune", params, (), (out,)))
+            for p in meta:
+                dep, rd = source((p.method, p.variant, p.mapping))
+                out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
+                suffix = "ulee" if p.mapping == "f_counts" and p.variant == MAIN_ULEE else p.name
+                name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
+                tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))
+    tasks = _readers_follow_their_run(tasks)
+    tasks.append(
+        Task(
+            "figures",
+            "figures",
+            dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}"),
+            tuple(t.name for t in tasks),
+        )
+    )
+    return tasks
