@@ -86,7 +86,7 @@ def main():
     train_bench, eval_bench = runs.load_splits(cfg)
     impl = registry.implementation(cfg.method)
     state = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
-    fn = jax.jit(impl.make_batch_fn(cfg))
+    fn = driver.jit_chunk(cfg)  # one batch per chunk (batches_per_chunk=1): what the driver runs
     t0 = time.perf_counter()
     compiled = fn.lower(state, train_bench).compile()
     compile_s = time.perf_counter() - t0

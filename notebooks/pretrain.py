@@ -5,7 +5,7 @@
 # (paper Fig. 3c) at every kept checkpoint.
 
 # %% tags=["parameters"]
-method = "ulee"  # ulee | diayn | rl2
+method = "ulee"  # a registry method: ulee | diayn | rl2 | ...
 benchmark = "4rooms-small"
 goal_mapping = "f_counts"
 seed = 0
@@ -34,14 +34,10 @@ from ulee_core import config, driver, evaluate, registry, results, training_resu
 sets = dict(overrides)
 if total_steps:
     sets["total_steps"] = total_steps
-if method in ("ulee", "diayn"):
+if registry.method(method).pretraining:  # the goal mapping of self-imposed goals / skills
     sets["goal_mapping"] = goal_mapping
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-run_dir = (
-    Path(runs_dir)
-    / preset
-    / registry.run_dir_name(method, cfg.ulee.ablation if method == "ulee" else "", goal_mapping, benchmark, seed)
-)
+run_dir = Path(runs_dir) / preset / registry.run_dir_name(method, cfg.variant, goal_mapping, benchmark, seed)
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 # the per-batch metrics as training results (run directories stay out of git; figures cite these)
@@ -69,7 +65,7 @@ plt.show()
 
 # %%
 written = []
-if cfg.method in config.PRETRAINING_METHODS:  # Fig. 3c (ULEE and DIAYN): a fresh mu_eval set per kept checkpoint
+if registry.method(cfg.method).pretraining:  # Fig. 3c (ULEE and DIAYN): a fresh mu_eval set per kept checkpoint
     written = evaluate.pretraining_curve(
         run_dir, results_dir, runs=curve_runs, episodes=curve_episodes, progress=progress, devices=devices or None
     )

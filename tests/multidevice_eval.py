@@ -15,7 +15,7 @@ jax.config.update("jax_num_cpu_devices", 2)
 import numpy as np  # noqa: E402
 
 from ulee_core import evaluate, registry, runs, sharding  # noqa: E402  (after the device count)
-from ulee_core.methods import rl2  # noqa: E402
+from ulee_core.methods import extrinsic_ppo  # noqa: E402
 
 SIZES = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
 
@@ -43,7 +43,7 @@ def main(out: str, jobs: list[str]) -> None:
     k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
     for devices in (1, 2):
         mesh = sharding.env_mesh(devices) if devices > 1 else None
-        skills = rl2.select_skills(cfg, start.policy, start.carry, k_aux, mesh)
+        skills = extrinsic_ppo.select_skills(cfg, start.policy, start.carry, k_aux, mesh)
         np.save(out / f"skills-{devices}.npy", np.asarray(skills))
     try:
         first = evaluate.from_checkpoint(jobs[0].partition(":")[0])

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from ulee_core import config as C
-from ulee_core import driver, learner, ppo
+from ulee_core import driver, learner, ppo, registry
 from ulee_core import episodes as EP
 from ulee_core import evaluate as E
 from ulee_core import runs as run_dirs
@@ -184,7 +184,7 @@ def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_p
     from ulee_core import results as RS
 
     pre = {t.params["method"] for t in plans.tasks_for(plans.PLANS["paper"]) if t.notebook == "pretrain"}
-    assert pre == {"ulee", "diayn"} and pre <= set(C.PRETRAINING_METHODS)
+    assert pre == {"ulee", "diayn"} and pre <= set(registry.pretraining_methods())
     for method in ("ulee", "diayn"):
         paths = E.pretraining_curve(runs / method, tmp_path, runs=4, episodes=25, log=lambda *_: None)
         assert len(paths) == len(run_dirs.checkpoint_steps(runs / method)) >= 2

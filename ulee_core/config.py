@@ -21,9 +21,7 @@ from ulee_core import registry
 from ulee_core.benchmarks import BENCHMARKS
 from ulee_core.registry import ENCODERS
 
-METHODS = tuple(registry.METHODS)
-# unsupervised pre-training methods: their pre-training curve is evaluated (paper Fig. 3c: ULEE and DIAYN)
-PRETRAINING_METHODS = registry.pretraining_methods()
+METHODS = tuple(registry.METHODS)  # the built-in methods (command-line choices); registry.METHODS is the table
 GOAL_SEARCH = ("adversarial", "random")
 GOAL_SAMPLING = ("bounded", "uniform", "gaussian", "gaussian_weights", "learning_progress")
 DIFFICULTY = ("post_adaptation", "sed")
@@ -129,8 +127,37 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)!r}")
 
 
+class MethodOptions:
+    """A method's own options (the TrainConfig field its registry record names in `options`): how they constrain
+    the run, which variant of the method they make, and the steps a batch spends outside its lifetimes. The
+    defaults suit options that do none of this."""
+
+    def check_run(self, run: TrainConfig) -> None:
+        """Raise ValueError (naming the field) where these options do not fit the run's sizes."""
+
+    @property
+    def variant(self) -> str:
+        """The paper's name of this variant of the method ("" = the method itself, no variants)."""
+        return ""
+
+    @classmethod
+    def variant_overrides(cls, variant: str) -> dict:
+        """The config overrides ("field.sub": value) that select `variant`."""
+        if variant:
+            raise ValueError(f"{cls.__name__} has no variants; got {variant!r}")
+        return {}
+
+    def extra_env_steps(self, run: TrainConfig) -> int:
+        """Environment steps per environment and batch outside its lifetime (counted in env_steps)."""
+        return 0
+
+    def for_mapping(self, mapping: str, given: set[str]):
+        """These options as a preset sets them for a goal mapping (`given`: fields the caller set explicitly)."""
+        return self
+
+
 @dataclasses.dataclass(frozen=True)
-class DIAYNConfig:
+class DIAYNConfig(MethodOptions):
     """DIAYN pre-training (paper Appendix "DIAYN skills", authors' DIAYN config)."""
 
     num_skills: int = 10
@@ -161,9 +188,16 @@ class DIAYNConfig:
         if not self.discriminator_lr > 0:
             raise ValueError(f"DIAYNConfig.discriminator_lr must be > 0, got {self.discriminator_lr!r}")
 
+    def check_run(self, run: TrainConfig) -> None:
+        if (run.steps_per_update * run.batch_envs) % self.discriminator_minibatches:
+            raise ValueError(
+                f"diayn.discriminator_minibatches={self.discriminator_minibatches} must divide "
+                f"steps_per_update * num_envs = {run.steps_per_update * run.batch_envs}"
+            )
+
 
 @dataclasses.dataclass(frozen=True)
-class RNDConfig:
+class RNDConfig(MethodOptions):
     """Random network distillation from scratch (paper Appendix "RND target and predictor", authors' RND)."""
 
     output_dim: int = 256
@@ -190,9 +224,23 @@ class RNDConfig:
         if not self.predictor_lr > 0 or not 0 <= self.gamma_int <= 1:
             raise ValueError("RNDConfig.predictor_lr must be > 0 and gamma_int in [0, 1]")
 
+    def check_run(self, run: TrainConfig) -> None:
+        if (run.steps_per_update * run.batch_envs) % self.predictor_minibatches:
+            raise ValueError(
+                f"rnd.predictor_minibatches={self.predictor_minibatches} must divide "
+                f"steps_per_update * fixed_tasks = {run.steps_per_update * run.batch_envs}"
+            )
+
+    def for_mapping(self, mapping: str, given: set[str]) -> RNDConfig:
+        """The appendix's RND for f_grid benchmarks: 64-d output, predictor lr 1e-5 (unless set explicitly)."""
+        if mapping != "f_grid":
+            return self
+        grid = {k: v for k, v in (("output_dim", 64), ("predictor_lr", 1e-5)) if k not in given}
+        return dataclasses.replace(self, **grid)
+
 
 @dataclasses.dataclass(frozen=True)
-class ULEEConfig:
+class ULEEConfig(MethodOptions):
     """ULEE's goal curriculum (paper §3, Algorithm 1, Appendix "ULEE-specific hyperparameters")."""
 
     goal_search: str = "adversarial"
@@ -284,6 +332,39 @@ class ULEEConfig:
         name = f"{self.goal_search}+{self.sampling}"
         return name + "+sed" if self.difficulty == "sed" else name
 
+    @property
+    def variant(self) -> str:
+        return self.ablation
+
+    @classmethod
+    def variant_overrides(cls, variant: str) -> dict:
+        """ "goal_search+sampling[+sed]" -> the overrides of ulee.goal_search, ulee.sampling (ulee.difficulty)."""
+        parts = variant.split("+")
+        if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "sed"):
+            raise ValueError(f"ULEE variant {variant!r}: expected goal_search+sampling[+sed], e.g. random+uniform")
+        out = {"ulee.goal_search": parts[0], "ulee.sampling": parts[1]}
+        if len(parts) == 3:
+            out["ulee.difficulty"] = "sed"
+        return out
+
+    def extra_env_steps(self, run: TrainConfig) -> int:
+        """The goal search: k search episodes, plus the Goal-search Policy's update episodes when adversarial
+        (512 + 768 per environment at paper size); SED's extra episodes are excluded, as in the paper."""
+        search = self.search_episodes * run.episode_steps
+        return search + (self.search_updates * run.episode_steps if self.goal_search == "adversarial" else 0)
+
+    def check_run(self, run: TrainConfig) -> None:
+        if (self.buffer_batches * run.num_envs) % self.predictor_minibatch:
+            raise ValueError(
+                f"ulee.predictor_minibatch={self.predictor_minibatch} must divide the buffer "
+                f"capacity ulee.buffer_batches * num_envs = {self.buffer_batches * run.num_envs}"
+            )
+        if run.episode_steps % min(run.ppo.chunk_len, run.episode_steps):
+            raise ValueError(
+                f"episode_steps={run.episode_steps} must be a multiple of ppo.chunk_len="
+                f"{run.ppo.chunk_len} (one goal-search update is one episode)"
+            )
+
 
 PRESETS = ("tiny", "cpu", "paper")
 MAIN_ULEE = ULEEConfig().ablation  # "adversarial+bounded": ULEE itself; every other ULEEConfig is an ablation
@@ -349,8 +430,8 @@ class TrainConfig:
     started from in its init.json either way."""
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"TrainConfig.method={self.method!r}; allowed values: {list(METHODS)}")
+        if self.method not in registry.METHODS:
+            raise ValueError(f"TrainConfig.method={self.method!r}; allowed values: {list(registry.METHODS)}")
         if self.preset not in PRESETS:
             raise ValueError(f"TrainConfig.preset={self.preset!r}; allowed values: {list(PRESETS)}")
         if self.benchmark not in BENCHMARKS:
@@ -399,28 +480,8 @@ class TrainConfig:
                 f"TrainConfig.init_step={self.init_step!r}: a checkpoint batch (>= 0) of init_from, or -1 for its "
                 f"latest; it needs init_from"
             )
-        if self.method == "diayn" and (self.steps_per_update * envs) % self.diayn.discriminator_minibatches:
-            raise ValueError(
-                f"diayn.discriminator_minibatches={self.diayn.discriminator_minibatches} must divide "
-                f"steps_per_update * num_envs = {self.steps_per_update * envs}"
-            )
-        if self.method == "rnd" and (self.steps_per_update * envs) % self.rnd.predictor_minibatches:
-            raise ValueError(
-                f"rnd.predictor_minibatches={self.rnd.predictor_minibatches} must divide "
-                f"steps_per_update * fixed_tasks = {self.steps_per_update * envs}"
-            )
-        if self.method == "ulee":
-            u = self.ulee
-            if (u.buffer_batches * self.num_envs) % u.predictor_minibatch:
-                raise ValueError(
-                    f"ulee.predictor_minibatch={u.predictor_minibatch} must divide the buffer "
-                    f"capacity ulee.buffer_batches * num_envs = {u.buffer_batches * self.num_envs}"
-                )
-            if self.episode_steps % min(self.ppo.chunk_len, self.episode_steps):
-                raise ValueError(
-                    f"episode_steps={self.episode_steps} must be a multiple of ppo.chunk_len="
-                    f"{self.ppo.chunk_len} (one goal-search update is one episode)"
-                )
+        if self.options is not None:
+            self.options.check_run(self)
 
     @property
     def memory_mode(self) -> str:
@@ -449,14 +510,21 @@ class TrainConfig:
 
     @property
     def env_steps_per_batch(self) -> int:
-        """All environment steps of a batch, including ULEE's goal search (512 + 768 per env at paper size) but
-        not SED's extra episodes (excluded, as in the paper)."""
-        if self.method != "ulee":
-            return self.steps_per_batch
-        u = self.ulee
-        search = u.search_episodes * self.episode_steps
-        search += u.search_updates * self.episode_steps if u.goal_search == "adversarial" else 0
-        return self.num_envs * (self.lifetime + search)
+        """All environment steps of a batch: its lifetimes' plus what the method's options add (ULEE's goal
+        search)."""
+        extra = self.options.extra_env_steps(self) if self.options is not None else 0
+        return self.steps_per_batch + self.batch_envs * extra
+
+    @property
+    def options(self) -> MethodOptions | None:
+        """The method's own options (its registry record's `options` field), or None."""
+        name = registry.method(self.method).options
+        return getattr(self, name) if name else None
+
+    @property
+    def variant(self) -> str:
+        """The method's variant as results name it (ULEE's ablation; "" for a method without variants)."""
+        return self.options.variant if self.options is not None else ""
 
     @property
     def updates_per_batch(self) -> int:
@@ -530,11 +598,12 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
     if "init_from" in overrides:  # validated together with the method
         base["init_from"] = str(overrides.pop("init_from"))
     cfg = apply_overrides(TrainConfig(**base), overrides)
-    if cfg.method == "rnd" and cfg.goal_mapping == "f_grid":
-        # the appendix's RND for f_grid benchmarks (64-d output, predictor lr 1e-5), unless set explicitly
-        given = {k.split(".", 1)[1] for k in overrides if k.startswith("rnd.")}
-        grid = {k: v for k, v in (("output_dim", 64), ("predictor_lr", 1e-5)) if k not in given}
-        cfg = dataclasses.replace(cfg, rnd=dataclasses.replace(cfg.rnd, **grid))
+    spec_options = registry.method(method).options
+    if spec_options:  # the method's options as the paper sets them for this goal mapping (RND with f_grid)
+        given = {k.split(".", 1)[1] for k in overrides if k.startswith(spec_options + ".")}
+        adapted = cfg.options.for_mapping(cfg.goal_mapping, given)
+        if adapted is not cfg.options:
+            cfg = dataclasses.replace(cfg, **{spec_options: adapted})
     return cfg
 
 
@@ -593,12 +662,27 @@ def _parse(text: str, typ, key):
 
 
 def from_dict(d: dict) -> TrainConfig:
+    """A TrainConfig from its to_dict() (a run's config.json): every nested configuration rebuilt as its type."""
     d = dict(d)
-    d["network"] = NetworkConfig(**d["network"])
-    d["ppo"] = PPOConfig(**d["ppo"])
     if "ulee" in d and "lp_interval" in d["ulee"]:  # the field's name before the window was fixed (same default)
         d["ulee"] = {("lp_window" if k == "lp_interval" else k): v for k, v in d["ulee"].items()}
-    for name, cls in (("ulee", ULEEConfig), ("diayn", DIAYNConfig), ("rnd", RNDConfig)):
-        if name in d:
-            d[name] = cls(**d[name])
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        if dataclasses.is_dataclass(hints[f.name]) and isinstance(d.get(f.name), dict):
+            d[f.name] = hints[f.name](**d[f.name])
     return TrainConfig(**d)
+
+
+def _options_type(method: str):
+    name = registry.method(method).options
+    return typing.get_type_hints(TrainConfig)[name] if name else MethodOptions
+
+
+def main_variant(method: str) -> str:
+    """The variant a method runs by default ("adversarial+bounded" for ULEE; "" for one without variants)."""
+    return _options_type(method)().variant
+
+
+def variant_overrides(method: str, variant: str) -> dict:
+    """The config overrides that select a named variant of a method (ValueError for an unknown one)."""
+    return _options_type(method).variant_overrides(variant)

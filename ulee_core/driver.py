@@ -62,10 +62,21 @@ def _chunk_fn(cfg: TrainConfig, layout: Layout | None = None):
     return _CHUNK_FNS[key]
 
 
+def chunk_of(cfg: TrainConfig):
+    """cfg.batches_per_chunk batches of the method as one program: (state, train_bench) -> (state, metrics with
+    a leading batch axis). The methods write one batch; the loop over a chunk is the driver's."""
+    one_batch = registry.implementation(cfg.method).make_batch_fn(cfg)
+
+    def chunk(state, train_bench):
+        return jax.lax.scan(lambda s, _: one_batch(s, train_bench), state, None, length=cfg.batches_per_chunk)
+
+    return chunk
+
+
 def jit_chunk(cfg: TrainConfig, layout: Layout | None = None):
     """jax.jit of the method's chunk; with a layout, its state and benchmark shardings in and out (trace and
     call it inside `jax.set_mesh(layout.mesh)`)."""
-    fn = registry.implementation(cfg.method).make_batch_fn(cfg)
+    fn = chunk_of(cfg)
     if layout is None:
         return jax.jit(fn)
     return jax.jit(fn, in_shardings=(layout.state, layout.replicated), out_shardings=(layout.state, layout.replicated))

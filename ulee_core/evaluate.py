@@ -158,7 +158,7 @@ def run_ident(run_dir, cfg: config.TrainConfig | None = None) -> dict:
     src = run_dirs.load_config(cfg.init_from) if cfg.init_from else cfg
     return dict(
         method=src.method,
-        ablation=src.ulee.ablation if src.method == "ulee" else "",
+        ablation=src.variant,
         benchmark=cfg.benchmark,
         goal_mapping=src.goal_mapping if registry.method(src.method).pretraining else "",
         seed=cfg.seed,
@@ -378,10 +378,10 @@ def pretraining_curve(
     on its own fresh mu_eval set; one results file per checkpoint (a checkpoint whose file exists is skipped:
     a run continued to a larger budget adds its new points). Returns the written paths."""
     cfg = run_dirs.load_config(run_dir)
-    if cfg.method not in config.PRETRAINING_METHODS:
+    if cfg.method not in registry.pretraining_methods():
         raise ValueError(
             f"{run_dir} holds a {cfg.method!r} run; the pre-training curve is for methods "
-            f"{list(config.PRETRAINING_METHODS)}"
+            f"{list(registry.pretraining_methods())}"
         )
     written = []
     for step in run_dirs.checkpoint_steps(run_dir):

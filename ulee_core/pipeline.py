@@ -39,23 +39,19 @@ NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "python3"
 
 
-# Measured rates behind `--list`'s estimates: steps per second of one 2-core CPU host (docs/performance.md,
-# step 9, one machine and window; machines of this kind differ up to 3x). Training counts policy steps at the
-# cpu preset's 64 environments; DIAYN (f_counts) and RND were not measured alone and use RL2's rate. No GPU
-# figure has been measured yet, so paper-preset estimates are CPU-hours too.
+# Measured rates behind `--list`'s estimates: steps per second of one 2-core CPU host (docs/performance.md, one
+# machine and window; machines of this kind differ up to 3x). Training counts policy steps at the cpu preset's
+# 64 environments. A method (or method:mapping) without a measured rate of its own uses RL2's: PPO, RND, the
+# fine-tuning methods and DIAYN (f_counts) were not measured alone. No GPU figure has been measured yet, so
+# paper-preset estimates are CPU-hours too.
 PAPER_NET_RATES = {
     "rl2": 5_400.0,
-    "ppo": 5_400.0,
-    "rnd": 5_400.0,
-    "finetune_meta": 5_400.0,
-    "finetune_diayn": 5_400.0,
     "ulee": 4_000.0,
-    "diayn": 5_400.0,
     "diayn:f_grid": 2_228.0,
     "eval": 10_000.0,  # the paper network acting (bench/eval_speed.py)
     "eval:random": 115_000.0,
 }
-# the cpu preset's smaller network (step 11's sweep, docs/cpu-scale.md): ULEE 41.3 s per 327,680-step batch;
+# the cpu preset's smaller network (docs/cpu-scale.md, the network sweep): ULEE 41.3 s per 327,680-step batch;
 # exploration 115 episodes/s (x 256 steps, an upper bound), random 730 episodes/s. The others are scaled from
 # the paper network's rates by ULEE's speed-up (not measured alone).
 _SMALL = 327_680 / 41.3 / PAPER_NET_RATES["ulee"]
@@ -87,7 +83,7 @@ def estimate_hours(task: Task, plan: Plan) -> float:
         return points * steps / rates["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
     fixed = p.get("kind") == "fixed"
     train = int(p.get("total_steps") or default_budget(plan.preset, bool(fixed)))
-    rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates[p["method"]])
+    rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates.get(p["method"], rates["rl2"]))
     points = train // batch_steps(plan.preset) // max(1, int(p.get("keep_every", 1))) + 1
     points = len(p["eval_steps"]) if p.get("eval_steps") else points  # fine-tuning evaluated at chosen batches
     if task.notebook == "pretrain":

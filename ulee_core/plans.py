@@ -32,27 +32,16 @@ class Task:
 MAIN_ULEE = config.MAIN_ULEE
 
 
-def ulee_overrides(ablation: str) -> dict:
-    """Config overrides of a ULEE variant named as ULEEConfig.ablation ("goal_search+sampling[+sed]")."""
-    parts = ablation.split("+")
-    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "sed"):
-        raise ValueError(f"ULEE variant {ablation!r}: expected goal_search+sampling[+sed], e.g. random+uniform")
-    out = {"ulee.goal_search": parts[0], "ulee.sampling": parts[1]}
-    if len(parts) == 3:
-        out["ulee.difficulty"] = "sed"
-    return out
-
-
 @dataclasses.dataclass(frozen=True)
 class Pretraining:
     """One pre-training run per benchmark and seed of a plan."""
 
     method: str
-    """"ulee" or "diayn"."""
+    """A pre-training method of the registry ("ulee", "diayn")."""
     mapping: str = "f_counts"
     """Goal mapping."""
     ablation: str = ""
-    """ULEE variant (ULEEConfig.ablation; "" = the main method); "" for DIAYN."""
+    """The method's variant (config.variant_overrides; ULEE's ablation); "" = its main variant."""
     benchmarks: tuple[str, ...] = ()
     """Only on these benchmarks (() = every benchmark of the plan)."""
     extend_to: tuple[int, ...] = ()
@@ -61,12 +50,21 @@ class Pretraining:
 
     @property
     def variant(self) -> str:
-        return (self.ablation or MAIN_ULEE) if self.method == "ulee" else ""
+        return self.ablation or config.main_variant(self.method)
+
+    @property
+    def is_main(self) -> bool:
+        return self.variant == config.main_variant(self.method)
+
+    @property
+    def overrides(self) -> dict:
+        """The config overrides of its variant ({} for the main one)."""
+        return {} if self.is_main else config.variant_overrides(self.method, self.variant)
 
     @property
     def name(self) -> str:
         v = self.variant.replace("+", "-")
-        return f"{self.method}{'-' + v if v and v != MAIN_ULEE.replace('+', '-') else ''}-{self.mapping}"
+        return f"{self.method}{'' if self.is_main else '-' + v}-{self.mapping}"
 
 
 def preset_facts(preset: str, method: str = "rl2") -> config.TrainConfig:
@@ -86,7 +84,7 @@ def batch_steps(preset: str) -> int:
 
 def default_budget(preset: str, fixed_tasks: bool) -> int:
     """The budget of a preset's training run whose plan says 0: pre-training / meta-training, or fixed-task."""
-    return preset_facts(preset, "ppo" if fixed_tasks else "ulee").total_steps
+    return preset_facts(preset, "ppo" if fixed_tasks else "rl2").total_steps
 
 
 def minibatch_envs(preset: str) -> int:
@@ -149,11 +147,19 @@ class Plan:
                     f"(keep_every={self.keep_every})"
                 )
         for p in self.pretraining + self.meta_from:
-            if p.method == "ulee":
-                ulee_overrides(p.variant)
+            config.variant_overrides(p.method, p.variant)  # an unknown variant fails here, naming the form
             unknown = set(p.benchmarks) - set(self.benchmarks)
             if unknown:
                 raise ValueError(f"Plan {self.preset}: {p.name} names benchmarks {sorted(unknown)} not in the plan")
+        have = {(p.method, p.variant, p.mapping) for p in self.pretraining}
+        needed = [(m.name, (m.method, m.variant, m.mapping)) for m in self.meta_from]
+        needed += [(f"{s[0]} ({s[2]}) for fine-tuning", s) for s in sorted(FINETUNE_SOURCES) if self.finetune]
+        lacking = [name for name, key in needed if key not in have]
+        if lacking:
+            raise ValueError(
+                f"Plan {self.preset}: {lacking} start from pre-training runs the plan does not have "
+                f"(its pretraining: {[p.name for p in self.pretraining]}); add them, or set meta_from / finetune"
+            )
         sources = [p for p in self.pretraining if (p.method, p.variant, p.mapping) in FINETUNE_SOURCES]
         for p in sources + [q for q in self.pretraining for m in self.meta_from if q.name == m.name]:
             stages = (self.pretrain_batches, *p.extend_to)
@@ -274,7 +280,7 @@ PLANS = {
 
 def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int, benchmark: str = "", ablation=""):
     """The pre-training notebook's run directory (registry.run_dir_name; ULEE's variant, main by default)."""
-    abl = (ablation or MAIN_ULEE) if method == "ulee" else ""
+    abl = ablation or config.main_variant(method)
     bench = benchmark or plan.benchmarks[0]
     return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, bench, seed))
 
@@ -348,7 +354,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
             for p in plan.pretraining_on(bench):
                 name = f"pretrain-{p.name}{b}-{s}"
                 runs, eps = plan.sizes["pretrain"]
-                over = ulee_overrides(p.variant) if p.method == "ulee" and p.variant != MAIN_ULEE else {}
+                over = p.overrides
                 out = Output("pretrain", p.method, p.variant, p.mapping, bench, seed)
                 tasks.append(
                     Task(
@@ -444,7 +450,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
             for p in meta:
                 dep, rd = source((p.method, p.variant, p.mapping))
                 out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
-                suffix = "ulee" if p.mapping == "f_counts" and p.variant == MAIN_ULEE else p.name
+                suffix = p.method if p.mapping == "f_counts" and p.is_main else p.name
                 name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
                 tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))
     tasks = _readers_follow_their_run(tasks)

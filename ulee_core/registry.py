@@ -1,15 +1,22 @@
 """The one table of training methods (no JAX): what each method is, how presets configure it, what it may
 start from, how results and figures name it, and which module implements it.
 
-Adding a method or a baseline means adding a `Method` here and writing its module under `ulee_core/methods/`
-with the interface below; nothing else dispatches on method names (docs/architecture.md).
+Adding a method or a baseline means a `Method` record (here, or `register(Method(...))` from any module) and
+a module with the interface below; nothing else dispatches on method names: configuration, training,
+evaluation, results, the plans and their estimates read the record (docs/architecture.md, "How to add a
+method"; tests/test_registry.py adds one from the test module alone).
 
-Implementation interface (a module of `ulee_core.methods`):
-    init_state(cfg, key, pretrained=None) -> state     pure: the run's initial state (a flax pytree)
-    make_batch_fn(cfg) -> chunk(state, train_bench) -> (state, metrics)   jittable, cfg.batches_per_chunk batches
-    prepare(cfg, state, eval_bench, key) -> state      optional host-side step before training (DIAYN's skill
-                                                       choice); the driver calls it on a fresh run only
-The module is imported on first use (`implementation`), so this table stays importable without JAX.
+Implementation interface (the record's `module`, usually one of `ulee_core.methods`):
+    init_state(cfg, train_bench, eval_bench, key, pretrained=None) -> state
+        pure: the run's initial state (a flax pytree with `batch`, the batches done); pretrained: the policy
+        variables of init_from's checkpoint
+    make_batch_fn(cfg) -> one_batch(state, train_bench) -> (state, metrics)
+        jittable, one batch; the driver scans cfg.batches_per_chunk of them into one program
+    prepare(cfg, state, eval_bench, key, mesh=None) -> state
+        optional host-side step before training (DIAYN fine-tuning's skill choice); on a fresh run only
+The module is imported on first use (`implementation`), so this table stays importable without JAX. A
+method's own options (a TrainConfig field named by `options`) validate themselves against the run, name its
+variant and add the environment steps a batch spends outside its lifetimes (ulee_core.config.MethodOptions).
 """
 
 from __future__ import annotations
@@ -53,6 +60,9 @@ class Method:
     """Unsupervised pre-training: its pre-training curve is evaluated (Fig. 3c)."""
     results_as_source: bool = False
     """Results are labelled with the method it was initialised from (fine-tuning: "ULEE", "DIAYN")."""
+    options: str = ""
+    """The TrainConfig field holding this method's own options (config.MethodOptions: checked against the
+    run, naming its variant, adding a batch's extra environment steps); "" = none."""
 
     def __post_init__(self):
         if self.encoder not in ENCODERS:
@@ -68,12 +78,12 @@ class Method:
         return self.encoder == "skill"
 
 
-_RL2 = "ulee_core.methods.rl2"
+_PPO = "ulee_core.methods.extrinsic_ppo"  # PPO on the tasks' own rewards: RL2, PPO and fine-tuning
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("rl2", "RL2", _RL2, "meta", "lifetime", 0.005, "#029e73", init_from=("ulee",)),
-        Method("ppo", "PPO", _RL2, "standard", "episodic", 0.005, "#cc78bc", fixed_tasks=True),
+        Method("rl2", "RL2", _PPO, "meta", "lifetime", 0.005, "#029e73", init_from=("ulee",)),
+        Method("ppo", "PPO", _PPO, "standard", "episodic", 0.005, "#cc78bc", fixed_tasks=True),
         Method(
             "rnd",
             "RND",
@@ -84,8 +94,19 @@ METHODS: dict[str, Method] = {
             "#ca9161",
             fixed_tasks=True,
             num_critics=2,
+            options="rnd",
         ),
-        Method("ulee", "ULEE", "ulee_core.methods.ulee", "meta", "lifetime", 0.005, "#0173b2", pretraining=True),
+        Method(
+            "ulee",
+            "ULEE",
+            "ulee_core.methods.ulee",
+            "meta",
+            "lifetime",
+            0.005,
+            "#0173b2",
+            pretraining=True,
+            options="ulee",
+        ),
         Method(
             "diayn",
             "DIAYN",
@@ -96,11 +117,12 @@ METHODS: dict[str, Method] = {
             "#de8f05",
             steps_per_update=512,
             pretraining=True,
+            options="diayn",
         ),
         Method(
             "finetune_meta",
             "ULEE",
-            _RL2,
+            _PPO,
             "meta",
             "lifetime",
             0.005,
@@ -114,7 +136,7 @@ METHODS: dict[str, Method] = {
         Method(
             "finetune_diayn",
             "DIAYN",
-            _RL2,
+            _PPO,
             "skill",
             "episodic",
             0.01,
@@ -131,6 +153,24 @@ METHODS: dict[str, Method] = {
 RANDOM = Method("random", "Random", "", "standard", "episodic", 0.0, "#949494")
 RESULT_METHODS: dict[str, Method] = {"random": RANDOM, **{n: m for n, m in METHODS.items() if not m.results_as_source}}
 VARIANT_COLOURS = {"ULEE (f_grid)": "#56b4e9", "DIAYN (f_grid)": "#ece133"}
+
+
+def register(m: Method) -> Method:
+    """Add a method to the table (a test's or a user's own): every reader of the table sees it from now on."""
+    if m.name in METHODS or m.name == RANDOM.name:
+        raise ValueError(f"method {m.name!r} is already registered; registered: {list(METHODS)}")
+    if not m.module:
+        raise ValueError(f"Method {m.name!r}: module names the module implementing it")
+    METHODS[m.name] = m
+    if not m.results_as_source:
+        RESULT_METHODS[m.name] = m
+    return m
+
+
+def unregister(name: str) -> None:
+    """Remove a method added with `register` (tests clean up after themselves)."""
+    METHODS.pop(name, None)
+    RESULT_METHODS.pop(name, None)
 
 
 def method(name: str) -> Method:

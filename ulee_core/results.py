@@ -18,12 +18,11 @@ import pandas as pd
 from ulee_core import cli, io, protocols, registry
 from ulee_core.config import PRESETS
 
-METHODS = tuple(registry.RESULT_METHODS)  # method ids in results: the random policy and each source method
 PROTOCOLS = tuple(protocols.PROTOCOLS)
 
 # column -> (pandas dtype, meaning)
 COLUMNS: dict[str, tuple[str, str]] = {
-    "method": ("object", f"training method, one of {METHODS}"),
+    "method": ("object", "training method: the random policy or a method of registry.RESULT_METHODS"),
     "ablation": ("object", "variant within the method, e.g. 'adversarial+bounded' for ULEE; '' when none"),
     "benchmark": ("object", "training benchmark (ulee_core.benchmarks.BENCHMARKS key); '' for the random policy"),
     "goal_mapping": ("object", "goal mapping of the method ('f_counts' / 'f_grid'); '' when unused"),
@@ -43,7 +42,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "success": ("bool", "the episode reached its goal"),
     "length": ("int64", "steps in the episode"),
 }
-CATEGORICAL = {"method": METHODS, "protocol": PROTOCOLS, "preset": PRESETS}
+CATEGORICAL = {"method": registry.RESULT_METHODS, "protocol": PROTOCOLS, "preset": PRESETS}  # the table itself:
+# a method registered later (registry.register) is allowed as soon as it is
 REQUIRED_METADATA = ("code_version", "config", "wall_seconds", "created")
 
 

@@ -142,7 +142,7 @@ class Checkpoint:
 
     config: TrainConfig
     state: object
-    """The method's state (rl2.TrainerState, ulee.ULEEState, diayn.DIAYNState); `.policy` is the policy."""
+    """The method's state (extrinsic_ppo.TrainerState, ulee.ULEEState, diayn.DIAYNState); `.policy` is the policy."""
     step: int
     """Batches completed."""
 

@@ -116,8 +116,8 @@ def validate(df: pd.DataFrame, where: str = "training results") -> pd.DataFrame:
             raise results.SchemaError(f"{where}: column {col!r} has dtype {got}, expected {dtype}")
     known = (
         ("preset", results.PRESETS),
-        ("method", results.METHODS),
-        ("trainer", tuple(registry.METHODS)),
+        ("method", registry.RESULT_METHODS),
+        ("trainer", registry.METHODS),
         ("metric", tuple(METRICS)),
     )
     for col, allowed in known:

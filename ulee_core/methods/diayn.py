@@ -117,6 +117,7 @@ class DiscCarry(struct.PyTreeNode):
 
 
 def make_batch_fn(cfg: TrainConfig):
+    """One batch: (state, train_bench) -> (state, metrics)."""
     model = discriminator_of(cfg)
     scale = cfg.diayn.reward_scale
     episodes = cfg.lifetime // cfg.episode_steps + 1
@@ -180,7 +181,4 @@ def make_batch_fn(cfg: TrainConfig):
         )
         return new, metrics
 
-    def chunk(state, train_bench):
-        return jax.lax.scan(lambda s, _: one_batch(s, train_bench), state, None, length=cfg.batches_per_chunk)
-
-    return chunk
+    return one_batch

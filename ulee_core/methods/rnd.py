@@ -20,7 +20,7 @@ from flax.training.train_state import TrainState
 from ulee_core import goal_mappings, networks, optim, rollout
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
-from ulee_core.methods import rl2
+from ulee_core.methods import extrinsic_ppo
 
 orth = nn.initializers.orthogonal(np.sqrt(2))
 
@@ -164,13 +164,15 @@ def make_hooks(cfg: TrainConfig):
 # ---- the method interface (ulee_core.registry) -------------------------------------------------------------------
 
 
-def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretrained=None) -> rl2.TrainerState:
+def init_state(
+    cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretrained=None
+) -> extrinsic_ppo.TrainerState:
     """PPO from scratch on the fixed tasks, plus RND's target, predictor and normaliser (`aux`)."""
-    return rl2.init_state(
+    return extrinsic_ppo.init_state(
         cfg, train_bench, eval_bench, key, pretrained, aux_init=lambda c, k: init_rnd(c, k, c.batch_envs)
     )
 
 
 def make_batch_fn(cfg: TrainConfig):
     reward_fn, observe = make_hooks(cfg)
-    return rl2.make_batch_fn(cfg, learner_of(cfg), reward_fn, observe)
+    return extrinsic_ppo.make_batch_fn(cfg, learner_of(cfg), reward_fn, observe)

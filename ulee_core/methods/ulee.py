@@ -396,9 +396,5 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
 
 
 def make_batch_fn(cfg: TrainConfig):
-    """(state, train_bench) -> (state, metrics of each batch) over cfg.batches_per_chunk batches."""
-
-    def chunk(state, train_bench):
-        return jax.lax.scan(lambda s, _: ulee_batch(cfg, s, train_bench), state, None, length=cfg.batches_per_chunk)
-
-    return chunk
+    """One batch: (state, train_bench) -> (state, metrics)."""
+    return lambda state, train_bench: ulee_batch(cfg, state, train_bench)

@@ -84,8 +84,8 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
 
 
 def make_batch_fn(cfg: TrainConfig, learner: learner_lib.Learner | None = None, reward_fn=None, observe=None):
-    """(state, train_bench) -> (state, metrics of each batch), running cfg.batches_per_chunk batches.
-    learner/reward_fn/observe: another method's PPO loop over the same batches (RND)."""
+    """One batch: (state, train_bench) -> (state, metrics). learner/reward_fn/observe: another method's PPO
+    loop over the same batches (RND)."""
     learner = learner or learner_lib.learner_of(cfg)
 
     def one_batch(state: TrainerState, train_bench):
@@ -125,7 +125,4 @@ def make_batch_fn(cfg: TrainConfig, learner: learner_lib.Learner | None = None, 
         )
         return new, metrics
 
-    def chunk(state, train_bench):
-        return jax.lax.scan(lambda s, _: one_batch(s, train_bench), state, None, length=cfg.batches_per_chunk)
-
-    return chunk
+    return one_batch

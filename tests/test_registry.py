@@ -1,0 +1,77 @@
+"""A method added from this test module alone (docs/architecture.md, "How to add a method"): one registry record
+and one module with the implementation interface. Configured, trained, resumed, evaluated into valid results,
+planned and listed without a line of the package naming it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ulee_core import config, driver, evaluate, pipeline, plans, registry, results
+from ulee_core.methods import extrinsic_ppo
+
+# ---- the toy method: its module is this one ---------------------------------------------------------------------
+# The implementation interface (ulee_core.registry): a meta-learner trained by the shared PPO batch, under its
+# own name and with its own record. What the test shows is that nothing else has to learn the name.
+
+
+def init_state(cfg, train_bench, eval_bench, key, pretrained=None):
+    return extrinsic_ppo.init_state(cfg, train_bench, eval_bench, key, pretrained)
+
+
+def make_batch_fn(cfg):
+    return extrinsic_ppo.make_batch_fn(cfg)
+
+
+TOY = registry.Method("toy", "Toy", __name__, "meta", "lifetime", 0.02, "#000000", pretraining=True)
+
+
+@pytest.fixture
+def toy():
+    registry.register(TOY)
+    yield TOY
+    registry.unregister(TOY.name)
+
+
+def test_a_registered_method_is_configured_trained_and_evaluated(toy, tmp_path):
+    cfg = config.preset("toy", "tiny", total_steps=2 * 4 * 64)
+    # the record's facts reach the config: its entropy coefficient, encoder and memory
+    assert cfg.ppo.ent_coef == 0.02 and cfg.network.encoder == "meta" and cfg.memory_mode == "lifetime"
+    assert cfg.variant == "" and cfg.env_steps_per_batch == cfg.steps_per_batch == 4 * 64
+    metrics = driver.train(cfg, tmp_path / "run", progress=False, log=lambda *_: None)
+    assert list(metrics.batch) == [1, 2] and np.isfinite(metrics.loss).all()
+    # resumes (nothing to do) from its own config.json: from_dict rebuilt every nested config
+    again = driver.train(cfg, tmp_path / "run", progress=False, log=lambda *_: None)
+    assert again.equals(metrics)
+
+    who = evaluate.from_checkpoint(tmp_path / "run")
+    assert who.ident["method"] == "toy" and who.ident["train_steps"] == 2 * 4 * 64
+    df = evaluate.evaluate("exploration", who, runs=4, episodes=3, progress=False, log=lambda *_: None)
+    assert len(df) == 4 * 3 and set(df.method) == {"toy"}
+    results.validate(df)  # a valid results frame: the schema reads the registry, not a frozen copy of it
+    path = evaluate.save(df, tmp_path / "results", who, "exploration", wall_seconds=1.0)
+    assert path.name.startswith("toy_") and results.load(tmp_path / "results", method="toy").shape[0] == 12
+
+
+def test_a_registered_method_is_planned_and_listed(toy):
+    with pytest.raises(ValueError, match="start from pre-training runs the plan does not have"):
+        dataclasses.replace(plans.PLANS["tiny"], pretraining=(plans.Pretraining("toy"),))  # Fig. 4/5's sources
+    toy_only = dict(pretraining=(plans.Pretraining("toy"),), finetune=False, meta_from=())
+    plan = dataclasses.replace(plans.PLANS["tiny"], **toy_only)
+    tasks = plans.tasks_for(plan)
+    names = [t.name for t in tasks]
+    assert "pretrain-toy-f_counts-seed0" in names and "evaluate-toy-f_counts-seed0" in names
+    pre = tasks[names.index("pretrain-toy-f_counts-seed0")]
+    assert pre.params["method"] == "toy" and pre.params["overrides"] == {}
+    listing = "\n".join(pipeline.listing(plan, tasks))  # an unmeasured method is estimated at RL2's rate
+    assert "pretrain-toy-f_counts-seed0" in listing and "total" in listing
+
+
+def test_registering_twice_or_without_a_module_is_refused(toy):
+    with pytest.raises(ValueError, match="already registered"):
+        registry.register(TOY)
+    with pytest.raises(ValueError, match="module"):
+        registry.register(dataclasses.replace(TOY, name="toy2", module=""))
+    registry.unregister("toy")
+    with pytest.raises(ValueError, match="unknown method 'toy'"):
+        config.preset("toy", "tiny")
