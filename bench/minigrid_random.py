@@ -40,7 +40,7 @@ def order_by_cost():
     """Environments by default horizon, cheapest first (a random policy mostly runs episodes out)."""
     from ulee_core import evaluate as E
 
-    return sorted(PAPER_RANDOM, key=lambda n: E._minigrid_env(n, "default").max_steps)
+    return sorted(PAPER_RANDOM, key=lambda n: E.minigrid_env(n, "default").max_steps)
 
 
 def report(out: Path, runs: int, episodes: int, doc: str | None):
@@ -58,7 +58,7 @@ def report(out: Path, runs: int, episodes: int, doc: str | None):
     done = 0
     for name in PAPER_RANDOM:
         path = out / f"{name}.parquet"
-        horizon = E._minigrid_env(name, "default").max_steps
+        horizon = E.minigrid_env(name, "default").max_steps
         if not path.exists():
             lines.append(f"| {name} | {horizon} | (not run yet) | {PAPER_RANDOM[name]:.2f} | |")
             continue

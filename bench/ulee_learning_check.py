@@ -10,7 +10,7 @@ to results/learning_check/ulee_cpu_<benchmark>_seed<seed>.parquet with a plot ne
 - the Pre-trained Policy's intrinsic success rate on non-trivial goals (f(s_g) != f(s0)), early vs late;
 - the probe: the frozen Pre-trained Policy of every kept checkpoint (every --keep-every batches, and the
   initial parameters as batch 0), evaluated on one fixed set of --probe-tasks non-trivial goals
-  (`ulee.probe_tasks`: random-action goal search on fixed mu_unsup environments) for --probe-episodes
+  (`probes.probe_tasks`: random-action goal search on fixed mu_unsup environments) for --probe-episodes
   episodes each, next to the random policy. The batches' own goals move with the curriculum; these do not.
   Written to results/learning_check/ulee_cpu_<benchmark>_seed<seed>_probe.parquet (and a plot panel).
 
@@ -29,9 +29,10 @@ sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+import probes  # noqa: E402
 
 from ulee_core import config as C  # noqa: E402
-from ulee_core import driver, evaluate, io, runs
+from ulee_core import driver, io, runs
 from ulee_core.methods import ulee  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -153,7 +154,7 @@ def probe(args, cfgs, batches):
     policy) on the fixed probe tasks, per episode of a fresh lifetime. Cached per checkpoint in the run dir."""
     cfg = cfgs["bounded"]  # the probe tasks depend on the benchmark, mapping and horizon only: shared
     train_bench, eval_bench = runs.load_splits(cfg)
-    tasks = jax.jit(lambda k: ulee.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
+    tasks = jax.jit(lambda k: probes.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
         jax.random.key(args.seed + PROBE_KEY_OFFSET)
     )
     valid = np.asarray(tasks.valid)
@@ -173,7 +174,7 @@ def probe(args, cfgs, batches):
         ]
 
     out = rows(
-        evaluate.self_goal_success(None, None, cfg, tasks.envs, tasks.goals, key, args.probe_episodes),
+        probes.self_goal_success(None, None, cfg, tasks.envs, tasks.goals, key, args.probe_episodes),
         policy="random",
         sampling="",
         batch=0,
@@ -199,7 +200,7 @@ def probe(args, cfgs, batches):
                 variables = ulee.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
             else:
                 variables = runs.load_state(rd, step=b).state.policy.variables
-            success = evaluate.self_goal_success(
+            success = probes.self_goal_success(
                 ulee.pretrained_learner(cfg_s).policy,
                 variables,
                 cfg_s,

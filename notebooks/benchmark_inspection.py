@@ -1,24 +1,39 @@
 # %% [markdown]
 # # Benchmark inspection
-# Sample environments of a paper benchmark (generated locally and deterministically from a seed), rendered at
-# their initial state s0, with their goal and rules listed.
+# Sample environments of the paper benchmarks (generated locally and deterministically from a seed), rendered at
+# their initial state s0 (paper Fig. 1), then one benchmark in detail: its split, goals and rules.
 
 # %% tags=["parameters"]
-benchmark = "4rooms-small"  # one of ulee_core.benchmarks.BENCHMARKS
+benchmark = "4rooms-small"  # the benchmark shown in detail: one of ulee_core.benchmarks.BENCHMARKS
+figure_benchmarks = []  # Fig. 1's rows ([]: `benchmark` only); the plans draw all three paper benchmarks
+figure_path = ""  # where Fig. 1 is written as PNG ("": shown only)
 num_rulesets = 4000  # 1_000_000 for the paper's files (generated once, cached)
 split_seed = 100  # the 90/10 mu_train / mu_eval split
-num_show = 4  # environments to render
+num_show = 4  # environments to render per benchmark
 seed = 0  # which environments are shown
 
 # %%
 import jax
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from xminigrid.rendering.rgb_render import render as rgb_render
 
-from ulee_core import benchmarks, envs
+from ulee_core import benchmarks, envs, inspection, inspection_views
 
+# %% [markdown]
+# ## Fig. 1: environments of the benchmarks at s0
+
+# %%
+shown = figure_benchmarks or [benchmark]
+samples = [inspection.sample_environments(b, num_show, seed, num_rulesets, split_seed) for b in shown]
+fig = inspection_views.environments_figure(samples)
+if figure_path:
+    print("wrote", inspection_views.save_figure(fig, figure_path))
+fig
+
+# %% [markdown]
+# ## One benchmark in detail
+
+# %%
 spec = benchmarks.benchmark_spec(benchmark)
 bench = envs.load_benchmark(spec.benchmark, num=num_rulesets)
 mu_train, mu_eval = envs.split(bench, split_seed)
@@ -28,16 +43,7 @@ print(
 )
 
 # %%
-env = envs.LifetimeEnv.xland(benchmark)
-rulesets = envs.sample_rulesets(mu_eval, jax.random.key(seed), num_show)
-states = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.key(seed + 1), num_show))
-fig, axes = plt.subplots(1, num_show, figsize=(3 * num_show, 3), squeeze=False)
-for i, ax in enumerate(axes[0]):
-    s = jax.tree.map(lambda x: x[i], states.timestep.state)
-    ax.imshow(rgb_render(np.asarray(s.grid), s.agent, 5))
-    ax.set_title(f"mu_eval env {i}")
-    ax.axis("off")
-plt.show()
+rulesets = envs.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # the environments of Fig. 1's row
 
 # %% [markdown]
 # Goals and rules are xminigrid encodings: the first entry is the goal/rule type id, the rest its arguments

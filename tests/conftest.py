@@ -163,12 +163,10 @@ def _release_compiled_functions():
 
     import jax
 
-    from ulee_core import driver, episodes, evaluate
+    from ulee_core import driver, evaluate
 
-    episodes._advance_fn.cache_clear()
-    episodes._reset_fn.cache_clear()
-    evaluate._mu_eval.cache_clear()
-    driver._CHUNK_FNS.clear()
+    evaluate.clear_caches()  # mu_eval sets and the episode runner's programs
+    driver.clear_compiled()
     gc.collect()
     # The big programs (training chunks, episode runners: ~4,000 memory maps for a tiny ULEE chunk) went with
     # the caches above. JAX's own caches (thousands of small eager operations, ~3 maps each, which every

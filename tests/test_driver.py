@@ -17,28 +17,18 @@ from ulee_core import runs as run_dirs
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _train(out, extra_env=None):
-    env = {**os.environ, **(extra_env or {})}
+# the CLI's run, in a process of its own that SIGKILLs itself after its first chunk is on disk
+KILLED_RUN = """
+import os, signal, sys
+from ulee_core import config, driver
+cfg = config.preset("rl2", "tiny", seed=3)
+driver.train(cfg, sys.argv[1], progress=False, after_chunk=lambda done: os.kill(os.getpid(), signal.SIGKILL))
+"""
+
+
+def _killed_run(out):
     return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ulee_core.train",
-            "--method",
-            "rl2",
-            "--preset",
-            "tiny",
-            "--seed",
-            "3",
-            "--out",
-            str(out),
-            "--no-progress",
-        ],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
+        [sys.executable, "-c", KILLED_RUN, str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600
     )
 
 
@@ -49,7 +39,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     # a real process, killed by SIGKILL after its first chunk; the resume, here, has only what it left on disk
     cfg = C.preset("rl2", "tiny", seed=3)
     driver.train(cfg, a, progress=False, log=lambda *_: None)
-    r = _train(b, {"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
+    r = _killed_run(b)
     assert r.returncode == -signal.SIGKILL
     assert not (b / "done.json").exists() and len(pd.read_parquet(b / "metrics.parquet")) == 1
     resumed = []
@@ -109,7 +99,7 @@ def test_different_config_in_same_dir_is_refused(tmp_path):
 
 def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
     cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
-    real = driver._chunk_fn
+    real = driver.compiled_chunk
 
     def poisoned(cfg_, layout=None):
         fn = real(cfg_, layout)  # the compiled chunk itself (the same program as the other rl2 tiny runs)
@@ -122,7 +112,7 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
 
         return chunk
 
-    monkeypatch.setattr(driver, "_chunk_fn", poisoned)
+    monkeypatch.setattr(driver, "compiled_chunk", poisoned)
     with pytest.raises(driver.NonFiniteLossError, match=r"the last checkpoint \(batch 1, checked"):
         driver.train(cfg, tmp_path, progress=False)
     assert (tmp_path / "checkpoints" / "1").exists() and not (tmp_path / "checkpoints" / "2").exists()
@@ -144,7 +134,7 @@ def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
     resumed = driver.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None)
     cols = list(driver.learning_metrics(metrics).columns)
     pd.testing.assert_frame_equal(resumed[cols], metrics[cols])
-    assert driver._chunk_fn(cfg)._cache_size() == 1
+    assert driver.compiled_chunk(cfg)._cache_size() == 1
     # the fixed tasks come from mu_eval of the run's split, identically for the same seed
     train_b, eval_b = run_dirs.load_splits(cfg)
     s1 = driver.initial_state(cfg, train_b, eval_b)

@@ -24,14 +24,10 @@ def test_reached_curve_hand_made():
     np.testing.assert_allclose(RS.reached_curve(success), [0.25, 0.25, 0.5, 0.75])
 
 
-def test_last_k_and_percentiles_against_numpy():
+def test_last_k_against_numpy():
     returns = np.arange(24, dtype=float).reshape(4, 6) / 10  # rows 0.0..0.5, 0.6..1.1, ...
     np.testing.assert_allclose(RS.last_k_mean(returns, 2), [0.45, 1.05, 1.65, 2.25])
     np.testing.assert_allclose(RS.last_k_mean(returns, 6), returns.mean(1))
-    vals = np.array([0.1, 0.4, 0.2, 0.9, 0.5])
-    p = RS.percentiles(vals, (20, 40, 50))
-    # numpy linear interpolation on the sorted 0.1 0.2 0.4 0.5 0.9: positions 0.8, 1.6, 2.0
-    assert p[20] == pytest.approx(0.18) and p[40] == pytest.approx(0.32) and p[50] == pytest.approx(0.4)
     with pytest.raises(ValueError, match="k=7"):
         RS.last_k_mean(returns, 7)
 
@@ -135,7 +131,7 @@ def empty8x8_random_walk_expectation(max_steps=256):
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
     ep = EP.run_lifetimes(
-        None, None, E._minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
+        None, None, E.minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
     )
     n = ep.returns.size  # 2,048 episodes: the 4-standard-error bounds below are ~0.01 wide
     assert ep.returns.shape == (512, 4)
@@ -263,8 +259,13 @@ def test_episode_runner_compiles_once_per_configuration(small_benchmark):
         reset_keys=jax.random.split(jax.random.key(1), 3),
     )
     goals = jnp.zeros((3, 156), jnp.int32)
-    E.self_goal_success(None, None, cfg, batch, goals, jax.random.key(2), episodes=2)
-    size = EP._advance_fn.cache_info().currsize
+
+    def evaluate_once(cfg, key):  # a frozen random policy under given goals, from each environment's s0
+        env = learner.env_of(cfg, "self_goal")
+        return EP.run_lifetimes(None, None, env, batch.rulesets, key, 3, 2, reset_keys=batch.reset_keys, goals=goals)
+
+    evaluate_once(cfg, jax.random.key(2))
+    size = EP.compiled_programs()
     for k in range(3):
-        E.self_goal_success(None, None, C.preset("ulee", "tiny"), batch, goals, jax.random.key(3 + k), episodes=2)
-    assert EP._advance_fn.cache_info().currsize == size
+        evaluate_once(C.preset("ulee", "tiny"), jax.random.key(3 + k))
+    assert EP.compiled_programs() == size

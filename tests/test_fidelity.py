@@ -50,7 +50,7 @@ def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
     who = _diayn_evaluated()
     env, rulesets, _ = E.protocol_environments("adaptation", who, 8)
     # 3 skills x 2 episodes, then 4 episodes with the best skill
-    ep = E._run(who, env, rulesets, jax.random.key(3), 8, 10, 2048, False, "test", record_starts=True)
+    ep = E.run_episodes(who, env, rulesets, jax.random.key(3), 8, 10, record_starts=True)
     s0 = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.split(jax.random.key(3))[0], 9)[:8])
     grid0 = np.asarray(s0.timestep.state.grid)
     pos0, dir0 = np.asarray(s0.timestep.state.agent.position), np.asarray(s0.timestep.state.agent.direction)
@@ -64,9 +64,9 @@ def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
 def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
     # with a fresh s0 per episode, episodes 7-10 of the two-phase run are those of one 10-episode lifetime
     who = _diayn_evaluated()
-    env = E._minigrid_env("EmptyRandom-8x8", "authors")
+    env = E.minigrid_env("EmptyRandom-8x8", "authors")
     key = jax.random.key(5)
-    ep = E._run(who, env, None, key, 6, 10, 2048, False, "test", record_starts=True)
+    ep = E.run_episodes(who, env, None, key, 6, 10, record_starts=True)
     one = EP.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
     np.testing.assert_array_equal(ep.starts.pos, one.starts.pos)
     np.testing.assert_array_equal(ep.starts.direction, one.starts.direction)
@@ -77,9 +77,9 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
 
 def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
     kw = dict(num_envs=16, episodes=4, record_starts=True)
-    default = EP.run_lifetimes(None, None, E._minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
+    default = EP.run_lifetimes(None, None, E.minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
     fixed = EP.run_lifetimes(
-        None, None, E._minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
+        None, None, E.minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
     )
     same = lambda ep: np.all(ep.starts.pos[:, 1:] == ep.starts.pos[:, :1], axis=-1)  # (16, 3)
     assert same(fixed).all()

@@ -152,7 +152,7 @@ def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretr
     restarted, the run resumes from batch 1 and ends with the uninterrupted 2-process run's metrics and
     parameters (and the 1-device run's)."""
     out = tmp_path / "lost"
-    first = _two_processes(out, ["rl2"], p1={"ULEE_TEST_SIGKILL_AFTER_CHUNKS": "1"})
+    first = _two_processes(out, ["rl2"], p1={"MULTIPROCESS_SIGKILL_AFTER_CHUNKS": "1"})
     lost = _finish(first[1:])
     assert first[1].returncode == -signal.SIGKILL, lost[0][-3000:]
     try:

@@ -323,18 +323,28 @@ def test_notebooks_execute_and_write_valid_results(tiny_sweep):
     assert (tiny_sweep / "figures" / "tiny" / "fig2_exploration.png").exists()
 
 
-def test_benchmark_inspection_notebook(tmp_path):
+def test_benchmark_inspection_notebook_renders_fig1_as_the_plans_ask(tmp_path):
     import papermill as pm
+    from PIL import Image
 
+    task = plans.environments_task(plans.PLANS["cpu"])
+    assert task.params["figure_benchmarks"] == ["4rooms-trivial", "4rooms-small", "6rooms-small"]
+    assert task.params["figure_path"] == "figures/cpu/fig1_environments.png" and task.params["split_seed"] == 100
+    assert "fig1-environments" in [t.name for t in plans.tasks_for(plans.PLANS["paper"])]
     built = pipeline.build_notebook("benchmark_inspection", tmp_path)
     out = tmp_path / "out.ipynb"
+    # the plan's task at a smaller size: two benchmarks, two environments each, the 4,000-ruleset files
+    params = dict(task.params, figure_benchmarks=["4rooms-trivial", "6rooms-small"], num_show=2, num_rulesets=4000)
+    params["figure_path"] = "figs/fig1.png"
     pm.execute_notebook(
-        built, out, parameters=dict(num_show=2), kernel_name=pipeline.KERNEL, cwd=str(tmp_path), progress_bar=False
+        built, out, parameters=params, kernel_name=pipeline.KERNEL, cwd=str(tmp_path), progress_bar=False
     )
     import nbformat
 
     nb = nbformat.read(out, as_version=4)
     assert any(o.get("output_type") == "display_data" for c in nb.cells for o in c.get("outputs", []))
+    w, h = Image.open(tmp_path / "figs" / "fig1.png").size
+    assert 0.8 < (w / 2) / (h / 2) < 1.2  # a 2 x 2 grid of (nearly square) environment panels
 
 
 def _fake_worker(calls: list):

@@ -2,6 +2,8 @@
 paper's invariants; then one full batch per ablation at the tiny preset."""
 
 import collections
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +34,7 @@ def test_candidates_35_per_env_and_include_s0(small_benchmark):
     cands = jax.jit(lambda e, k: ulee.search_goals(cfg, None, e, k))(envs, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
     assert cands.grid.shape == (2, 35, 13, 13, 2) and cands.pos.shape == (2, 35, 2)
-    assert curriculum.num_candidates(512, 15) == 35 == len([t for t in range(512) if t % 15 == 0])
+    assert 35 == len([t for t in range(512) if t % 15 == 0])  # t = 0, 15, ..., 510 of 2 x 256 search steps
     np.testing.assert_array_equal(cands.grid[:, 0], xi.grid)
     np.testing.assert_array_equal(cands.pos[:, 0], xi.pos)
     # candidate 2 is the state after 30 random actions: replay them by hand
@@ -332,11 +334,13 @@ def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
 
 
 def test_probe_tasks_pick_nontrivial_candidates_and_goals_reach_the_env(small_benchmark):
-    from ulee_core import evaluate as E
+    """The learning check's probe (bench/probes.py), built from the library's public goal search."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import probes
 
     cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
     key, n = jax.random.key(5), 6
-    tasks = ulee.probe_tasks(cfg, small_benchmark, key, n)
+    tasks = probes.probe_tasks(cfg, small_benchmark, key, n)
     envs, goals, valid = tasks.envs, tasks.goals, tasks.valid
     assert goals.shape == (n, 156) and valid.shape == (n,)
     # replay the draws by hand: the same environments and random-action candidates
@@ -356,10 +360,10 @@ def test_probe_tasks_pick_nontrivial_candidates_and_goals_reach_the_env(small_be
         else:
             np.testing.assert_array_equal(goals[b], start)
     # the frozen policy's success under given goals: an impossible goal never, f(s0) mostly on step 1
-    never = E.self_goal_success(None, None, cfg, envs, jnp.zeros_like(goals), jax.random.key(1), episodes=3)
+    never = probes.self_goal_success(None, None, cfg, envs, jnp.zeros_like(goals), jax.random.key(1), episodes=3)
     assert never.shape == (n, 3) and not never.any()
     trivial = jax.vmap(f)(xi.grid, xi.pos)
-    assert E.self_goal_success(None, None, cfg, envs, trivial, jax.random.key(1), episodes=3).mean() > 0.4
+    assert probes.self_goal_success(None, None, cfg, envs, trivial, jax.random.key(1), episodes=3).mean() > 0.4
 
 
 def curriculum_goal(cfg):

@@ -32,10 +32,6 @@ def subsample_candidates(grid: jax.Array, pos: jax.Array, every: int) -> FullSta
     return FullState(grid=jnp.swapaxes(grid[::every], 0, 1), pos=jnp.swapaxes(pos[::every], 0, 1))
 
 
-def num_candidates(steps: int, every: int) -> int:
-    return len(range(0, steps, every))
-
-
 def valid_candidates(cfg: ULEEConfig, d_hat: jax.Array) -> jax.Array:
     """LB <= d <= UB, both inclusive, elementwise (d_hat (B, C) of candidates, or d_tilde (B,) of goals)."""
     return (d_hat >= cfg.lower_bound) & (d_hat <= cfg.upper_bound)

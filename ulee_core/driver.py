@@ -21,7 +21,6 @@ import json
 import os
 import resource
 import shutil
-import signal
 import sys
 import time
 from pathlib import Path
@@ -44,7 +43,12 @@ class NonFiniteLossError(FloatingPointError):
 _CHUNK_FNS: dict = {}
 
 
-def _chunk_fn(cfg: TrainConfig, layout: Layout | None = None):
+def clear_compiled() -> None:
+    """Drop the compiled chunks (a long process that trains many configs frees their memory maps)."""
+    _CHUNK_FNS.clear()
+
+
+def compiled_chunk(cfg: TrainConfig, layout: Layout | None = None):
     """The jitted chunk of a config (and device layout), shared by every run of it in this process (one
     compile). On several devices the state keeps its checkpointed shardings in and out."""
     key = (cfg, None if layout is None else layout.mesh)
@@ -152,11 +156,14 @@ def train(
     log=print,
     keep_every: int = 0,
     devices: int | None = None,
+    after_chunk=None,
 ) -> pd.DataFrame:
     """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics.
     keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points).
     devices: how many devices (of every process, after jax.distributed.initialize) split the environment axis;
-    None: all. A checkpoint written on N devices resumes on any M that divides the batch."""
+    None: all. A checkpoint written on N devices resumes on any M that divides the batch.
+    after_chunk(batches_done): called after each chunk's metrics and checkpoint are on disk (an observer: the
+    fault tests kill the process there)."""
     n_dev = jax.device_count() if devices is None else int(devices)
     mesh = sharding.env_mesh(n_dev)
     check_divisible(cfg, n_dev)
@@ -219,7 +226,7 @@ def train(
         if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
             save_checkpoint(mngr, out, 0, state, primary)
 
-    chunk_fn = _chunk_fn(cfg, layout)
+    chunk_fn = compiled_chunk(cfg, layout)
     done = int(sharding.fetch(state.batch))
     total = cfg.num_batches
     bar = _bar(total, done, progress)
@@ -232,8 +239,6 @@ def train(
         processes=jax.process_count(),
     )
     wall0, steps0 = time.perf_counter(), done
-    kill_after = int(os.environ.get("ULEE_TEST_SIGKILL_AFTER_CHUNKS", "0"))  # test hook: simulate a crash
-    chunks_run = 0
     while done < total:
         t0 = time.perf_counter()
         new_state, m = chunk_fn(state, train_bench)
@@ -261,14 +266,13 @@ def train(
         if primary:
             io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
         save_checkpoint(mngr, out, done, state, primary)
-        chunks_run += 1
+        if after_chunk is not None:
+            after_chunk(done)
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
             bar.set_postfix(
                 sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episode_return']:.3f}"
             )
-        if kill_after and chunks_run >= kill_after:
-            os.kill(os.getpid(), signal.SIGKILL)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - wall0

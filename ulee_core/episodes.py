@@ -96,6 +96,17 @@ def fold_episodes(
     return jax.lax.scan(step, log, (reward, done, states))[0]
 
 
+def compiled_programs() -> int:
+    """How many evaluation step programs this process holds (one per policy, environment and sizes)."""
+    return _advance_fn.cache_info().currsize
+
+
+def clear_compiled() -> None:
+    """Drop the compiled evaluation programs (their memory maps go with them)."""
+    _advance_fn.cache_clear()
+    _reset_fn.cache_clear()
+
+
 @functools.cache
 def _advance_fn(
     policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps: int, with_skills: bool, record_starts: bool = False

@@ -44,7 +44,14 @@ from ulee_core import benchmarks, cli, config, io, registry, results, rollout, s
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core import runs as run_dirs
-from ulee_core.episodes import EpisodeLog, best_skill, concat_episodes, exploration_skills, run_lifetimes
+from ulee_core.episodes import (
+    EpisodeLog,
+    best_skill,
+    clear_compiled,
+    concat_episodes,
+    exploration_skills,
+    run_lifetimes,
+)
 from ulee_core.protocols import PROTOCOLS, protocol_spec
 
 EVAL_SEED_OFFSET = 10_000  # evaluation keys: key(EVAL_SEED_OFFSET + seed), folded with the protocol
@@ -59,34 +66,6 @@ def eval_key(seed: int, protocol: str, train_steps: int = 0) -> jax.Array:
         # fold_in takes 32 bits: fold the step count in two halves (paper budgets exceed 2^32)
         key = jax.random.fold_in(jax.random.fold_in(key, int(train_steps) >> 32), int(train_steps) & 0xFFFFFFFF)
     return key
-
-
-def self_goal_success(
-    policy: rollout.Policy | None,
-    variables,
-    cfg,
-    envs: envs_lib.EnvBatch,
-    goals: jax.Array,
-    key: jax.Array,
-    episodes: int = 5,
-) -> np.ndarray:
-    """Intrinsic success of a frozen policy (no updates) under given goals: fresh lifetimes of `episodes`
-    self_goal episodes from each environment's own s0 (ULEE's probe tasks, `methods.ulee.probe_tasks`).
-    cfg: the run's TrainConfig (episode length, goal mapping); envs: (B,); goals: (B, goal_dim).
-    Returns success (B, episodes) bool."""
-    n = int(goals.shape[0])
-    ep = run_lifetimes(
-        policy,
-        variables,
-        learner_lib.env_of(cfg, "self_goal"),
-        envs.rulesets,
-        key,
-        n,
-        episodes,
-        reset_keys=envs.reset_keys,
-        goals=goals,
-    )
-    return ep.success
 
 
 # ---- protocols ---------------------------------------------------------------------------------------------------
@@ -277,8 +256,11 @@ def evaluate(
     if spec.source == "minigrid":
         names = list(minigrid_envs or benchmarks.MINIGRID_ENVS)
         for i, name in enumerate(names):
-            env = _minigrid_env(name, minigrid_horizon, minigrid_s0)
-            ep = _run(who, env, None, jax.random.fold_in(key, i), runs, episodes, env_chunk, progress, name, mesh=mesh)
+            env = minigrid_env(name, minigrid_horizon, minigrid_s0)
+            k = jax.random.fold_in(key, i)
+            ep = run_episodes(
+                who, env, None, k, runs, episodes, env_chunk=env_chunk, progress=progress, desc=name, mesh=mesh
+            )
             frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=name))
             k = min(spec.last_k, episodes)
             log(
@@ -288,7 +270,19 @@ def evaluate(
     else:
         bench = benchmark or who.ident["benchmark"]
         env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
-        ep = _run(who, env, rulesets, key, runs, episodes, env_chunk, progress, protocol, reset_keys, mesh=mesh)
+        ep = run_episodes(
+            who,
+            env,
+            rulesets,
+            key,
+            runs,
+            episodes,
+            env_chunk=env_chunk,
+            progress=progress,
+            desc=protocol,
+            reset_keys=reset_keys,
+            mesh=mesh,
+        )
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
         log(
             f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
@@ -301,20 +295,24 @@ def evaluate(
     return df
 
 
-def _run(
+def run_episodes(
     who: Evaluated,
     env,
     rulesets,
     key,
-    runs,
-    episodes,
-    env_chunk,
-    progress,
-    desc,
+    runs: int,
+    episodes: int,
+    *,
+    env_chunk: int = 2048,
+    progress: bool = False,
+    desc: str = "",
     reset_keys=None,
     record_starts: bool = False,
     mesh=None,
 ) -> EpisodeLog:
+    """`episodes` episodes of `who` in each of `runs` environments (rulesets (runs, ...), or None on MiniGrid):
+    one lifetime each, with the skills a DIAYN policy is evaluated with (a fine-tuned one keeps each task's;
+    a pre-trained one runs its two phases, `diayn_phases`). reset_keys: (runs,), drawn from key if None."""
     k_roll, k_skill = jax.random.split(key)
     if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so both DIAYN phases share them
         reset_keys = jax.random.split(k_roll, runs + 1)[:runs]
@@ -327,20 +325,17 @@ def _run(
                 f"the checkpoint fine-tuned {len(who.fixed_skills)} tasks; evaluate it with --runs "
                 f"{len(who.fixed_skills)}"
             )
-        return run_lifetimes(
-            who.policy,
-            who.variables,
-            env,
-            rulesets,
-            k_roll,
-            runs,
-            episodes,
-            skills=np.repeat(who.fixed_skills[:, None], episodes, 1),
-            **kw,
-        )
+        skills = np.repeat(who.fixed_skills[:, None], episodes, 1)
+        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, skills=skills, **kw)
     if not who.num_skills:
         return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, **kw)
-    # DIAYN: 2 episodes per skill in a random order, then (if more episodes are asked) the best skill
+    return diayn_phases(who, env, rulesets, k_roll, k_skill, runs, episodes, **kw)
+
+
+def diayn_phases(who: Evaluated, env, rulesets, k_roll, k_skill, runs: int, episodes: int, **kw) -> EpisodeLog:
+    """A pre-trained DIAYN policy's evaluation: 2 episodes per skill in a random order, then (if more episodes
+    are asked) the best of those skills per environment for the rest of the same lifetime. kw: run_lifetimes'
+    (reset_keys required: both phases share them)."""
     S = who.num_skills
     explore = min(episodes, 2 * S)
     sched = exploration_skills(k_skill, runs, S)[:, :explore]
@@ -396,7 +391,13 @@ def pretraining_curve(
     return written
 
 
-def _minigrid_env(name: str, horizon: str, s0: str = "per_episode") -> envs_lib.LifetimeEnv:
+def clear_caches() -> None:
+    """Drop the cached mu_eval sets and the compiled evaluation programs."""
+    _mu_eval.cache_clear()
+    clear_compiled()
+
+
+def minigrid_env(name: str, horizon: str, s0: str = "per_episode") -> envs_lib.LifetimeEnv:
     return envs_lib.LifetimeEnv.minigrid(name, horizon, s0)
 
 

@@ -264,12 +264,6 @@ def _provenance(df: pd.DataFrame) -> str:
     )
 
 
-def _missing(ax, what: str):
-    ax.text(0.5, 0.5, f"no results for {what}\nrun: {MAKE_HINT}", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xticks([])
-    ax.set_yticks([])
-
-
 def _save(fig, path: Path):
     io.atomic(path, lambda tmp: fig.savefig(tmp, format="png", metadata={"Software": None}))
     plt.close(fig)

@@ -211,6 +211,46 @@ def describe_goal(goal: np.ndarray) -> str:
     return text.format(*tiles)
 
 
+# ---- the benchmarks themselves (paper Fig. 1) ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkSample:
+    """mu_eval environments of one paper benchmark at their initial state s0."""
+
+    benchmark: str  # benchmarks.BENCHMARKS key
+    name: str  # the paper's name, e.g. "4Rooms-Small"
+    grid: np.ndarray  # (N, H, W, 2) uint8 (tile, colour)
+    pos: np.ndarray  # (N, 2) the agent's (row, col)
+    direction: np.ndarray  # (N,) the agent's direction
+    goal: np.ndarray  # (N, G) xminigrid goal encodings
+    num_rules: np.ndarray  # (N,) rules besides the goal
+
+
+def sample_environments(
+    benchmark: str, num: int = 4, seed: int = 0, num_rulesets: int = 1_000_000, split_seed: int = 100
+) -> BenchmarkSample:
+    """`num` environments of a benchmark's mu_eval (the split of `split_seed`, as the runs of seed
+    split_seed - 100 see it), drawn with key(seed) and reset with key(seed + 1)."""
+    if num < 1:
+        raise ValueError(f"num={num}; allowed values: >= 1")
+    spec = benchmarks.benchmark_spec(benchmark)
+    _, mu_eval = envs_lib.split(envs_lib.load_benchmark(spec.benchmark, num=num_rulesets, verbose=False), split_seed)
+    env = envs_lib.LifetimeEnv.xland(benchmark)
+    rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.key(seed), num)
+    states = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.key(seed + 1), num)).timestep.state
+    rules = np.asarray(rulesets.rules)
+    return BenchmarkSample(
+        benchmark=benchmark,
+        name=spec.name,
+        grid=np.asarray(states.grid),
+        pos=np.asarray(states.agent.position),
+        direction=np.asarray(states.agent.direction),
+        goal=np.asarray(rulesets.goal),
+        num_rules=np.any(rules != 0, axis=-1).sum(axis=-1),
+    )
+
+
 # ---- ULEE's curriculum --------------------------------------------------------------------------------------------
 
 

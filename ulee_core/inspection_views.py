@@ -18,7 +18,7 @@ from xminigrid.rendering.rgb_render import render
 
 from ulee_core import envs as envs_lib
 from ulee_core import io
-from ulee_core.inspection import Calibration, CurriculumSample, LifetimeRecord, describe_goal
+from ulee_core.inspection import BenchmarkSample, Calibration, CurriculumSample, LifetimeRecord, describe_goal
 
 ACTIONS = ("forward", "right", "left", "pick up", "put down", "toggle")  # xminigrid's action ids
 _REACHED = (40, 170, 60)  # frame border on a step that reaches the goal
@@ -31,6 +31,31 @@ def grid_image(grid: np.ndarray, pos=None, direction: int = 0, tile_size: int = 
     # xminigrid's renderer lightens a view_size square in front of the agent; 1 marks the agent's cell only
     size = envs_lib.VIEW_SIZE if view and agent is not None else 1
     return render(np.asarray(grid), agent, size, tile_size)
+
+
+def environments_figure(samples: list[BenchmarkSample], tile_size: int = 16) -> plt.Figure:
+    """Paper Fig. 1: one row per benchmark, its sampled environments at s0 (the agent, its field of view
+    lightened), each titled with its goal and its number of rules."""
+    cols = max(len(s.grid) for s in samples)
+    fig, axes = plt.subplots(len(samples), cols, figsize=(2.6 * cols, 2.9 * len(samples)), squeeze=False)
+    for row, s in zip(axes, samples):
+        for i, ax in enumerate(row):
+            ax.axis("off")
+            if i >= len(s.grid):
+                continue
+            ax.imshow(grid_image(s.grid[i], s.pos[i], s.direction[i], tile_size))
+            rules = int(s.num_rules[i])
+            ax.set_title(f"{describe_goal(s.goal[i])}\n{rules} rule{'s' * (rules != 1)}", fontsize=7)
+        row[0].text(-0.08, 0.5, s.name, transform=row[0].transAxes, rotation=90, ha="right", va="center")
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: plt.Figure, path) -> Path:
+    """Write a figure as PNG atomically (no half-written file is left behind)."""
+    path = Path(path)
+    io.atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110, metadata={"Software": None}))
+    return path
 
 
 def frame_images(record: LifetimeRecord, tile_size: int = 16) -> list[np.ndarray]:

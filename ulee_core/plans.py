@@ -117,6 +117,7 @@ class Plan:
     finetune_from: int = 0  # pre-training batch Figs. 4 and 5 start from (0: the plan's budget, pretrain_batches)
     finetune_eval: tuple[int, ...] = ()  # fine-tuning batches evaluated (() = every kept checkpoint)
     devices: int = 0  # devices the notebooks split environments over unless --devices says (0: all they see)
+    environments_figure: bool = True  # Fig. 1: the paper benchmarks' environments at s0 (no training behind it)
 
     @property
     def finetune_batches(self) -> int:
@@ -211,6 +212,7 @@ PLANS = {
         (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn"), Pretraining("diayn", "f_grid")),
         "4rooms-small",
         ("Empty-8x8", "DoorKey-5x5"),
+        environments_figure=False,  # Fig. 1's notebook has its own test (tests/test_pipeline.py)
     ),
     # step 11's CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE, its uniform-sampling
     # ablation, DIAYN and the random policy at the sizes an 8 CPU-hour budget on 2 cores allows
@@ -321,6 +323,21 @@ def _stage_task(pretrain_task: str, batches: int, plan_batches: int) -> str:
         return pretrain_task
     stem, _, seed = pretrain_task.rpartition("-")
     return f"{stem}-b{batches}-{seed}"
+
+
+def environments_task(plan: Plan) -> Task:
+    """Fig. 1 from the benchmark-inspection notebook: four mu_eval environments of each paper benchmark at s0,
+    from the split of the plan's first seed and the preset's benchmark size."""
+    params = dict(
+        benchmark=plan.benchmarks[0],
+        figure_benchmarks=list(PAPER_BENCHMARKS),
+        figure_path=f"figures/{plan.preset}/fig1_environments.png",
+        num_rulesets=preset_facts(plan.preset).num_rulesets,
+        split_seed=config.resolve_split_seed(plan.seeds[0]),
+        num_show=4,
+        seed=0,
+    )
+    return Task("fig1-environments", "benchmark_inspection", params)
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
@@ -454,6 +471,8 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
                 tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))
     tasks = _readers_follow_their_run(tasks)
+    if plan.environments_figure:
+        tasks.append(environments_task(plan))
     tasks.append(
         Task(
             "figures",

@@ -298,11 +298,6 @@ def last_k_mean(returns: np.ndarray, k: int) -> np.ndarray:
     return returns[:, -k:].mean(axis=1)
 
 
-def percentiles(values: np.ndarray, qs=(20, 40, 50)) -> dict[int, float]:
-    """Percentiles across environments (numpy's linear interpolation)."""
-    return {int(q): float(np.percentile(values, q)) for q in qs}
-
-
 def per_env_last_k(df: pd.DataFrame, k: int, keys) -> pd.DataFrame:
     """Mean return over each lifetime's last k episodes: one row per (keys..., env_index)."""
     E = df.groupby(list(keys) + ["env_index"]).episode.transform("max")

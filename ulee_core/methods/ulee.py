@@ -290,36 +290,7 @@ def learning_progress(cfg: TrainConfig, state: ULEEState, xi: FullState, candida
 # ---- the learning check's fixed probe ----------------------------------------------------------------------------
 
 
-class ProbeTasks(struct.PyTreeNode):
-    """Fixed environments with one self-imposed goal each (the learning check's probe)."""
-
-    envs: EnvBatch  # (B,)
-    goals: jax.Array  # (B, goal_dim) f(s_g)
-    valid: jax.Array  # (B,) bool: a non-trivial candidate existed (else the goal is f(s0))
-
-
-def probe_tasks(cfg: TrainConfig, train_bench, key, num_envs: int) -> ProbeTasks:
-    """A fixed set of self-imposed goals on which to follow the Pre-trained Policy's intrinsic success across
-    checkpoints (the batches' own goals move with the curriculum). num_envs environments from mu_unsup; for
-    each, one goal f(s_g) != f(s0) drawn uniformly among the candidates of a random-action goal search (a
-    trained Goal-search Policy would itself change from checkpoint to checkpoint).
-    Returns ProbeTasks with num_envs rows."""
-    k_env, k_search, k_pick = jax.random.split(key, 3)
-    envs = sample_environments(cfg, train_bench, k_env, num_envs)
-    xi = initial_states(cfg, envs)
-    candidates = search_goals(cfg, None, envs, k_search)
-    f = goal_mappings.get(cfg.goal_mapping)
-    cand_goals = jax.vmap(jax.vmap(f))(candidates.grid, candidates.pos)  # (B, C, goal_dim)
-    start = jax.vmap(f)(xi.grid, xi.pos)  # (B, goal_dim)
-    nontrivial = curriculum.nontrivial(cand_goals, start[:, None])  # (B, C)
-    valid = nontrivial.any(axis=1)
-    logits = jnp.where(nontrivial | ~valid[:, None], 0.0, -jnp.inf)  # none non-trivial: candidate 0 = s0 below
-    idx = jnp.where(valid, jax.random.categorical(k_pick, logits, axis=1), 0)
-    goals = jnp.take_along_axis(cand_goals, idx[:, None, None], axis=1)[:, 0]
-    return ProbeTasks(envs=envs, goals=goals, valid=valid)
-
-
-# ---- one batch and a chunk of batches ---------------------------------------------------------------------------
+# ---- one batch ---------------------------------------------------------------------------
 
 
 def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
