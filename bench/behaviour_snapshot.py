@@ -8,7 +8,8 @@ pipeline, written from one commit and compared bit for bit with another's.
 `--out` trains rl2, ppo, rnd, diayn, ulee, finetune_meta and finetune_diayn at the tiny preset (the finetune
 methods from the tiny ulee / diayn runs) under OUT/runs and runs `pipeline --preset tiny` with OUT as its working
 directory (OUT/results). `--compare` checks every metrics.parquet and every results parquet: the same files, the
-same columns, bit-identical values (wall-clock columns and metadata excepted). Exit status 1 on a difference.
+same columns, bit-identical values (wall-clock columns and rows and metadata excepted; metrics written under
+the flat names of older commits are compared under their namespaced names). Exit status 1 on a difference.
 """
 
 import argparse
@@ -46,12 +47,21 @@ def compare(a: Path, b: Path) -> int:
     import pandas as pd
 
     from ulee_core.driver import HOST_COLUMNS
+    from ulee_core.training_results import with_namespaced_names
+
+    def read(path: Path):
+        df = pd.read_parquet(path)
+        if path.name == "metrics.parquet":  # a run directory's: flat names of older commits read as namespaced
+            df = with_namespaced_names(df)
+        if "metric" in df.columns:  # training results: the host's wall clock is not behaviour
+            df = df[~df.metric.str.startswith("host/")].reset_index(drop=True)
+        return df
 
     fa, fb = _files(a), _files(b)
     problems = [f"only in {a}: {n}" for n in sorted(set(fa) - set(fb))]
     problems += [f"only in {b}: {n}" for n in sorted(set(fb) - set(fa))]
     for name in sorted(set(fa) & set(fb)):
-        x, y = pd.read_parquet(fa[name]), pd.read_parquet(fb[name])
+        x, y = read(fa[name]), read(fb[name])
         if list(x.columns) != list(y.columns) or len(x) != len(y):
             problems.append(
                 f"{name}: columns or rows differ ({list(x.columns)} x {len(x)} vs {list(y.columns)} x {len(y)})"

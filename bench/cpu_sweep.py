@@ -46,7 +46,7 @@ CONFIGS = (
 
 def _median_seconds(run: Path) -> tuple[float, int]:
     m = pd.read_parquet(run / "metrics.parquet")
-    return float(np.median(m.chunk_seconds)), int(m.batch.max())
+    return float(np.median(m["host/chunk_seconds"])), int(m.batch.max())
 
 
 def train(name: str, sets: dict, batches: int | None, budget_s: float | None, runs: Path, log) -> dict:

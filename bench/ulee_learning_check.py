@@ -100,7 +100,7 @@ def report(args, cfgs):
         path = run_dir(args, s) / "metrics.parquet"
         if not path.exists():
             raise SystemExit(f"no metrics in {path}: run without --report first")
-        frames[s] = pd.read_parquet(path).assign(
+        frames[s] = driver.read_metrics(path).assign(
             ablation=cfg.ulee.ablation, sampling=s, preset=cfg.preset, benchmark=cfg.benchmark, seed=cfg.seed
         )
     common = min(int(f.batch.max()) for f in frames.values())
@@ -239,15 +239,15 @@ def summarize_probe(df):
 def summarize(df):
     cols = [
         "batch",
-        "success_rate",
-        "frac_nontrivial_goals",
-        "nontrivial_success",
-        "difficulty_mean",
-        "frac_goals_in_bounds",
-        "dp_heldout_mse",
-        "dp_batch_constant_mse",
-        "dp_loss",
-        "search_reward",
+        "episodes/success_rate",
+        "curriculum/frac_nontrivial_goals",
+        "curriculum/nontrivial_success",
+        "curriculum/difficulty_mean",
+        "curriculum/frac_goals_in_bounds",
+        "predictor/heldout_mse",
+        "predictor/batch_constant_mse",
+        "predictor/loss",
+        "goal_search/reward",
     ]
     for sampling, g in df.groupby("sampling", sort=False):
         print(f"[{sampling}] per batch:")
@@ -259,19 +259,22 @@ def summarize(df):
             df[sel]
             .groupby("sampling")
             .agg(
-                frac_in_bounds=("frac_goals_in_bounds", "mean"),
-                heldout_mse=("dp_heldout_mse", "mean"),
-                best_constant_mse=("dp_batch_constant_mse", "mean"),
-                nontrivial_success=("nontrivial_success", "mean"),
+                frac_in_bounds=("curriculum/frac_goals_in_bounds", "mean"),
+                heldout_mse=("predictor/heldout_mse", "mean"),
+                best_constant_mse=("predictor/batch_constant_mse", "mean"),
+                nontrivial_success=("curriculum/nontrivial_success", "mean"),
             )
         )
         print(f"mean over {name}:\n" + summ.to_string(float_format=lambda x: f"{x:.4f}"))
     b = df[df.sampling == "bounded"].sort_values("batch")
     k = max(1, min(3, n // 3))
+    ok, mse, const = (
+        b[c] for c in ("curriculum/nontrivial_success", "predictor/heldout_mse", "predictor/batch_constant_mse")
+    )
     print(
-        f"bounded: non-trivial intrinsic success first {k} batches={b.nontrivial_success.iloc[:k].mean():.4f} "
-        f"last {k}={b.nontrivial_success.iloc[-k:].mean():.4f}; held-out MSE last {k}="
-        f"{b.dp_heldout_mse.iloc[-k:].mean():.4f} vs best constant {b.dp_batch_constant_mse.iloc[-k:].mean():.4f}"
+        f"bounded: non-trivial intrinsic success first {k} batches={ok.iloc[:k].mean():.4f} "
+        f"last {k}={ok.iloc[-k:].mean():.4f}; held-out MSE last {k}="
+        f"{mse.iloc[-k:].mean():.4f} vs best constant {const.iloc[-k:].mean():.4f}"
     )
 
 
@@ -283,11 +286,11 @@ def plot(df, path, args, batches, probe_df):
 
     fig, axes = plt.subplots(1, 5, figsize=(21, 3.8))
     for sampling, g in df.groupby("sampling", sort=False):
-        axes[0].plot(g.batch, g.dp_heldout_mse, marker="o", ms=3, label=f"{sampling}: held-out MSE")
-        axes[0].plot(g.batch, g.dp_batch_constant_mse, ls="--", label=f"{sampling}: best constant")
-        axes[1].plot(g.batch, g.frac_goals_in_bounds, marker="o", ms=3, label=sampling)
-        axes[2].plot(g.batch, g.nontrivial_success, marker="o", ms=3, label=sampling)
-        axes[3].plot(g.batch, g.success_rate, marker="o", ms=3, label=sampling)
+        axes[0].plot(g.batch, g["predictor/heldout_mse"], marker="o", ms=3, label=f"{sampling}: held-out MSE")
+        axes[0].plot(g.batch, g["predictor/batch_constant_mse"], ls="--", label=f"{sampling}: best constant")
+        axes[1].plot(g.batch, g["curriculum/frac_goals_in_bounds"], marker="o", ms=3, label=sampling)
+        axes[2].plot(g.batch, g["curriculum/nontrivial_success"], marker="o", ms=3, label=sampling)
+        axes[3].plot(g.batch, g["episodes/success_rate"], marker="o", ms=3, label=sampling)
     axes[0].set_title("Difficulty Predictor on held-out goals")
     axes[1].set_title("sampled goals with d~ in [0.1, 0.9]")
     axes[2].set_title("intrinsic success (last 5 eps), goals f(s_g) != f(s0)")

@@ -141,8 +141,9 @@ def _check_tiny_ulee_run(cfg, out, metrics):
     assert len(metrics) == 2 and np.all(np.isfinite(driver.learning_metrics(metrics).to_numpy()))
     assert list(metrics.train_steps) == [4 * 64, 2 * 4 * 64]
     assert metrics.env_steps.iloc[0] == cfg.env_steps_per_batch
-    assert ((metrics.frac_goals_in_bounds >= 0) & (metrics.frac_goals_in_bounds <= 1)).all()
-    assert ("search_loss" in metrics) == (cfg.ulee.goal_search == "adversarial")
+    in_bounds = metrics["curriculum/frac_goals_in_bounds"]  # the driver writes namespaced names
+    assert ((in_bounds >= 0) & (in_bounds <= 1)).all()
+    assert ("goal_search/loss" in metrics) == (cfg.ulee.goal_search == "adversarial")
     policy = runs.load_state(out).state.policy
     assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
 

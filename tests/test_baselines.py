@@ -175,7 +175,7 @@ def test_baselines_run_at_tiny_with_f_grid(method, tmp_path):
     m = driver.train(
         C.preset(method, "tiny", goal_mapping="f_grid", **TINY), tmp_path / method, progress=False, log=lambda *_: None
     )
-    assert len(m) == 2 and np.isfinite(m.loss).all()
+    assert len(m) == 2 and np.isfinite(m["ppo/loss"]).all()
 
 
 def test_pretraining_curve_is_evaluated_for_every_pretraining_method(runs, tmp_path):

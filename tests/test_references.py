@@ -304,6 +304,20 @@ def test_the_lead_figure_plots_each_checkpoint_over_the_same_seeds_random_policy
         assert p.low.item() <= p.ratio.item() <= p.high.item() and p.seeds.item() == 3
 
 
+def test_the_lead_figure_says_so_when_the_random_policy_reached_no_goal(tmp_path):
+    """0/0 or x/0 has no lead (a tiny run's random policy can miss every goal): the panel says it, the figure
+    still renders instead of failing on a log axis with nothing to draw."""
+    df = _results(seeds=(0,), methods=("random", "ulee"), steps=(512,))
+    rand = df.method == "random"
+    df.loc[rand, "success"], df.loc[rand, "return"] = False, 0.0
+    root = tmp_path / "results"
+    for _, one in df.groupby("method"):  # one results file per run
+        RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
+    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    fig.savefig(tmp_path / "lead.png")  # draws (tight_layout ran inside)
+    assert any("the random policy reached no goal" in t.get_text() for ax in fig.axes for t in ax.texts)
+
+
 def test_the_results_key_of_a_frame_by_hand():
     df = _results(seeds=(1,), methods=("random",))
     assert RS.key_of(df) == "tiny/exploration/random_none_none_on-4rooms-small_seed1.parquet"

@@ -39,7 +39,7 @@ def test_a_registered_method_is_configured_trained_and_evaluated(toy, tmp_path):
     assert cfg.ppo.ent_coef == 0.02 and cfg.network.encoder == "meta" and cfg.memory_mode == "lifetime"
     assert cfg.variant == "" and cfg.env_steps_per_batch == cfg.steps_per_batch == 4 * 64
     metrics = driver.train(cfg, tmp_path / "run", progress=False, log=lambda *_: None)
-    assert list(metrics.batch) == [1, 2] and np.isfinite(metrics.loss).all()
+    assert list(metrics.batch) == [1, 2] and np.isfinite(metrics["ppo/loss"]).all()
     # resumes (nothing to do) from its own config.json: from_dict rebuilt every nested config
     again = driver.train(cfg, tmp_path / "run", progress=False, log=lambda *_: None)
     assert again.equals(metrics)

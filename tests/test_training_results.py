@@ -44,6 +44,30 @@ def test_metric_names_are_one_table_read_in_either_form():
         TR.namespaced("mystery")
 
 
+def test_the_driver_writes_namespaced_metrics_and_reads_and_resumes_flat_ones(pretrained, tmp_path):
+    import shutil
+
+    from ulee_core import driver
+    from ulee_core import runs as run_dirs
+
+    run = pretrained.run("rl2")
+    wide = pd.read_parquet(run / "metrics.parquet")
+    assert all(c in TR.INDEX or c in TR.METRICS for c in wide.columns) and "ppo/loss" in wide
+    # a run directory from before the names were namespaced: the same table under the flat names
+    old = tmp_path / "old"
+    shutil.copytree(run, old)
+    wide.rename(columns={n: flat for n, (flat, _) in TR.METRICS.items()}).to_parquet(old / "metrics.parquet")
+    assert "loss" in pd.read_parquet(old / "metrics.parquet")
+    pd.testing.assert_frame_equal(driver.read_metrics(old / "metrics.parquet"), wide)
+    # resumed from its first batch, it continues under the namespaced names, the old history included
+    last = max(int(p.name) for p in (old / "checkpoints").iterdir() if p.name.isdigit())
+    shutil.rmtree(old / "checkpoints" / str(last))
+    (old / "done.json").unlink()
+    resumed = driver.train(run_dirs.load_config(old), old, progress=False, log=lambda *_: None)
+    cols = list(driver.learning_metrics(wide).columns)
+    pd.testing.assert_frame_equal(resumed[cols], wide[cols])
+
+
 def _rows(ablation, seed, metric, values, method="ulee", preset="cpu"):
     n = len(values)
     return pd.DataFrame(

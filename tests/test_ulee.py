@@ -381,7 +381,7 @@ ABLATIONS = {
     # whose every scheme is tested above against hand-computed probabilities; learning progress also carries a
     # window of predictors in the checkpoint, so it gets a whole batch here. SED labels the predictor that both the
     # adversarial search and every sampling scheme read, so "adversarial + sed" composes two paths that each run
-    # here or in the default run; its own tiny program (~30 s of the suite, measured) was dropped in step 8.
+    # here or in the default run; a tiny program of its own would cost ~30 s of the suite.
     "random+learning_progress+sed+f_grid": {
         "ulee.goal_search": "random",
         "ulee.sampling": "learning_progress",
@@ -397,4 +397,5 @@ def test_one_tiny_batch_per_ablation(name, tmp_path, check_tiny_ulee_run):
     metrics = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
     check_tiny_ulee_run(cfg, tmp_path / name, metrics)
     if cfg.ulee.sampling == "learning_progress":  # snapshot taken at batch 0 (index 0), kept at batch 1
-        assert list(metrics.lp_window_batches) == [0.0, 1.0] and (metrics.lp_max >= metrics.lp_mean).all()
+        lp = lambda name: metrics[f"learning_progress/{name}"]
+    assert list(lp("window_batches")) == [0.0, 1.0] and (lp("max") >= lp("mean")).all()

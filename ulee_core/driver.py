@@ -7,7 +7,8 @@ Run directory layout (`out`, see ulee_core.runs):
                       one with a larger total_steps continues the run)
     init.json         (runs with init_from) the batch and training steps of the checkpoint it started from
     metrics.parquet   one row per batch, rewritten atomically after each chunk (a resume refuses a shortened one);
-                      its chunk_seconds and devices columns say how long and on how many devices each batch ran
+                      metrics are namespaced (training_results.METRICS: ppo/..., predictor/..., host/...), and
+                      files with the flat names of older runs are read under the namespaced ones
     checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
                       each with its digest in checkpoints.sha256.json; a corrupt one is set aside and skipped
     done.json         written when the budget is spent
@@ -31,7 +32,7 @@ import orbax.checkpoint as ocp
 import pandas as pd
 
 from ulee_core import config as config_lib
-from ulee_core import io, registry, runs, sharding
+from ulee_core import io, registry, runs, sharding, training_results
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
 
@@ -258,9 +259,8 @@ def train(
                     batch=done,
                     train_steps=done * cfg.steps_per_batch,
                     env_steps=done * cfg.env_steps_per_batch,
-                    chunk_seconds=dt,
-                    devices=n_dev,
-                    **{k: float(v[i]) for k, v in m.items()},
+                    **{"host/chunk_seconds": dt, "host/devices": n_dev},
+                    **{training_results.namespaced(k): float(v[i]) for k, v in m.items()},
                 )
             )
         if primary:
@@ -271,7 +271,7 @@ def train(
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
             bar.set_postfix(
-                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episode_return']:.3f}"
+                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}"
             )
     if bar is not None:
         bar.close()
@@ -318,7 +318,7 @@ def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:
 
 # metrics columns that describe the host a batch ran on, not what it learned: a run on N devices (or resumed on
 # another count) equals the one-device run in every other column
-HOST_COLUMNS = ("chunk_seconds", "devices")
+HOST_COLUMNS = ("host/chunk_seconds", "host/devices")
 
 
 def learning_metrics(metrics: pd.DataFrame) -> pd.DataFrame:
@@ -329,9 +329,10 @@ def learning_metrics(metrics: pd.DataFrame) -> pd.DataFrame:
 def read_metrics(path: Path) -> pd.DataFrame:
     """A run's metrics.parquet; a truncated or corrupt one is an error naming it."""
     try:
-        return pd.read_parquet(path)
+        df = pd.read_parquet(path)
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a damaged file
         raise ValueError(f"{path}: not a readable parquet file ({type(e).__name__}); it is truncated or corrupt") from e
+    return training_results.with_namespaced_names(df)
 
 
 def history_until(path: Path, step: int) -> list[dict]:

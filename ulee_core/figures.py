@@ -382,6 +382,12 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
             _missing_benchmark(ax, "the exploration protocol at pre-training checkpoints", b, df)
             continue
         per_seed, pooled = lead_curves(d)
+        # a seed whose random policy reached no goal has no ratio (0/0 or x/0): said, not drawn
+        per_seed, pooled = (t[np.isfinite(t.ratio)] for t in (per_seed, pooled))
+        if pooled.empty:
+            ax.text(0.5, 0.5, f"{b}: no lead to draw\nthe random policy reached no goal", ha="center", va="center")
+            ax.set(xticks=[], yticks=[], title=b)
+            continue
         labels = sorted(pooled.label.unique())
         pal, dashes = _palette(labels), _dashes(labels)
         markers = dict(zip(labels, "osD^v<>"))

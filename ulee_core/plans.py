@@ -214,8 +214,8 @@ PLANS = {
         ("Empty-8x8", "DoorKey-5x5"),
         environments_figure=False,  # Fig. 1's notebook has its own test (tests/test_pipeline.py)
     ),
-    # step 11's CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE, its uniform-sampling
-    # ablation, DIAYN and the random policy at the sizes an 8 CPU-hour budget on 2 cores allows
+    # the CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE (to 96 batches), its uniform-
+    # sampling and learning-progress variants, DIAYN (to 96) and the random policy, sized for 2-core hosts
     "cpu": Plan(
         "cpu",
         ("4rooms-trivial",),
@@ -243,8 +243,7 @@ PLANS = {
         # Figs. 4 and 5 at CPU scale: 8 batches (2.6M steps) from the 96-batch pre-training runs, every seed
         finetune_from=96,
         finetune_eval=(0, 1, 2, 4, 8),
-        # 2 virtual CPU devices: 1.68x evaluation, 1.20x RL2 and 1.16x ULEE training on a 2-core host
-        # (docs/performance.md, "Step 15")
+        # 2 virtual CPU devices: faster evaluation and training on a 2-core host (docs/performance.md)
         devices=2,
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the

@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         last = metrics.iloc[-1]
         print(
             f"{cfg.method} {cfg.preset} seed={cfg.seed}: batch {int(last.batch)}/{cfg.num_batches}, "
-            f"train_steps={int(last.train_steps):,}, episode_return={last.episode_return:.3f}"
+            f"train_steps={int(last.train_steps):,}, episodes/return={last['episodes/return']:.3f}"
         )
     return 0
 

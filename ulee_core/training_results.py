@@ -4,8 +4,9 @@
 
 Metric names are namespaced by the part of the method that produced them (`ppo/entropy`,
 `predictor/heldout_mse`, `goal_search/reward`, ...); `METRICS` is the one table of every name, its meaning
-and the flat name run directories write in their metrics.parquet (`namespaced` maps either form to the
-namespaced one, so run directories of any age are read the same way).
+and the flat name the methods report it under (the driver writes the namespaced names into metrics.parquet;
+run directories written before kept the flat ones, which `namespaced` and `with_namespaced_names` map, so
+run directories of any age are read the same way).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pandas as pd
 
 from ulee_core import io, registry, results
 
-# namespaced name -> (flat name in a run's metrics.parquet, meaning)
+# namespaced name -> (the flat name a method reports, and older metrics.parquet files hold; meaning)
 METRICS: dict[str, tuple[str, str]] = {
     "ppo/loss": ("loss", "total PPO loss of the batch's updates"),
     "ppo/actor_loss": ("actor_loss", "clipped policy-gradient loss"),
@@ -81,6 +82,12 @@ def namespaced(name: str) -> str:
     raise results.SchemaError(
         f"unknown training metric {name!r}: add it to ulee_core.training_results.METRICS (known: {sorted(METRICS)})"
     )
+
+
+def with_namespaced_names(metrics: pd.DataFrame) -> pd.DataFrame:
+    """A metrics.parquet frame with every metric under its namespaced name (a run written with the flat names
+    reads like a new one; INDEX columns and names outside the table keep theirs)."""
+    return metrics.rename(columns=lambda c: _FLAT.get(c, c))
 
 
 def frame(metrics: pd.DataFrame, **ident) -> pd.DataFrame:
