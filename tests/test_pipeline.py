@@ -252,7 +252,8 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
             between = tasks[names.index(t.after[0]) + 1 : names.index(t.name)]
             assert all(b.after == t.after for b in between), (t.name, [b.name for b in between])
     first = {}  # each seed and benchmark's first task
-    for name in names[:-1]:  # the figures last
+    assert names[-2:] == ["fig1-environments", "figures"]  # Fig. 1 (no run behind it), then the figures
+    for name in names[:-2]:
         first.setdefault(re.search(r"(-\drooms-[a-z]+)?-seed\d+$", name).group(0), name)
     assert len(first) == len(plans.PLANS[preset].seeds) * len(plans.PLANS[preset].benchmarks)
     assert all(n.startswith("evaluate-random") for n in first.values()), first
@@ -361,10 +362,11 @@ def _fake_worker(calls: list):
 def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     """The needs come from the figures' own selection (figures.NEEDS); the plan's tasks declare what they write."""
     plan = plans.PLANS["paper"]
-    written = {tuple(dataclasses.astuple(o)) for t in plans.tasks_for(plan) for o in t.outputs}
+    written = {o for t in plans.tasks_for(plan) for o in t.outputs}
     need = figures.needs(plan.benchmarks, plan.seeds, plan.minigrid_benchmark)
     assert need - written == set()
     assert set(plan.benchmarks) == set(figures.BENCHMARKS) and plan.seeds == (0, 1, 2, 3)
+    written = {(o.protocol, *dataclasses.astuple(o.key)) for o in written}  # (protocol, method, ..., seed)
     # every ablation of the paper (and learning progress) on every benchmark, f_grid runs on 4Rooms-Small only
     for v in figures.ULEE_VARIANTS:
         for b in figures.BENCHMARKS:
@@ -397,7 +399,7 @@ def test_the_figures_draw_the_papers_lines():
     assert set(figures.NEEDS) - set(figures.EVERY_CHECKPOINT) == set(PAPER_FIGURES)
     for fig, (everywhere, small_only) in PAPER_FIGURES.items():
         series = figures.NEEDS[fig][1]
-        drawn = {figures.label(s.method, s.mapping, s.ablation): s.benchmarks for s in series}
+        drawn = {figures.label(s.key.method, s.key.goal_mapping, s.key.ablation): s.benchmarks for s in series}
         assert set(drawn) == everywhere | small_only, fig
         assert all(drawn[lab] == ("4rooms-small",) for lab in small_only), fig
         assert all(drawn[lab] == () for lab in everywhere if fig != "minigrid_table"), fig

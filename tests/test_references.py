@@ -2,6 +2,8 @@
 learner calls it, over episodes longer than one step; advantage normalisation with a non-zero mean; the
 report's mean columns; and the data each figure plots, seed by seed, against plain loops."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -490,6 +492,7 @@ def test_figure_selection_and_needs_by_hand():
     d = figures.select(pd.concat([_results(seeds=(0,)), extra], ignore_index=True), "fig2_exploration")
     assert set(d.method) == {"random", "ulee"} and set(d.label) == {"Random", "ULEE"}
     need = figures.needs(("4rooms-small", "6rooms-small"), (0,), "4rooms-small")
+    need = {(o.protocol, *dataclasses.astuple(o.key)) for o in need}  # (protocol, method, ablation, ..., seed)
     assert ("exploration", "random", "", "", "6rooms-small", 0) in need  # every benchmark, the random policy too
     assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "4rooms-small", 0) in need
     assert ("meta_finetune", "ulee", "adversarial+bounded", "f_grid", "6rooms-small", 0) not in need  # 4R-Small only

@@ -78,6 +78,7 @@ class Evaluated:
     policy: rollout.Policy | None
     variables: object
     ident: dict
+    """Its results columns: a results.RunKey's, with preset, train_steps and init_steps (`key` reads it back)."""
     num_skills: int = 0
     """> 0 for DIAYN: skill-conditioned evaluation."""
     fixed_skills: np.ndarray | None = None
@@ -93,6 +94,10 @@ class Evaluated:
     def resolved_split_seed(self) -> int:
         return config.resolve_split_seed(self.ident["seed"], self.split_seed)
 
+    @property
+    def key(self) -> results.RunKey:
+        return results.RunKey(**{f.name: self.ident[f.name] for f in dataclasses.fields(results.RunKey)})
+
 
 def random_policy(seed: int, preset: str = "cpu", split_seed: int = -1) -> Evaluated:
     """The uniform random policy, evaluated in the environments of `preset` (tiny: 16-step episodes, 4k
@@ -102,7 +107,7 @@ def random_policy(seed: int, preset: str = "cpu", split_seed: int = -1) -> Evalu
     return Evaluated(
         None,
         None,
-        dict(method="random", ablation="", benchmark="", goal_mapping="", seed=seed, preset=preset, train_steps=0),
+        dict(results.RunKey("random", seed=seed).columns(), preset=preset, train_steps=0),
         episode_steps=sized.episode_steps,
         num_rulesets=sized.num_rulesets,
         split_seed=sized.resolved_split_seed,
@@ -131,19 +136,13 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
 
 
 def run_ident(run_dir, cfg: config.TrainConfig | None = None) -> dict:
-    """A run's identity in the results (method, ablation, benchmark, goal_mapping, seed, preset, init_steps): a
-    run initialised from another carries that run's method, ablation and goal mapping."""
+    """A run's identity in the results: its results.RunKey's columns (a run initialised from another carries
+    that run's method, ablation and goal mapping), its preset and init_steps."""
     cfg = cfg or run_dirs.load_config(run_dir)
     src = run_dirs.load_config(cfg.init_from) if cfg.init_from else cfg
-    return dict(
-        method=src.method,
-        ablation=src.variant,
-        benchmark=cfg.benchmark,
-        goal_mapping=src.goal_mapping if registry.method(src.method).pretraining else "",
-        seed=cfg.seed,
-        preset=cfg.preset,
-        init_steps=run_dirs.init_steps(run_dir),
-    )
+    mapping = src.goal_mapping if registry.method(src.method).pretraining else ""
+    key = results.RunKey(src.method, src.variant, mapping, cfg.benchmark, cfg.seed)
+    return dict(key.columns(), preset=cfg.preset, init_steps=run_dirs.init_steps(run_dir))
 
 
 def export_training(run_dir, results_dir) -> Path:

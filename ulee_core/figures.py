@@ -66,70 +66,75 @@ PAPER_LEAD = 2.0  # "more than twice as many goals at the 20-episode mark"
 
 @dataclasses.dataclass(frozen=True)
 class Series:
-    """One line of a figure (or column of the table): a method as its results files name it."""
+    """One line of a figure (or column of the table): the runs of one results key (method, ablation, goal
+    mapping) on every benchmark and seed, or only in some panels."""
 
-    method: str
-    """Results method id ("random", "ulee", "diayn", "ppo", "rnd", "rl2")."""
-    ablation: str = ""
-    """ULEE variant (ULEEConfig.ablation)."""
-    mapping: str = ""
-    """Goal mapping ("" for methods without one)."""
+    key: results.RunKey
+    """The runs drawn (its benchmark and seed are left open: one line over every seed)."""
     benchmarks: tuple[str, ...] = ()
     """Only in these panels (() = every benchmark)."""
 
+    @classmethod
+    def of(cls, method: str, ablation: str = "", mapping: str = "", benchmarks: tuple[str, ...] = ()) -> Series:
+        return cls(results.RunKey(method, ablation, mapping), benchmarks)
 
-PRETRAINED = (*(Series("ulee", v, "f_counts") for v in ULEE_VARIANTS), Series("diayn", "", "f_counts"))
-ULEE_GRID = Series("ulee", MAIN, "f_grid", ("4rooms-small",))  # the paper's f_grid runs: 4Rooms-Small only
+
+PRETRAINED = (*(Series.of("ulee", v, "f_counts") for v in ULEE_VARIANTS), Series.of("diayn", "", "f_counts"))
+ULEE_GRID = Series.of("ulee", MAIN, "f_grid", ("4rooms-small",))  # the paper's f_grid runs: 4Rooms-Small only
 NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
-    "fig2_exploration": ("exploration", (Series("random"), *PRETRAINED)),
+    "fig2_exploration": ("exploration", (Series.of("random"), *PRETRAINED)),
     # beyond the paper: exploration at every evaluated checkpoint of a pre-training run, over the random policy
     "fig_lead_vs_pretraining": (
         "exploration",
         (
-            Series("random"),
-            Series("ulee", MAIN, "f_counts"),
-            Series("ulee", "adversarial+learning_progress", "f_counts"),
-            Series("diayn", "", "f_counts"),
+            Series.of("random"),
+            Series.of("ulee", MAIN, "f_counts"),
+            Series.of("ulee", "adversarial+learning_progress", "f_counts"),
+            Series.of("diayn", "", "f_counts"),
         ),
     ),
     # Fig. 3a-c also compare ULEE's f_grid pre-training on 4Rooms-Small ("across all views, using f_counts over
     # f_grid during pre-training yields better results for ULEE")
-    "fig3a_adaptation": ("adaptation", (Series("random"), *PRETRAINED, ULEE_GRID)),
-    "fig3b_percentiles": ("adaptation", (Series("random"), *PRETRAINED, ULEE_GRID)),
+    "fig3a_adaptation": ("adaptation", (Series.of("random"), *PRETRAINED, ULEE_GRID)),
+    "fig3b_percentiles": ("adaptation", (Series.of("random"), *PRETRAINED, ULEE_GRID)),
     "fig3c_pretraining": ("pretrain", (*PRETRAINED, ULEE_GRID)),
     "fig4_finetuning": (
         "finetune",
-        (Series("ppo"), Series("rnd"), Series("ulee", MAIN, "f_counts"), Series("diayn", "", "f_counts")),
+        (Series.of("ppo"), Series.of("rnd"), Series.of("ulee", MAIN, "f_counts"), Series.of("diayn", "", "f_counts")),
     ),
     "fig5_meta_finetuning": (
         "meta_finetune",
-        (Series("rl2"), Series("ulee", MAIN, "f_counts"), ULEE_GRID),
+        (Series.of("rl2"), Series.of("ulee", MAIN, "f_counts"), ULEE_GRID),
     ),
     # the table's benchmark is the one its pre-training ran on (the paper: 4Rooms-Small)
     "minigrid_table": (
         "minigrid",
         (
-            Series("random"),
-            Series("diayn", "", "f_counts"),
-            Series("diayn", "", "f_grid"),
-            Series("ulee", MAIN, "f_counts"),
-            Series("ulee", MAIN, "f_grid"),
+            Series.of("random"),
+            Series.of("diayn", "", "f_counts"),
+            Series.of("diayn", "", "f_grid"),
+            Series.of("ulee", MAIN, "f_counts"),
+            Series.of("ulee", MAIN, "f_grid"),
         ),
     ),
 }
 
 
-def needs(benchmarks, seeds, minigrid_benchmark: str) -> set[tuple]:
-    """(protocol, method, ablation, mapping, benchmark, seed) of every series the figures and the table draw
-    for these benchmarks and seeds (the random policy's MiniGrid runs have benchmark "")."""
+def needs(benchmarks, seeds, minigrid_benchmark: str) -> set[results.Output]:
+    """The results (protocol and run key) of every series the figures and the table draw for these benchmarks
+    and seeds (the random policy's MiniGrid runs have benchmark "")."""
     out = set()
     for protocol, series in NEEDS.values():
         for sr in series:
             if protocol == "minigrid":
-                b = [minigrid_benchmark if sr.method != "random" else ""]
+                b = [minigrid_benchmark if sr.key.method != "random" else ""]
             else:
                 b = [x for x in benchmarks if not sr.benchmarks or x in sr.benchmarks]
-            out |= {(protocol, sr.method, sr.ablation, sr.mapping, x, seed) for x in b for seed in seeds}
+            out |= {
+                results.Output(protocol, dataclasses.replace(sr.key, benchmark=x, seed=seed))
+                for x in b
+                for seed in seeds
+            }
     return out
 
 
@@ -141,8 +146,8 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
     keep = np.zeros(len(df), bool)
     panel = df.eval_benchmark if protocol != "minigrid" else df.benchmark
     for sr in series:
-        m = (df.method == sr.method).to_numpy() & (df.ablation == sr.ablation).to_numpy()
-        m &= (df.goal_mapping == sr.mapping).to_numpy()
+        m = (df.method == sr.key.method).to_numpy() & (df.ablation == sr.key.ablation).to_numpy()
+        m &= (df.goal_mapping == sr.key.goal_mapping).to_numpy()
         if sr.benchmarks:
             m &= panel.isin(sr.benchmarks).to_numpy()
         keep |= m

@@ -71,7 +71,7 @@ def estimate_hours(task: Task, plan: Plan) -> float:
     p = task.params
     rates = RATES[plan.preset]
     horizon = preset_facts(plan.preset).episode_steps  # goals reached end episodes earlier
-    if task.notebook == "figures":
+    if task.notebook in ("figures", "benchmark_inspection"):  # drawing: seconds to a minute, no training
         return 0.0
     if task.notebook == "evaluate":
         steps = 0

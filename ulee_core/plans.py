@@ -11,6 +11,7 @@ import functools
 from pathlib import Path
 
 from ulee_core import benchmarks, config, registry
+from ulee_core.results import Output, RunKey
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,18 +287,6 @@ def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int, 
     return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, bench, seed))
 
 
-@dataclasses.dataclass(frozen=True)
-class Output:
-    """One results series a task writes: what the figures select on (ulee_core.figures.Series)."""
-
-    protocol: str
-    method: str  # results method id ("random", "ulee", "diayn", "ppo", "rnd", "rl2")
-    ablation: str
-    mapping: str
-    benchmark: str  # where it was trained (the random policy: where it was evaluated; "" for its MiniGrid runs)
-    seed: int
-
-
 def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
     """Each pre-training run followed at once by the tasks that read only its checkpoint (its evaluation first,
     then fine-tuning from it). One worker runs the first ready task in plan order, so a sweep stopped part-way
@@ -359,7 +348,8 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 preset=plan.preset,
             )
             protos = with_mg(list(xland))
-            rand_out = tuple(Output(pr, "random", "", "", bench if pr != "minigrid" else "", seed) for pr in protos)
+            rand_key = lambda pr: RunKey("random", benchmark=bench if pr != "minigrid" else "", seed=seed)
+            rand_out = tuple(Output(pr, rand_key(pr)) for pr in protos)
             # the random policy first (minutes): each run's evaluation below has its baseline once it ends
             tasks.append(
                 Task(
@@ -371,7 +361,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 name = f"pretrain-{p.name}{b}-{s}"
                 runs, eps = plan.sizes["pretrain"]
                 over = p.overrides
-                out = Output("pretrain", p.method, p.variant, p.mapping, bench, seed)
+                out = Output("pretrain", RunKey(p.method, p.variant, p.mapping, bench, seed))
                 tasks.append(
                     Task(
                         name,
@@ -398,7 +388,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                     tasks.append(Task(f"pretrain-{p.name}{b}-b{batches}-{s}", "pretrain", params, outputs=(out,)))
             for p in plan.pretraining_on(bench):
                 dep, rd = pre[(p.method, p.variant, p.mapping)]
-                outs = tuple(Output(pr, p.method, p.variant, p.mapping, bench, seed) for pr in protos)
+                outs = tuple(Output(pr, RunKey(p.method, p.variant, p.mapping, bench, seed)) for pr in protos)
                 ev_run = dict(ev, checkpoint=rd, protocols=protos)
                 stages = [(dep, plan.pretrain_batches)]
                 stages += [(f"pretrain-{p.name}{b}-b{n}-{s}", n) for n in p.extend_to]
@@ -407,7 +397,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                     tasks.append(Task(f"evaluate-{label}", "evaluate", dict(ev_run, steps=[batches]), (stage,), outs))
                 if p.extend_to and plan.lead_steps:  # the lead curve: exploration at the earlier checkpoints
                     steps = [x for x in plan.lead_steps if x < p.extend_to[-1]]
-                    lead_out = (Output("exploration", p.method, p.variant, p.mapping, bench, seed),)
+                    lead_out = (Output("exploration", RunKey(p.method, p.variant, p.mapping, bench, seed)),)
                     lead_params = dict(ev, checkpoint=rd, protocols=["exploration"], steps=steps)
                     tasks.append(
                         Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out)
@@ -438,7 +428,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
                 for method, src in FINETUNE_METHODS:
                     if src and src not in pre:
                         continue
-                    out = Output("finetune", *(src or (method, "", "")), bench, seed)
+                    out = Output("finetune", RunKey(*(src or (method, "", "")), bench, seed))
                     if src:
                         dep, rd = source(src)
                         name, params = f"finetune-{method}{from_b}{ft_b}{b}-{s}", dict(ft, init_from=rd, **init)
@@ -460,12 +450,12 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
             mt_b = f"-ft{plan.meta_batches}"
             meta = [p for p in plan.meta_from if (not p.benchmarks or bench in p.benchmarks) and tuned]
             if meta:
-                out = Output("meta_finetune", "rl2", "", "", bench, seed)
+                out = Output("meta_finetune", RunKey("rl2", "", "", bench, seed))
                 params = dict(mf, init_from="")
                 tasks.append(Task(f"meta-rl2-scratch{mt_b}{b}-{s}", "finetune", params, (), (out,)))
             for p in meta:
                 dep, rd = source((p.method, p.variant, p.mapping))
-                out = Output("meta_finetune", p.method, p.variant, p.mapping, bench, seed)
+                out = Output("meta_finetune", RunKey(p.method, p.variant, p.mapping, bench, seed))
                 suffix = p.method if p.mapping == "f_counts" and p.is_main else p.name
                 name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
                 tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))

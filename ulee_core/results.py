@@ -7,6 +7,7 @@ One row = one episode of one evaluation lifetime.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -45,6 +46,37 @@ COLUMNS: dict[str, tuple[str, str]] = {
 CATEGORICAL = {"method": registry.RESULT_METHODS, "protocol": PROTOCOLS, "preset": PRESETS}  # the table itself:
 # a method registered later (registry.register) is allowed as soon as it is
 REQUIRED_METADATA = ("code_version", "config", "wall_seconds", "created")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunKey:
+    """Which run a result belongs to: the identifying columns of a results file (the method as results name it:
+    a fine-tuned policy carries its source's). One type for the three places that name runs: evaluations stamp
+    their rows with it (`evaluate.run_ident`), plans declare what each task writes (`Output`), figures draw
+    series of it (`figures.Series`)."""
+
+    method: str
+    """Results method id (the random policy or a method of registry.RESULT_METHODS)."""
+    ablation: str = ""
+    """The method's variant (ULEE's ablation); "" for one without variants."""
+    goal_mapping: str = ""
+    """Goal mapping of a pre-training method; "" when unused."""
+    benchmark: str = ""
+    """Training benchmark (the random policy: where it was evaluated)."""
+    seed: int = 0
+    """Training seed."""
+
+    def columns(self) -> dict:
+        """The results columns it fills: method, ablation, goal_mapping, benchmark, seed."""
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """One results series a task writes: a protocol's results of one run."""
+
+    protocol: str
+    key: RunKey
 
 
 class SchemaError(ValueError):
