@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ulee_core import config, driver, evaluate, pipeline, plans, registry, results
+from ulee_core import config, driver, evaluate, figures, pipeline, plans, registry, results
 from ulee_core.methods import extrinsic_ppo
 
 # ---- the toy method: its module is this one ---------------------------------------------------------------------
@@ -51,6 +51,7 @@ def test_a_registered_method_is_configured_trained_and_evaluated(toy, tmp_path):
     results.validate(df)  # a valid results frame: the schema reads the registry, not a frozen copy of it
     path = evaluate.save(df, tmp_path / "results", who, "exploration", wall_seconds=1.0)
     assert path.name.startswith("toy_") and results.load(tmp_path / "results", method="toy").shape[0] == 12
+    assert figures.label("toy", "f_counts") == "Toy" and figures.palette(["Toy"]) == {"Toy": "#000000"}
 
 
 def test_a_registered_method_is_planned_and_listed(toy):

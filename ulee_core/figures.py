@@ -30,7 +30,6 @@ from ulee_core.protocols import PROTOCOLS  # noqa: E402
 MAKE_HINT = "make reproduce PRESET=cpu"
 PAPER_HINT = "make reproduce PRESET=paper"
 # colourblind palette, one fixed colour per method label (ulee_core.registry)
-COLORS = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
 FIGURES = (
     "fig_lead_vs_pretraining",
     "fig2_exploration",
@@ -279,9 +278,11 @@ def last_k(protocol: str, df: pd.DataFrame) -> int:
     return min(PROTOCOLS[protocol].last_k, int(df.episode.max()))
 
 
-def _palette(labels) -> dict:
-    """The fixed colour of each label (its method's; variants by their base method's), for every figure."""
-    return {lab: COLORS.get(lab, COLORS.get(lab.split(" (")[0], "#333333")) for lab in labels}
+def palette(labels) -> dict:
+    """The fixed colour of each label (its method's registry record's; variants by their base method's), for
+    every figure; read from the live table, so a method registered later has its colour too."""
+    colours = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
+    return {lab: colours.get(lab, colours.get(lab.split(" (")[0], "#333333")) for lab in labels}
 
 
 def _dashes(labels) -> dict:
@@ -300,7 +301,7 @@ def _curves(ax, data: pd.DataFrame, x: str, y: str, seeds_as_lines: bool = False
     """Mean over seeds per label; seeds_as_lines: each seed a faint thin line (Fig. 2), else +-1 std shading
     over seeds (drawn only where n >= 2)."""
     labels = sorted(data.label.unique())
-    pal, dashes = _palette(labels), _dashes(labels)
+    pal, dashes = palette(labels), _dashes(labels)
     data = data.sort_values(["label", "seed", x])
     common = dict(data=data, x=x, y=y, hue="label", hue_order=labels, palette=pal, ax=ax)
     if seeds_as_lines:
@@ -394,7 +395,7 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
             ax.set(xticks=[], yticks=[], title=b)
             continue
         labels = sorted(pooled.label.unique())
-        pal, dashes = _palette(labels), _dashes(labels)
+        pal, dashes = palette(labels), _dashes(labels)
         markers = dict(zip(labels, "osD^v<>"))
         for lab in labels:
             style = dict(color=pal[lab], marker=markers[lab])
@@ -444,7 +445,7 @@ def curriculum_dynamics(root) -> plt.Figure:
     df = df.assign(label=[label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)])
     fig, axes = plt.subplots(1, len(DYNAMICS_PANELS), figsize=(3.3 * len(DYNAMICS_PANELS), 3.3), squeeze=False)
     labels = sorted(df.label.unique())
-    pal, dashes = _palette(labels), _dashes(labels)
+    pal, dashes = palette(labels), _dashes(labels)
     for ax, (metric, title) in zip(axes[0], DYNAMICS_PANELS):
         d = df[df.metric == metric]
         if d.empty:
