@@ -166,12 +166,74 @@ def train(
     after_chunk(batches_done): called after each chunk's metrics and checkpoint are on disk (an observer: the
     fault tests kill the process there)."""
     n_dev = jax.device_count() if devices is None else int(devices)
-    mesh = sharding.env_mesh(n_dev)
     check_divisible(cfg, n_dev)
     primary = jax.process_index() == 0  # the only process that writes files other than checkpoint shards
     if not primary:
         progress, log = False, lambda *a, **k: None
     out = Path(out)
+    metrics_path = out / "metrics.parquet"
+    if _open_run_dir(cfg, out, primary, log):
+        log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
+        return read_metrics(metrics_path)
+
+    train_bench, eval_bench = runs.load_splits(cfg)
+    abstract = runs.abstract_state(cfg, train_bench, eval_bench)
+    # one device in one process: the plain program (no mesh, no sharding constraints)
+    layout = Layout(sharding.env_mesh(n_dev), abstract) if n_dev > 1 or jax.process_count() > 1 else None
+    if layout is not None:
+        train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
+    mngr, state, rows = _start(cfg, out, layout, abstract, train_bench, eval_bench, keep_every, primary, log)
+
+    chunk_fn = compiled_chunk(cfg, layout)
+    done = int(sharding.fetch(state.batch))
+    bar = _bar(cfg.num_batches, done, progress)
+    meta = dict(
+        config=cfg.to_dict(),
+        code_version=io.code_version(),
+        jax=jax.__version__,
+        device=jax.devices()[0].device_kind,
+        devices=n_dev,
+        processes=jax.process_count(),
+    )
+    wall0, steps0 = time.perf_counter(), done
+    while done < cfg.num_batches:
+        t0 = time.perf_counter()
+        new_state, m = chunk_fn(state, train_bench)
+        m = sharding.fetch(m)
+        dt = time.perf_counter() - t0
+        _check_finite(m, done, cfg, out)
+        state = new_state
+        rows += _chunk_rows(cfg, done, m, host={"host/chunk_seconds": dt, "host/devices": n_dev})
+        done += cfg.batches_per_chunk
+        if primary:
+            io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
+        save_checkpoint(mngr, out, done, state, primary)
+        if after_chunk is not None:
+            after_chunk(done)
+        if bar is not None:
+            bar.update(cfg.batches_per_chunk)
+            bar.set_postfix(
+                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}"
+            )
+    if bar is not None:
+        bar.close()
+    if primary:
+        done_record = dict(
+            batches=done,
+            train_steps=done * cfg.steps_per_batch,
+            wall_seconds=time.perf_counter() - wall0,
+            batches_this_session=done - steps0,
+            devices=n_dev,
+            processes=jax.process_count(),
+        )
+        io.write_json(done_record, out / "done.json")
+    return pd.DataFrame(rows)
+
+
+def _open_run_dir(cfg: TrainConfig, out: Path, primary: bool, log) -> bool:
+    """Create or check `out` for cfg: a fresh directory gets its config.json; the same run continues; the same
+    run with a larger budget is extended (its done.json removed); another run's directory is refused. Returns
+    whether the run is already finished."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: is a file, not a run directory")
     out.mkdir(parents=True, exist_ok=True)
@@ -193,102 +255,62 @@ def train(
             raise ValueError(f"{out} holds a run with a different config (fields {diff}); use another --out")
     elif primary:
         io.write_json(cfg_dict, cfg_path)
-    metrics_path = out / "metrics.parquet"
-    if (out / "done.json").exists():
-        log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
-        return read_metrics(metrics_path)
+    return (out / "done.json").exists()
 
-    train_bench, eval_bench = runs.load_splits(cfg)
-    abstract = runs.abstract_state(cfg, train_bench, eval_bench)
-    # one device in one process: the plain program (no mesh, no sharding constraints)
-    layout = Layout(mesh, abstract) if n_dev > 1 or jax.process_count() > 1 else None
+
+def _start(cfg, out: Path, layout, abstract, train_bench, eval_bench, keep_every: int, primary: bool, log):
+    """(checkpoint manager, state on the devices, metrics rows so far): the newest checkpoint that passes its
+    digest check and restores (a corrupt one is named and set aside), or a fresh state (initial_state, placed
+    like a restored one so that fresh and resumed runs share one compile)."""
     if layout is None:
         target = runs.on_one_device(abstract)
         place = lambda tree: jax.device_put(tree, jax.local_devices()[0])
     else:
         target = layout.abstract(abstract)
         place = lambda tree: sharding.put(tree, layout.state)
-        train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
-    # the newest checkpoint that passes its digest check and restores (a corrupt one is named and set aside)
     mngr, step, state = runs.restore_newest_good(out, target, keep_every, log=log, set_aside=primary)
-    rows: list[dict] = []
     if step is not None:
-        rows = history_until(metrics_path, step)
+        rows = history_until(out / "metrics.parquet", step)
+        n_dev = int(layout.mesh.devices.size) if layout is not None else 1
         log(f"resuming {out} from batch {step}/{cfg.num_batches}" + (f" on {n_dev} devices" if layout else ""))
-    else:
-        # committed to the devices like a restored checkpoint, so fresh and resumed runs share one compile
-        source = runs.pretrained_checkpoint(cfg) if cfg.init_from else None
-        # the preparation's episodes over this process's devices (their log is read back on the host, which a
-        # multi-process mesh cannot do)
-        prep_mesh = layout.mesh if layout is not None and jax.process_count() == 1 else None
-        state = place(initial_state(cfg, train_bench, eval_bench, source, mesh=prep_mesh))
-        if source is not None and primary:  # which checkpoint it was: its results are keyed by it
-            io.write_json(runs.init_record(cfg, source), out / runs.INIT_FILE)
-        if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
-            save_checkpoint(mngr, out, 0, state, primary)
+        return mngr, state, rows
+    source = runs.pretrained_checkpoint(cfg) if cfg.init_from else None
+    # the preparation's episodes over this process's devices (their log is read back on the host, which a
+    # multi-process mesh cannot do)
+    prep_mesh = layout.mesh if layout is not None and jax.process_count() == 1 else None
+    state = place(initial_state(cfg, train_bench, eval_bench, source, mesh=prep_mesh))
+    if source is not None and primary:  # which checkpoint it was: its results are keyed by it
+        io.write_json(runs.init_record(cfg, source), out / runs.INIT_FILE)
+    if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
+        save_checkpoint(mngr, out, 0, state, primary)
+    return mngr, state, []
 
-    chunk_fn = compiled_chunk(cfg, layout)
-    done = int(sharding.fetch(state.batch))
-    total = cfg.num_batches
-    bar = _bar(total, done, progress)
-    meta = dict(
-        config=cfg_dict,
-        code_version=io.code_version(),
-        jax=jax.__version__,
-        device=jax.devices()[0].device_kind,
-        devices=n_dev,
-        processes=jax.process_count(),
-    )
-    wall0, steps0 = time.perf_counter(), done
-    while done < total:
-        t0 = time.perf_counter()
-        new_state, m = chunk_fn(state, train_bench)
-        m = sharding.fetch(m)
-        dt = time.perf_counter() - t0
-        if not all(np.all(np.isfinite(v)) for v in m.values()):
-            raise NonFiniteLossError(
-                f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
-                f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last checkpoint "
-                f"(batch {done}, checked against its digest when it is restored) is kept in {out / 'checkpoints'}"
-            )
-        state = new_state
-        for i in range(cfg.batches_per_chunk):
-            done += 1
-            rows.append(
-                dict(
-                    batch=done,
-                    train_steps=done * cfg.steps_per_batch,
-                    env_steps=done * cfg.env_steps_per_batch,
-                    **{"host/chunk_seconds": dt, "host/devices": n_dev},
-                    **{training_results.namespaced(k): float(v[i]) for k, v in m.items()},
-                )
-            )
-        if primary:
-            io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
-        save_checkpoint(mngr, out, done, state, primary)
-        if after_chunk is not None:
-            after_chunk(done)
-        if bar is not None:
-            bar.update(cfg.batches_per_chunk)
-            bar.set_postfix(
-                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}"
-            )
-    if bar is not None:
-        bar.close()
-    wall = time.perf_counter() - wall0
-    if primary:
-        io.write_json(
-            dict(
-                batches=done,
-                train_steps=done * cfg.steps_per_batch,
-                wall_seconds=wall,
-                batches_this_session=done - steps0,
-                devices=n_dev,
-                processes=jax.process_count(),
-            ),
-            out / "done.json",
+
+def _check_finite(m: dict, done: int, cfg: TrainConfig, out: Path) -> None:
+    if not all(np.all(np.isfinite(v)) for v in m.values()):
+        raise NonFiniteLossError(
+            f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
+            f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last checkpoint "
+            f"(batch {done}, checked against its digest when it is restored) is kept in {out / 'checkpoints'}"
         )
-    return pd.DataFrame(rows)
+
+
+def _chunk_rows(cfg: TrainConfig, done: int, m: dict, host: dict) -> list[dict]:
+    """One metrics row per batch of a chunk that started after batch `done`: the step counts, the host's
+    columns and the method's metrics (leading batch axis) under their namespaced names."""
+    rows = []
+    for i in range(cfg.batches_per_chunk):
+        b = done + i + 1
+        rows.append(
+            dict(
+                batch=b,
+                train_steps=b * cfg.steps_per_batch,
+                env_steps=b * cfg.env_steps_per_batch,
+                **host,
+                **{training_results.namespaced(k): float(v[i]) for k, v in m.items()},
+            )
+        )
+    return rows
 
 
 def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:

@@ -298,27 +298,10 @@ def run(
     claim_poll seconds) and taken over if that worker dies (its claim, refreshed while it runs, goes stale)."""
     if preset not in PLANS:
         raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
-    if devices is None:  # the plan's own choice (measured per preset)
-        devices = PLANS[preset].devices
-    if devices < 0:
-        raise ValueError(f"devices={devices}: allowed values are 0 (all) or a positive device count")
-    allowed = [d for d in range(1, minibatch_envs(preset) + 1) if minibatch_envs(preset) % d == 0]
-    if devices and devices not in allowed:
-        raise ValueError(
-            f"--devices {devices}: the {preset} preset's PPO minibatches of {minibatch_envs(preset)} environments "
-            f"split evenly over {allowed} devices only"
-        )
+    devices = _checked_devices(preset, devices)
     plan = PLANS[preset]
-    tasks = tasks_for(plan, runs_dir, results_dir)
-    every = [t.name for t in tasks]
-    if only:
-        unknown = sorted(set(only) - set(every))
-        if unknown:
-            raise ValueError(f"unknown task(s) {unknown}; allowed values: {every}")
-        tasks = [t for t in tasks if t.name in only]
-    if shard is not None:
-        where = shares(tasks_for(plan, runs_dir, results_dir), plan, shard[1])
-        tasks = [t for t in tasks if where.get(t.name, shard[0]) == shard[0]]
+    every = tasks_for(plan, runs_dir, results_dir)
+    tasks = _selected(every, plan, only, shard)
     records = Path(cwd) / results_dir / "records" / preset
     moved = results_lib.migrate_flat_layout(Path(cwd) / results_dir, log=lambda *_: None)
     if moved:  # results of the layout before presets had their own roots: moved (bytes unchanged) to their keys
@@ -327,7 +310,7 @@ def run(
     pending = [t for t in tasks if force or not is_done(t.name)]
     if any(t.notebook != "figures" for t in pending):  # new results: the figures are drawn again last
         pending += [t for t in tasks if t.notebook == "figures" and t not in pending]
-    pending = _with_lost_runs(pending, tasks_for(plan, runs_dir, results_dir), Path(cwd), log)
+    pending = _with_lost_runs(pending, every, Path(cwd), log)
     label = f"{preset}" + (f" share {shard[0]}/{shard[1]}" if shard else "")
     log(f"{label}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
     if dry_run:
@@ -343,80 +326,9 @@ def run(
     }
     for k, v in env_defaults.items():  # kernels inherit the environment: one compile cache across notebooks
         os.environ.setdefault(k, v)
-    names = {t.name for t in pending}
-    done, skipped, markers, t_all = set(), set(), [], time.perf_counter()
-    held: set[str] = set()  # claimed by another worker: waited for (its marker, or its claim taken over)
-    rerun = {t.name for t in pending if is_done(t.name)}  # run again on purpose (--force, a lost run, the figures)
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=len(pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
-
-    def blocked(t: Task) -> bool:
-        """A dependency that cannot run here."""
-        return any(d in skipped for d in t.after)
-
-    def ready_to_run(t: Task) -> bool:
-        if t.notebook == "figures" and shard is not None:  # every share's results first
-            return all(is_done(n) for n in every if n != t.name)
-        return all(d not in names or d in done for d in t.after)
-
-    def finished_elsewhere(name: str) -> bool:
-        """Another worker ran it since this worker listed its tasks: its marker is there (never with --force)."""
-        if force or name in rerun or not is_done(name):
-            return False
-        done.add(name)
-        held.discard(name)
-        bar.update(1)
-        log(f"  {name}: done by another worker")
-        return True
-
-    with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
-        running: dict = {}
-        while len(done) + len(skipped) < len(pending):
-            for t in pending:
-                if t.name in done or t.name in skipped or t.name in running or finished_elsewhere(t.name):
-                    continue
-                last = t.notebook == "figures" and shard is not None
-                if last and any(o.name not in done and o.name not in skipped for o in pending if o is not t):
-                    continue  # decided once this share's own tasks are through
-                if blocked(t) or (last and not ready_to_run(t)):
-                    skipped.add(t.name)
-                    why = "a dependency runs elsewhere" if blocked(t) else "other shares' tasks are not done yet"
-                    log(f"  {t.name}: not run here ({why}); run `--only {t.name}` once they are")
-                    continue
-                if len(running) < jobs and ready_to_run(t):
-                    if not claim(records, t.name, stale_claim):
-                        if t.name not in held:
-                            log(f"  {t.name}: claimed by another worker ({records / (t.name + '.claim')}); waiting")
-                        held.add(t.name)
-                        continue
-                    if finished_elsewhere(t.name):  # it ended between the marker check and the claim
-                        (records / f"{t.name}.claim").unlink(missing_ok=True)
-                        continue
-                    held.discard(t.name)
-                    running[t.name] = pool.submit(execute, t, records, built, Path(cwd), devices)
-            if not running:
-                if held:  # only other workers' tasks (or their dependents) are left: look again in a while
-                    time.sleep(claim_poll)
-                continue
-            finished, _ = cf.wait(running.values(), timeout=claim_poll, return_when=cf.FIRST_COMPLETED)
-            for name in running:  # heartbeat: a claim refreshed while its task runs is never taken as stale
-                try:
-                    os.utime(records / f"{name}.claim")
-                except OSError:
-                    pass
-            for name, fut in list(running.items()):
-                if fut in finished:
-                    try:
-                        marker = fut.result()  # a failed notebook raises here: its record shows the cell
-                    finally:
-                        (records / f"{name}.claim").unlink(missing_ok=True)
-                    markers.append(marker)
-                    done.add(name)
-                    del running[name]
-                    bar.update(1)
-                    log(f"  {name}: {marker['seconds']:.0f}s")
-    bar.close()
+    t_all = time.perf_counter()
+    work = _Schedule(pending, [t.name for t in every], records, force, shard is not None, log)
+    markers = work.run(jobs, lambda t: execute(t, records, built, Path(cwd), devices), claim_poll, stale_claim, label)
     total = time.perf_counter() - t_all
     summary = dict(
         preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}
@@ -426,6 +338,136 @@ def run(
     io.write_json(summary, records / (f"last_run.share{shard[0]}of{shard[1]}.json" if shard else "last_run.json"))
     log(f"{label}: ran {len(markers)} tasks in {total / 60:.1f} min")
     return markers
+
+
+def _checked_devices(preset: str, devices: int | None) -> int:
+    """--devices for the notebooks: the plan's own choice when None (measured per preset); 0 = all; otherwise
+    a count the preset's PPO minibatches split evenly over."""
+    if devices is None:
+        devices = PLANS[preset].devices
+    if devices < 0:
+        raise ValueError(f"devices={devices}: allowed values are 0 (all) or a positive device count")
+    allowed = [d for d in range(1, minibatch_envs(preset) + 1) if minibatch_envs(preset) % d == 0]
+    if devices and devices not in allowed:
+        raise ValueError(
+            f"--devices {devices}: the {preset} preset's PPO minibatches of {minibatch_envs(preset)} environments "
+            f"split evenly over {allowed} devices only"
+        )
+    return devices
+
+
+def _selected(every: list[Task], plan: Plan, only, shard) -> list[Task]:
+    """The tasks `--only` names (refusing unknown names) of this worker's share."""
+    tasks = every
+    if only:
+        names = [t.name for t in every]
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise ValueError(f"unknown task(s) {unknown}; allowed values: {names}")
+        tasks = [t for t in tasks if t.name in only]
+    if shard is not None:
+        where = shares(every, plan, shard[1])
+        tasks = [t for t in tasks if where.get(t.name, shard[0]) == shard[0]]
+    return tasks
+
+
+class _Schedule:
+    """One worker's pass over its pending tasks: in plan order, each once its dependencies are done here,
+    claimed before it runs, skipped when another worker's marker appears, waited for while another worker
+    holds it."""
+
+    def __init__(self, pending: list[Task], every: list[str], records: Path, force: bool, sharded: bool, log):
+        self.pending, self.every, self.records = pending, every, records
+        self.force, self.sharded, self.log = force, sharded, log
+        self.names = {t.name for t in pending}
+        self.done: set[str] = set()
+        self.skipped: set[str] = set()
+        self.held: set[str] = set()  # claimed by another worker: waited for (its marker, or its claim taken over)
+        self.rerun = {t.name for t in pending if self.is_done(t.name)}  # --force, a lost run, the figures
+        self.bar = None
+
+    def is_done(self, name: str) -> bool:
+        return (self.records / f"{name}.done.json").exists()
+
+    def blocked(self, t: Task) -> bool:
+        """A dependency that cannot run here."""
+        return any(d in self.skipped for d in t.after)
+
+    def ready_to_run(self, t: Task) -> bool:
+        if t.notebook == "figures" and self.sharded:  # every share's results first
+            return all(self.is_done(n) for n in self.every if n != t.name)
+        return all(d not in self.names or d in self.done for d in t.after)
+
+    def finished_elsewhere(self, name: str) -> bool:
+        """Another worker ran it since this worker listed its tasks: its marker is there (never with --force)."""
+        if self.force or name in self.rerun or not self.is_done(name):
+            return False
+        self.done.add(name)
+        self.held.discard(name)
+        self.bar.update(1)
+        self.log(f"  {name}: done by another worker")
+        return True
+
+    def run(self, jobs: int, execute_task, claim_poll: float, stale_claim: float, label: str) -> list[dict]:
+        from tqdm.auto import tqdm
+
+        markers: list[dict] = []
+        self.bar = tqdm(total=len(self.pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
+        with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
+            running: dict = {}
+            while len(self.done) + len(self.skipped) < len(self.pending):
+                self._start_ready(pool, running, jobs, execute_task, stale_claim)
+                if not running:
+                    if self.held:  # only other workers' tasks (or their dependents) are left: look again later
+                        time.sleep(claim_poll)
+                    continue
+                finished, _ = cf.wait(running.values(), timeout=claim_poll, return_when=cf.FIRST_COMPLETED)
+                for name in running:  # heartbeat: a claim refreshed while its task runs is never taken as stale
+                    try:
+                        os.utime(self.records / f"{name}.claim")
+                    except OSError:
+                        pass
+                for name, fut in list(running.items()):
+                    if fut in finished:
+                        try:
+                            marker = fut.result()  # a failed notebook raises here: its record shows the cell
+                        finally:
+                            (self.records / f"{name}.claim").unlink(missing_ok=True)
+                        markers.append(marker)
+                        self.done.add(name)
+                        del running[name]
+                        self.bar.update(1)
+                        self.log(f"  {name}: {marker['seconds']:.0f}s")
+        self.bar.close()
+        return markers
+
+    def _start_ready(self, pool, running: dict, jobs: int, execute_task, stale_claim: float) -> None:
+        """Submit every task that may start now, in plan order, while fewer than `jobs` run."""
+        for t in self.pending:
+            if t.name in self.done or t.name in self.skipped or t.name in running or self.finished_elsewhere(t.name):
+                continue
+            last = t.notebook == "figures" and self.sharded
+            settled = lambda o: o is t or o.name in self.done or o.name in self.skipped
+            if last and not all(settled(o) for o in self.pending):
+                continue  # decided once this share's own tasks are through
+            if self.blocked(t) or (last and not self.ready_to_run(t)):
+                self.skipped.add(t.name)
+                why = "a dependency runs elsewhere" if self.blocked(t) else "other shares' tasks are not done yet"
+                self.log(f"  {t.name}: not run here ({why}); run `--only {t.name}` once they are")
+                continue
+            if len(running) < jobs and self.ready_to_run(t):
+                if not claim(self.records, t.name, stale_claim):
+                    if t.name not in self.held:
+                        self.log(
+                            f"  {t.name}: claimed by another worker ({self.records / (t.name + '.claim')}); waiting"
+                        )
+                    self.held.add(t.name)
+                    continue
+                if self.finished_elsewhere(t.name):  # it ended between the marker check and the claim
+                    (self.records / f"{t.name}.claim").unlink(missing_ok=True)
+                    continue
+                self.held.discard(t.name)
+                running[t.name] = pool.submit(execute_task, t)
 
 
 def main(argv=None):

@@ -329,145 +329,206 @@ def environments_task(plan: Plan) -> Task:
 
 
 def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
-    common = dict(preset=plan.preset, runs_dir=runs_dir, results_dir=results_dir, progress=False)
+    """Every task of a plan, in the order one worker runs them: per seed and benchmark the random policy, the
+    pre-training runs (each followed by the tasks that read only its checkpoint), Figs. 4 and 5's runs; then
+    Fig. 1 and the figures."""
     tasks: list[Task] = []
-    mg = list(plan.minigrid_envs)
-    xland = ["exploration", "adaptation"]
     for seed in plan.seeds:
-        s = f"seed{seed}"
         for bench in plan.benchmarks:
-            b = "" if len(plan.benchmarks) == 1 else f"-{bench}"
-            with_mg = lambda protos: protos + (["minigrid"] if bench == plan.minigrid_benchmark else [])
-            ev = dict(
-                results_dir=results_dir,
-                benchmark=bench,
-                sizes=plan.sizes,
-                minigrid_envs=mg,
-                progress=False,
-                seed=seed,
-                preset=plan.preset,
-            )
-            protos = with_mg(list(xland))
-            rand_key = lambda pr: RunKey("random", benchmark=bench if pr != "minigrid" else "", seed=seed)
-            rand_out = tuple(Output(pr, rand_key(pr)) for pr in protos)
-            # the random policy first (minutes): each run's evaluation below has its baseline once it ends
-            tasks.append(
-                Task(
-                    f"evaluate-random{b}-{s}", "evaluate", dict(ev, checkpoint="random", protocols=protos), (), rand_out
-                )
-            )
-            pre = {}
-            for p in plan.pretraining_on(bench):
-                name = f"pretrain-{p.name}{b}-{s}"
-                runs, eps = plan.sizes["pretrain"]
-                over = p.overrides
-                out = Output("pretrain", RunKey(p.method, p.variant, p.mapping, bench, seed))
-                tasks.append(
-                    Task(
-                        name,
-                        "pretrain",
-                        dict(
-                            common,
-                            benchmark=bench,
-                            method=p.method,
-                            goal_mapping=p.mapping,
-                            overrides=over,
-                            seed=seed,
-                            total_steps=plan.pretrain_steps,
-                            keep_every=plan.keep_every,
-                            curve_runs=runs,
-                            curve_episodes=eps,
-                        ),
-                        outputs=(out,),
-                    )
-                )
-                rd = run_dir_of(plan, runs_dir, p.method, p.mapping, seed, bench, p.variant)
-                pre[(p.method, p.variant, p.mapping)] = (name, rd)
-                for batches in p.extend_to:  # the same run continued: a task of its own, right after it
-                    params = dict(tasks[-1].params, total_steps=batches * batch_steps(plan.preset))
-                    tasks.append(Task(f"pretrain-{p.name}{b}-b{batches}-{s}", "pretrain", params, outputs=(out,)))
-            for p in plan.pretraining_on(bench):
-                dep, rd = pre[(p.method, p.variant, p.mapping)]
-                outs = tuple(Output(pr, RunKey(p.method, p.variant, p.mapping, bench, seed)) for pr in protos)
-                ev_run = dict(ev, checkpoint=rd, protocols=protos)
-                stages = [(dep, plan.pretrain_batches)]
-                stages += [(f"pretrain-{p.name}{b}-b{n}-{s}", n) for n in p.extend_to]
-                for stage, batches in stages:  # each budget evaluated at its own checkpoint
-                    label = stage.removeprefix("pretrain-")
-                    tasks.append(Task(f"evaluate-{label}", "evaluate", dict(ev_run, steps=[batches]), (stage,), outs))
-                if p.extend_to and plan.lead_steps:  # the lead curve: exploration at the earlier checkpoints
-                    steps = [x for x in plan.lead_steps if x < p.extend_to[-1]]
-                    lead_out = (Output("exploration", RunKey(p.method, p.variant, p.mapping, bench, seed)),)
-                    lead_params = dict(ev, checkpoint=rd, protocols=["exploration"], steps=steps)
-                    tasks.append(
-                        Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out)
-                    )
-            tuned = not plan.finetune_seeds or seed in plan.finetune_seeds
-            # Figs. 4 and 5: task names carry their budget (-ft<batches>) and, from a longer pre-training run than
-            # the plan's, its batch (-b<n>), so that a plan whose fine-tuning changed never skips them as done
-            from_b = f"-b{plan.finetune_from}" if plan.finetune_from else ""
-            init = dict(init_step=plan.finetune_from) if plan.finetune_from else {}
-            evals = dict(eval_steps=list(plan.finetune_eval), keep_every=1) if plan.finetune_eval else {}
-
-            def source(key):  # (the task that trains the pre-training run to finetune_from, its run directory)
-                return _stage_task(pre[key][0], plan.finetune_from, plan.pretrain_batches), pre[key][1]
-
-            if plan.finetune and tuned:
-                runs, eps = plan.sizes["finetune"]
-                ft = dict(
-                    common,
-                    benchmark=bench,
-                    kind="fixed",
-                    seed=seed,
-                    total_steps=plan.finetune_steps,
-                    eval_runs=runs,
-                    eval_episodes=eps,
-                    **{"keep_every": plan.keep_every, **evals},
-                )
-                ft_b = f"-ft{plan.finetune_batches}"
-                for method, src in FINETUNE_METHODS:
-                    if src and src not in pre:
-                        continue
-                    out = Output("finetune", RunKey(*(src or (method, "", "")), bench, seed))
-                    if src:
-                        dep, rd = source(src)
-                        name, params = f"finetune-{method}{from_b}{ft_b}{b}-{s}", dict(ft, init_from=rd, **init)
-                    else:
-                        dep, name, params = None, f"finetune-{method}{ft_b}{b}-{s}", dict(ft, init_from="")
-                    tasks.append(Task(name, "finetune", dict(params, method=method), (dep,) if dep else (), (out,)))
-            runs, eps = plan.sizes["meta_finetune"]
-            mf = dict(
-                common,
-                benchmark=bench,
-                kind="meta",
-                method="rl2",
-                seed=seed,
-                total_steps=plan.meta_steps or plan.finetune_steps,
-                eval_runs=runs,
-                eval_episodes=eps,
-                **{"keep_every": plan.keep_every, **evals},
-            )
-            mt_b = f"-ft{plan.meta_batches}"
-            meta = [p for p in plan.meta_from if (not p.benchmarks or bench in p.benchmarks) and tuned]
-            if meta:
-                out = Output("meta_finetune", RunKey("rl2", "", "", bench, seed))
-                params = dict(mf, init_from="")
-                tasks.append(Task(f"meta-rl2-scratch{mt_b}{b}-{s}", "finetune", params, (), (out,)))
-            for p in meta:
-                dep, rd = source((p.method, p.variant, p.mapping))
-                out = Output("meta_finetune", RunKey(p.method, p.variant, p.mapping, bench, seed))
-                suffix = p.method if p.mapping == "f_counts" and p.is_main else p.name
-                name = f"meta-rl2-{suffix}{from_b}{mt_b}{b}-{s}"
-                tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **init), (dep,), (out,)))
+            w = _Where(plan, seed, bench, runs_dir, results_dir)
+            tasks.append(_random_task(w))  # minutes: each run's evaluation below has its baseline once it ends
+            trained, pre = _pretraining_tasks(w)
+            tasks += trained + _evaluation_tasks(w, pre) + _finetune_tasks(w, pre) + _meta_tasks(w, pre)
     tasks = _readers_follow_their_run(tasks)
     if plan.environments_figure:
         tasks.append(environments_task(plan))
-    tasks.append(
-        Task(
-            "figures",
-            "figures",
-            dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}"),
-            tuple(t.name for t in tasks),
+    figures = dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}")
+    tasks.append(Task("figures", "figures", figures, tuple(t.name for t in tasks)))
+    return tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class _Where:
+    """One seed and benchmark of a plan: the names and parameters its tasks share."""
+
+    plan: Plan
+    seed: int
+    bench: str
+    runs_dir: str
+    results_dir: str
+
+    @property
+    def s(self) -> str:  # task-name suffix
+        return f"seed{self.seed}"
+
+    @property
+    def b(self) -> str:  # benchmark infix, when the plan has several
+        return "" if len(self.plan.benchmarks) == 1 else f"-{self.bench}"
+
+    @property
+    def common(self) -> dict:  # every training notebook's
+        p = self.plan
+        return dict(preset=p.preset, runs_dir=self.runs_dir, results_dir=self.results_dir, progress=False)
+
+    @property
+    def protocols(self) -> list[str]:
+        xland = ["exploration", "adaptation"]
+        return xland + (["minigrid"] if self.bench == self.plan.minigrid_benchmark else [])
+
+    @property
+    def ev(self) -> dict:  # every evaluation notebook's
+        p = self.plan
+        mg = list(p.minigrid_envs)
+        return dict(
+            results_dir=self.results_dir,
+            benchmark=self.bench,
+            sizes=p.sizes,
+            minigrid_envs=mg,
+            progress=False,
+            seed=self.seed,
+            preset=p.preset,
         )
+
+    def key(self, p: Pretraining) -> RunKey:
+        return RunKey(p.method, p.variant, p.mapping, self.bench, self.seed)
+
+    @property
+    def tuned(self) -> bool:  # Figs. 4 and 5 run on this seed
+        return not self.plan.finetune_seeds or self.seed in self.plan.finetune_seeds
+
+    @property
+    def from_b(self) -> str:
+        # Figs. 4 and 5: task names carry their budget (-ft<batches>) and, from a longer pre-training run than
+        # the plan's, its batch (-b<n>), so that a plan whose fine-tuning changed never skips them as done
+        return f"-b{self.plan.finetune_from}" if self.plan.finetune_from else ""
+
+    @property
+    def init(self) -> dict:
+        return dict(init_step=self.plan.finetune_from) if self.plan.finetune_from else {}
+
+    @property
+    def evals(self) -> dict:
+        fe = self.plan.finetune_eval
+        return dict(eval_steps=list(fe), keep_every=1) if fe else {}
+
+
+def _random_task(w: _Where) -> Task:
+    rand_key = lambda pr: RunKey("random", benchmark=w.bench if pr != "minigrid" else "", seed=w.seed)
+    outs = tuple(Output(pr, rand_key(pr)) for pr in w.protocols)
+    params = dict(w.ev, checkpoint="random", protocols=w.protocols)
+    return Task(f"evaluate-random{w.b}-{w.s}", "evaluate", params, (), outs)
+
+
+def _pretraining_tasks(w: _Where) -> tuple[list[Task], dict]:
+    """The pre-training runs (and their continuations to extend_to), and {(method, variant, mapping): (the task
+    that trains it, its run directory)}."""
+    plan, tasks, pre = w.plan, [], {}
+    runs, eps = plan.sizes["pretrain"]
+    for p in plan.pretraining_on(w.bench):
+        name = f"pretrain-{p.name}{w.b}-{w.s}"
+        out = Output("pretrain", w.key(p))
+        params = dict(
+            w.common,
+            benchmark=w.bench,
+            method=p.method,
+            goal_mapping=p.mapping,
+            overrides=p.overrides,
+            seed=w.seed,
+            total_steps=plan.pretrain_steps,
+            keep_every=plan.keep_every,
+            curve_runs=runs,
+            curve_episodes=eps,
+        )
+        tasks.append(Task(name, "pretrain", params, outputs=(out,)))
+        rd = run_dir_of(plan, w.runs_dir, p.method, p.mapping, w.seed, w.bench, p.variant)
+        pre[(p.method, p.variant, p.mapping)] = (name, rd)
+        for batches in p.extend_to:  # the same run continued: a task of its own, right after it
+            longer = dict(params, total_steps=batches * batch_steps(plan.preset))
+            tasks.append(Task(f"pretrain-{p.name}{w.b}-b{batches}-{w.s}", "pretrain", longer, outputs=(out,)))
+    return tasks, pre
+
+
+def _evaluation_tasks(w: _Where, pre: dict) -> list[Task]:
+    """Each pre-training budget evaluated at its own checkpoint, and an extended run's lead curve."""
+    plan, tasks = w.plan, []
+    for p in plan.pretraining_on(w.bench):
+        dep, rd = pre[(p.method, p.variant, p.mapping)]
+        outs = tuple(Output(pr, w.key(p)) for pr in w.protocols)
+        ev_run = dict(w.ev, checkpoint=rd, protocols=w.protocols)
+        stages = [(dep, plan.pretrain_batches)]
+        stages += [(f"pretrain-{p.name}{w.b}-b{n}-{w.s}", n) for n in p.extend_to]
+        for stage, batches in stages:
+            label = stage.removeprefix("pretrain-")
+            tasks.append(Task(f"evaluate-{label}", "evaluate", dict(ev_run, steps=[batches]), (stage,), outs))
+        if p.extend_to and plan.lead_steps:  # the lead curve: exploration at the earlier checkpoints
+            steps = [x for x in plan.lead_steps if x < p.extend_to[-1]]
+            lead_out = (Output("exploration", w.key(p)),)
+            lead_params = dict(w.ev, checkpoint=rd, protocols=["exploration"], steps=steps)
+            tasks.append(Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out))
+    return tasks
+
+
+def _source(w: _Where, pre: dict, key) -> tuple[str, str]:
+    """(the task that trains a pre-training run to finetune_from, its run directory)."""
+    return _stage_task(pre[key][0], w.plan.finetune_from, w.plan.pretrain_batches), pre[key][1]
+
+
+def _finetune_tasks(w: _Where, pre: dict) -> list[Task]:
+    """Fig. 4: PPO and RND from scratch, and fine-tuning from the plan's ULEE and DIAYN runs."""
+    plan = w.plan
+    if not (plan.finetune and w.tuned):
+        return []
+    runs, eps = plan.sizes["finetune"]
+    ft = dict(
+        w.common,
+        benchmark=w.bench,
+        kind="fixed",
+        seed=w.seed,
+        total_steps=plan.finetune_steps,
+        eval_runs=runs,
+        eval_episodes=eps,
+        **{"keep_every": plan.keep_every, **w.evals},
     )
+    ft_b = f"-ft{plan.finetune_batches}"
+    tasks = []
+    for method, src in FINETUNE_METHODS:
+        if src and src not in pre:
+            continue
+        out = Output("finetune", RunKey(*(src or (method, "", "")), w.bench, w.seed))
+        if src:
+            dep, rd = _source(w, pre, src)
+            name, params = f"finetune-{method}{w.from_b}{ft_b}{w.b}-{w.s}", dict(ft, init_from=rd, **w.init)
+        else:
+            dep, name, params = None, f"finetune-{method}{ft_b}{w.b}-{w.s}", dict(ft, init_from="")
+        tasks.append(Task(name, "finetune", dict(params, method=method), (dep,) if dep else (), (out,)))
+    return tasks
+
+
+def _meta_tasks(w: _Where, pre: dict) -> list[Task]:
+    """Fig. 5: RL2 from scratch and meta fine-tuning from the plan's meta_from runs."""
+    plan = w.plan
+    runs, eps = plan.sizes["meta_finetune"]
+    mf = dict(
+        w.common,
+        benchmark=w.bench,
+        kind="meta",
+        method="rl2",
+        seed=w.seed,
+        total_steps=plan.meta_steps or plan.finetune_steps,
+        eval_runs=runs,
+        eval_episodes=eps,
+        **{"keep_every": plan.keep_every, **w.evals},
+    )
+    mt_b = f"-ft{plan.meta_batches}"
+    meta = [p for p in plan.meta_from if (not p.benchmarks or w.bench in p.benchmarks) and w.tuned]
+    tasks = []
+    if meta:
+        out = Output("meta_finetune", RunKey("rl2", "", "", w.bench, w.seed))
+        tasks.append(Task(f"meta-rl2-scratch{mt_b}{w.b}-{w.s}", "finetune", dict(mf, init_from=""), (), (out,)))
+    for p in meta:
+        dep, rd = _source(w, pre, (p.method, p.variant, p.mapping))
+        suffix = p.method if p.mapping == "f_counts" and p.is_main else p.name
+        name = f"meta-rl2-{suffix}{w.from_b}{mt_b}{w.b}-{w.s}"
+        out = Output("meta_finetune", w.key(p))
+        tasks.append(Task(name, "finetune", dict(mf, init_from=rd, **w.init), (dep,), (out,)))
     return tasks
