@@ -17,11 +17,10 @@ import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
-from ulee_core import envs as envs_lib
 from ulee_core import goal_mappings, networks, optim, ppo, rollout
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
-from ulee_core.envs import EnvBatch
+from ulee_core.methods import extrinsic_ppo
 from ulee_core.ppo import AgentTrainState
 
 
@@ -142,43 +141,33 @@ def make_batch_fn(cfg: TrainConfig):
         )
         return DiscCarry(disc=disc, key=key, loss=aux.loss + loss)
 
-    def one_batch(state: DIAYNState, train_bench):
-        key = jax.random.wrap_key_data(state.rng)
-        key, k_rs, k_reset, k_skill, k_upd, k_disc = jax.random.split(key, 6)
-        env = learner_lib.env_of(cfg, "no_goal")
-        batch = EnvBatch(
-            rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
-            reset_keys=jax.random.split(k_reset, cfg.num_envs),
-        )
-        carry = learner_lib.new_lifetimes(cfg.network, env, batch)
+    def split(key):  # DIAYN's own order of the batch's keys (its checkpoints' streams)
+        k, k_rs, k_reset, k_skill, k_upd, k_disc = jax.random.split(key, 6)
+        return extrinsic_ppo.BatchKeys(next=k, rulesets=k_rs, resets=k_reset, updates=k_upd, extra=(k_skill, k_disc))
+
+    def begin(state: DIAYNState, carry, keys):
+        k_skill, k_disc = keys.extra
         # a uniform skill per episode: drawn up front, followed by collect at every episode start
         sched = jax.random.randint(k_skill, (cfg.num_envs, episodes), 0, cfg.diayn.num_skills)
         carry = carry.replace(agent=carry.agent.replace(skill=sched[:, 0]))
         aux = DiscCarry(disc=state.discriminator, key=k_disc, loss=jnp.zeros(()))
-        out = learner_lib.run_updates(
-            learner_lib.learner_of(cfg),
-            state.policy,
-            carry,
-            k_upd,
-            cfg.updates_per_batch,
-            env,
-            reward_fn=rewards,
-            observe=observe,
-            aux=aux,
-            record_states=True,
-            skill_schedule=sched,
-        )
+        return carry, aux, dict(record_states=True, skill_schedule=sched)
+
+    def metrics(out):
         steps = cfg.updates_per_batch * cfg.steps_per_update * cfg.num_envs
-        metrics = dict(
+        return dict(
             **learner_lib.loss_metrics(out.infos),
             skill_reward=out.stats.reward / steps,
             discriminator_loss=out.aux.loss / cfg.updates_per_batch,
             episodes_per_env=out.stats.episodes / cfg.num_envs,
             episode_return=out.stats.reward / jnp.maximum(out.stats.episodes, 1),
         )
-        new = DIAYNState(
-            policy=out.state, discriminator=out.aux.disc, rng=jax.random.key_data(key), batch=state.batch + 1
-        )
-        return new, metrics
 
+    def end(state: DIAYNState, out, rng) -> DIAYNState:
+        return DIAYNState(policy=out.state, discriminator=out.aux.disc, rng=rng, batch=state.batch + 1)
+
+    hooks = extrinsic_ppo.Hooks(
+        reward_fn=rewards, observe=observe, env_mode="no_goal", split=split, begin=begin, metrics=metrics, end=end
+    )
+    one_batch = extrinsic_ppo.make_batch_fn(cfg, hooks)
     return one_batch

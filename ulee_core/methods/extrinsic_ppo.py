@@ -12,6 +12,8 @@ RND (methods.rnd) is this loop with an intrinsic bonus.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,46 +85,95 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
     return jnp.asarray(episodes.best_skill(sched, ep.returns, S), jnp.int32)
 
 
-def make_batch_fn(cfg: TrainConfig, learner: learner_lib.Learner | None = None, reward_fn=None, observe=None):
-    """One batch: (state, train_bench) -> (state, metrics). learner/reward_fn/observe: another method's PPO
-    loop over the same batches (RND)."""
-    learner = learner or learner_lib.learner_of(cfg)
+class BatchKeys(struct.PyTreeNode):
+    """The keys of one batch, split from the run's key (`extra`: a method's own, e.g. DIAYN's skills and
+    discriminator)."""
 
-    def one_batch(state: TrainerState, train_bench):
-        key = jax.random.wrap_key_data(state.rng)
-        key, k_rs, k_reset, k_upd = jax.random.split(key, 4)
-        carry = state.carry
-        if not cfg.fixed_task_run:
-            batch = EnvBatch(
-                rulesets=envs_lib.sample_rulesets(train_bench, k_rs, cfg.num_envs),
-                reset_keys=jax.random.split(k_reset, cfg.num_envs),
-            )
-            carry = learner_lib.new_lifetimes(cfg.network, learner_lib.env_of(cfg), batch)
-        out = learner_lib.run_updates(
-            learner,
-            state.policy,
-            carry,
-            k_upd,
-            cfg.updates_per_batch,
-            learner_lib.env_of(cfg),
-            reward_fn=reward_fn,
-            observe=observe,
-            aux=state.aux,
-        )
+    next: jax.Array  # the run's key for the next batch
+    rulesets: jax.Array
+    resets: jax.Array
+    updates: jax.Array
+    extra: tuple = ()
+
+
+def split_keys(key: jax.Array) -> BatchKeys:
+    """The PPO batch's split: (next, rulesets, resets, updates)."""
+    k, k_rs, k_reset, k_upd = jax.random.split(key, 4)
+    return BatchKeys(next=k, rulesets=k_rs, resets=k_reset, updates=k_upd)
+
+
+@dataclasses.dataclass(frozen=True)
+class Hooks:
+    """How another method's batch differs from the PPO batch (RND: rewards and a side update; DIAYN: also
+    its environments' reward mode, its skills, its state and its metrics). Every field defaults to the PPO
+    batch's own behaviour."""
+
+    learner: learner_lib.Learner | None = None
+    """The PPO loop (None: learner.learner_of(cfg))."""
+    reward_fn: object = None
+    """learner.run_updates' reward_fn(aux, Transition, env_state) -> (aux, rewards)."""
+    observe: object = None
+    """learner.run_updates' observe(aux, Transition, env_state) -> aux."""
+    env_mode: str = "extrinsic"
+    """Reward mode of the batch's environments (DIAYN: "no_goal")."""
+    split: object = split_keys
+    """key -> BatchKeys."""
+    begin: object = None
+    """(state, carry, keys) -> (carry, aux, extra run_updates arguments); None: (carry, state.aux, {})."""
+    metrics: object = None
+    """(Updates) -> metrics; None: the PPO batch's (losses, return, success rate, episodes per env)."""
+    end: object = None
+    """(state, Updates, key data for the next batch) -> the new state; None: a TrainerState."""
+
+
+def make_batch_fn(cfg: TrainConfig, hooks: Hooks = Hooks()):
+    """One batch: (state, train_bench) -> (state, metrics). Fresh mu_train lifetimes every batch (RL², DIAYN) or
+    the carried fixed tasks (PPO, RND, fine-tuning), then learner.run_updates; `hooks`: another method's
+    batch over the same steps (RND, DIAYN)."""
+    learner = hooks.learner or learner_lib.learner_of(cfg)
+    env = learner_lib.env_of(cfg, hooks.env_mode)
+
+    def ppo_metrics(out):
         episodes_ = jnp.maximum(out.stats.episodes, 1)
-        metrics = dict(
+        return dict(
             **learner_lib.loss_metrics(out.infos),
             episode_return=out.stats.reward / episodes_,
             success_rate=out.stats.successes / episodes_,
             episodes_per_env=out.stats.episodes / cfg.batch_envs,
         )
-        new = TrainerState(
+
+    def ppo_end(state, out, rng):
+        return TrainerState(
             policy=out.state,
-            rng=jax.random.key_data(key),
+            rng=rng,
             batch=state.batch + 1,
             carry=out.carry if cfg.fixed_task_run else None,
             aux=out.aux,
         )
-        return new, metrics
+
+    def one_batch(state, train_bench):
+        keys = hooks.split(jax.random.wrap_key_data(state.rng))
+        carry = getattr(state, "carry", None)
+        if not cfg.fixed_task_run:
+            batch = EnvBatch(
+                rulesets=envs_lib.sample_rulesets(train_bench, keys.rulesets, cfg.num_envs),
+                reset_keys=jax.random.split(keys.resets, cfg.num_envs),
+            )
+            carry = learner_lib.new_lifetimes(cfg.network, env, batch)
+        carry, aux, kw = hooks.begin(state, carry, keys) if hooks.begin else (carry, state.aux, {})
+        out = learner_lib.run_updates(
+            learner,
+            state.policy,
+            carry,
+            keys.updates,
+            cfg.updates_per_batch,
+            env,
+            reward_fn=hooks.reward_fn,
+            observe=hooks.observe,
+            aux=aux,
+            **kw,
+        )
+        metrics = (hooks.metrics or ppo_metrics)(out)
+        return (hooks.end or ppo_end)(state, out, jax.random.key_data(keys.next)), metrics
 
     return one_batch

@@ -175,4 +175,5 @@ def init_state(
 
 def make_batch_fn(cfg: TrainConfig):
     reward_fn, observe = make_hooks(cfg)
-    return extrinsic_ppo.make_batch_fn(cfg, learner_of(cfg), reward_fn, observe)
+    hooks = extrinsic_ppo.Hooks(learner=learner_of(cfg), reward_fn=reward_fn, observe=observe)
+    return extrinsic_ppo.make_batch_fn(cfg, hooks)
