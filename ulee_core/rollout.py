@@ -176,56 +176,73 @@ def collect(
     def body(carry, k):
         env_state, agent = carry
         s = env_state.timestep.state
-        if policy is None:
-            action = jax.random.randint(k, (num_envs,), 0, 6)
-            logp = jnp.full((num_envs,), -jnp.log(6.0))
-            value = jnp.zeros((num_envs, 1))
-            seg = agent.seg_start
-            mem = jnp.zeros((num_envs, 1, 1))
-            new_cache = agent.cache
-        else:
-            out = forward(policy, variables, env_state, agent, pos_table)
-            action = jax.random.categorical(k, out.logits)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=1)[:, 0]
-            value, mem, seg = out.values, out.memory, out.seg_start
-            new_cache = out.cache
-        inputs = policy_input(env_state, agent)
-        new_env = step_env(rulesets, env_state, action, goals)
+        act = _act(policy, variables, env_state, agent, pos_table, k)
+        new_env = step_env(rulesets, env_state, act.action, goals)
         ts = new_env.timestep
         tr = Transition(
-            inputs=inputs,
-            action=action,
-            logp=logp,
-            value=value,
+            inputs=policy_input(env_state, agent),
+            action=act.action,
+            logp=act.logp,
+            value=act.value,
             reward=ts.reward,
             done=ts.last(),
             success=ts.reward > 0,
-            seg_start=seg,
+            seg_start=act.seg_start,
             times=agent.t,
-            memory_out=mem if record_memory else jnp.zeros((num_envs, 0, 0)),
+            memory_out=act.memory if record_memory else jnp.zeros((num_envs, 0, 0)),
             grid=s.grid if record_states else jnp.zeros((num_envs, 0), jnp.uint8),
             agent_pos=s.agent.position if record_states else jnp.zeros((num_envs, 0), jnp.int32),
             agent_dir=s.agent.direction if record_states else jnp.zeros((num_envs, 0), jnp.int32),
         )
-        episode = agent.episode + ts.last().astype(jnp.int32)
-        skill = agent.skill
-        if skill_schedule is not None:
-            last = skill_schedule.shape[1] - 1
-            skill = jnp.take_along_axis(skill_schedule, jnp.minimum(episode, last)[:, None], axis=1)[:, 0]
-        new_agent = agent.replace(
-            cache=new_cache,
-            t=agent.t + 1,
-            seg_start=seg,
-            prev_action=action.astype(jnp.int32),
-            prev_reward=ts.reward.astype(jnp.float32),
-            new_episode=ts.last(),
-            skill=skill.astype(jnp.int32),
-            episode=episode,
-        )
-        return shard(new_env, new_agent), tr
+        return shard(new_env, _advance_agent(agent, act, ts, skill_schedule)), tr
 
     (env_state, agent), traj = jax.lax.scan(body, (env_state, agent), jax.random.split(key, num_steps))
     return env_state, agent, traj
+
+
+class Act(struct.PyTreeNode):
+    """One step's choice for B environments, and what the network computed on the way."""
+
+    action: jax.Array  # (B,) int32
+    logp: jax.Array  # (B,) log-probability of the action
+    value: jax.Array  # (B, C) value heads (zeros for the random policy)
+    memory: jax.Array  # (B, L, E) per-layer inputs kept for training ((B, 1, 1) zeros for the random policy)
+    seg_start: jax.Array  # (B,) the memory segment's start after this step
+    cache: KVCache  # the K/V cache after this step
+
+
+def _act(policy: Policy | None, variables, env_state: envs_lib.EnvState, agent: AgentState, pos_table, key) -> Act:
+    """The policy's action (uniform over the 6 actions with policy=None, no network)."""
+    num_envs = agent.prev_action.shape[0]
+    if policy is None:
+        action = jax.random.randint(key, (num_envs,), 0, 6)
+        logp = jnp.full((num_envs,), -jnp.log(6.0))
+        zeros = jnp.zeros((num_envs, 1))
+        return Act(action, logp, zeros, jnp.zeros((num_envs, 1, 1)), agent.seg_start, agent.cache)
+    out = forward(policy, variables, env_state, agent, pos_table)
+    action = jax.random.categorical(key, out.logits)
+    logp = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=1)[:, 0]
+    return Act(action, logp, out.values, out.memory, out.seg_start, out.cache)
+
+
+def _advance_agent(agent: AgentState, act: Act, ts, skill_schedule) -> AgentState:
+    """The agent after a step: its cache, time, previous action and reward, episode count and (with a
+    schedule) the skill of the episode it is in now."""
+    episode = agent.episode + ts.last().astype(jnp.int32)
+    skill = agent.skill
+    if skill_schedule is not None:
+        last = skill_schedule.shape[1] - 1
+        skill = jnp.take_along_axis(skill_schedule, jnp.minimum(episode, last)[:, None], axis=1)[:, 0]
+    return agent.replace(
+        cache=act.cache,
+        t=agent.t + 1,
+        seg_start=act.seg_start,
+        prev_action=act.action.astype(jnp.int32),
+        prev_reward=ts.reward.astype(jnp.float32),
+        new_episode=ts.last(),
+        skill=skill.astype(jnp.int32),
+        episode=episode,
+    )
 
 
 def refresh_cache(policy: Policy, variables, agent: AgentState, window: jax.Array) -> AgentState:
