@@ -368,6 +368,9 @@ class ULEEConfig(MethodOptions):
 
 PRESETS = ("tiny", "cpu", "paper")
 MAIN_ULEE = ULEEConfig().ablation  # "adversarial+bounded": ULEE itself; every other ULEEConfig is an ablation
+# the paper's ablations of ULEE (Fig. 2, 3), and the Appendix's learning-progress scheme (not in its experiments)
+ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
+ULEE_LEARNING_PROGRESS = "adversarial+learning_progress"
 SPLIT_SEED_OFFSET = 100  # the authors' notebooks split mu_train/mu_eval with seed + 100
 
 

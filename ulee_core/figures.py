@@ -48,14 +48,7 @@ FIGURES = (
 BENCHMARKS = tuple(benchmarks.BENCHMARKS)  # one panel each, in the paper's order
 CPU_BENCHMARKS = plans.PLANS["cpu"].benchmarks  # the others need the paper plan
 MAIN = config.MAIN_ULEE  # ULEE itself
-ULEE_VARIANTS = (
-    MAIN,
-    "random+bounded",
-    "adversarial+uniform",
-    "random+uniform",
-    "adversarial+bounded+sed",
-    "adversarial+learning_progress",  # the Appendix's learning-progress score (not in the paper's figures)
-)
+ULEE_VARIANTS = (MAIN, *config.ULEE_ABLATIONS, config.ULEE_LEARNING_PROGRESS)  # learning progress: beyond the paper
 
 
 EVERY_CHECKPOINT = ("fig_lead_vs_pretraining",)  # figures of a one-evaluation protocol that draw every checkpoint
@@ -88,7 +81,7 @@ NEEDS: dict[str, tuple[str, tuple[Series, ...]]] = {
         (
             Series.of("random"),
             Series.of("ulee", MAIN, "f_counts"),
-            Series.of("ulee", "adversarial+learning_progress", "f_counts"),
+            Series.of("ulee", config.ULEE_LEARNING_PROGRESS, "f_counts"),
             Series.of("diayn", "", "f_counts"),
         ),
     ),
@@ -425,7 +418,7 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
 
 
 # curriculum_dynamics: the ULEE variants it compares, and its panels (training metric, title)
-DYNAMICS_VARIANTS = (MAIN, "adversarial+uniform", "adversarial+learning_progress")
+DYNAMICS_VARIANTS = (MAIN, "adversarial+uniform", config.ULEE_LEARNING_PROGRESS)
 DYNAMICS_PANELS = (
     ("ppo/entropy", "Pre-trained Policy's entropy (nats)"),
     ("episodes/success_rate", "intrinsic success rate (all episodes)"),

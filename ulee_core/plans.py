@@ -191,7 +191,8 @@ FINETUNE_METHODS = (
     ("finetune_diayn", ("diayn", "", "f_counts")),
 )
 FINETUNE_SOURCES = {src for _, src in FINETUNE_METHODS if src}
-ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
+ULEE_ABLATIONS = config.ULEE_ABLATIONS
+LEARNING_PROGRESS = config.ULEE_LEARNING_PROGRESS
 
 PLANS = {
     # seconds per task: the notebook tests and a smoke run of the whole pipeline
@@ -236,7 +237,7 @@ PLANS = {
             Pretraining("ulee", extend_to=(96,)),
             Pretraining("ulee", ablation="adversarial+uniform"),
             Pretraining("diayn", extend_to=(96,)),
-            Pretraining("ulee", ablation="adversarial+learning_progress"),
+            Pretraining("ulee", ablation=LEARNING_PROGRESS),
         ),
         "4rooms-trivial",
         keep_every=8,
@@ -267,7 +268,7 @@ PLANS = {
         (
             Pretraining("ulee"),
             *(Pretraining("ulee", ablation=a) for a in ULEE_ABLATIONS),
-            Pretraining("ulee", ablation="adversarial+learning_progress"),
+            Pretraining("ulee", ablation=LEARNING_PROGRESS),
             Pretraining("diayn"),
             Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",)),
             Pretraining("diayn", "f_grid", benchmarks=("4rooms-small",)),
