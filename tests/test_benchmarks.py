@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ulee_core import benchmarks as B
+from ulee_core import envs
 
 # Hash prefixes of upstream-script outputs (seed 42, the generate_benchmarks.sh flags), from the XLand-MiniGrid
 # reference sheet §2.6: the current (de-duplicating) script at 10k and the pre-fix script at 3k.
@@ -131,9 +132,9 @@ def test_official_file_is_preferred(tmp_path, monkeypatch, capsys):
 
 
 def test_split_is_seeded_90_10(small_benchmark):
-    train, test = B.split(small_benchmark, split_seed=142)
-    train2, _ = B.split(small_benchmark, split_seed=142)
-    train3, _ = B.split(small_benchmark, split_seed=143)
+    train, test = envs.split(small_benchmark, split_seed=142)
+    train2, _ = envs.split(small_benchmark, split_seed=142)
+    train3, _ = envs.split(small_benchmark, split_seed=143)
     assert train.num_rulesets() == 3600 and test.num_rulesets() == 400
     assert np.array_equal(np.asarray(train.goals), np.asarray(train2.goals))
     assert not np.array_equal(np.asarray(train.goals), np.asarray(train3.goals))

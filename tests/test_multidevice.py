@@ -117,7 +117,7 @@ def test_two_devices_match_one(method, multidevice_runs, pretrained):
     p1, p2 = runs.load_state(one).state.policy.params, runs.load_state(two).state.policy.params
     assert _max_param_diff(p1, p2) < TOL
     assert json.loads((Path(two) / "done.json").read_text())["devices"] == 2
-    assert (pd.read_parquet(Path(two) / "metrics.parquet").devices == 2).all()  # each batch's device count
+    assert (pd.read_parquet(Path(two) / "metrics.parquet")["host/devices"] == 2).all()  # each batch's device count
 
 
 def test_only_process_zero_reports(multidevice_runs):
@@ -140,7 +140,7 @@ def test_two_device_checkpoint_resumes_on_one(multidevice_runs, pretrained, tmp_
     cfg = C.preset("ppo", "tiny", total_steps=TINY_STEPS)
     m = driver.train(cfg, run, progress=False, log=said.append, devices=1)
     assert any("resuming" in s and "batch 1/2" in s for s in said), said
-    assert m.devices.tolist() == [2, 1]  # batch 1 ran on 2 devices, batch 2 on 1
+    assert m["host/devices"].tolist() == [2, 1]  # batch 1 ran on 2 devices, batch 2 on 1
     ref = pretrained.run("ppo")
     np.testing.assert_allclose(driver.learning_metrics(m).to_numpy(), _metrics(ref).to_numpy(), rtol=0, atol=TOL)
     assert _max_param_diff(runs.load_state(run).state.policy.params, runs.load_state(ref).state.policy.params) < TOL
