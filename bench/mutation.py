@@ -66,7 +66,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
     ),
     "training_results": (
         ("namespaced", "frame"),
-        ("tests/test_training_results.py -k 'one_table or every_methods[rl2]'",),
+        ("tests/test_training_results.py -k 'one_table or frame_fills or (every_methods and rl2)'",),
     ),
     "methods/ulee": (("learning_progress",), (f"{U} -k 'window_ago or learning_progress_sampling'",)),
     "difficulty_predictor": (

@@ -44,6 +44,20 @@ def test_metric_names_are_one_table_read_in_either_form():
         TR.namespaced("mystery")
 
 
+def test_frame_fills_what_the_caller_leaves_out_and_keeps_a_trainer_of_its_own():
+    wide = pd.DataFrame(
+        dict(batch=[1, 2], train_steps=[10, 20], env_steps=[12, 24], loss=[0.5, 0.4], entropy=[1.7, np.nan])
+    )
+    long = TR.frame(wide, method="ulee", preset="tiny")
+    assert len(long) == 3  # the missing entropy of batch 2 is no row
+    assert set(long.trainer) == {"ulee"}  # trained by the method itself unless said
+    assert set(long.ablation) == {""} and set(long.goal_mapping) == {""}
+    assert set(long.seed) == {0} and set(long.init_steps) == {0}
+    tuned = TR.frame(wide, method="ulee", preset="tiny", trainer="finetune_meta", seed=2, init_steps=96)
+    assert set(tuned.trainer) == {"finetune_meta"} and set(tuned.seed) == {2} and set(tuned.init_steps) == {96}
+    assert sorted(set(tuned.metric)) == ["ppo/entropy", "ppo/loss"]
+
+
 def test_the_driver_writes_namespaced_metrics_and_reads_and_resumes_flat_ones(pretrained, tmp_path):
     import shutil
 
