@@ -348,6 +348,25 @@ def test_benchmark_inspection_notebook_renders_fig1_as_the_plans_ask(tmp_path):
     assert 0.8 < (w / 2) / (h / 2) < 1.2  # a 2 x 2 grid of (nearly square) environment panels
 
 
+def test_records_carry_no_machine_paths_even_with_an_environment_elsewhere(tmp_path):
+    """A record written in one checkout (a worktree) by a kernel of another checkout's environment: the
+    checkout's paths become relative, the environment's become .venv (warnings name site-packages files)."""
+    repo, env = tmp_path / "wt", tmp_path / "elsewhere" / ".venv"
+    repo.mkdir()
+    record = repo / "r.ipynb"
+    record.write_text(
+        f'"input_path": "{repo}/notebooks/x.ipynb", "cwd": "{repo}", '
+        f'"warn": "{env}/lib/python3.11/site-packages/tqdm/auto.py:21: TqdmWarning"'
+    )
+    pipeline.relativize_record(record, repo, env=str(env))
+    text = record.read_text()
+    assert str(tmp_path) not in text
+    assert text == (
+        '"input_path": "notebooks/x.ipynb", "cwd": ".", '
+        '"warn": ".venv/lib/python3.11/site-packages/tqdm/auto.py:21: TqdmWarning"'
+    )
+
+
 def _fake_worker(calls: list):
     def fake_execute(task, records, built, cwd, devices=0):
         calls.append((task.name, devices))

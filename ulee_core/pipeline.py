@@ -207,12 +207,17 @@ def build_notebook(stem: str, out_dir: Path) -> Path:
     return path
 
 
-def relativize_record(path: Path, cwd: Path) -> None:
+def relativize_record(path: Path, cwd: Path, env: str | None = None) -> None:
     """Rewrite absolute machine paths in a record (papermill's input/output paths, warnings' file paths) as
-    paths relative to the run's working directory (the repository), so records carry no machine paths."""
+    paths relative to the run's working directory (the repository), and the Python environment's (`env`,
+    default sys.prefix: site-packages in warnings, wherever the environment lives) as `.venv`, the project's
+    environment, so records carry no machine paths."""
     text = Path(path).read_text()
-    for prefix in sorted({str(Path(cwd).resolve()), str(ROOT)}, key=len, reverse=True):
-        text = text.replace(prefix + "/", "").replace(prefix, ".")
+    env = str(Path(env or sys.prefix).resolve())
+    names = {str(Path(cwd).resolve()): ".", str(ROOT): ".", env: ".venv"}
+    for prefix in sorted(names, key=len, reverse=True):  # the longest first: a venv inside the repository
+        text = text.replace(prefix + "/", "" if names[prefix] == "." else names[prefix] + "/")
+        text = text.replace(prefix, names[prefix])
     io.write_text(path, text)
 
 
