@@ -25,7 +25,9 @@ from ulee_core import benchmarks, envs, inspection, inspection_views
 # %%
 shown = figure_benchmarks or [benchmark]
 samples = [inspection.sample_environments(b, num_show, seed, num_rulesets, split_seed) for b in shown]
-fig = inspection_views.environments_figure(samples)
+what = f"Fig. 1: mu_eval environments at s0 ({num_rulesets:,} rulesets per benchmark, split seed {split_seed}, "
+what += f"draw seed {seed})"
+fig = inspection_views.environments_figure(samples, title=what)
 if figure_path:
     print("wrote", inspection_views.save_figure(fig, figure_path))
 fig

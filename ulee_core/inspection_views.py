@@ -33,9 +33,9 @@ def grid_image(grid: np.ndarray, pos=None, direction: int = 0, tile_size: int = 
     return render(np.asarray(grid), agent, size, tile_size)
 
 
-def environments_figure(samples: list[BenchmarkSample], tile_size: int = 16) -> plt.Figure:
+def environments_figure(samples: list[BenchmarkSample], tile_size: int = 16, title: str = "") -> plt.Figure:
     """Paper Fig. 1: one row per benchmark, its sampled environments at s0 (the agent, its field of view
-    lightened), each titled with its goal and its number of rules."""
+    lightened), each titled with its goal and its number of rules; `title`: what was drawn (provenance)."""
     cols = max(len(s.grid) for s in samples)
     fig, axes = plt.subplots(len(samples), cols, figsize=(2.6 * cols, 2.9 * len(samples)), squeeze=False)
     for row, s in zip(axes, samples):
@@ -47,6 +47,8 @@ def environments_figure(samples: list[BenchmarkSample], tile_size: int = 16) -> 
             rules = int(s.num_rules[i])
             ax.set_title(f"{describe_goal(s.goal[i])}\n{rules} rule{'s' * (rules != 1)}", fontsize=7)
         row[0].text(-0.08, 0.5, s.name, transform=row[0].transAxes, rotation=90, ha="right", va="center")
+    if title:
+        fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     return fig
 
