@@ -188,6 +188,30 @@ def test_report_mean_columns_are_the_mean_of_every_seed_column():
         assert ex.loc["ULEE", seed] == pytest.approx(100 * np.mean([row[:20].any() for row in m]))
 
 
+def test_the_report_reads_every_run_at_one_checkpoint_beside_the_random_policy():
+    """A run continued from 256 to 512 steps on seed 0 only: the default table (each run's latest) mixes budgets
+    and says so; at 256 every seed is read at 256, at 512 only seed 0 is, and the random policy stays."""
+    df = _results(methods=("random", "ulee"), steps=(256,))
+    df = pd.concat([df, _results(seeds=(0,), methods=("ulee",), steps=(512,))], ignore_index=True)
+    frac = lambda g: 100 * np.mean([row[:20].any() for row in RS.episodes_matrix(g, "success")])
+    for steps, seeds in ((256, (0, 1, 2)), (512, (0,))):
+        t = report.exploration_table(df, "4rooms-small", episode=20, steps=steps)
+        got = t.loc["ULEE"].drop(["mean", "std"]).dropna()
+        assert list(got.index) == list(seeds)
+        for s in seeds:
+            assert got[s] == pytest.approx(frac(df[(df.method == "ulee") & (df.seed == s) & (df.train_steps == steps)]))
+        assert t.loc["Random", 1] == pytest.approx(frac(df[(df.method == "random") & (df.seed == 1)]))
+    latest = report.exploration(df)
+    assert report.budgets(latest) == "ULEE: seed 0 at 512, seed 1 at 256, seed 2 at 256"
+    assert report.budgets(report.exploration(df, 256)) == ""
+    with pytest.raises(
+        ValueError, match=r"no trained run was evaluated at 300 training steps; allowed values: \[256, 512\]"
+    ):
+        report.exploration_table(df, "4rooms-small", steps=300)
+    with pytest.raises(ValueError, match="--batches must be a positive number of batches, got 0"):
+        report.main(["--batches", "0"])
+
+
 def test_the_plotted_exploration_and_adaptation_data_hold_every_seed():
     d = figures.select(_results(), "fig2_exploration")
     curves = figures.exploration_curves(d)
@@ -318,6 +342,22 @@ def test_the_lead_figure_says_so_when_the_random_policy_reached_no_goal(tmp_path
     fig = figures.fig_lead_vs_pretraining(root / "tiny")
     fig.savefig(tmp_path / "lead.png")  # draws (tight_layout ran inside)
     assert any("the random policy reached no goal" in t.get_text() for ax in fig.axes for t in ax.texts)
+
+
+def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
+    """A longer run on one seed so far: its point is the mean of fewer seeds, so it is drawn hollow and says
+    n=1, while the checkpoint every seed reached says nothing (the legend carries n = 3)."""
+    df = _results(methods=("random", "ulee"), steps=(256,))
+    df = pd.concat([df, _results(seeds=(0,), methods=("ulee",), steps=(512,))], ignore_index=True)
+    root = tmp_path / "results"
+    for _, one in df.groupby(["method", "seed", "train_steps"]):  # one results file per run and checkpoint
+        RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
+    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    fig.savefig(tmp_path / "lead.png")
+    (ax,) = fig.axes
+    notes = {t.get_text(): t.xy[0] for t in ax.texts}
+    assert notes == {"n=1": 512}
+    assert any("(n = 3 seeds)" in t.get_text() for t in ax.get_legend().get_texts())
 
 
 def test_the_results_key_of_a_frame_by_hand():

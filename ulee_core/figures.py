@@ -371,7 +371,8 @@ def lead_curves(
 
 def fig_lead_vs_pretraining(root) -> plt.Figure:
     """Beyond the paper: ULEE's (and DIAYN's, learning progress's) lead over the random policy as pre-training
-    grows; per seed as faint lines, the pooled ratio with its 95 % hierarchical interval, the paper's 2."""
+    grows; per seed as faint lines, the pooled ratio with its 95 % hierarchical interval, the paper's 2. A
+    checkpoint evaluated on fewer seeds than the label's most is drawn hollow and says its seed count."""
     df = select(results.load(root, protocol="exploration"), "fig_lead_vs_pretraining")
     benches = _panels(df)
     fig, axes = plt.subplots(1, len(benches), figsize=(4.6 * len(benches), 3.6), squeeze=False)
@@ -397,9 +398,24 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
                 ax.plot(g.train_steps, g.ratio, lw=0.6, ms=2.5, alpha=0.45, **style)
             p = pooled[pooled.label == lab].sort_values("train_steps")
             err = np.vstack([p.ratio - p.low, p.high - p.ratio])
-            line = ax.errorbar(p.train_steps, p.ratio, yerr=err, lw=2, ms=4, capsize=3, label=lab, **style)
+            most = int(p.seeds.max())
+            line = ax.errorbar(
+                p.train_steps, p.ratio, yerr=err, lw=2, ms=4, capsize=3, label=f"{lab} (n = {most} seeds)", **style
+            )
             if dashes[lab]:
                 line.lines[0].set_dashes(dashes[lab])
+            # a checkpoint that fewer seeds have reached yet is a different average: hollow, with its seed count
+            few = p[p.seeds < most]
+            ax.plot(few.train_steps, few.ratio, ls="none", marker=markers[lab], ms=6, mfc="white", color=pal[lab])
+            for _, r in few.iterrows():
+                ax.annotate(
+                    f"n={r.seeds}",
+                    (r.train_steps, r.ratio),
+                    xytext=(4, -10),
+                    textcoords="offset points",
+                    fontsize=7,
+                    color=pal[lab],
+                )
         ax.axhline(1.0, color="#888888", lw=0.8, ls=":")
         ax.axhline(PAPER_LEAD, color="#333333", lw=0.8, ls="--", label="paper: more than twice")
         ax.set_xscale("log")

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ulee_core import cli, figures, results
+from ulee_core import cli, figures, plans, results
 
 
 def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
@@ -29,16 +29,30 @@ def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
     return out.rename(columns={"success": "reached"})
 
 
-def exploration(source) -> pd.DataFrame:
-    """Fig. 2's rows, labelled: from a results root, or from an already loaded frame of exploration results."""
+def at_checkpoint(df: pd.DataFrame, steps: int | None) -> pd.DataFrame:
+    """The rows of every trained run's evaluation at `steps` training steps, and the random policy's (it has no
+    checkpoint); None: every row (the figures' rule then draws each run's latest checkpoint). Runs of one budget
+    side by side: at 32 batches a run continued to 96 is read at its 32-batch evaluation."""
+    if steps is None or df.empty:
+        return df
+    keep = (df.method == "random") | (df.train_steps == steps)
+    if not (keep & (df.method != "random")).any():
+        have = sorted(set(df.train_steps[df.method != "random"].tolist()))
+        raise ValueError(f"no trained run was evaluated at {steps:,} training steps; allowed values: {have}")
+    return df[keep]
+
+
+def exploration(source, steps: int | None = None) -> pd.DataFrame:
+    """Fig. 2's rows, labelled: from a results root, or from an already loaded frame of exploration results;
+    steps: every trained run at that checkpoint (at_checkpoint), None: each run's latest."""
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="exploration")
-    return figures.select(df, "fig2_exploration")
+    return figures.select(at_checkpoint(df, steps), "fig2_exploration")
 
 
-def exploration_table(source, benchmark: str, episode: int = 20) -> pd.DataFrame:
+def exploration_table(source, benchmark: str, episode: int = 20, steps: int | None = None) -> pd.DataFrame:
     """% of goals reached by `episode`: rows label, columns seed, plus mean and std over seeds (ddof 1).
-    source: a results root or a frame of exploration results."""
-    df = exploration(source)
+    source: a results root or a frame of exploration results; steps: at_checkpoint's."""
+    df = exploration(source, steps)
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
         raise ValueError(f"no exploration results for benchmark {benchmark!r}")
@@ -49,10 +63,19 @@ def exploration_table(source, benchmark: str, episode: int = 20) -> pd.DataFrame
     return table
 
 
-def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resamples: int = 10_000, seed: int = 0):
+def ratio_ci(
+    source,
+    benchmark: str,
+    num: str,
+    den: str,
+    episode: int = 20,
+    resamples: int = 10_000,
+    seed: int = 0,
+    steps: int | None = None,
+):
     """(ratio, low, high): mean reached(num) / mean reached(den) over paired (seed, environment) units, with a
     95 % percentile bootstrap interval (scipy.stats.bootstrap, paired). source: a results root or a frame."""
-    pairs = paired_units(source, benchmark, num, den, episode)
+    pairs = paired_units(source, benchmark, num, den, episode, steps)
     a, b = pairs[num].to_numpy(), pairs[den].to_numpy()
     ratio = a.mean() / b.mean()
     res = stats.bootstrap(
@@ -68,9 +91,11 @@ def ratio_ci(source, benchmark: str, num: str, den: str, episode: int = 20, resa
     return float(ratio), ci[0], ci[1]
 
 
-def paired_units(source, benchmark: str, num: str, den: str, episode: int = 20) -> pd.DataFrame:
+def paired_units(
+    source, benchmark: str, num: str, den: str, episode: int = 20, steps: int | None = None
+) -> pd.DataFrame:
     """One row per (seed, env_index) evaluated by both labels: reached by `episode` under num and under den."""
-    df = exploration(source)
+    df = exploration(source, steps)
     r = reached_by(df[df.eval_benchmark == benchmark], episode)
     wide = r.pivot_table(index=["seed", "env_index"], columns="label", values="reached", aggfunc="first")
     for lab in (num, den):
@@ -79,12 +104,12 @@ def paired_units(source, benchmark: str, num: str, den: str, episode: int = 20) 
     return wide[[num, den]].dropna().astype(float)
 
 
-def adaptation_table(source, benchmark: str) -> pd.DataFrame:
+def adaptation_table(source, benchmark: str, steps: int | None = None) -> pd.DataFrame:
     """Fig. 3a's numbers: rows label, columns seed (+ mean, std over seeds), each cell the mean return per
     episode over a lifetime's episodes and its environments; plus the seed-mean return of the first and of the
-    last episode. source: a results root or a frame of adaptation results."""
+    last episode. source: a results root or a frame of adaptation results; steps: at_checkpoint's."""
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="adaptation")
-    df = figures.select(df, "fig3a_adaptation")
+    df = figures.select(at_checkpoint(df, steps), "fig3a_adaptation")
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
         raise ValueError(f"no adaptation results for benchmark {benchmark!r}")
@@ -125,35 +150,70 @@ def markdown(table: pd.DataFrame, digits: int = 1) -> str:
     return "\n".join(lines)
 
 
+RATIOS = (
+    ("ULEE", "Random"),
+    ("ULEE", "DIAYN"),
+    ("ULEE", "ULEE (adversarial+uniform)"),
+    ("ULEE", "ULEE (adversarial+learning_progress)"),
+)
+
+
+def budgets(df: pd.DataFrame) -> str:
+    """Each label's latest evaluated checkpoint per seed, when runs differ: a table of latest checkpoints mixes
+    budgets, and says so."""
+    trained = df[df.method != "random"]
+    latest = trained.groupby(["label", "seed"]).train_steps.max()
+    if latest.nunique() <= 1:
+        return ""
+    return "; ".join(
+        f"{lab}: " + ", ".join(f"seed {s} at {st:,}" for (_, s), st in g.items()) for lab, g in latest.groupby("label")
+    )
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m ulee_core.report", description=__doc__.split("\n")[0])
     ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to report")
     ap.add_argument("--benchmark", default="4rooms-trivial")
     ap.add_argument("--episode", type=int, default=20)
+    ap.add_argument(
+        "--batches",
+        type=int,
+        default=None,
+        help="every trained run at this pre-training checkpoint (batches of the preset; default: each run's latest)",
+    )
     args = ap.parse_args(argv)
+    if args.batches is not None and args.batches < 1:
+        raise ValueError(f"--batches must be a positive number of batches, got {args.batches}")
+    steps = None if args.batches is None else args.batches * plans.batch_steps(args.preset)
     args.results = results.preset_root(args.results, args.preset)  # one preset's results, never a mix
-    table = exploration_table(args.results, args.benchmark, args.episode)
-    print(f"% of goals reached by episode {args.episode} on {args.benchmark}\n")
+    frame = results.load(args.results, protocol="exploration")
+    table = exploration_table(frame, args.benchmark, args.episode, steps)
+    at = "each run's latest checkpoint" if steps is None else f"{args.batches} batches ({steps:,} steps)"
+    print(f"% of goals reached by episode {args.episode} on {args.benchmark}, at {at}\n")
+    mixed = budgets(exploration(frame, steps)) if steps is None else ""
+    if mixed:
+        print(f"(runs of different budgets: {mixed}; --batches N reads one budget)\n")
     print(markdown(table))
     labels = set(table.index)
-    for num, den in (("ULEE", "Random"), ("ULEE", "DIAYN"), ("ULEE", "ULEE (adversarial+uniform)")):
+    for num, den in RATIOS:
         if {num, den} <= labels:
-            r, lo, hi = ratio_ci(args.results, args.benchmark, num, den, args.episode)
-            units = paired_units(args.results, args.benchmark, num, den, args.episode)
+            r, lo, hi = ratio_ci(frame, args.benchmark, num, den, args.episode, steps=steps)
+            units = paired_units(frame, args.benchmark, num, den, args.episode, steps)
             _, hlo, hhi = results.hierarchical_ratio_ci(units)
             per_seed = units.groupby(level="seed").mean()
             seeds = ", ".join(f"{x:.2f}" for x in per_seed[num] / per_seed[den])
+            n = units.index.get_level_values("seed").nunique()
             print(
                 f"\n{num} / {den}: {r:.2f}; 95% CI {hlo:.2f}-{hhi:.2f} (hierarchical bootstrap: seeds, then "
-                f"environments), {lo:.2f}-{hi:.2f} (pooled (seed, environment) pairs); per seed {seeds}"
+                f"environments), {lo:.2f}-{hi:.2f} (pooled (seed, environment) pairs); per seed {seeds} (n = {n})"
             )
-    for title, fn in (
-        ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table),
-        ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table),
+    for title, fn, at_steps in (
+        ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table, steps),
+        ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table, None),
     ):
         try:
-            t = fn(args.results, args.benchmark)
+            t = fn(args.results, args.benchmark) if at_steps is None else fn(args.results, args.benchmark, at_steps)
         except ValueError as e:  # a protocol with no results yet: say so, print the rest
             print(f"\n{title}: {e}")
             continue
