@@ -358,6 +358,14 @@ def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
     notes = {t.get_text(): t.xy[0] for t in ax.texts}
     assert notes == {"n=1": 512}
     assert any("(n = 3 seeds)" in t.get_text() for t in ax.get_legend().get_texts())
+    table = report.lead_table(df, "4rooms-small", episode=20)  # the figure's numbers, as the report prints them
+    assert list(zip(table.train_steps, table.n)) == [("256", 3), ("512", 1)]
+    frac = lambda g: np.mean([row[:20].any() for row in RS.episodes_matrix(g, "success")])
+    seed0 = frac(df[(df.method == "ulee") & (df.seed == 0) & (df.train_steps == 512)]) / frac(
+        df[(df.method == "random") & (df.seed == 0)]
+    )
+    assert table["per seed"].iloc[1] == f"0: {seed0:.2f}" and table.ratio.iloc[1] == f"{seed0:.2f}"
+    assert report.markdown_text(table).splitlines()[0] == "| label | train_steps | ratio | 95% CI | n | per seed |"
 
 
 def test_the_results_key_of_a_frame_by_hand():

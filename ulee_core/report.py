@@ -150,6 +150,31 @@ def markdown(table: pd.DataFrame, digits: int = 1) -> str:
     return "\n".join(lines)
 
 
+def lead_table(source, benchmark: str, episode: int = 20) -> pd.DataFrame | None:
+    """The lead figure's numbers (figures.lead_curves): one row per (label, checkpoint) with the pooled ratio,
+    its hierarchical 95 % interval, the number of seeds and each seed's ratio; None without such results."""
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="exploration")
+    d = figures.select(df, "fig_lead_vs_pretraining")
+    d = d[d.eval_benchmark == benchmark]
+    if d.empty or "Random" not in set(d.label) or set(d.label) <= {"Random"}:
+        return None
+    per_seed, pooled = figures.lead_curves(d, episode=episode)
+    rows = []
+    for _, p in pooled.sort_values(["label", "train_steps"]).iterrows():
+        s = per_seed[(per_seed.label == p.label) & (per_seed.train_steps == p.train_steps)].sort_values("seed")
+        rows.append(
+            {
+                "label": p.label,
+                "train_steps": f"{int(p.train_steps):,}",
+                "ratio": f"{p.ratio:.2f}",
+                "95% CI": f"{p.low:.2f}-{p.high:.2f}",
+                "n": int(p.seeds),
+                "per seed": ", ".join(f"{int(a)}: {r:.2f}" for a, r in zip(s.seed, s.ratio)),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 RATIOS = (
     ("ULEE", "Random"),
     ("ULEE", "DIAYN"),
@@ -168,6 +193,13 @@ def budgets(df: pd.DataFrame) -> str:
     return "; ".join(
         f"{lab}: " + ", ".join(f"seed {s} at {st:,}" for (_, s), st in g.items()) for lab, g in latest.groupby("label")
     )
+
+
+def markdown_text(table: pd.DataFrame) -> str:
+    """A frame of ready-formatted cells as a markdown table (no index)."""
+    lines = ["| " + " | ".join(map(str, table.columns)) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(map(str, row)) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -208,6 +240,13 @@ def main(argv=None):
                 f"\n{num} / {den}: {r:.2f}; 95% CI {hlo:.2f}-{hhi:.2f} (hierarchical bootstrap: seeds, then "
                 f"environments), {lo:.2f}-{hi:.2f} (pooled (seed, environment) pairs); per seed {seeds} (n = {n})"
             )
+    lead = lead_table(frame, args.benchmark, args.episode)
+    if lead is not None:
+        print(
+            f"\nLead over the random policy at every evaluated checkpoint (goals reached by episode {args.episode}; "
+            "ratio of the means, 95% hierarchical bootstrap interval, seeds, per-seed ratios)\n"
+        )
+        print(markdown_text(lead))
     for title, fn, at_steps in (
         ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table, steps),
         ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table, None),
