@@ -357,7 +357,8 @@ def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
     (ax,) = fig.axes
     notes = {t.get_text(): t.xy[0] for t in ax.texts}
     assert notes == {"n=1": 512}
-    assert any("(n = 3 seeds)" in t.get_text() for t in ax.get_legend().get_texts())
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "ULEE (n = 3 seeds)" in legend and "hollow: fewer seeds so far (n)" in legend
     table = report.lead_table(df, "4rooms-small", episode=20)  # the figure's numbers, as the report prints them
     assert list(zip(table.train_steps, table.n)) == [("256", 3), ("512", 1)]
     frac = lambda g: np.mean([row[:20].any() for row in RS.episodes_matrix(g, "success")])

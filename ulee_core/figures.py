@@ -375,7 +375,8 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
     checkpoint evaluated on fewer seeds than the label's most is drawn hollow and says its seed count."""
     df = select(results.load(root, protocol="exploration"), "fig_lead_vs_pretraining")
     benches = _panels(df)
-    fig, axes = plt.subplots(1, len(benches), figsize=(4.6 * len(benches), 3.6), squeeze=False)
+    # wide enough for the legend beside the last panel: it would hide the points inside
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.6 * len(benches) + 2.6, 4.0), squeeze=False)
     for ax, b in zip(axes[0], benches):
         d = df[df.eval_benchmark == b] if not df.empty else df
         if d.empty or set(d.label) <= {"Random"} or "Random" not in set(d.label):
@@ -400,13 +401,22 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
             err = np.vstack([p.ratio - p.low, p.high - p.ratio])
             most = int(p.seeds.max())
             line = ax.errorbar(
-                p.train_steps, p.ratio, yerr=err, lw=2, ms=4, capsize=3, label=f"{lab} (n = {most} seeds)", **style
+                p.train_steps,
+                p.ratio,
+                yerr=err,
+                lw=2,
+                ms=4,
+                capsize=3,
+                label=f"{lab} (n = {most} seed{'s' * (most > 1)})",
+                **style,
             )
             if dashes[lab]:
                 line.lines[0].set_dashes(dashes[lab])
             # a checkpoint that fewer seeds have reached yet is a different average: hollow, with its seed count
             few = p[p.seeds < most]
-            ax.plot(few.train_steps, few.ratio, ls="none", marker=markers[lab], ms=6, mfc="white", color=pal[lab])
+            ax.plot(
+                few.train_steps, few.ratio, ls="none", marker=markers[lab], ms=6, mfc="white", color=pal[lab], zorder=4
+            )
             for _, r in few.iterrows():
                 ax.annotate(
                     f"n={r.seeds}",
@@ -416,6 +426,8 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
                     fontsize=7,
                     color=pal[lab],
                 )
+        if (pooled.seeds < pooled.groupby("label").seeds.transform("max")).any():
+            ax.plot([], [], ls="none", marker="o", mfc="white", color="#555555", label="hollow: fewer seeds so far (n)")
         ax.axhline(1.0, color="#888888", lw=0.8, ls=":")
         ax.axhline(PAPER_LEAD, color="#333333", lw=0.8, ls="--", label="paper: more than twice")
         ax.set_xscale("log")
@@ -429,7 +441,7 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
             xlabel="pre-training steps",
             ylabel=f"goals reached by episode {LEAD_EPISODE} / random's",
         )
-        ax.legend(title=None)
+        ax.legend(title=None, fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     return _titled(fig, "Lead over pre-training (beyond the paper)", df)
 
 
