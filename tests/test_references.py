@@ -189,8 +189,8 @@ def test_report_mean_columns_are_the_mean_of_every_seed_column():
 
 
 def test_the_report_reads_every_run_at_one_checkpoint_beside_the_random_policy():
-    """A run continued from 256 to 512 steps on seed 0 only: the default table (each run's latest) mixes budgets
-    and says so; at 256 every seed is read at 256, at 512 only seed 0 is, and the random policy stays."""
+    """A run continued from 256 to 512 steps on seed 0 only: the default table stays at 256 and names the later
+    checkpoint; at 256 every seed is read at 256, at 512 only seed 0 is, and the random policy stays."""
     df = _results(methods=("random", "ulee"), steps=(256,))
     df = pd.concat([df, _results(seeds=(0,), methods=("ulee",), steps=(512,))], ignore_index=True)
     frac = lambda g: 100 * np.mean([row[:20].any() for row in RS.episodes_matrix(g, "success")])
@@ -201,9 +201,10 @@ def test_the_report_reads_every_run_at_one_checkpoint_beside_the_random_policy()
         for s in seeds:
             assert got[s] == pytest.approx(frac(df[(df.method == "ulee") & (df.seed == s) & (df.train_steps == steps)]))
         assert t.loc["Random", 1] == pytest.approx(frac(df[(df.method == "random") & (df.seed == 1)]))
-    latest = report.exploration(df)
-    assert report.budgets(latest) == "ULEE: seed 0 at 512, seed 1 at 256, seed 2 at 256"
-    assert report.budgets(report.exploration(df, 256)) == ""
+    shown = report.exploration(df)  # the default: the checkpoint every seed reached, and a note of the later one
+    assert set(shown[shown.method == "ulee"].train_steps) == {256}
+    assert report.later_checkpoints(df, shown) == "ULEE seed 0 at 512"
+    assert report.later_checkpoints(df, report.exploration(df, 512)) == ""
     with pytest.raises(
         ValueError, match=r"no trained run was evaluated at 300 training steps; allowed values: \[256, 512\]"
     ):
@@ -252,6 +253,13 @@ def test_a_non_curve_figure_draws_each_runs_latest_checkpoint_only():
     df = _results(steps=(256, 512))
     d = figures.select(df, "fig2_exploration")
     assert set(d[d.method == "ulee"].train_steps) == {512} and set(d[d.method == "random"].train_steps) == {0}
+    # seed 0 continued to 512 first: the figure stays at the budget every seed reached, never a mix of two
+    early = df[(df.seed == 0) | (df.train_steps < 512)]
+    d = figures.select(early, "fig2_exploration")
+    assert set(zip(d[d.method == "ulee"].seed, d[d.method == "ulee"].train_steps)) == {(0, 256), (1, 256), (2, 256)}
+    apart = df[((df.seed == 0) & (df.train_steps == 512)) | ((df.seed > 0) & (df.train_steps == 256))]
+    d = figures.select(apart, "fig2_exploration")  # no shared checkpoint: each run's latest
+    assert set(zip(d[d.method == "ulee"].seed, d[d.method == "ulee"].train_steps)) == {(0, 512), (1, 256), (2, 256)}
     pt = figures.select(_results(methods=("ulee",), protocol="pretrain", steps=(256, 512), E=25), "fig3c_pretraining")
     assert set(pt.train_steps) == {256, 512}  # a curve keeps every checkpoint
 

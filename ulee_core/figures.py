@@ -149,10 +149,23 @@ def select(df: pd.DataFrame, figure: str) -> pd.DataFrame:
         run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
         df = df[df.init_steps == df.groupby(run).init_steps.transform("max")]
     if not PROTOCOLS[protocol].along_training and figure not in EVERY_CHECKPOINT and len(df):
-        # a figure of one evaluation per run draws each run's latest evaluated checkpoint, never a mix of two
-        run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
-        df = df[df.train_steps == df.groupby(run).train_steps.transform("max")]
+        df = _one_budget(df)
     return _labelled(df)
+
+
+def _one_budget(df: pd.DataFrame) -> pd.DataFrame:
+    """A figure of one evaluation per run draws one checkpoint per method: the latest that every seed of it was
+    evaluated at, so that a run continued on some seeds first is not averaged with the others' shorter budget
+    (each run's latest where its seeds share no checkpoint)."""
+    method = ["method", "ablation", "goal_mapping", "benchmark"]
+    keep = pd.Series(False, index=df.index)
+    for _, g in df.groupby(method, dropna=False):
+        shared = set.intersection(*(set(s.train_steps) for _, s in g.groupby("seed")))
+        if shared:
+            keep[g.index[g.train_steps == max(shared)]] = True
+        else:
+            keep[g.index[g.train_steps == g.groupby("seed").train_steps.transform("max")]] = True
+    return df[keep]
 
 
 def _panels(df: pd.DataFrame) -> list[str]:

@@ -183,15 +183,15 @@ RATIOS = (
 )
 
 
-def budgets(df: pd.DataFrame) -> str:
-    """Each label's latest evaluated checkpoint per seed, when runs differ: a table of latest checkpoints mixes
-    budgets, and says so."""
-    trained = df[df.method != "random"]
-    latest = trained.groupby(["label", "seed"]).train_steps.max()
-    if latest.nunique() <= 1:
-        return ""
+def later_checkpoints(frame: pd.DataFrame, shown: pd.DataFrame) -> str:
+    """The seeds evaluated past the checkpoint a table shows (figures.select's: the latest every seed of a
+    method reached), e.g. a run continued on one seed first; '' when none."""
+    run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
+    latest = frame[frame.method != "random"].groupby(run, dropna=False).train_steps.max()
+    now = shown[shown.method != "random"].groupby(run, dropna=False).train_steps.max()
+    later = latest[now.reindex(latest.index) < latest]
     return "; ".join(
-        f"{lab}: " + ", ".join(f"seed {s} at {st:,}" for (_, s), st in g.items()) for lab, g in latest.groupby("label")
+        f"{figures.label(m, g, a)} seed {seed} at {st:,}" for (m, a, g, _, seed), st in later.sort_index().items()
     )
 
 
@@ -221,11 +221,11 @@ def main(argv=None):
     args.results = results.preset_root(args.results, args.preset)  # one preset's results, never a mix
     frame = results.load(args.results, protocol="exploration")
     table = exploration_table(frame, args.benchmark, args.episode, steps)
-    at = "each run's latest checkpoint" if steps is None else f"{args.batches} batches ({steps:,} steps)"
+    at = "the latest checkpoint of all seeds" if steps is None else f"{args.batches} batches ({steps:,} steps)"
     print(f"% of goals reached by episode {args.episode} on {args.benchmark}, at {at}\n")
-    mixed = budgets(exploration(frame, steps)) if steps is None else ""
-    if mixed:
-        print(f"(runs of different budgets: {mixed}; --batches N reads one budget)\n")
+    later = later_checkpoints(frame, exploration(frame)) if steps is None else ""
+    if later:
+        print(f"(each method at the latest checkpoint all its seeds reached; evaluated later: {later}; --batches N)\n")
     print(markdown(table))
     labels = set(table.index)
     for num, den in RATIOS:
