@@ -495,6 +495,11 @@ def test_report_adaptation_and_pretraining_tables_by_hand_on_one_benchmark_of_tw
     table = report.pretraining_table(both, "4rooms-small")
     for (s, st), g in pt.groupby(["seed", "train_steps"]):
         assert table.loc[("ULEE", s), st] == pytest.approx(RS.episodes_matrix(g)[:, -5:].mean())
+    ft = _results(seeds=(0, 1), methods=("ppo",), protocol="finetune", steps=(0, 512), E=30)
+    table = report.curve_table(ft, "4rooms-small", "fig4_finetuning")  # Fig. 4: the last 10 of 30 episodes
+    assert list(table.columns) == [0, 512] and list(table.index) == [("PPO", 0), ("PPO", 1)]
+    for (s, st), g in ft.groupby(["seed", "train_steps"]):
+        assert table.loc[("PPO", s), st] == pytest.approx(RS.episodes_matrix(g)[:, -10:].mean())
 
 
 def test_episodes_matrix_orders_shuffled_rows_and_last_k_refuses_zero():

@@ -124,19 +124,23 @@ def adaptation_table(source, benchmark: str, steps: int | None = None) -> pd.Dat
     return table
 
 
-def pretraining_table(source, benchmark: str) -> pd.DataFrame:
-    """Fig. 3c's numbers: rows (label, seed), columns the training steps of each evaluated checkpoint, each cell
-    the mean over environments of the last-k few-shot return (the figure's curve). source: a results root or a
-    frame of pretrain results."""
-    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="pretrain")
-    df = figures.select(df, "fig3c_pretraining")
+def curve_table(source, benchmark: str, figure: str) -> pd.DataFrame:
+    """A training-curve figure's numbers (Figs. 3c, 4, 5: figures.training_curves' mean): rows (label, seed),
+    columns the training steps of each evaluated checkpoint, each cell the mean over tasks of the last-k return.
+    source: a results root or a frame of the figure's protocol."""
+    protocol = figures.NEEDS[figure][0]
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol=protocol)
+    df = figures.select(df, figure)
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
-        raise ValueError(f"no pre-training evaluations for benchmark {benchmark!r}")
-    k = figures.last_k("pretrain", df)  # the figure's own k
-    per_env = results.per_env_last_k(df, k, ["label", "seed", "train_steps"])
-    table = per_env.groupby(["label", "seed", "train_steps"])["return"].mean().unstack("train_steps")
-    return table
+        raise ValueError(f"no {protocol} results for benchmark {benchmark!r}")
+    curves = figures.training_curves(df, protocol)
+    return curves.set_index(["label", "seed", "train_steps"]).value.unstack("train_steps")
+
+
+def pretraining_table(source, benchmark: str) -> pd.DataFrame:
+    """Fig. 3c's numbers (curve_table): the few-shot return at every evaluated pre-training checkpoint."""
+    return curve_table(source, benchmark, "fig3c_pretraining")
 
 
 def markdown(table: pd.DataFrame, digits: int = 1) -> str:
@@ -250,6 +254,16 @@ def main(argv=None):
     for title, fn, at_steps in (
         ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table, steps),
         ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table, None),
+        (
+            "Fine-tuning (Fig. 4): mean last-k return over the fixed tasks; columns: fine-tuning steps",
+            lambda root, b: curve_table(root, b, "fig4_finetuning"),
+            None,
+        ),
+        (
+            "Meta fine-tuning (Fig. 5): mean last-k return over the fixed tasks; columns: fine-tuning steps",
+            lambda root, b: curve_table(root, b, "fig5_meta_finetuning"),
+            None,
+        ),
     ):
         try:
             t = fn(args.results, args.benchmark) if at_steps is None else fn(args.results, args.benchmark, at_steps)
