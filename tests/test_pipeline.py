@@ -562,7 +562,7 @@ def test_report_adaptation_and_pretraining_tables_match_a_plain_loop(fixture_res
         m = RS.episodes_matrix(g)  # (N, 25): the figure's curve is the mean of each lifetime's last 5 episodes
         assert np.isclose(pt.loc[("ULEE", seed), steps], m[:, -5:].mean())
     assert "| ULEE, seed 1 |" in report.markdown(pt, digits=3)
-    with pytest.raises(ValueError, match="no pre-training evaluations"):
+    with pytest.raises(ValueError, match="no pretrain results for benchmark .6rooms-small."):
         report.pretraining_table(fixture_results, "6rooms-small")
 
 
