@@ -502,6 +502,27 @@ def test_report_adaptation_and_pretraining_tables_by_hand_on_one_benchmark_of_tw
         assert table.loc[("PPO", s), st] == pytest.approx(RS.episodes_matrix(g)[:, -10:].mean())
 
 
+def test_report_minigrid_table_by_hand_at_one_checkpoint():
+    """The table's statistic: per seed the mean over runs of the last-10 return, then the mean over seeds; at
+    one checkpoint (a later one on seed 0 only is left out at the earlier one)."""
+    df = _results(methods=("random", "ulee"), steps=(256,), E=30)
+    df = pd.concat([df, _results(seeds=(0,), methods=("ulee",), steps=(512,), E=30)], ignore_index=True)
+    df = df.assign(protocol="minigrid", eval_benchmark=np.where(df.env_index % 2, "Empty-8x8", "DoorKey-5x5"))
+    t = report.minigrid_table(df, steps=256)
+    for env in ("Empty-8x8", "DoorKey-5x5"):
+        for m, lab in (("ulee", "ULEE"), ("random", "Random")):
+            g = df[(df.method == m) & (df.eval_benchmark == env) & (df.train_steps == (256 if m == "ulee" else 0))]
+            per_seed = [RS.episodes_matrix(g[g.seed == s])[:, -10:].mean() for s in (0, 1, 2)]
+            assert t.loc[env, lab] == pytest.approx(np.mean(per_seed))
+            assert t.loc[env, f"{lab} std"] == pytest.approx(np.std(per_seed, ddof=1)) and t.loc[env, f"{lab} n"] == 3
+    # by construction: ULEE scores nothing on DoorKey, random nothing on Empty
+    rigged = df.copy()
+    rigged.loc[(rigged.method == "ulee") & (rigged.eval_benchmark == "DoorKey-5x5"), "return"] = 0.0
+    rigged.loc[(rigged.method == "random") & (rigged.eval_benchmark == "Empty-8x8"), "return"] = 0.0
+    assert report.above(report.minigrid_table(rigged, steps=256), "ULEE", "Random") == ["Empty-8x8"]
+    assert set(report.minigrid_table(df, steps=512)["ULEE n"]) == {1}
+
+
 def test_episodes_matrix_orders_shuffled_rows_and_last_k_refuses_zero():
     df = _results(seeds=(0,), methods=("ulee",), protocol="adaptation", E=30, N=4)
     shuffled = df.sample(frac=1.0, random_state=0)

@@ -143,6 +143,28 @@ def pretraining_table(source, benchmark: str) -> pd.DataFrame:
     return curve_table(source, benchmark, "fig3c_pretraining")
 
 
+def minigrid_table(source, steps: int | None = None) -> pd.DataFrame:
+    """The MiniGrid table's numbers (figures.minigrid_table's statistic): rows environment, columns label, each
+    cell the mean over seeds of the per-seed mean last-k return, with its std and seed count in the columns
+    '<label> std' and '<label> n'. source: a results root or a frame of minigrid results; steps: at_checkpoint's."""
+    df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="minigrid")
+    df = figures.select(at_checkpoint(df, steps), "minigrid_table")
+    if df.empty:
+        raise ValueError("no MiniGrid results")
+    per_env = results.per_env_last_k(df, figures.last_k("minigrid", df), ["label", "seed", "eval_benchmark"])
+    per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
+    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).unstack("label")
+    out = stats["mean"].copy()
+    for lab in stats["mean"].columns:
+        out[f"{lab} std"], out[f"{lab} n"] = stats["std"][lab], stats["count"][lab]
+    return out
+
+
+def above(table: pd.DataFrame, num: str, den: str) -> list[str]:
+    """The environments of minigrid_table where `num`'s mean is above `den`'s."""
+    return [env for env, r in table.iterrows() if r[num] > r[den]]
+
+
 def markdown(table: pd.DataFrame, digits: int = 1) -> str:
     """A frame as a markdown table (index first), without optional dependencies."""
     cols = [str(c) for c in table.columns]
@@ -251,6 +273,17 @@ def main(argv=None):
             "ratio of the means, 95% hierarchical bootstrap interval, seeds, per-seed ratios)\n"
         )
         print(markdown_text(lead))
+    try:
+        mg = minigrid_table(args.results, steps)
+    except ValueError as e:
+        print(f"\nMiniGrid: {e}")
+    else:
+        labels = [c for c in mg.columns if not c.endswith((" std", " n"))]
+        print(f"\nMiniGrid (the table's statistic, {at}): mean over seeds of the last-k return\n")
+        print(markdown(mg[labels], digits=3))
+        if {"ULEE", "Random"} <= set(labels):
+            envs = above(mg, "ULEE", "Random")
+            print(f"\nULEE above Random on {len(envs)} of {len(mg)}: {', '.join(envs)}")
     for title, fn, at_steps in (
         ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table, steps),
         ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table, None),
