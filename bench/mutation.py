@@ -91,7 +91,20 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ),
     ),
     "report": (
-        ("reached_by", "exploration_table", "ratio_ci", "paired_units", "adaptation_table", "pretraining_table"),
+        (
+            "reached_by",
+            "exploration_table",
+            "ratio_ci",
+            "paired_units",
+            "adaptation_table",
+            "pretraining_table",
+            "at_checkpoint",
+            "curve_table",
+            "minigrid_table",
+            "above",
+            "lead_table",
+            "later_checkpoints",
+        ),
         (f"{REF} -k 'report or by_hand'", f"{P} -k report"),
     ),
     "episodes": (
@@ -107,8 +120,13 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "adaptation_curves",
             "percentile_curves",
             "training_curves",
+            "_one_budget",
+            "minigrid_stats",
         ),
-        (f"{REF} -k 'plotted or non_curve or needs_by_hand or lead_figure'", f"{P} -k 'paper_plan_writes'"),
+        (
+            f"{REF} -k 'plotted or non_curve or needs_by_hand or lead_figure or minigrid_table'",
+            f"{P} -k 'paper_plan_writes'",
+        ),
     ),
 }
 

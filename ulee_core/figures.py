@@ -642,9 +642,7 @@ def minigrid_table(root) -> tuple[str, str]:
         msg = f"No MiniGrid results under {root}/minigrid; run: `{MAKE_HINT}`."
         return msg + "\n", "% " + msg + "\n"
     k = last_k("minigrid", df)
-    per_env = results.per_env_last_k(df, k, ["label", "seed", "eval_benchmark"])
-    per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
-    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).reset_index()
+    stats = minigrid_stats(df)
     cols = [m for m in TABLE_METHODS if m in set(stats.label)]
     envs = sorted(stats.eval_benchmark.unique())
     md = [
@@ -680,6 +678,14 @@ def minigrid_table(root) -> tuple[str, str]:
         tex.append(env + " & " + " & ".join(cells_tex) + r" \\")
     tex += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(md) + "\n", "\n".join(tex) + "\n"
+
+
+def minigrid_stats(df: pd.DataFrame) -> pd.DataFrame:
+    """The table's statistic, from its selected rows: per (eval_benchmark, label) the mean, std (ddof 1) and
+    count over seeds of each seed's mean over runs of the last-k return."""
+    per_env = results.per_env_last_k(df, last_k("minigrid", df), ["label", "seed", "eval_benchmark"])
+    per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
+    return per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).reset_index()
 
 
 class NoResultsError(FileNotFoundError):

@@ -151,9 +151,7 @@ def minigrid_table(source, steps: int | None = None) -> pd.DataFrame:
     df = figures.select(at_checkpoint(df, steps), "minigrid_table")
     if df.empty:
         raise ValueError("no MiniGrid results")
-    per_env = results.per_env_last_k(df, figures.last_k("minigrid", df), ["label", "seed", "eval_benchmark"])
-    per_seed = per_env.groupby(["eval_benchmark", "label", "seed"])["return"].mean()
-    stats = per_seed.groupby(["eval_benchmark", "label"]).agg(["mean", "std", "count"]).unstack("label")
+    stats = figures.minigrid_stats(df).set_index(["eval_benchmark", "label"]).unstack("label")
     out = stats["mean"].copy()
     for lab in stats["mean"].columns:
         out[f"{lab} std"], out[f"{lab} n"] = stats["std"][lab], stats["count"][lab]
@@ -238,7 +236,8 @@ def main(argv=None):
         "--batches",
         type=int,
         default=None,
-        help="every trained run at this pre-training checkpoint (batches of the preset; default: each run's latest)",
+        help="every trained run at this pre-training checkpoint (batches of the preset; default: per method, the "
+        "latest checkpoint every seed reached)",
     )
     args = ap.parse_args(argv)
     if args.batches is not None and args.batches < 1:
@@ -284,22 +283,20 @@ def main(argv=None):
         if {"ULEE", "Random"} <= set(labels):
             envs = above(mg, "ULEE", "Random")
             print(f"\nULEE above Random on {len(envs)} of {len(mg)}: {', '.join(envs)}")
-    for title, fn, at_steps in (
-        ("Fast adaptation (Fig. 3a): mean return per episode", adaptation_table, steps),
-        ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table, None),
+    for title, fn in (
+        ("Fast adaptation (Fig. 3a): mean return per episode", lambda root, b: adaptation_table(root, b, steps)),
+        ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table),
         (
             "Fine-tuning (Fig. 4): mean last-k return over the fixed tasks; columns: fine-tuning steps",
             lambda root, b: curve_table(root, b, "fig4_finetuning"),
-            None,
         ),
         (
             "Meta fine-tuning (Fig. 5): mean last-k return over the fixed tasks; columns: fine-tuning steps",
             lambda root, b: curve_table(root, b, "fig5_meta_finetuning"),
-            None,
         ),
     ):
         try:
-            t = fn(args.results, args.benchmark) if at_steps is None else fn(args.results, args.benchmark, at_steps)
+            t = fn(args.results, args.benchmark)
         except ValueError as e:  # a protocol with no results yet: say so, print the rest
             print(f"\n{title}: {e}")
             continue
