@@ -105,7 +105,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "lead_table",
             "later_checkpoints",
         ),
-        (f"{REF} -k 'report or by_hand'", f"{P} -k report"),
+        (f"{REF} -k 'report or by_hand or lead_figure'", f"{P} -k report"),
     ),
     "episodes": (
         ("best_skill", "exploration_skills", "concat_episodes", "fold_episodes"),

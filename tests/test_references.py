@@ -375,6 +375,10 @@ def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
     )
     assert table["per seed"].iloc[1] == f"0: {seed0:.2f}" and table.ratio.iloc[1] == f"{seed0:.2f}"
     assert report.markdown_text(table).splitlines()[0] == "| label | train_steps | ratio | 95% CI | n | per seed |"
+    other = df.assign(eval_benchmark="6rooms-small", success=False)  # another benchmark's rows stay out
+    assert report.lead_table(pd.concat([df, other]), "4rooms-small").equals(table)  # and episode 20 by default
+    assert report.lead_table(df[df.method != "random"], "4rooms-small") is None  # no random policy: no lead
+    assert report.lead_table(df[df.method == "random"], "4rooms-small") is None  # nothing trained: no lead
 
 
 def test_the_results_key_of_a_frame_by_hand():
@@ -515,9 +519,9 @@ def test_report_minigrid_table_by_hand_at_one_checkpoint():
             per_seed = [RS.episodes_matrix(g[g.seed == s])[:, -10:].mean() for s in (0, 1, 2)]
             assert t.loc[env, lab] == pytest.approx(np.mean(per_seed))
             assert t.loc[env, f"{lab} std"] == pytest.approx(np.std(per_seed, ddof=1)) and t.loc[env, f"{lab} n"] == 3
-    # by construction: ULEE scores nothing on DoorKey, random nothing on Empty
+    # by construction: nobody scores on DoorKey (a tie is not "above"), random nothing on Empty
     rigged = df.copy()
-    rigged.loc[(rigged.method == "ulee") & (rigged.eval_benchmark == "DoorKey-5x5"), "return"] = 0.0
+    rigged.loc[rigged.eval_benchmark == "DoorKey-5x5", "return"] = 0.0
     rigged.loc[(rigged.method == "random") & (rigged.eval_benchmark == "Empty-8x8"), "return"] = 0.0
     assert report.above(report.minigrid_table(rigged, steps=256), "ULEE", "Random") == ["Empty-8x8"]
     assert set(report.minigrid_table(df, steps=512)["ULEE n"]) == {1}
