@@ -422,6 +422,23 @@ def test_a_finetuning_result_is_keyed_by_its_pretrained_checkpoint():
     assert "fine-tuned from its checkpoints of 24,576 steps" in figures._provenance(drawn)
 
 
+def test_a_figure_caption_says_which_method_is_at_which_budget():
+    """ULEE continued to 512 steps on every seed, DIAYN at 256, ULEE (uniform) at 256 on seeds 0-1 and 128 on seed
+    2: the caption names each budget with its methods, the longest first; one shared budget reads as before."""
+    ulee = _results(methods=("random", "ulee"), steps=(512,))
+    diayn = _results(methods=("diayn",), steps=(256,))
+    uniform = pd.concat(
+        [_results(seeds=(0, 1), methods=("ulee",), steps=(256,)), _results(seeds=(2,), methods=("ulee",), steps=(128,))]
+    )
+    uniform = uniform.assign(ablation="adversarial+uniform")
+    text = figures._provenance(figures.select(pd.concat([ulee, diayn, uniform], ignore_index=True), "fig2_exploration"))
+    assert "budget per run (training steps): 512 (ULEE); 256 (DIAYN); 128-256 (ULEE (adversarial+uniform));" in text
+    same = figures._provenance(
+        figures.select(pd.concat([ulee, diayn.assign(train_steps=512)], ignore_index=True), "fig2_exploration")
+    )
+    assert "; budget 512 training steps per run;" in same
+
+
 def test_last_k_mean_takes_nested_lists_too():
     assert RS.last_k_mean([[0.0, 1.0, 3.0], [2.0, 2.0, 4.0]], 2).tolist() == [2.0, 3.0]
 

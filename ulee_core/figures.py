@@ -260,6 +260,15 @@ def _provenance(df: pd.DataFrame) -> str:
     trained = df[df.method != "random"]
     # each run's budget (curves: their last evaluation point); runs of different budgets show the span
     per_run = trained.groupby(["label", "seed"]).train_steps.max() if len(trained) else pd.Series([0])
+    budget = f"budget {_span(per_run)} training steps per run"
+    if len(trained) and per_run.nunique() > 1:  # methods at different budgets: say which is at which
+        by_label = per_run.groupby(level="label")
+        spans = by_label.agg(_span)
+        order = by_label.max().sort_values(ascending=False, kind="stable").index  # the longest budget first
+        groups = {}
+        for label in order:
+            groups.setdefault(spans[label], []).append(label)
+        budget = "budget per run (training steps): " + "; ".join(f"{sp} ({', '.join(ls)})" for sp, ls in groups.items())
     # a method with fewer seeds than the others says so: the header's n is the largest
     per_label = df.groupby("label").seed.nunique() if "label" in df else pd.Series(dtype=int)
     fewer = "; ".join(f"{lab}: n = {n}" for lab, n in per_label.items() if n < len(seeds))
@@ -268,7 +277,7 @@ def _provenance(df: pd.DataFrame) -> str:
         said = ", ".join("not recorded" if x < 0 else f"{x:,}" for x in inits)
         benches += f" (fine-tuned from its checkpoints of {said} steps)"
     return (
-        f"preset {presets}{scale}; pre-trained on {benches}; budget {_span(per_run)} training steps per run;\n"
+        f"preset {presets}{scale}; pre-trained on {benches}; {budget};\n"
         f"{_span(runs)} envs x {eps} episodes per evaluation; n = {len(seeds)} seed{'s' * (len(seeds) > 1)} {seeds}"
         + (f" ({fewer})" if fewer else "")
     )
