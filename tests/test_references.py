@@ -381,6 +381,24 @@ def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
     assert report.lead_table(df[df.method == "random"], "4rooms-small") is None  # nothing trained: no lead
 
 
+def test_the_lead_figure_draws_two_labels_at_one_checkpoint_side_by_side(tmp_path):
+    """ULEE and DIAYN both at 256 steps: their pooled points are shifted apart by LEAD_DODGE around 256 on the
+    log axis (one would hide the other), and the tick stays at 256."""
+    df = _results(methods=("random", "ulee", "diayn"), steps=(256,))
+    root = tmp_path / "results"
+    for _, one in df.groupby(["method", "seed", "train_steps"]):
+        RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
+    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    (ax,) = fig.axes
+    pooled = {c.get_label(): c.lines[0].get_xdata()[0] for c in ax.containers}  # the errorbar lines, by label
+    d = figures.LEAD_DODGE
+    assert pooled == {
+        "DIAYN (n = 3 seeds)": pytest.approx(256 / d**0.5),
+        "ULEE (n = 3 seeds)": pytest.approx(256 * d**0.5),
+    }
+    assert list(ax.get_xticks()) == [256]
+
+
 def test_the_results_key_of_a_frame_by_hand():
     df = _results(seeds=(1,), methods=("random",))
     assert RS.key_of(df) == "tiny/exploration/random_none_none_on-4rooms-small_seed1.parquet"

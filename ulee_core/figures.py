@@ -53,6 +53,7 @@ ULEE_VARIANTS = (MAIN, *config.ULEE_ABLATIONS, config.ULEE_LEARNING_PROGRESS)  #
 
 EVERY_CHECKPOINT = ("fig_lead_vs_pretraining",)  # figures of a one-evaluation protocol that draw every checkpoint
 LEAD_EPISODE = 20  # the lead figure's exploration budget: goals reached by episode 20 (Fig. 2's last point)
+LEAD_DODGE = 1.04  # the lead figure's horizontal shift between labels, a factor on its log axis
 PAPER_LEAD = 2.0  # "more than twice as many goals at the 20-episode mark"
 
 
@@ -414,12 +415,16 @@ def fig_lead_vs_pretraining(root) -> plt.Figure:
         labels = sorted(pooled.label.unique())
         pal, dashes = palette(labels), _dashes(labels)
         markers = dict(zip(labels, "osD^v<>"))
-        for lab in labels:
+        for k, lab in enumerate(labels):
             style = dict(color=pal[lab], marker=markers[lab])
+            # labels at one checkpoint would hide each other: each is shifted by a few % on the log axis (the
+            # ticks stay at the checkpoints)
+            dodge = LEAD_DODGE ** (k - (len(labels) - 1) / 2)
             for _, g in per_seed[per_seed.label == lab].groupby("seed"):
                 g = g.sort_values("train_steps")
-                ax.plot(g.train_steps, g.ratio, lw=0.6, ms=2.5, alpha=0.45, **style)
+                ax.plot(g.train_steps * dodge, g.ratio, lw=0.6, ms=2.5, alpha=0.45, **style)
             p = pooled[pooled.label == lab].sort_values("train_steps")
+            p = p.assign(train_steps=p.train_steps * dodge)
             err = np.vstack([p.ratio - p.low, p.high - p.ratio])
             most = int(p.seeds.max())
             line = ax.errorbar(
