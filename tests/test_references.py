@@ -451,10 +451,26 @@ def test_a_figure_caption_says_which_method_is_at_which_budget():
     uniform = uniform.assign(ablation="adversarial+uniform")
     text = figures._provenance(figures.select(pd.concat([ulee, diayn, uniform], ignore_index=True), "fig2_exploration"))
     assert "budget per run (training steps): 512 (ULEE); 256 (DIAYN); 128-256 (ULEE (adversarial+uniform));" in text
+    two = figures._provenance(figures.select(pd.concat([ulee, diayn], ignore_index=True), "fig2_exploration"))
+    assert "; budget per run (training steps): 512 (ULEE); 256 (DIAYN);\n" in two  # two budgets are named too
     same = figures._provenance(
         figures.select(pd.concat([ulee, diayn.assign(train_steps=512)], ignore_index=True), "fig2_exploration")
     )
     assert "; budget 512 training steps per run;" in same
+
+
+def test_a_long_caption_makes_its_figure_taller_not_its_panels_smaller():
+    """A narrow figure whose caption wraps to more than 3 lines grows by one 8-pt line per extra line; a wide one
+    whose caption fits in 3 keeps its size."""
+    import matplotlib.pyplot as plt
+
+    df = figures.select(_results(methods=("random", "ulee"), steps=(512,)), "fig2_exploration")
+    wide = figures._titled(plt.figure(figsize=(14.0, 3.0)), "Fig. 2", df)
+    narrow = figures._titled(plt.figure(figsize=(3.0, 3.0)), "Fig. 2", df)
+    lines = [len(f._suptitle.get_text().split("\n")) for f in (wide, narrow)]
+    assert lines[0] <= 3 < lines[1] and wide.get_figheight() == 3.0
+    assert narrow.get_figheight() == pytest.approx(3.0 + (lines[1] - 3) * 8 * 1.25 / 72)
+    plt.close("all")
 
 
 def test_last_k_mean_takes_nested_lists_too():

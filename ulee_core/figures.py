@@ -53,6 +53,7 @@ ULEE_VARIANTS = (MAIN, *config.ULEE_ABLATIONS, config.ULEE_LEARNING_PROGRESS)  #
 
 EVERY_CHECKPOINT = ("fig_lead_vs_pretraining",)  # figures of a one-evaluation protocol that draw every checkpoint
 LEAD_EPISODE = 20  # the lead figure's exploration budget: goals reached by episode 20 (Fig. 2's last point)
+TITLE_LINE_INCHES = 8 * 1.25 / 72  # one 8-pt caption line; lines beyond the third make the figure taller
 LEAD_DODGE = 1.04  # the lead figure's horizontal shift between labels, a factor on its log axis
 PAPER_LEAD = 2.0  # "more than twice as many goals at the 20-episode mark"
 
@@ -569,7 +570,10 @@ def _titled(fig, fig_name: str, df: pd.DataFrame) -> plt.Figure:
     left_out = missing_benchmarks(df)
     if left_out:
         text += f"\nnot run at this preset: {', '.join(left_out)} ({PAPER_HINT})"
-    fig.suptitle("\n".join(title_lines(text, fig.get_figwidth())), fontsize=8)
+    lines = title_lines(text, fig.get_figwidth())
+    # a long caption (several budgets, a narrow figure) takes its lines from the figure, not from the panels
+    fig.set_figheight(fig.get_figheight() + TITLE_LINE_INCHES * max(0, len(lines) - 3))
+    fig.suptitle("\n".join(lines), fontsize=8)
     fig.tight_layout()
     return fig
 
