@@ -135,10 +135,19 @@ def _check_tiny_ulee_run(cfg, out, metrics):
     import jax
     import numpy as np
 
-    from ulee_core import driver, runs
+    from ulee_core import driver, runs, training_results
     from ulee_core import networks as N
 
-    assert len(metrics) == 2 and np.all(np.isfinite(driver.learning_metrics(metrics).to_numpy()))
+    learning = driver.learning_metrics(metrics)
+    sometimes = [c for c in learning.columns if c in training_results.UNDEFINED_SOMETIMES]
+    assert len(metrics) == 2 and np.all(np.isfinite(learning.drop(columns=sometimes).to_numpy()))
+    assert not np.isinf(learning[sometimes].to_numpy()).any()  # undefined for a batch: NaN, never inf
+    # batch 1 has no buffer mean to compare with; batch 2 has one whenever a goal falls in the part
+    assert np.isnan(metrics["predictor/prior_constant_mse_in_band"].iloc[0])
+    has_slice = cfg.ulee.predictor_holdout > 0
+    assert ("predictor/slice_heldout_mse" in metrics) == has_slice
+    if has_slice:  # every batch after the first push has held-out rows and training rows
+        assert np.all(np.isfinite(metrics[["predictor/slice_heldout_mse", "predictor/slice_train_mse"]]))
     assert list(metrics.train_steps) == [4 * 64, 2 * 4 * 64]
     assert metrics.env_steps.iloc[0] == cfg.env_steps_per_batch
     in_bounds = metrics["curriculum/frac_goals_in_bounds"]  # the driver writes namespaced names

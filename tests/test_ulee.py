@@ -264,6 +264,82 @@ def test_masked_loss_ignores_empty_rows():
         np.testing.assert_array_equal(x, y)
 
 
+def test_held_out_rows_are_every_nth_environment_of_each_pushed_batch():
+    # capacity 3 batches of 4 environments, every 2nd held out: environments 0 and 2 of each batch
+    np.testing.assert_array_equal(DP.holdout_rows(12, 4, 2), [1, 0, 1, 0] * 3)
+    np.testing.assert_array_equal(DP.holdout_rows(10, 5, 5), [1, 0, 0, 0, 0] * 2)
+    assert not DP.holdout_rows(8, 4, 0).any()
+    # after any number of pushes, a row holds the same environment index of its batch: the slice stays put
+    buf = DP.empty_buffer(12)
+    for b in range(5):
+        env_index = jnp.arange(4, dtype=jnp.float32) + 10 * b
+        buf = DP.push(buf, _states(4, b), _states(4, b), env_index)
+    held = np.asarray(DP.holdout_rows(12, 4, 2))
+    assert set(np.asarray(buf.target)[held] % 10) == {0.0, 2.0}
+    with pytest.raises(ValueError, match="predictor_holdout"):
+        C.ULEEConfig(predictor_holdout=1)
+
+
+def test_held_out_rows_never_move_the_predictor():
+    model = DP.make_predictor(hidden=16)
+    st = DP.create_state(model, jax.random.key(0), 1e-3)
+    buf = DP.push(DP.empty_buffer(4), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0]))
+    held = DP.holdout_rows(4, 4, 2)  # rows 0 and 2
+    train = jax.jit(lambda s, b, h: DP.train(model, s, b, jax.random.key(1), 2, 2, h))
+    base = train(st, buf, held)
+    moved_held = train(st, buf.replace(target=buf.target.at[0].set(0.9).at[2].set(0.1)), held)
+    moved_train = train(st, buf.replace(target=buf.target.at[1].set(0.9)), held)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert same(base.state.params, moved_held.state.params)  # held-out targets: no gradient at all
+    assert not same(base.state.params, moved_train.state.params)  # a training target does move it
+
+
+def _plain_mean(values, keep):
+    picked = [v for v, k in zip(values, keep) if k]
+    return sum(picked) / len(picked) if picked else float("nan")
+
+
+def test_band_errors_against_a_plain_loop():
+    d_hat = [0.05, 0.1, 0.5, 0.9, 0.95, 0.3]
+    d_tilde = [0.0, 0.4, 1.0, 0.6, 1.0, 0.2]
+    const = 0.35
+    got = {k: float(v) for k, v in DP.band_errors(jnp.asarray(d_hat), jnp.asarray(d_tilde), const, 0.1, 0.9).items()}
+    inside = [0.1 <= d <= 0.9 for d in d_hat]  # both bounds inclusive: 0.1 and 0.9 are in the band
+    err = [(a - b) ** 2 for a, b in zip(d_hat, d_tilde)]
+    cerr = [(const - b) ** 2 for b in d_tilde]
+    assert got["dp_heldout_frac_in_band"] == pytest.approx(4 / 6)
+    assert got["dp_heldout_mse_in_band"] == pytest.approx(_plain_mean(err, inside))
+    assert got["dp_prior_constant_mse_in_band"] == pytest.approx(_plain_mean(cerr, inside))
+    outside = [not k for k in inside]
+    assert got["dp_heldout_mse_out_band"] == pytest.approx(_plain_mean(err, outside))
+    assert got["dp_prior_constant_mse_out_band"] == pytest.approx(_plain_mean(cerr, outside))
+    # batch 1: no constant yet (NaN); a part without goals reports nothing (NaN), never 0
+    first = DP.band_errors(jnp.asarray([0.5, 0.6]), jnp.asarray([1.0, 0.0]), jnp.nan, 0.1, 0.9)
+    assert np.isnan(first["dp_prior_constant_mse_in_band"]) and np.isnan(first["dp_heldout_mse_out_band"])
+    assert float(first["dp_heldout_mse_in_band"]) == pytest.approx((0.25 + 0.36) / 2)
+
+
+def test_slice_errors_against_a_plain_loop():
+    pred = [0.2, 0.5, 0.05, 0.8, 0.6, 0.95, 0.4, 0.0]
+    target = [0.0, 0.6, 0.0, 1.0, 0.2, 1.0, 0.4, 9.0]  # the last row is empty: never read
+    filled = [True] * 7 + [False]
+    held = [i % 2 == 0 for i in range(8)]  # rows 0, 2, 4, 6
+    got = DP.slice_errors(*(jnp.asarray(x) for x in (pred, target, filled, held)), 0.1, 0.9)
+    got = {k: float(v) for k, v in got.items()}
+    train_rows = [f and not h for f, h in zip(filled, held)]
+    held_rows = [f and h for f, h in zip(filled, held)]
+    const = _plain_mean(target, train_rows)  # (0.6 + 1.0 + 1.0) / 3
+    err = [(p - t) ** 2 for p, t in zip(pred, target)]
+    cerr = [(const - t) ** 2 for t in target]
+    assert got["dp_slice_train_mse"] == pytest.approx(_plain_mean(err, train_rows))
+    assert got["dp_slice_heldout_mse"] == pytest.approx(_plain_mean(err, held_rows))
+    assert got["dp_slice_constant_mse"] == pytest.approx(_plain_mean(cerr, held_rows))
+    in_band = [h and 0.1 <= p <= 0.9 for h, p in zip(held_rows, pred)]  # rows 0, 4, 6 (row 2: 0.05)
+    assert got["dp_slice_heldout_mse_in_band"] == pytest.approx(_plain_mean(err, in_band))
+    assert got["dp_slice_constant_mse_in_band"] == pytest.approx(_plain_mean(cerr, in_band))
+    assert got["dp_slice_rows"] == 4
+
+
 def test_predictor_chunked_equals_direct():
     model = DP.make_predictor(hidden=16)
     st = DP.create_state(model, jax.random.key(0), 1e-3)
@@ -381,8 +457,10 @@ ABLATIONS = {
     # whose every scheme is tested above against hand-computed probabilities; learning progress also carries a
     # window of predictors in the checkpoint, so it gets a whole batch here. SED labels the predictor that both the
     # adversarial search and every sampling scheme read, so "adversarial + sed" composes two paths that each run
-    # here or in the default run; a tiny program of its own would cost ~30 s of the suite.
-    "random+learning_progress+sed+f_grid": {
+    # here or in the default run; a tiny program of its own would cost ~30 s of the suite. The default run holds
+    # out a slice of B_g (tiny: ulee.predictor_holdout = 2); this one trains on every row, as the paper.
+    "random+learning_progress+sed+f_grid+no_holdout": {
+        "ulee.predictor_holdout": 0,
         "ulee.goal_search": "random",
         "ulee.sampling": "learning_progress",
         "ulee.difficulty": "sed",

@@ -276,6 +276,11 @@ class ULEEConfig(MethodOptions):
     """Passes over the buffer per batch."""
     predictor_minibatch: int = 256
     """Buffer rows per Difficulty Predictor step (must divide buffer_batches * num_envs)."""
+    predictor_holdout: int = 0
+    """Every n-th environment of each batch pushed into B_g is a held-out row: the Difficulty Predictor never
+    trains on it, and its error there, against the training rows' mean as a constant, measures generalisation
+    on goals of the same kind as its training rows (the `predictor/slice_*` metrics). 0 = none, every row
+    trains (the paper); otherwise >= 2 (docs/deviations.md 25)."""
     predictor_chunk: int = 2240
     """(s0, state) pairs per Difficulty Predictor forward chunk (bounds memory of scoring and rewards; the cpu
     preset uses 256, which is fastest on CPU: 16,384 goal-search states in 0.90 s against 1.37 s at 2,240)."""
@@ -319,6 +324,11 @@ class ULEEConfig(MethodOptions):
                 f"ULEEConfig bounds must satisfy 0 <= lower_bound <= upper_bound <= 1, got "
                 f"({self.lower_bound}, {self.upper_bound})"
             )
+        if self.predictor_holdout < 0 or self.predictor_holdout == 1:
+            raise ValueError(
+                f"ULEEConfig.predictor_holdout={self.predictor_holdout!r}; allowed values: 0 (no held-out rows) "
+                "or an integer >= 2 (every n-th environment of a batch held out)"
+            )
         if not self.gaussian_std > 0 or not self.predictor_lr > 0:
             raise ValueError("ULEEConfig.gaussian_std and predictor_lr must be > 0")
         if not self.lp_floor > 0:
@@ -335,6 +345,13 @@ class ULEEConfig(MethodOptions):
     @property
     def variant(self) -> str:
         return self.ablation
+
+    @property
+    def predictor_schedule(self) -> str:
+        """The Difficulty Predictor's training schedule as a name: buffer batches, epochs, minibatch rows and the
+        held-out slice, e.g. "buffer10-epochs4-mb8" or "buffer10-epochs1-mb8-holdout5"."""
+        name = f"buffer{self.buffer_batches}-epochs{self.predictor_epochs}-mb{self.predictor_minibatch}"
+        return name + (f"-holdout{self.predictor_holdout}" if self.predictor_holdout else "")
 
     @classmethod
     def variant_overrides(cls, variant: str) -> dict:
@@ -571,7 +588,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
             fixed_tasks=4,
             network=net,
             ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
-            ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64),
+            ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64, predictor_holdout=2),
             diayn=DIAYNConfig(discriminator_minibatches=2, skill_episodes=2),
             rnd=RNDConfig(predictor_minibatches=2),
         )

@@ -131,6 +131,15 @@ def push(buffer: GoalBuffer, s0: FullState, goal: FullState, target: jax.Array) 
     )
 
 
+def holdout_rows(capacity: int, batch_envs: int, every: int) -> jax.Array:
+    """(capacity,) bool: the buffer rows the predictor never trains on. `push` writes whole batches at the
+    front, so row r always holds environment r % batch_envs of some batch, and every `every`-th environment
+    (0, every, 2 every, ...) of each pushed batch is held out; none when every == 0."""
+    if every == 0:
+        return jnp.zeros(capacity, bool)
+    return (jnp.arange(capacity) % batch_envs) % every == 0
+
+
 def masked_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
     """Eq. 5 over the filled rows only: sum(mask (d_hat - d_tilde)^2) / max(sum(mask), 1)."""
     mask = mask.astype(jnp.float32)
@@ -145,11 +154,20 @@ class PredictorFit(struct.PyTreeNode):
 
 
 def train(
-    model: DifficultyPredictor, state: TrainState, buffer: GoalBuffer, key: jax.Array, epochs: int, minibatch: int
+    model: DifficultyPredictor,
+    state: TrainState,
+    buffer: GoalBuffer,
+    key: jax.Array,
+    epochs: int,
+    minibatch: int,
+    holdout: jax.Array | None = None,
 ) -> PredictorFit:
-    """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors)."""
+    """`epochs` shuffled passes over the whole buffer array (empty rows masked out, as the authors; so are
+    the held-out rows, holdout: (capacity,) bool, which never contribute a gradient)."""
     cap = buffer.target.shape[0]
     mask = jnp.arange(cap) < buffer.size
+    if holdout is not None:
+        mask = mask & ~holdout
 
     def loss_fn(params, idx):
         rows = jax.tree.map(lambda x: x[idx], (buffer.s0, buffer.goal))
@@ -164,3 +182,51 @@ def train(
 
     state, losses = optim.shuffled_epochs(one_step, state, key, cap, minibatch, epochs)
     return PredictorFit(state=state, loss=losses.mean())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Is it a predictor? Errors against a constant, inside and outside the sampling band
+# ------------------------------------------------------------------------------------------------------------
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of x over mask; NaN where mask is empty (a metric the batch cannot report, dropped from results)."""
+    n = mask.sum()
+    return jnp.where(n > 0, jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(n, 1), jnp.nan)
+
+
+def band_errors(d_hat: jax.Array, d_tilde: jax.Array, constant: jax.Array, lower: float, upper: float) -> dict:
+    """The batch's new goals, split by their predicted difficulty: inside [lower, upper] (the band bounded
+    sampling draws from) or outside. d_hat: (B,) predictions made before the fit; d_tilde: (B,) realised;
+    constant: () the buffer's mean d_tilde before the push (NaN while the buffer is empty). Returns the
+    predictor's and the constant's squared errors per part, and the share of goals inside."""
+    inside = (d_hat >= lower) & (d_hat <= upper)
+    err, const = (d_hat - d_tilde) ** 2, (constant - d_tilde) ** 2
+    return dict(
+        dp_heldout_frac_in_band=inside.mean(),
+        dp_heldout_mse_in_band=masked_mean(err, inside),
+        dp_prior_constant_mse_in_band=masked_mean(const, inside),
+        dp_heldout_mse_out_band=masked_mean(err, ~inside),
+        dp_prior_constant_mse_out_band=masked_mean(const, ~inside),
+    )
+
+
+def slice_errors(
+    pred: jax.Array, target: jax.Array, filled: jax.Array, holdout: jax.Array, lower: float, upper: float
+) -> dict:
+    """The buffer after the fit, read on its two kinds of rows: the rows it trained on and the held-out slice
+    (goals of the same kind, drawn by the same sampling, never trained on). pred, target: (capacity,) the fitted
+    predictor's d_hat and d_tilde; filled, holdout: (capacity,) bool. The constant is the training rows' mean
+    d_tilde, the best constant the fit could have learnt; "in band" selects rows by the fitted d_hat."""
+    train_rows, held = filled & ~holdout, filled & holdout
+    constant = masked_mean(target, train_rows)
+    err, const = (pred - target) ** 2, (constant - target) ** 2
+    inside = held & (pred >= lower) & (pred <= upper)
+    return dict(
+        dp_slice_train_mse=masked_mean(err, train_rows),
+        dp_slice_heldout_mse=masked_mean(err, held),
+        dp_slice_constant_mse=masked_mean(const, held),
+        dp_slice_heldout_mse_in_band=masked_mean(err, inside),
+        dp_slice_constant_mse_in_band=masked_mean(const, inside),
+        dp_slice_rows=held.sum().astype(jnp.float32),
+    )

@@ -287,7 +287,13 @@ def _start(cfg, out: Path, layout, abstract, train_bench, eval_bench, keep_every
 
 
 def _check_finite(m: dict, done: int, cfg: TrainConfig, out: Path) -> None:
-    if not all(np.all(np.isfinite(v)) for v in m.values()):
+    def finite(k, v):  # a metric undefined for a batch (no goal in a part, an empty buffer) is NaN there
+        v = np.asarray(v)
+        if training_results.namespaced(k) in training_results.UNDEFINED_SOMETIMES:
+            return not np.isinf(v).any()
+        return bool(np.all(np.isfinite(v)))
+
+    if not all(finite(k, v) for k, v in m.items()):
         raise NonFiniteLossError(
             f"non-finite loss or metric in batches {done + 1}-{done + cfg.batches_per_chunk} "
             f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last checkpoint "

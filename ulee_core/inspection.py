@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from ulee_core import benchmarks, curriculum, driver, evaluate, rollout, runs
+from ulee_core import benchmarks, calibration_results, curriculum, driver, evaluate, rollout, runs
 from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
 from ulee_core.methods import ulee
@@ -337,15 +337,7 @@ class Calibration:
 def calibration_table(d_hat: np.ndarray, d_tilde: np.ndarray, bins: int = 10) -> pd.DataFrame:
     """Goals binned by predicted difficulty on [0, 1] (equal widths, the last bin closed): per bin its edges,
     the number of goals, their mean d_hat and their mean realised d_tilde (NaN in an empty bin)."""
-    if bins < 1:
-        raise ValueError(f"bins={bins}; allowed values: >= 1")
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.searchsorted(edges, d_hat, side="right") - 1, 0, bins - 1)
-    count = np.bincount(which, minlength=bins)
-    with np.errstate(invalid="ignore"):
-        pred = np.bincount(which, weights=d_hat, minlength=bins) / count
-        real = np.bincount(which, weights=d_tilde, minlength=bins) / count
-    return pd.DataFrame(dict(lo=edges[:-1], hi=edges[1:], goals=count, mean_predicted=pred, realised=real))
+    return calibration_results.reliability(d_hat, d_tilde, bins)
 
 
 @functools.cache

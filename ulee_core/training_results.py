@@ -44,7 +44,39 @@ METRICS: dict[str, tuple[str, str]] = {
     "predictor/loss": ("dp_loss", "Difficulty Predictor's mean minibatch loss (Eq. 5) in its fit"),
     "predictor/heldout_mse": ("dp_heldout_mse", "(d_hat - d_tilde)^2 of the batch's goals, predicted before the fit"),
     "predictor/batch_constant_mse": ("dp_batch_constant_mse", "variance of d_tilde: the best constant's error"),
-    "predictor/prior_constant_mse": ("dp_prior_constant_mse", "error of the buffer's mean d_tilde as a prediction"),
+    "predictor/prior_constant_mse": (
+        "dp_prior_constant_mse",
+        "error of the buffer's mean d_tilde as a prediction (batch 1: the buffer is empty and the mean reads 0)",
+    ),
+    # the batch's new goals split by d_hat inside / outside [LB, UB]; the constant is the buffer's mean before
+    # the push, absent at batch 1 (empty buffer); a part without goals is absent for that batch
+    "predictor/heldout_frac_in_band": ("dp_heldout_frac_in_band", "share of the batch's goals with LB <= d_hat <= UB"),
+    "predictor/heldout_mse_in_band": ("dp_heldout_mse_in_band", "heldout_mse of the goals with d_hat in [LB, UB]"),
+    "predictor/prior_constant_mse_in_band": (
+        "dp_prior_constant_mse_in_band",
+        "the buffer mean's error on the goals with d_hat in [LB, UB]",
+    ),
+    "predictor/heldout_mse_out_band": ("dp_heldout_mse_out_band", "heldout_mse of the goals with d_hat outside"),
+    "predictor/prior_constant_mse_out_band": (
+        "dp_prior_constant_mse_out_band",
+        "the buffer mean's error on the goals with d_hat outside [LB, UB]",
+    ),
+    # the held-out slice of B_g (ulee.predictor_holdout > 0): after the fit, rows of one kind read three ways
+    "predictor/slice_train_mse": ("dp_slice_train_mse", "fitted d_hat's error on the buffer rows it trains on"),
+    "predictor/slice_heldout_mse": ("dp_slice_heldout_mse", "fitted d_hat's error on the held-out slice"),
+    "predictor/slice_constant_mse": (
+        "dp_slice_constant_mse",
+        "error on the held-out slice of the training rows' mean d_tilde (the best constant)",
+    ),
+    "predictor/slice_heldout_mse_in_band": (
+        "dp_slice_heldout_mse_in_band",
+        "slice_heldout_mse over the slice rows with fitted d_hat in [LB, UB]",
+    ),
+    "predictor/slice_constant_mse_in_band": (
+        "dp_slice_constant_mse_in_band",
+        "slice_constant_mse over the same in-band slice rows",
+    ),
+    "predictor/slice_rows": ("dp_slice_rows", "filled held-out rows in the buffer"),
     "goal_search/reward": ("search_reward", "Goal-search Policy's mean reward per step (scaled d_hat)"),
     "goal_search/loss": ("search_loss", "Goal-search Policy's PPO loss"),
     "goal_search/entropy": ("search_entropy", "Goal-search Policy's entropy"),
@@ -59,6 +91,10 @@ METRICS: dict[str, tuple[str, str]] = {
 }
 _FLAT = {flat: name for name, (flat, _) in METRICS.items()}
 INDEX = ("batch", "train_steps", "env_steps")  # per-batch columns that are not metrics
+# metrics a batch may not report (NaN in metrics.parquet, no row in the training results): undefined there
+UNDEFINED_SOMETIMES = frozenset(
+    name for name in METRICS if name.endswith(("_in_band", "_out_band")) or name.startswith("predictor/slice_")
+)
 
 # column -> (pandas dtype, meaning)
 COLUMNS: dict[str, tuple[str, str]] = {

@@ -240,12 +240,33 @@ def train_difficulty_predictor(
     d_tilde: jax.Array,
     key,
 ):
-    """Push this batch's triples into B_g and fit Eq. 5."""
+    """Push this batch's triples into B_g and fit Eq. 5 on its rows outside the held-out slice."""
+    u = cfg.ulee
     buffer = dp_lib.push(buffer, xi, goal_states, d_tilde)
-    fit = dp_lib.train(
-        predictor_model(cfg), predictor, buffer, key, cfg.ulee.predictor_epochs, cfg.ulee.predictor_minibatch
-    )
+    holdout = holdout_rows(cfg, buffer)
+    fit = dp_lib.train(predictor_model(cfg), predictor, buffer, key, u.predictor_epochs, u.predictor_minibatch, holdout)
     return PredictorUpdate(predictor=fit.state, buffer=buffer, loss=fit.loss)
+
+
+def holdout_rows(cfg: TrainConfig, buffer: GoalBuffer) -> jax.Array:
+    """(capacity,) bool: B_g's held-out slice (ulee.predictor_holdout; all False when 0)."""
+    return dp_lib.holdout_rows(buffer.target.shape[0], cfg.num_envs, cfg.ulee.predictor_holdout)
+
+
+def predictor_checks(cfg: TrainConfig, update: PredictorUpdate, prior: GoalBuffer, d_hat_goal, d_tilde) -> dict:
+    """Is d_hat a predictor? The batch's new goals (predicted before the fit) against the buffer's mean before
+    the push, inside and outside [LB, UB]; with a held-out slice, the fitted predictor on its training rows and
+    on the slice against the training rows' mean. d_hat_goal, d_tilde: (B,)."""
+    u = cfg.ulee
+    filled_before = jnp.arange(prior.target.shape[0]) < prior.size
+    constant = dp_lib.masked_mean(prior.target, filled_before)  # NaN at batch 1: the buffer is still empty
+    out = dp_lib.band_errors(d_hat_goal, d_tilde, constant, u.lower_bound, u.upper_bound)
+    if u.predictor_holdout:
+        buf = update.buffer
+        pred = dp_lib.predict(predictor_model(cfg), update.predictor.params, buf.s0, buf.goal, u.predictor_chunk)
+        filled = jnp.arange(buf.target.shape[0]) < buf.size
+        out |= dp_lib.slice_errors(pred, buf.target, filled, holdout_rows(cfg, buf), u.lower_bound, u.upper_bound)
+    return out
 
 
 def search_rewards(cfg: TrainConfig, predictor: TrainState, xi: FullState, tr: rollout.Transition) -> jax.Array:
@@ -324,6 +345,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     )
     dp = train_difficulty_predictor(cfg, state.predictor, state.buffer, xi, goal_states, d_tilde, k_dp)
     predictor, buffer, dp_loss = dp.predictor, dp.buffer, dp.loss
+    dp_metrics = predictor_checks(cfg, dp, state.buffer, d_hat_goal, d_tilde)
 
     goal_search, gs_metrics = state.goal_search, {}
     if goal_search is not None:
@@ -352,6 +374,7 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         dp_heldout_mse=jnp.mean((d_hat_goal - d_tilde) ** 2),
         dp_batch_constant_mse=jnp.var(d_tilde),
         dp_prior_constant_mse=jnp.mean((prior_mean - d_tilde) ** 2),
+        **dp_metrics,
         **gs_metrics,
         **lp_metrics,
     )
