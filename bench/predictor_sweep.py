@@ -141,9 +141,8 @@ def calibrate_one(name: str, batch: int, runs_dir: Path, out: Path) -> None:
         seed=cfg.seed,
     )
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("ulee", "seed", "benchmark", "preset")}
-    calibration_results.write(
-        df, out, code_version=io.code_version(), config=config, run_dir=str(run), path=out / f"{name}_calibration.parquet"
-    )
+    path = out / f"{name}_calibration.parquet"
+    calibration_results.write(df, out, code_version=io.code_version(), config=config, run_dir=str(run), path=path)
 
 
 def criterion_row(name: str, out: Path) -> dict | None:
@@ -178,8 +177,11 @@ def criterion_row(name: str, out: Path) -> dict | None:
         misses=misses,
         calibration={
             int(b): {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in row.items()}
-            for b, row in c[["mse", "constant_mse", "in_band_goals", "in_band_mse", "in_band_constant_mse",
-                             "in_band_slope", "mae"]].to_dict("index").items()
+            for b, row in c[
+                ["mse", "constant_mse", "in_band_goals", "in_band_mse", "in_band_constant_mse", "in_band_slope", "mae"]
+            ]
+            .to_dict("index")
+            .items()
         },  # fmt: skip
     )
 
@@ -193,7 +195,8 @@ def pick(rows: list[dict]) -> dict:
         chosen = min(tied, key=lambda r: (r["adam_steps_per_batch"], r["passes_per_row"]))
         return dict(chosen=chosen["schedule"], rule="meets C1-C3; lowest C1 ratio, ties to fewer Adam steps")
     chosen = min(rows, key=lambda r: (r["shortfall"], r["adam_steps_per_batch"]))
-    return dict(chosen=chosen["schedule"], rule="none meets C1-C3: the smallest total shortfall", misses=chosen["misses"])
+    rule = "none meets C1-C3: the smallest total shortfall"
+    return dict(chosen=chosen["schedule"], rule=rule, misses=chosen["misses"])
 
 
 def summary(out: Path, log) -> dict:

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from ulee_core import evaluate, inspection
+from ulee_core import calibration_results as CR
+from ulee_core import evaluate, inspection, runs
 from ulee_core import inspection_views as views
 
 EPISODES = 3
@@ -112,6 +113,29 @@ def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
     views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
     with pytest.raises(ValueError, match="sampling='gaussian'"):
         inspection.calibration(ck, sampling="gaussian")
+
+
+def test_calibrating_a_run_writes_each_checkpoint_once_as_calibration_results(pretrained, tmp_path):
+    run = pretrained.run("ulee")
+    kept = runs.checkpoint_steps(run)
+    said = []
+    path = inspection.calibrate_run(run, [kept[-1]], tmp_path, rounds=1, log=said.append)
+    df = CR.read(path)
+    cfg = runs.load_config(run)
+    assert path == tmp_path / CR.file_name(**inspection.calibration_key(cfg))
+    assert list(df.batch.unique()) == [kept[-1]] and len(df) == cfg.num_envs  # one goal per environment
+    assert set(df.schedule) == {cfg.ulee.predictor_schedule} and set(df.train_steps) == {kept[-1] * cfg.steps_per_batch}
+    # the rows are the protocol's own goals: the same key, the same environments, the same d_hat and d_tilde
+    cal = inspection.calibration(inspection.load_checkpoint(run, kept[-1]), rounds=1)
+    np.testing.assert_allclose(df.d_hat, cal.d_hat, rtol=1e-6)
+    np.testing.assert_array_equal(df.d_tilde, cal.d_tilde.astype(np.float64))
+    before = path.read_bytes()
+    inspection.calibrate_run(run, [kept[-1]], tmp_path, rounds=1, log=said.append)  # measured already: kept
+    assert path.read_bytes() == before and "measured already" in said[-1]
+    with pytest.raises(ValueError, match="no checkpoint of batch"):
+        inspection.calibrate_run(run, [999], tmp_path)
+    with pytest.raises(ValueError, match="needs a ULEE run"):
+        inspection.calibrate_run(pretrained.run("diayn"), [1], tmp_path)
 
 
 def test_a_diayn_lifetime_runs_every_skill_and_counts_steps_per_skill(pretrained):

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ulee_core import calibration_results as CR
 from ulee_core import cli, figures, pipeline, plans
 from ulee_core import results as RS
 from ulee_core import training_results as TR
@@ -262,7 +263,12 @@ def test_each_run_is_evaluated_before_the_next_run_starts(preset):
 # ---- every notebook under papermill at tiny parameters -----------------------------------------------------------
 
 # one task per notebook (benchmark inspection below): pretrain, evaluate, finetune, figures
-NOTEBOOK_TASKS = ["evaluate-random-seed0", "pretrain-ulee-f_counts-seed0", "finetune-ppo-ft1-seed0"]
+NOTEBOOK_TASKS = [
+    "evaluate-random-seed0",
+    "pretrain-ulee-f_counts-seed0",
+    "calibrate-ulee-f_counts-seed0",
+    "finetune-ppo-ft1-seed0",
+]
 
 
 def _committed_outputs() -> list[str]:
@@ -301,9 +307,11 @@ def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(t
     changed = [r for r, before in committed.items() if digest(r) != before]
     assert changed == []
     tiny = sorted(str(p.relative_to(tiny_sweep)) for p in (tiny_sweep / "results" / "tiny").rglob("*.parquet"))
-    read = lambda p: (TR.read if Path(p).parent.name == "training" else RS.read)(tiny_sweep / p)
+    readers = {"training": TR.read, "calibration": CR.read}
+    read = lambda p: readers.get(Path(p).parent.name, RS.read)(tiny_sweep / p)
     assert tiny and all(read(p).preset.eq("tiny").all() for p in tiny)
     assert any(Path(p).parent.name == "training" for p in tiny)  # the pretrain notebook wrote its metrics
+    assert any(Path(p).parent.name == "calibration" for p in tiny)  # the calibration notebook its goals
     assert {p.name for p in (tiny_sweep / "figures" / "tiny").iterdir()} >= {f"{f}.png" for f in figures.FIGURES}
 
 
@@ -615,6 +623,22 @@ def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve()
         dataclasses.replace(plan, lead_steps=(12,))
     with pytest.raises(ValueError, match="must ascend"):
         dataclasses.replace(plan, pretraining=(plans.Pretraining("ulee", extend_to=(16,)),))
+
+
+def test_the_cpu_plan_calibrates_each_ulee_seed_at_8_32_and_96_batches():
+    plan = plans.PLANS["cpu"]
+    tasks = {t.name: t for t in plans.tasks_for(plan)}
+    for seed in plan.seeds:
+        cal = tasks[f"calibrate-ulee-f_counts-seed{seed}"]
+        assert cal.notebook == "calibration" and cal.after == (f"pretrain-ulee-f_counts-b96-seed{seed}",)
+        assert cal.params["steps"] == [8, 32, 96] and cal.params["rounds"] * 64 == 512
+        assert cal.params["run_dir"] == tasks[f"pretrain-ulee-f_counts-seed{seed}"].params["runs_dir"] + (
+            f"/cpu/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed{seed}"
+        )
+    assert not [n for n in tasks if n.startswith("calibrate-") and "uniform" in n]  # ULEE itself only
+    assert pipeline.estimate_hours(tasks["calibrate-ulee-f_counts-seed0"], plan) > 0
+    with pytest.raises(ValueError, match=r"calibration_steps \[12\] are not kept checkpoints"):
+        dataclasses.replace(plan, calibration_steps=(12,))
 
 
 def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypatch):

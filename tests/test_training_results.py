@@ -140,3 +140,29 @@ def test_curriculum_dynamics_draws_seeds_faint_and_their_mean(tmp_path):
     title = fig.texts[0].get_text() if fig.texts else fig._suptitle.get_text()
     assert "CPU-scale" in title and "adversarial+learning_progress" in title  # the variant without results is named
     assert "no training results" in " ".join(t.get_text() for t in fig.axes[1].texts)  # a metric with no rows
+
+
+def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tmp_path):
+    root = tmp_path / "results"
+    values = {  # seed -> metric -> per batch
+        0: {"predictor/slice_train_mse": [0.2, 0.1, 0.05], "predictor/slice_heldout_mse": [0.3, 0.25, 0.28],
+            "predictor/slice_constant_mse": [0.2, 0.2, 0.21]},
+        1: {"predictor/slice_train_mse": [0.4, 0.1, 0.01], "predictor/slice_heldout_mse": [0.1, 0.15, 0.2],
+            "predictor/slice_constant_mse": [0.2, 0.22, 0.19]},
+    }  # fmt: skip
+    for seed, metrics in values.items():
+        df = pd.concat([_rows("adversarial+bounded", seed, m, v) for m, v in metrics.items()])
+        TR.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
+    figures._style()
+    fig = figures.curriculum_dynamics(root / "cpu")
+    ax = fig.axes[-1]
+    style = {m: ls for m, _, ls in figures.PREDICTOR_PANEL}
+    drawn = {line.get_linestyle(): line.get_ydata() for line in ax.lines if len(line.get_xdata())}
+    for metric in style:  # each quantity's drawn line is the plain mean over the two seeds, batch by batch
+        want = np.mean([values[0][metric], values[1][metric]], axis=0)
+        np.testing.assert_allclose(drawn[style[metric]], want)
+    curves = figures.predictor_slice_curves(TR.load(root, "cpu"))
+    assert set(curves.seeds) == {2}
+    # runs without a held-out slice say so instead of an empty panel
+    fig = figures.curriculum_dynamics(tmp_path / "none" / "cpu")
+    assert "predictor_holdout = 0" in " ".join(t.get_text() for t in fig.axes[-1].texts)

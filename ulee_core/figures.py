@@ -24,7 +24,17 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import seaborn as sns  # noqa: E402
 
-from ulee_core import benchmarks, cli, config, io, plans, registry, results, training_results  # noqa: E402
+from ulee_core import (  # noqa: E402
+    benchmarks,
+    calibration_results,
+    cli,
+    config,
+    io,
+    plans,
+    registry,
+    results,
+    training_results,  # noqa: E402
+)
 from ulee_core.protocols import PROTOCOLS  # noqa: E402
 
 MAKE_HINT = "make reproduce PRESET=cpu"
@@ -39,6 +49,7 @@ FIGURES = (
     "fig4_finetuning",
     "fig5_meta_finetuning",
     "curriculum_dynamics",
+    "predictor_calibration",
 )
 
 
@@ -482,6 +493,42 @@ DYNAMICS_PANELS = (
     ("curriculum/frac_goals_in_bounds", "goals with LB <= d\u0303 <= UB"),
     ("predictor/heldout_mse", "predictor's held-out error (MSE)"),
 )
+# the predictor panel: the fitted predictor on the rows it trains on, on B_g's held-out slice, and the training
+# rows' mean on that slice (runs with ulee.predictor_holdout > 0), line style per quantity
+PREDICTOR_PANEL = (
+    ("predictor/slice_train_mse", "train rows", "-"),
+    ("predictor/slice_heldout_mse", "held-out slice", "--"),
+    ("predictor/slice_constant_mse", "constant (training rows' mean)", ":"),
+)
+
+
+def predictor_slice_curves(df: pd.DataFrame) -> pd.DataFrame:
+    """The predictor panel's data: per variant label, quantity and training step, the mean over seeds and the
+    number of seeds (training results rows of PREDICTOR_PANEL's metrics)."""
+    d = df[df.metric.isin([m for m, _, _ in PREDICTOR_PANEL])]
+    d = d if "label" in d else _labelled(d)
+    g = d.groupby(["label", "metric", "train_steps"]).value
+    return pd.concat([g.mean().rename("mean"), g.size().rename("seeds")], axis=1).reset_index()
+
+
+def _predictor_panel(ax, df: pd.DataFrame, pal: dict) -> None:
+    curves = predictor_slice_curves(df)
+    title = "predictor (MSE):\ntrain / held-out slice / constant"
+    if curves.empty:
+        ax.text(
+            0.5, 0.5, "no held-out slice in these runs\n(ulee.predictor_holdout = 0)", ha="center", va="center",
+            transform=ax.transAxes, fontsize=8,
+        )  # fmt: skip
+        ax.set(title=title, xticks=[], yticks=[])
+        return
+    for (lab, metric), c in curves.groupby(["label", "metric"], sort=True):
+        style = {m: ls for m, _, ls in PREDICTOR_PANEL}[metric]
+        ax.plot(c.train_steps, c["mean"], color=pal[lab], ls=style, lw=1.5)
+    for _, name, ls in PREDICTOR_PANEL:  # the legend says which style is which quantity (colours: variants)
+        ax.plot([], [], color="black", ls=ls, lw=1.5, label=name)
+    ax.legend(fontsize=6, loc="upper left")
+    _steps_axis(ax)
+    ax.set(title=title, xlabel="pre-training steps")
 
 
 def curriculum_dynamics(root) -> plt.Figure:
@@ -489,12 +536,15 @@ def curriculum_dynamics(root) -> plt.Figure:
     and learning progress: policy entropy, intrinsic success, goals inside the bounds and the Difficulty
     Predictor's held-out error; seeds as faint lines, their mean bold (training results, training_results)."""
     root = Path(root)
-    df = training_results.load(root.parent, root.name, method="ulee", metric=[m for m, _ in DYNAMICS_PANELS])
+    wanted = [m for m, _ in DYNAMICS_PANELS] + [m for m, _, _ in PREDICTOR_PANEL]
+    df = training_results.load(root.parent, root.name, method="ulee", metric=wanted)
     df = df[df.ablation.isin(DYNAMICS_VARIANTS) & (df.goal_mapping == "f_counts")]
     df = df.assign(label=[label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)])
-    fig, axes = plt.subplots(1, len(DYNAMICS_PANELS), figsize=(3.3 * len(DYNAMICS_PANELS), 3.3), squeeze=False)
+    panels = len(DYNAMICS_PANELS) + 1
+    fig, axes = plt.subplots(1, panels, figsize=(3.3 * panels, 3.3), squeeze=False)
     labels = sorted(df.label.unique())
     pal, dashes = palette(labels), _dashes(labels)
+    _predictor_panel(axes[0][-1], df, pal)
     for ax, (metric, title) in zip(axes[0], DYNAMICS_PANELS):
         d = df[df.metric == metric]
         if d.empty:
@@ -513,7 +563,8 @@ def curriculum_dynamics(root) -> plt.Figure:
                 line[0].set_dashes(dashes[lab])
         _steps_axis(ax)
         ax.set(title=title, xlabel="pre-training steps")
-    axes[0][0].legend(title=None)
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(title=None)
     missing = [v for v in DYNAMICS_VARIANTS if v not in set(df.ablation)]
     budget = df.groupby(["label", "seed"]).train_steps.max() if len(df) else pd.Series([0])
     presets = ",".join(sorted(df.preset.unique())) or root.name
@@ -523,7 +574,82 @@ def curriculum_dynamics(root) -> plt.Figure:
         f"{','.join(sorted(df.benchmark.unique())) or '-'}; budget {_span(budget)} training steps per run"
         + (f"; no training results yet for {', '.join(missing)}" if missing else "")
     )
-    fig.suptitle("\n".join(title_lines(caption, 3.3 * len(DYNAMICS_PANELS))), fontsize=8)
+    fig.suptitle("\n".join(title_lines(caption, 3.3 * panels)), fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+# ---- the Difficulty Predictor's reliability diagram (beyond the paper) -------------------------------------------
+
+CALIBRATION_BINS = 10
+
+
+def calibration_curves(df: pd.DataFrame, bins: int = CALIBRATION_BINS) -> pd.DataFrame:
+    """The reliability diagram's points: per predictor schedule and checkpoint, the goals of every seed pooled
+    and binned by d_hat (calibration_results.reliability), with the number of seeds."""
+    rows = []
+    for (schedule, batch), g in df.groupby(["schedule", "batch"], sort=True):
+        t = calibration_results.reliability(g.d_hat, g.d_tilde, bins)
+        rows.append(t.assign(schedule=schedule, batch=batch, seeds=g.seed.nunique()))
+    cols = ["schedule", "batch", "seeds", "lo", "hi", "goals", "mean_predicted", "realised"]
+    return pd.concat(rows, ignore_index=True)[cols] if rows else pd.DataFrame(columns=cols)
+
+
+def calibration_stats(df: pd.DataFrame) -> pd.DataFrame:
+    """Per schedule and checkpoint, calibration_results.stats of the pooled goals, with the seeds' range of the
+    in-band slope (the legend's numbers)."""
+    per_seed = calibration_results.summary(df)
+    rows = []
+    for (schedule, batch), g in df.groupby(["schedule", "batch"], sort=True):
+        lo, hi = float(g.lower_bound.iloc[0]), float(g.upper_bound.iloc[0])
+        seeds = per_seed[(per_seed.schedule == schedule) & (per_seed.batch == batch)].in_band_slope
+        st = calibration_results.stats(g.d_hat, g.d_tilde, lo, hi)
+        rows.append(dict(schedule=schedule, batch=batch, seeds=g.seed.nunique(), lower_bound=lo, upper_bound=hi,
+                         slope_min=seeds.min(), slope_max=seeds.max(), **st))  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def predictor_calibration(root) -> plt.Figure:
+    """Beyond the paper: is d_hat a predictor? Realised against predicted difficulty of goals drawn uniformly
+    from the goal search's candidates (calibration results), one line per checkpoint, one panel per predictor
+    schedule; the diagonal, the sampling band [LB, UB] shaded, the goals of each bin written beside it."""
+    df = calibration_results.load(Path(root).parent, Path(root).name, method="ulee")
+    schedules = sorted(df.schedule.unique()) or ["-"]
+    fig, axes = plt.subplots(1, len(schedules), figsize=(6.4 * len(schedules), 4.6), squeeze=False)
+    curves, stats = calibration_curves(df), calibration_stats(df)
+    for ax, schedule in zip(axes[0], schedules):
+        ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfectly calibrated")
+        ax.set(xlim=(0, 1), ylim=(-0.02, 1.02), xlabel="predicted difficulty d\u0302 (bin mean)")
+        ax.set_ylabel("realised difficulty d\u0303 (1 - success, last K episodes)")
+        if df.empty:
+            ax.text(0.5, 0.5, f"no calibration results yet\n({MAKE_HINT})", ha="center", va="center",
+                    transform=ax.transAxes)  # fmt: skip
+            continue
+        st = stats[stats.schedule == schedule]
+        ax.axvspan(st.lower_bound.iloc[0], st.upper_bound.iloc[0], color="tab:green", alpha=0.08, label="[LB, UB]")
+        batches = sorted(st.batch.unique())
+        colours = plt.cm.viridis(np.linspace(0.1, 0.85, len(batches)))
+        for colour, batch in zip(colours, batches):
+            c = curves[(curves.schedule == schedule) & (curves.batch == batch) & (curves.goals > 0)]
+            r = st[st.batch == batch].iloc[0]
+            slope = f"{r.in_band_slope:.2f}" + (f" (seeds {r.slope_min:.2f}-{r.slope_max:.2f})" if r.seeds > 1 else "")
+            seeds = f"n = {r.seeds} seed{'s' if r.seeds > 1 else ''}, {int(r.goals)} goals"
+            name = (f"batch {batch}: {seeds}; in-band slope {slope}, MSE {r.mse:.3f} "
+                    f"(constant {r.constant_mse:.3f}), MAE {r.mae:.3f}")  # fmt: skip
+            ax.plot(c.mean_predicted, c.realised, marker="o", ms=4, lw=1.3, color=colour, label=name)
+            for x, y, n in zip(c.mean_predicted, c.realised, c.goals):
+                ax.annotate(str(n), (x, y), textcoords="offset points", xytext=(3, 4), fontsize=6, color=colour)
+        ax.set_title(f"predictor schedule {schedule}", fontsize=9)
+        ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(0.0, -0.14), frameon=False)
+    presets = ",".join(sorted(df.preset.unique())) or Path(root).name
+    scale = " (CPU-scale results)" if "paper" not in presets else ""
+    benches = ",".join(sorted(df.benchmark.unique())) or "-"
+    caption = (
+        f"Difficulty Predictor calibration (beyond the paper); preset {presets}{scale}; {benches}; goals drawn "
+        f"uniformly from the goal search's candidates of fresh environments, each lived one lifetime; goals of "
+        f"all seeds pooled in {CALIBRATION_BINS} bins of d\u0302 (the number beside a point: its goals)"
+    )
+    fig.suptitle("\n".join(title_lines(caption, 6.4 * len(schedules))), fontsize=8)
     fig.tight_layout()
     return fig
 

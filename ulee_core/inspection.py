@@ -11,13 +11,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from ulee_core import benchmarks, calibration_results, curriculum, driver, evaluate, rollout, runs
+from ulee_core import benchmarks, calibration_results, curriculum, driver, evaluate, io, rollout, runs
 from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
 from ulee_core.methods import ulee
@@ -384,3 +386,59 @@ def calibration(
     return Calibration(
         d_hat=d_hat, d_tilde=d_tilde, table=calibration_table(d_hat, d_tilde, bins), batch=checkpoint.step
     )
+
+
+def calibration_key(cfg) -> dict:
+    """The calibration results key of a ULEE run: calibration_results.KEY's columns."""
+    return dict(
+        preset=cfg.preset,
+        method=cfg.method,
+        ablation=cfg.ulee.ablation,
+        schedule=cfg.ulee.predictor_schedule,
+        benchmark=cfg.benchmark,
+        goal_mapping=cfg.goal_mapping,
+        seed=cfg.seed,
+    )
+
+
+def calibration_frame(checkpoint: runs.Checkpoint, cal: Calibration) -> pd.DataFrame:
+    """A checkpoint's calibration goals as calibration results rows (calibration_results.COLUMNS)."""
+    cfg = checkpoint.config
+    return calibration_results.frame(
+        cal.d_hat,
+        cal.d_tilde,
+        batch=int(checkpoint.step),
+        train_steps=int(checkpoint.step) * cfg.steps_per_batch,
+        lower_bound=cfg.ulee.lower_bound,
+        upper_bound=cfg.ulee.upper_bound,
+        **calibration_key(cfg),
+    )
+
+
+def calibrate_run(run_dir, steps, results_dir="results", rounds: int = 8, log=print) -> Path:
+    """The calibration protocol at each of a ULEE run's checkpoints `steps` (rounds x num_envs goals each, the
+    same fresh environments at every checkpoint), added to its file under <results_dir>/<preset>/calibration/.
+    A checkpoint the file already holds is not measured again. Returns the file's path."""
+    cfg = runs.load_config(run_dir)
+    if cfg.method != "ulee":
+        raise ValueError(f"{run_dir}: calibration needs a ULEE run (it has a Difficulty Predictor), got {cfg.method!r}")
+    kept = runs.checkpoint_steps(run_dir)
+    absent = [s for s in steps if s not in kept and s != 0]
+    if absent:
+        raise ValueError(f"{run_dir}: no checkpoint of batch(es) {absent}; kept: {kept}")
+    path = Path(results_dir) / calibration_results.file_name(**calibration_key(cfg))
+    for step in steps:
+        if path.exists() and step in set(calibration_results.read(path).batch):
+            log(f"{path}: batch {step} measured already")
+            continue
+        t0 = time.perf_counter()
+        ck = load_checkpoint(run_dir, step)
+        cal = calibration(ck, rounds=rounds)
+        meta = dict(ulee=dataclasses.asdict(cfg.ulee), rounds=rounds, num_envs=cfg.num_envs)
+        calibration_results.write(
+            calibration_frame(ck, cal), results_dir, code_version=io.code_version(), config=meta,
+            run_dir=Path(run_dir).name,
+        )  # fmt: skip
+        seconds = time.perf_counter() - t0
+        log(f"{path}: batch {step}, {len(cal.d_hat)} goals, MAE {cal.mean_abs_error:.3f} ({seconds:.0f} s)")
+    return path

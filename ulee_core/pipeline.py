@@ -81,6 +81,9 @@ def estimate_hours(task: Task, plan: Plan) -> float:
             steps += runs * eps * per_episode
         points = 1 if p["checkpoint"] == "random" else max(1, len(p.get("steps") or ()))  # checkpoints evaluated
         return points * steps / rates["eval:random" if p["checkpoint"] == "random" else "eval"] / 3600
+    if task.notebook == "calibration":  # one lifetime (with its PPO updates) per goal round and checkpoint
+        lifetimes = len(p["steps"]) * p["rounds"] * batch_steps(plan.preset)
+        return lifetimes / rates["ulee"] / 3600
     fixed = p.get("kind") == "fixed"
     train = int(p.get("total_steps") or default_budget(plan.preset, bool(fixed)))
     rate = rates.get(f"{p['method']}:{p.get('goal_mapping')}", rates.get(p["method"], rates["rl2"]))

@@ -119,6 +119,8 @@ class Plan:
     finetune_eval: tuple[int, ...] = ()  # fine-tuning batches evaluated (() = every kept checkpoint)
     devices: int = 0  # devices the notebooks split environments over unless --devices says (0: all they see)
     environments_figure: bool = True  # Fig. 1: the paper benchmarks' environments at s0 (no training behind it)
+    calibration_steps: tuple[int, ...] = ()  # checkpoints of each main ULEE run whose d_hat is calibrated
+    calibration_rounds: int = 8  # calibration goals per checkpoint: rounds x the preset's environments per batch
 
     @property
     def finetune_batches(self) -> int:
@@ -170,6 +172,15 @@ class Plan:
                     f"Plan {self.preset}: finetune_from={self.finetune_from} is not a budget of {p.name} "
                     f"(allowed values: {list(stages)})"
                 )
+        for p in self.calibrated:
+            stages = (self.pretrain_batches, *p.extend_to)
+            kept = {0, *stages} | set(range(0, stages[-1] + 1, self.keep_every))
+            missing = sorted(set(self.calibration_steps) - kept)
+            if missing:
+                raise ValueError(
+                    f"Plan {self.preset}: calibration_steps {missing} are not kept checkpoints of {p.name} "
+                    f"(allowed values: {sorted(kept)})"
+                )
         late = [b for b in self.finetune_eval if b > min(self.finetune_batches, self.meta_batches)]
         if late:
             raise ValueError(f"Plan {self.preset}: finetune_eval {late} lies past the fine-tuning runs' budget")
@@ -177,6 +188,13 @@ class Plan:
             raise ValueError(
                 f"Plan {self.preset}: minigrid_benchmark={self.minigrid_benchmark!r} not in its benchmarks"
             )
+
+    @property
+    def calibrated(self) -> tuple[Pretraining, ...]:
+        """The pre-training runs whose Difficulty Predictor is calibrated: ULEE itself, each mapping."""
+        if not self.calibration_steps:
+            return ()
+        return tuple(p for p in self.pretraining if p.method == "ulee" and p.is_main)
 
     def pretraining_on(self, benchmark: str) -> tuple[Pretraining, ...]:
         return tuple(p for p in self.pretraining if not p.benchmarks or benchmark in p.benchmarks)
@@ -215,6 +233,8 @@ PLANS = {
         "4rooms-small",
         ("Empty-8x8", "DoorKey-5x5"),
         environments_figure=False,  # Fig. 1's notebook has its own test (tests/test_pipeline.py)
+        calibration_steps=(2,),
+        calibration_rounds=1,
     ),
     # the CPU-scale evidence (docs/cpu-scale.md): 4Rooms-Trivial, 3 seeds, ULEE (to 96 batches), its uniform-
     # sampling and learning-progress variants, DIAYN (to 96) and the random policy, sized for 2-core hosts
@@ -247,6 +267,8 @@ PLANS = {
         finetune_eval=(0, 1, 2, 4, 8),
         # 2 virtual CPU devices: faster evaluation and training on a 2-core host (docs/performance.md)
         devices=2,
+        # is d_hat a predictor? 512 goals at three checkpoints of each ULEE seed (docs/cpu-scale.md §6)
+        calibration_steps=(8, 32, 96),
     ),
     # the paper's configuration unchanged (one GPU per run), every benchmark, ablation and seed, plus the
     # learning-progress sampling scheme the paper proposes as future work
@@ -277,6 +299,8 @@ PLANS = {
         meta_steps=5_000_000_000,
         meta_from=(Pretraining("ulee"), Pretraining("ulee", "f_grid", benchmarks=("4rooms-small",))),
         keep_every=10,
+        calibration_steps=(10, 100, 470),
+        calibration_rounds=1,  # 2,048 goals per checkpoint
     ),
 }
 
@@ -339,7 +363,8 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
             w = _Where(plan, seed, bench, runs_dir, results_dir)
             tasks.append(_random_task(w))  # minutes: each run's evaluation below has its baseline once it ends
             trained, pre = _pretraining_tasks(w)
-            tasks += trained + _evaluation_tasks(w, pre) + _finetune_tasks(w, pre) + _meta_tasks(w, pre)
+            tasks += trained + _evaluation_tasks(w, pre) + _calibration_tasks(w, pre)
+            tasks += _finetune_tasks(w, pre) + _meta_tasks(w, pre)
     tasks = _readers_follow_their_run(tasks)
     if plan.environments_figure:
         tasks.append(environments_task(plan))
@@ -466,6 +491,25 @@ def _evaluation_tasks(w: _Where, pre: dict) -> list[Task]:
             lead_out = (Output("exploration", w.key(p)),)
             lead_params = dict(w.ev, checkpoint=rd, protocols=["exploration"], steps=steps)
             tasks.append(Task(f"lead-{dep.removeprefix('pretrain-')}", "evaluate", lead_params, (stage,), lead_out))
+    return tasks
+
+
+def _calibration_tasks(w: _Where, pre: dict) -> list[Task]:
+    """The Difficulty Predictor's calibration at the plan's calibration_steps of each main ULEE run, after the
+    stage that trains it furthest (its checkpoints are then all there)."""
+    plan, tasks = w.plan, []
+    for p in plan.calibrated:
+        if p.benchmarks and w.bench not in p.benchmarks:
+            continue
+        dep, rd = pre[(p.method, p.variant, p.mapping)]
+        last = _stage_task(dep, p.extend_to[-1], plan.pretrain_batches) if p.extend_to else dep
+        params = dict(
+            run_dir=rd,
+            steps=list(plan.calibration_steps),
+            rounds=plan.calibration_rounds,
+            results_dir=w.results_dir,
+        )
+        tasks.append(Task(f"calibrate-{p.name}{w.b}-{w.s}", "calibration", params, (last,)))
     return tasks
 
 
