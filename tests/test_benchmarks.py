@@ -142,3 +142,26 @@ def test_split_is_seeded_90_10(small_benchmark):
     both = np.concatenate([np.asarray(train.init_tiles), np.asarray(test.init_tiles)]).reshape(4000, -1)
     orig = np.asarray(small_benchmark.init_tiles).reshape(4000, -1)
     assert sorted(map(bytes, both)) == sorted(map(bytes, orig))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "no digest"])
+def test_a_damaged_benchmark_cache_is_named_set_aside_and_generated_again(tmp_path, monkeypatch, capsys, damage):
+    monkeypatch.setenv("ULEE_DATA_DIR", str(tmp_path))
+    first = B.load_arrays("trivial-1m", num=300, verbose=False)
+    path = B.cache_path("trivial-1m", num=300)
+    good = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(good[: len(good) // 2])
+    elif damage == "flipped":
+        path.write_bytes(good[:100] + bytes([good[100] ^ 1]) + good[101:])
+    else:
+        B.digest_path(path).unlink()
+    again = B.load_arrays("trivial-1m", num=300, verbose=False)
+    said = capsys.readouterr().err
+    assert str(path) in said and "generating it again" in said
+    for k in first:
+        np.testing.assert_array_equal(first[k], again[k])  # deterministic: nothing lost
+    assert path.read_bytes() == good  # the same file again, now with its digest
+    assert len(list(tmp_path.glob("*.corrupt-*"))) == 1  # the bad one kept aside for inspection
+    B.load_arrays("trivial-1m", num=300, verbose=False)  # an intact cache reads quietly
+    assert "generating" not in capsys.readouterr().err

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from ulee_core import cli
 from ulee_core import episodes as EP
 from ulee_core import evaluate as E
 from ulee_core import results as RS
@@ -177,7 +178,8 @@ def test_schema_round_trip(tmp_path):
     pd.testing.assert_frame_equal(back, df)
     meta = RS.metadata(path)
     assert meta["code_version"] == "abc" and meta["config"] == {"x": 1} and meta["wall_seconds"] == 1.5
-    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left behind
+    # no temporary file left behind; the folder's digests beside the file
+    assert sorted(p.name for p in path.parent.iterdir()) == sorted([path.name, "digests.json"])
     sel = RS.load(tmp_path, protocol="adaptation", seed=3)
     assert len(sel) == 4 and RS.load(tmp_path, seed=4).empty
     np.testing.assert_allclose(RS.episodes_matrix(sel), [[0.0, 0.5], [1.0, 0.25]])
@@ -232,7 +234,7 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
     df = RS.read(out)
     assert set(df.eval_benchmark) == {"Empty-8x8", "DoorKey-5x5"} and len(df) == 2 * 4 * 3
     assert (df.method == "random").all()
-    with pytest.raises(SystemExit):
+    with pytest.raises(cli.UserError, match="--runs"):  # one error line through cli.run, not a usage block
         E.main(["minigrid", "--policy", "random", "--runs", "0", "--out", str(out)])
 
 

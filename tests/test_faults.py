@@ -4,6 +4,7 @@ command line turns expected failures into `error: <what>: <why>` with exit statu
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -90,8 +91,10 @@ def test_a_corrupt_latest_checkpoint_is_named_and_skipped_and_the_run_resumes_fr
 ):
     src, reference = two_batches
     out = _copy(src, tmp_path)
-    digests = json.loads((out / run_dirs.DIGESTS).read_text())
-    assert sorted(digests) == ["1", "2"] and digests["2"] == run_dirs.checkpoint_digest(out, 2)
+    digests = sorted(p.name for p in (out / run_dirs.DIGEST_DIR).iterdir())
+    assert digests == ["1.sha256", "2.sha256"] and run_dirs.recorded_digest(out, 2) == run_dirs.checkpoint_digest(
+        out, 2
+    )
     damage(out / "checkpoints" / "2")
     said: list = []
     metrics = driver.train(THREE, out, progress=False, log=said.append)  # continue to 3 batches
@@ -100,6 +103,39 @@ def test_a_corrupt_latest_checkpoint_is_named_and_skipped_and_the_run_resumes_fr
     pd.testing.assert_frame_equal(driver.learning_metrics(metrics), reference)  # as if nothing happened
     assert len(list((out / run_dirs.SET_ASIDE).iterdir())) == 1  # kept for inspection, out of orbax's way
     assert run_dirs.checkpoint_steps(out) == [2, 3]
+
+
+@pytest.mark.parametrize("lost", ["deleted", "truncated"])
+def test_a_checkpoint_whose_digest_is_lost_is_unverified_and_the_run_resumes_from_the_one_before(
+    two_batches, tmp_path, lost
+):
+    """Once one shared digest file: deleted, a flipped checkpoint resumed (ppo/loss off by 4e-8); truncated, the
+    run stopped instead of falling back. Now each checkpoint has its own, and one without is never restored."""
+    src, reference = two_batches
+    out = _copy(src, tmp_path)
+    _flip(out / "checkpoints" / "2")
+    digest = run_dirs.digest_path(out, 2)
+    digest.unlink() if lost == "deleted" else digest.write_text(digest.read_text()[:20])
+    said: list = []
+    metrics = driver.train(THREE, out, progress=False, log=said.append)
+    assert any("unverified" in s and str(out / "checkpoints" / "2") in s for s in said), said
+    assert any("from batch 1/3" in s for s in said), said
+    pd.testing.assert_frame_equal(driver.learning_metrics(metrics), reference)
+
+
+def test_a_run_directory_from_before_per_checkpoint_digests_still_verifies(two_batches, tmp_path):
+    src, _ = two_batches
+    out = _copy(src, tmp_path)
+    legacy = {str(s): run_dirs.checkpoint_digest(out, s) for s in (1, 2)}
+    shutil.rmtree(out / run_dirs.DIGEST_DIR)
+    (out / run_dirs.DIGESTS).write_text(json.dumps(legacy))  # the layout of steps 14-18
+    assert run_dirs.load_state(out).step == 2
+    _flip(out / "checkpoints" / "2")
+    with pytest.raises(run_dirs.CorruptCheckpointError, match="differ from the digest"):
+        run_dirs.load_state(out, step=2)
+    (out / run_dirs.DIGESTS).write_text(json.dumps(legacy)[:30])  # damaged: its batches are unverified
+    with pytest.raises(run_dirs.CorruptCheckpointError, match="unverified"):
+        run_dirs.load_state(out, step=1)
 
 
 def test_evaluation_reads_the_newest_intact_checkpoint_and_refuses_a_corrupt_one_asked_by_step(two_batches, tmp_path):
@@ -173,7 +209,7 @@ def test_a_truncated_results_file_is_one_line_naming_it(tmp_path):
     path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
     path.write_bytes(path.read_bytes()[:100])
     rc, lines = _cli("report", "--results", tmp_path)
-    _one_error_line(rc, lines, str(path), "not a readable parquet file")
+    _one_error_line(rc, lines, str(path), "differ from the digest recorded when it was written")
 
 
 def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path):
@@ -338,3 +374,145 @@ def test_cli_describes_an_os_error_by_its_file():
 
     assert cli.describe(FileNotFoundError(2, "No such file or directory", "/x/y.parquet")).startswith("/x/y.parquet")
     assert cli.run(boom, []) == 2
+
+
+def test_a_results_file_in_the_wrong_place_is_an_error_naming_the_field(tmp_path):
+    """A tiny exploration file copied under a cpu file's name once read as the cpu run (report: 'per seed inf')."""
+    ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
+    key = dict(method="ulee", ablation="adversarial+bounded", benchmark="4rooms-trivial", goal_mapping="f_counts")
+    tiny = RS.frame(ep, **key, seed=0, preset="tiny", protocol="exploration", train_steps=768,
+                    eval_benchmark="4rooms-trivial")  # fmt: skip
+    cpu = tiny.assign(preset="cpu", train_steps=np.int64(31457280))
+    place = tmp_path / RS.key_of(cpu)
+    cases = {  # what was copied there -> the field the error must name
+        "preset": tiny,
+        "seed": cpu.assign(seed=np.int64(1)),
+        "train_steps (the budget)": cpu.assign(train_steps=np.int64(10485760)),
+        "method/ablation": cpu.assign(ablation="adversarial+uniform"),
+        "protocol": cpu.assign(protocol="adaptation"),
+    }
+    for field, df in cases.items():
+        RS.write(df, place, code_version="t", config={}, wall_seconds=0.0)
+        with pytest.raises(RS.SchemaError, match=re.escape(f"does not hold the results its place names: {field}")):
+            RS.read(place)
+    RS.write(cpu, place, code_version="t", config={}, wall_seconds=0.0)
+    assert len(RS.read(place)) == 6  # in its own place it reads
+    elsewhere = RS.write(tiny, tmp_path / "quick" / "random.parquet", code_version="t", config={}, wall_seconds=0.0)
+    assert len(RS.read(elsewhere)) == 6  # an --out outside the keyed layout has no place to disagree with
+    RS.write(tiny, place, code_version="t", config={}, wall_seconds=0.0)
+    rc, lines = _cli("report", "--results", tmp_path, "--preset", "cpu")
+    _one_error_line(rc, lines, str(place), "preset")
+
+
+def test_a_training_or_calibration_file_in_the_wrong_place_is_an_error(tmp_path):
+    from ulee_core import calibration_results as CR
+    from ulee_core import training_results as TR
+
+    rows = pd.DataFrame(dict(batch=[1, 2], train_steps=[10, 20], env_steps=[12, 24], loss=[0.5, 0.4]))
+    ident = dict(method="ulee", ablation="adversarial+bounded", benchmark="4rooms-trivial", goal_mapping="f_counts")
+    one = TR.frame(rows, **ident, seed=1, preset="cpu")
+    path = TR.write(one, tmp_path, code_version="t", config={}, run_dir="r")
+    wrong = path.with_name(path.name.replace("seed1", "seed0"))
+    shutil.copy(path, wrong)
+    with pytest.raises(RS.SchemaError, match="no digest"):  # copied in by hand: unverified
+        TR.read(wrong)
+    io.record_digest(wrong)  # even with a digest, its rows are another run's
+    with pytest.raises(RS.SchemaError, match="does not hold the run its place names: seed"):
+        TR.read(wrong)
+    cal = CR.frame([0.5], [0.4], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9, **ident, seed=0,
+                   preset="cpu", schedule="buffer10-epochs4-mb8")  # fmt: skip
+    cpath = CR.write(cal, tmp_path, code_version="t", config={}, run_dir="r")
+    other = cpath.with_name(cpath.name.replace("buffer10-epochs4-mb8", "buffer5-epochs2-mb8"))
+    shutil.copy(cpath, other)
+    io.record_digest(other)
+    with pytest.raises(RS.SchemaError, match="does not hold the run its place names: schedule"):
+        CR.read(other)
+
+
+def test_every_flipped_bit_of_a_results_file_is_an_error_naming_it(tmp_path):
+    """Parquet's own checks let a third of single-bit flips read back as other data; the digest catches all."""
+    rng = np.random.default_rng(0)
+    ep = dict(returns=rng.uniform(0, 1, (16, 20)), success=rng.uniform(0, 1, (16, 20)) > 0.5,
+              lengths=rng.integers(1, 256, (16, 20)))  # fmt: skip
+    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
+    path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    good = path.read_bytes()
+    want = RS.read(path)
+    positions = np.unique(np.linspace(0, len(good) * 8 - 1, 300).astype(int))  # spread over the whole file
+    outcomes = {"error naming the file": 0, "data unchanged": 0}
+    for bit in positions:
+        bad = bytearray(good)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        path.write_bytes(bytes(bad))
+        try:
+            got = RS.read(path)
+        except RS.SchemaError as e:
+            assert str(path) in str(e)
+            outcomes["error naming the file"] += 1
+            continue
+        pd.testing.assert_frame_equal(got, want)  # never other data
+        outcomes["data unchanged"] += 1
+    assert outcomes["error naming the file"] == len(positions)  # a whole-file digest: no flip goes unnoticed
+    path.write_bytes(good)
+    (path.parent / "digests.json").unlink()  # without its digest the file is unverified: named, not read
+    with pytest.raises(RS.SchemaError, match="no digest"):
+        RS.read(path)
+    RS.record_digests(tmp_path, "cpu", log=lambda *_: None)  # what the committed files got once
+    pd.testing.assert_frame_equal(RS.read(path), want)
+
+
+def test_every_command_line_error_is_one_line_argparse_included(tmp_path):
+    """`evaluate --runs 0` once printed argparse's usage block; `report --results resluts` named a benchmark."""
+    for module, args, fragment in (
+        ("evaluate", ["exploration", "--policy", "random", "--runs", "0", "--out", tmp_path / "x.parquet"], "--runs"),
+        ("evaluate", ["exploration", "--policy", "random", "--episodes", "-1", "--out", tmp_path / "x.parquet"],
+         "--episodes"),
+        ("figures", ["--preset", "gpu"], "--preset"),
+        ("report", ["--results", tmp_path / "resluts"], f"--results {tmp_path / 'resluts'}: no such directory"),
+        ("report", ["--results", tmp_path, "--preset", "paper"], "no results of preset 'paper'"),
+    ):  # fmt: skip
+        rc, lines = _cli(module, *args)
+        _one_error_line(rc, lines, fragment)
+        assert not any("usage:" in x for x in lines)
+
+
+def test_a_report_section_that_fails_ends_the_report_with_exit_2(tmp_path):
+    """An unreadable adaptation file was printed inside the Fig. 3a section, and the report exited 0."""
+    ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
+    for protocol in ("exploration", "adaptation"):
+        df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol=protocol, eval_benchmark="4rooms-trivial")
+        path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    path.write_bytes(path.read_bytes()[:-10])  # the adaptation file
+    rc, lines = _cli("report", "--results", tmp_path)
+    _one_error_line(rc, lines, str(path))
+    r = subprocess.run([sys.executable, "-m", "ulee_core.report", "--results", str(tmp_path)], cwd=ROOT,
+                       capture_output=True, text=True)  # fmt: skip
+    assert "Fast adaptation" not in r.stdout  # the failing section printed nothing of its own
+    path.unlink()  # a protocol with no results at all is said inside the report, which goes on
+    r = subprocess.run([sys.executable, "-m", "ulee_core.report", "--results", str(tmp_path)], cwd=ROOT,
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0 and "no adaptation results" in r.stdout
+
+
+def test_a_read_only_file_system_is_said_as_such(tmp_path, monkeypatch):
+    import errno as E
+
+    class Flags:
+        def __init__(self, flag):
+            self.f_flag = flag
+
+    for flag, code, said in ((os.ST_RDONLY, E.EROFS, "read-only file system"), (0, E.EACCES, "permission denied")):
+        monkeypatch.setattr(os, "statvfs", lambda _p, f=flag: Flags(f))
+        with pytest.raises(OSError) as err:
+            io.refuse_unwritable(tmp_path / "x.parquet")
+        assert err.value.errno == code and said in cli.describe(err.value) and "x.parquet" in cli.describe(err.value)
+    monkeypatch.undo()
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro", "tmpfs", str(ro)], capture_output=True).returncode:
+        pytest.skip("no read-only mount on this machine: the branch above is the check")
+    try:
+        rc, lines = _cli("evaluate", "exploration", "--policy", "random", "--runs", "2", "--out", ro / "x.parquet")
+        _one_error_line(rc, lines, str(ro / "x.parquet"), "read-only file system")
+    finally:
+        subprocess.run(["umount", str(ro)], capture_output=True)

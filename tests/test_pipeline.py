@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from ulee_core import calibration_results as CR
-from ulee_core import cli, figures, pipeline, plans
+from ulee_core import cli, figures, io, pipeline, plans
 from ulee_core import results as RS
 from ulee_core import training_results as TR
 
@@ -124,6 +124,26 @@ def test_figures_of_a_missing_or_empty_results_root_overwrite_nothing(tmp_path, 
         assert err.startswith("error: --results ") and "nothing was rendered" in err and err.count("\n") == 1
     assert [p.name for p in out.iterdir()] == ["fig2_exploration.png"]
     assert (out / "fig2_exploration.png").read_bytes() == b"committed"
+
+
+def test_figures_that_fail_half_way_leave_every_old_file_untouched(fixture_results, tmp_path):
+    """Once, a truncated results file left 2 of the 9 outputs rewritten before the error."""
+    out = tmp_path / "figs"
+    first = figures.render_all(fixture_results, out, preset="tiny", log=lambda *_: None)
+    for p in first:  # stand-ins for the committed figures, so that any rewrite shows
+        p.write_bytes(b"old " + p.name.encode())
+    (out / "fig1_environments.png").write_bytes(b"drawn by another notebook")
+    root = tmp_path / "results"
+    shutil.copytree(fixture_results, root)
+    late = sorted((root / "tiny" / "finetune").glob("*.parquet"))[0]  # read by Fig. 4, after Figs. 2-3c
+    late.write_bytes(late.read_bytes()[:200])
+    with pytest.raises(RS.SchemaError, match=re.escape(str(late))):
+        figures.render_all(root, out, preset="tiny", log=lambda *_: None)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == {
+        **{p.name: b"old " + p.name.encode() for p in first},
+        "fig1_environments.png": b"drawn by another notebook",
+    }
+    assert [p.name for p in tmp_path.iterdir() if "rendering" in p.name] == []  # nothing half-written left
 
 
 def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
@@ -470,6 +490,7 @@ def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path,
 def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
     records = tmp_path / "records"
     assert pipeline.claim(records, "a") and not pipeline.claim(records, "a")
+    assert (records / "a.claim").stat().st_mode & 0o777 == io.FILE_MODE  # the umask's mode, as every file (not 0755)
     # a claim by a dead process of this host is taken over; a live one is respected
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     import socket
@@ -666,3 +687,22 @@ def test_the_cpu_plan_splits_over_2_devices_unless_told(tmp_path, monkeypatch):
     pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed0"], log=lambda *_: None)
     pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed1"], devices=1, log=lambda *_: None)
     assert calls == [("evaluate-random-seed0", 2), ("evaluate-random-seed1", 1)]
+
+
+def test_records_relativize_whole_path_components_only(tmp_path):
+    """--runs beside the repository, in a folder whose name starts with the repository's: once '.-work/pruns'."""
+    repo = tmp_path / "repo"
+    record = tmp_path / "r.ipynb"
+    record.write_text(
+        f'{{"runs_dir": "{repo}-work/pruns", "results": "{repo}/results/cpu", "cwd": "{repo}", '
+        f'"venv": "{tmp_path}/env/lib/python3.11/site-packages/x.py", "deeper": "{repo}.old/x"}}'
+    )
+    pipeline.relativize_record(record, repo, env=str(tmp_path / "env"))
+    got = json.loads(record.read_text())
+    assert got == {
+        "runs_dir": f"{repo}-work/pruns",  # a sibling: not the repository, left as it is
+        "results": "results/cpu",
+        "cwd": ".",
+        "venv": ".venv/lib/python3.11/site-packages/x.py",
+        "deeper": f"{repo}.old/x",
+    }

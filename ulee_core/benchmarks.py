@@ -14,7 +14,6 @@ Command line:
 
 from __future__ import annotations
 
-import argparse
 import bz2
 import dataclasses
 import hashlib
@@ -397,25 +396,54 @@ def load_arrays(
     name: str, num: int = DEFAULT_NUM, seed: int = DEFAULT_SEED, dedup: bool = False, verbose: bool = True
 ) -> dict[str, np.ndarray]:
     """The benchmark as numpy arrays: an official xminigrid file if present, else our cached generation
-    (generated and cached on first use)."""
+    (generated and cached on first use, with a digest beside it; a cache file that fails its digest, has none
+    or does not read is named, moved aside and generated again: generation is deterministic)."""
     _check_name(name)
     if num == DEFAULT_NUM and seed == DEFAULT_SEED and not dedup and official_path(name).exists():
         if verbose:
             print(f"[ulee_core.benchmarks] using the official file {official_path(name)}", file=sys.stderr)
         return _read(official_path(name))
     path = cache_path(name, num, seed, dedup)
-    if not path.exists():
-        t0 = time.perf_counter()
-        arrays = generate(name, num=num, seed=seed, dedup=dedup, progress=verbose and num >= 100_000)
-        save(arrays, path, generation_config=_generation_config(name, num, seed, dedup))
-        if verbose:
-            print(
-                f"[ulee_core.benchmarks] generated {name} (n={num:,}, seed={seed}) in "
-                f"{time.perf_counter() - t0:.1f}s -> {path}",
-                file=sys.stderr,
-            )
-        return arrays
-    return _read(path)
+    if path.exists():
+        try:
+            return _read_cached(path)
+        except CorruptCacheError as e:  # deterministic from its seed: set it aside and generate it again
+            aside = path.with_name(f"{path.name}.corrupt-{time.time_ns()}")
+            os.replace(path, aside)
+            print(f"[ulee_core.benchmarks] {e}; moved to {aside}, generating it again", file=sys.stderr)
+    t0 = time.perf_counter()
+    arrays = generate(name, num=num, seed=seed, dedup=dedup, progress=verbose and num >= 100_000)
+    save(arrays, path, generation_config=_generation_config(name, num, seed, dedup))
+    io.write_text(digest_path(path), io.sha256_file(path) + "\n")  # after the file: no digest, no trust
+    if verbose:
+        print(
+            f"[ulee_core.benchmarks] generated {name} (n={num:,}, seed={seed}) in "
+            f"{time.perf_counter() - t0:.1f}s -> {path}",
+            file=sys.stderr,
+        )
+    return arrays
+
+
+class CorruptCacheError(ValueError):
+    """A cached benchmark whose bytes are not those written, or that has no digest."""
+
+
+def digest_path(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+def _read_cached(path: Path) -> dict[str, np.ndarray]:
+    """A cache file after its digest check (written beside it when it was generated)."""
+    digest = digest_path(path)
+    want = digest.read_text().strip() if digest.exists() else ""
+    if len(want) != 64:
+        raise CorruptCacheError(f"cached benchmark {path} has no digest ({digest} missing or damaged)")
+    if io.sha256_file(path) != want:
+        raise CorruptCacheError(f"cached benchmark {path} differs from its digest (damaged)")
+    try:
+        return _read(path)
+    except Exception as e:  # noqa: BLE001 - bz2 / pickle raise several types for a damaged file
+        raise CorruptCacheError(f"cached benchmark {path} does not read ({type(e).__name__})") from e
 
 
 def _read(path: Path) -> dict[str, np.ndarray]:
@@ -452,7 +480,7 @@ def summary(arrays: dict) -> dict:
 
 
 def main(argv: Iterable[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m ulee_core.benchmarks", description=__doc__.split("\n")[0])
+    parser = cli.ArgumentParser(prog="python -m ulee_core.benchmarks", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="generate a benchmark file in xminigrid's format")
     g.add_argument("name", choices=sorted(PRESETS))

@@ -96,16 +96,28 @@ def write(df: pd.DataFrame, root, *, code_version: str, config: dict, run_dir: s
             raise results.SchemaError(f"{path}: holds run {key_of(old)}, not {key_of(df)}")
         df = pd.concat([old[~old.batch.isin(df.batch.unique())], df]).sort_values(["batch", "goal"], kind="stable")
     meta = dict(code_version=code_version, config=config, run_dir=run_dir, batches=sorted(map(int, df.batch.unique())))
-    return io.write_parquet(validate(df), path, metadata=meta)
+    path = io.write_parquet(validate(df), path, metadata=meta)
+    if results.in_keyed_layout(path, ("calibration",)):
+        io.record_digest(path)
+    return path
 
 
 def read(path) -> pd.DataFrame:
     path = Path(path)
+    keyed = results.in_keyed_layout(path, ("calibration",))
+    if keyed:
+        results.check_digest(path)
     try:
         raw = pd.read_parquet(path)
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a damaged file
         raise results.SchemaError(f"{path}: not a readable parquet file ({type(e).__name__}); write it again") from e
-    return validate(raw, str(path))
+    df = validate(raw, str(path))
+    if len(df) and keyed:  # its place must be its run's key
+        parts = ("who", "schedule", "benchmark", "mapping")
+        wrong = results.key_mismatch(path, file_name(**key_of(df)), ("folder",), parts)
+        if wrong:
+            raise results.SchemaError(f"{path}: the file does not hold the run its place names: {wrong}")
+    return df
 
 
 def load(root, preset: str, **select) -> pd.DataFrame:

@@ -8,6 +8,7 @@ the traceback is kept for `--debug` (any position on the command line) or the en
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import sys
@@ -15,6 +16,14 @@ import sys
 
 class UserError(Exception):
     """An expected failure a person can act on; its message names the file or field and the cause."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse, failing like every other bad input: one `error: <what>: <why>` line and exit 2 (through `run`),
+    not a usage block. `--help` still prints the usage."""
+
+    def error(self, message: str):
+        raise UserError(message)
 
 
 # what a person can cause and mend; anything else is a bug and keeps its traceback. ValueError covers the

@@ -10,7 +10,7 @@ Run directory layout (`out`, see ulee_core.runs):
                       metrics are namespaced (training_results.METRICS: ppo/..., predictor/..., host/...), and
                       files with the flat names of older runs are read under the namespaced ones
     checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
-                      each with its digest in checkpoints.sha256.json; a corrupt one is set aside and skipped
+                      each with its digest in checkpoint-digests/; a corrupt or unverified one is set aside and skipped
     done.json         written when the budget is spent
 """
 

@@ -29,7 +29,6 @@ if __name__ == "__main__":
 
     _sharding.start_cpu_devices(_cli.devices_in(sys.argv[1:]))
 
-import argparse
 import dataclasses
 import functools
 import os
@@ -440,7 +439,7 @@ def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, co
 
 def export_main(argv) -> None:
     """`python -m ulee_core.evaluate training RUN_DIR... [--results DIR]`: runs' metrics as training results."""
-    ap = argparse.ArgumentParser(
+    ap = cli.ArgumentParser(
         prog="python -m ulee_core.evaluate training",
         description="Write training runs' per-batch metrics as training results (<results>/<preset>/training/).",
     )
@@ -455,7 +454,7 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["training"]:
         return export_main(argv[1:])
-    ap = argparse.ArgumentParser(
+    ap = cli.ArgumentParser(
         prog="python -m ulee_core.evaluate",
         description="Run an evaluation protocol of the paper and write its results parquet (docs/results-schema.md).",
     )
@@ -503,7 +502,7 @@ def main(argv=None):
     if out.is_dir():  # said before the evaluation runs, not after
         raise ValueError(f"--out {out}: is a folder; give the path of a .parquet file to write")
     if out.parent.is_dir() and not os.access(out.parent, os.W_OK):
-        raise PermissionError(13, "cannot write: permission denied", str(out))
+        io.refuse_unwritable(out)
     if args.policy:
         who = random_policy(args.seed, args.preset, args.split_seed)
     else:

@@ -8,9 +8,11 @@ it shows; a figure whose data are missing is drawn as a panel that says so and n
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import os
+import shutil
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -847,25 +849,33 @@ def render_all(root="results", out=None, preset: str = "cpu", log=print) -> list
         raise NoResultsError(f"--results {root}: no results of preset {preset!r} under {source}; nothing was rendered")
     _style()
     out = Path(out) if out else Path("figures") / preset
-    written = []
-    for name in FIGURES:
-        t0 = time.perf_counter()
-        fig = globals()[name](source)
-        path = out / f"{name}.png"
-        _save(fig, path)
-        written.append(path)
-        log(f"{path} ({time.perf_counter() - t0:.1f}s)")
-    md, tex = minigrid_table(source)
-    for ext, text in (("md", md), ("tex", tex)):
-        path = out / f"minigrid_table.{ext}"
-        io.write_text(path, text)
-        written.append(path)
-        log(str(path))
-    return written
+    out.mkdir(parents=True, exist_ok=True)
+    # everything is drawn into a folder beside `out` first, and moved into place only when all of it was drawn:
+    # a figure that fails leaves every old file as it was
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".rendering", dir=out.parent))
+    try:
+        names = []
+        for name in FIGURES:
+            t0 = time.perf_counter()
+            fig = globals()[name](source)
+            _save(fig, staging / f"{name}.png")
+            names.append((f"{name}.png", f" ({time.perf_counter() - t0:.1f}s)"))
+        md, tex = minigrid_table(source)
+        for ext, text in (("md", md), ("tex", tex)):
+            io.write_text(staging / f"minigrid_table.{ext}", text)
+            names.append((f"minigrid_table.{ext}", ""))
+        written = []
+        for name, took in names:
+            os.replace(staging / name, out / name)
+            written.append(out / name)
+            log(f"{out / name}{took}")
+        return written
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.figures", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="python -m ulee_core.figures", description=__doc__.split("\n")[0])
     ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to draw")
     ap.add_argument("--out", default=None, help="output folder (default: figures/<preset>)")

@@ -3,6 +3,8 @@ version recorded with every output."""
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
 import subprocess
@@ -41,6 +43,17 @@ def atomic(path: Path, write) -> Path:
     return path
 
 
+def refuse_unwritable(path) -> None:
+    """Raise the OSError of a folder that cannot be written, naming `path` and the real cause: a read-only file
+    system (EROFS) is said as such, not as "permission denied"."""
+    import errno
+
+    folder = Path(path).parent
+    readonly = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    code = errno.EROFS if readonly else errno.EACCES
+    raise OSError(code, f"cannot write: {os.strerror(code).lower()}", str(path))
+
+
 def write_parquet(df, path, metadata: dict | None = None) -> Path:
     """DataFrame -> parquet (temporary file, then rename); `metadata` goes into the schema as JSON."""
     import pyarrow as pa
@@ -52,6 +65,74 @@ def write_parquet(df, path, metadata: dict | None = None) -> Path:
             {**(table.schema.metadata or {}), b"ulee": json.dumps(metadata, default=str).encode()}
         )
     return atomic(path, lambda tmp: pq.write_table(table, tmp))
+
+
+# ---- digests: a results file's bytes as written ------------------------------------------------------------------
+# Results folders keep a sha256 per file in digests.json beside them, written under a lock right after the file.
+# A flipped bit then reads as an error instead of as other data (parquet's own checks let about a third through).
+
+DIGESTS = "digests.json"
+
+
+class DigestError(ValueError):
+    """A file's bytes are not those recorded when it was written, or none were recorded."""
+
+
+def sha256_file(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _digests(folder: Path) -> dict:
+    f = folder / DIGESTS
+    if not f.exists():
+        return {}
+    try:
+        return json.loads(f.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise DigestError(f"{f}: not readable JSON ({e}); restore it from git, or record the folder again") from e
+
+
+def _folder_lock(folder: Path):
+    """The lock file of a results folder's digests.json, kept out of the folder (in the system's temp dir)."""
+    name = hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:16]
+    return open(Path(tempfile.gettempdir()) / f"ulee-digests-{name}.lock", "a")
+
+
+def record_digest(path) -> None:
+    """Record path's sha256 in its folder's digests.json (one writer at a time: an exclusive lock on the folder's
+    lock file; the JSON replaced atomically)."""
+    path = Path(path)
+    with _folder_lock(path.parent) as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        table = _digests(path.parent)
+        table[path.name] = sha256_file(path)
+        write_text(path.parent / DIGESTS, json.dumps(dict(sorted(table.items())), indent=1) + "\n")
+
+
+def forget_digest(path) -> None:
+    """Drop a file's entry (the file was moved or removed)."""
+    path = Path(path)
+    with _folder_lock(path.parent) as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        table = _digests(path.parent)
+        if table.pop(path.name, None) is not None:
+            write_text(path.parent / DIGESTS, json.dumps(dict(sorted(table.items())), indent=1) + "\n")
+
+
+def check_digest(path) -> None:
+    """Raise DigestError naming `path` unless its bytes match the digest recorded when it was written."""
+    path = Path(path)
+    want = _digests(path.parent).get(path.name)
+    if want is None:
+        raise DigestError(
+            f"{path}: no digest in {path.parent / DIGESTS}: it was not written by ulee_core (copied in, or written "
+            "before digests existed); write it again"
+        )
+    if sha256_file(path) != want:
+        raise DigestError(
+            f"{path}: its bytes differ from the digest recorded when it was written (damaged or edited); "
+            "restore it from git or run what wrote it again"
+        )
 
 
 def read_parquet_metadata(path) -> dict:

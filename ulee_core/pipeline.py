@@ -21,10 +21,10 @@ share and estimated device-hours.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import json
 import os
+import re
 import socket
 import sys
 import time
@@ -170,7 +170,7 @@ def claim(records: Path, name: str, stale_after: float = STALE_CLAIM_SECONDS) ->
     me = dict(host=socket.gethostname(), pid=os.getpid(), time=time.time())
     for _ in range(2):
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)  # the umask applies, as open()
         except FileExistsError:
             try:
                 other = json.loads(path.read_text() or "{}")
@@ -219,8 +219,9 @@ def relativize_record(path: Path, cwd: Path, env: str | None = None) -> None:
     env = str(Path(env or sys.prefix).resolve())
     names = {str(Path(cwd).resolve()): ".", str(ROOT): ".", env: ".venv"}
     for prefix in sorted(names, key=len, reverse=True):  # the longest first: a venv inside the repository
-        text = text.replace(prefix + "/", "" if names[prefix] == "." else names[prefix] + "/")
-        text = text.replace(prefix, names[prefix])
+        # whole path components only: /repo must not turn /repo-work/runs (a sibling folder) into .-work/runs
+        text = re.sub(re.escape(prefix) + r"/(?=[\w.\-+@~])", "" if names[prefix] == "." else names[prefix] + "/", text)
+        text = re.sub(re.escape(prefix) + r"(?![\w.\-+@~/])", names[prefix], text)
     io.write_text(path, text)
 
 
@@ -479,7 +480,7 @@ class _Schedule:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.pipeline", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="python -m ulee_core.pipeline", description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="cpu", choices=list(PLANS))
     ap.add_argument("--jobs", type=int, default=1, help="independent notebooks run in parallel")
     ap.add_argument("--force", action="store_true", help="rerun tasks that already finished")

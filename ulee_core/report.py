@@ -12,8 +12,8 @@ draws, as a table.
 
 from __future__ import annotations
 
-import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -29,6 +29,11 @@ def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
     return out.rename(columns={"success": "reached"})
 
 
+class NoResults(ValueError):
+    """A section whose protocol has no results (yet) for what was asked: the report says so and goes on. Any
+    other failure (an unreadable file, a file in the wrong place) ends the report with one error line."""
+
+
 def at_checkpoint(df: pd.DataFrame, steps: int | None) -> pd.DataFrame:
     """The rows of every trained run's evaluation at `steps` training steps, and the random policy's (it has no
     checkpoint); None: every row (the figures' rule then draws each run's latest checkpoint). Runs of one budget
@@ -38,7 +43,7 @@ def at_checkpoint(df: pd.DataFrame, steps: int | None) -> pd.DataFrame:
     keep = (df.method == "random") | (df.train_steps == steps)
     if not (keep & (df.method != "random")).any():
         have = sorted(set(df.train_steps[df.method != "random"].tolist()))
-        raise ValueError(f"no trained run was evaluated at {steps:,} training steps; allowed values: {have}")
+        raise NoResults(f"no trained run was evaluated at {steps:,} training steps; allowed values: {have}")
     return df[keep]
 
 
@@ -55,7 +60,7 @@ def exploration_table(source, benchmark: str, episode: int = 20, steps: int | No
     df = exploration(source, steps)
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
-        raise ValueError(f"no exploration results for benchmark {benchmark!r}")
+        raise NoResults(f"no exploration results for benchmark {benchmark!r}")
     r = reached_by(df, episode)
     table = r.groupby(["label", "seed"]).reached.mean().mul(100).unstack("seed")
     table["mean"] = table.mean(axis=1)
@@ -112,7 +117,7 @@ def adaptation_table(source, benchmark: str, steps: int | None = None) -> pd.Dat
     df = figures.select(at_checkpoint(df, steps), "fig3a_adaptation")
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
-        raise ValueError(f"no adaptation results for benchmark {benchmark!r}")
+        raise NoResults(f"no adaptation results for benchmark {benchmark!r}")
     per_seed = df.groupby(["label", "seed"])["return"].mean().unstack("seed")
     table = per_seed.copy()
     table["mean"] = per_seed.mean(axis=1)
@@ -133,7 +138,7 @@ def curve_table(source, benchmark: str, figure: str) -> pd.DataFrame:
     df = figures.select(df, figure)
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
-        raise ValueError(f"no {protocol} results for benchmark {benchmark!r}")
+        raise NoResults(f"no {protocol} results for benchmark {benchmark!r}")
     curves = figures.training_curves(df, protocol)
     return curves.set_index(["label", "seed", "train_steps"]).value.unstack("train_steps")
 
@@ -150,7 +155,7 @@ def minigrid_table(source, steps: int | None = None) -> pd.DataFrame:
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="minigrid")
     df = figures.select(at_checkpoint(df, steps), "minigrid_table")
     if df.empty:
-        raise ValueError("no MiniGrid results")
+        raise NoResults("no MiniGrid results")
     stats = figures.minigrid_stats(df).set_index(["eval_benchmark", "label"]).unstack("label")
     out = stats["mean"].copy()
     for lab in stats["mean"].columns:
@@ -227,7 +232,7 @@ def markdown_text(table: pd.DataFrame) -> str:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.report", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="python -m ulee_core.report", description=__doc__.split("\n")[0])
     ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to report")
     ap.add_argument("--benchmark", default="4rooms-trivial")
@@ -243,7 +248,12 @@ def main(argv=None):
     if args.batches is not None and args.batches < 1:
         raise ValueError(f"--batches must be a positive number of batches, got {args.batches}")
     steps = None if args.batches is None else args.batches * plans.batch_steps(args.preset)
+    root = Path(args.results)
+    if not root.is_dir():
+        raise cli.UserError(f"--results {root}: no such directory")
     args.results = results.preset_root(args.results, args.preset)  # one preset's results, never a mix
+    if not args.results.is_dir():
+        raise cli.UserError(f"--results {root}: no results of preset {args.preset!r} (no folder {args.results})")
     frame = results.load(args.results, protocol="exploration")
     table = exploration_table(frame, args.benchmark, args.episode, steps)
     at = "the latest checkpoint of all seeds" if steps is None else f"{args.batches} batches ({steps:,} steps)"
@@ -274,7 +284,7 @@ def main(argv=None):
         print(markdown_text(lead))
     try:
         mg = minigrid_table(args.results, steps)
-    except ValueError as e:
+    except NoResults as e:
         print(f"\nMiniGrid: {e}")
     else:
         labels = [c for c in mg.columns if not c.endswith((" std", " n"))]
@@ -297,7 +307,7 @@ def main(argv=None):
     ):
         try:
             t = fn(args.results, args.benchmark)
-        except ValueError as e:  # a protocol with no results yet: say so, print the rest
+        except NoResults as e:  # a protocol with no results yet: say so, print the rest
             print(f"\n{title}: {e}")
             continue
         print(f"\n{title} on {args.benchmark}\n")

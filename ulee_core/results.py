@@ -221,6 +221,29 @@ def preset_root(root, preset: str) -> Path:
     return Path(root) / preset
 
 
+KEYED_FOLDERS = (*PROTOCOLS, "training", "calibration")  # the folders of <root>/<preset>/ whose files keep digests
+
+
+def record_digests(root, preset: str, log=print) -> list[Path]:
+    """Record the digest of every results file of a preset that has none yet, after reading it once: results
+    written before digests existed (the committed ones of 2026-12-18 and earlier). A file that has a digest keeps
+    it; a file that does not read is left without one (and so stays an error)."""
+    readers = {"training": pd.read_parquet, "calibration": pd.read_parquet}  # their own schemas check later
+    done = []
+    for f in sorted(preset_root(root, preset).glob("*/*.parquet")):
+        if f.parent.name not in KEYED_FOLDERS or f.name in io._digests(f.parent):
+            continue
+        io.record_digest(f)  # provisionally, so that the reader's own check passes on these bytes
+        try:
+            readers.get(f.parent.name, read)(f)
+        except Exception:  # noqa: BLE001 - whatever made it unreadable, it gets no digest
+            io.forget_digest(f)
+            raise
+        done.append(f)
+        log(f"{f}: digest recorded")
+    return done
+
+
 def migrate_flat_layout(root="results", log=print) -> list[tuple[Path, Path]]:
     """Move results files of the old layout (<root>/<protocol>/<name>.parquet, keyed without preset, checkpoint
     or evaluation benchmark) to their key_of path. Files are moved, not rewritten: their bytes are unchanged.
@@ -237,6 +260,7 @@ def migrate_flat_layout(root="results", log=print) -> list[tuple[Path, Path]]:
     for src, dst in moves:
         dst.parent.mkdir(parents=True, exist_ok=True)
         os.replace(src, dst)
+        io.record_digest(dst)  # the flat layout kept no digests: these bytes are the ones read above
         log(f"{src} -> {dst}")
     for d in {src.parent for src, _ in moves}:
         if not any(d.iterdir()):
@@ -254,14 +278,77 @@ def write(df: pd.DataFrame, path, *, code_version: str, config: dict | None, wal
         created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **extra,
     )
-    return io.write_parquet(df.reset_index(drop=True), path, metadata=meta)
+    path = io.write_parquet(df.reset_index(drop=True), path, metadata=meta)
+    if in_keyed_layout(Path(path), PROTOCOLS):
+        io.record_digest(path)
+    return path
+
+
+_NAME_FIELDS = {  # a results file name's parts (file_name) -> the key field each one says
+    "who": "method/ablation",
+    "schedule": "schedule",
+    "benchmark": "benchmark",
+    "mapping": "goal_mapping",
+    "on": "eval_benchmark",
+    "seed": "seed",
+    "from": "init_steps",
+    "step": "train_steps (the budget)",
+}
+
+
+def _name_parts(name: str, positional: tuple[str, ...]) -> dict:
+    """A file name's stem as {part: text}: its first parts by position, the others by their prefix."""
+    tokens = name.removesuffix(".parquet").split("_")
+    parts = dict(zip(positional, tokens[: len(positional)]))
+    for tok in tokens[len(positional) :]:
+        prefix = next((p for p in ("on-", "seed", "from", "step") if tok.startswith(p)), tok)
+        parts[prefix.rstrip("-")] = tok
+    return parts
+
+
+def key_mismatch(
+    path: Path, rel: str, levels: tuple[str, ...], positional: tuple[str, ...] = ("who", "benchmark", "mapping")
+) -> str | None:
+    """Where a file's place disagrees with its rows' key `rel` (a file_name-like '<preset>/<folder>/<name>'): the
+    field and both values, or None when they agree (levels: the folder names of a keyed layout)."""
+    want_preset, want_folder, want_name = rel.split("/")
+    got_preset, got_folder, got_name = path.parent.parent.name, path.parent.name, path.name
+    if got_preset != want_preset:
+        return f"preset: it lies under {got_preset}/ but its rows are of preset {want_preset!r}"
+    if got_folder != want_folder:
+        return f"{levels[0]}: it lies under {got_folder}/ but its rows are of {levels[0]} {want_folder!r}"
+    if got_name == want_name:
+        return None
+    got, want = _name_parts(got_name, positional), _name_parts(want_name, positional)
+    for part, field in _NAME_FIELDS.items():
+        if got.get(part) != want.get(part):
+            return f"{field}: its name says {got.get(part) or '(none)'!r}, its rows say {want.get(part) or '(none)'!r}"
+    return f"its name should be {want_name!r}"
+
+
+def check_digest(path: Path) -> None:
+    """The file's bytes as written (io.check_digest), as a SchemaError naming it."""
+    try:
+        io.check_digest(path)
+    except io.DigestError as e:
+        raise SchemaError(str(e)) from None
+
+
+def in_keyed_layout(path: Path, folders) -> bool:
+    """A file at <root>/<preset>/<folder>/<name>.parquet, where its place is its key (not an --out elsewhere)."""
+    return path.parent.name in folders and path.parent.parent.name in PRESETS
 
 
 def read(path) -> pd.DataFrame:
-    """Read one results file, validating columns, dtypes, values and metadata."""
+    """Read one results file, validating columns, dtypes, values and metadata; a file in the keyed layout
+    (<preset>/<protocol>/) must hold the evaluation its place names (a file copied elsewhere is an error
+    naming the field that disagrees)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no results file {path}")
+    keyed = in_keyed_layout(path, PROTOCOLS)
+    if keyed:
+        check_digest(path)
     try:
         raw, meta = pd.read_parquet(path), io.read_parquet_metadata(path)
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a truncated or corrupt file
@@ -273,6 +360,10 @@ def read(path) -> pd.DataFrame:
     missing = [k for k in REQUIRED_METADATA if k not in meta]
     if missing:
         raise SchemaError(f"{path}: missing metadata {missing}")
+    if len(df) and keyed:
+        wrong = key_mismatch(path, key_of(df, str(path)), ("protocol",))
+        if wrong:
+            raise SchemaError(f"{path}: the file does not hold the results its place names: {wrong}")
     return df
 
 
@@ -373,9 +464,8 @@ def episodes_matrix(df: pd.DataFrame, column: str = "return") -> np.ndarray:
 
 
 def main(argv=None):
-    import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.results", description="Results files (schema tools).")
+    ap = cli.ArgumentParser(prog="python -m ulee_core.results", description="Results files (schema tools).")
     sub = ap.add_subparsers(dest="command", required=True)
     mg = sub.add_parser("migrate", help="move results of the flat layout (<root>/<protocol>/) to their keys")
     mg.add_argument("--results", default="results")

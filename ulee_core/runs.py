@@ -5,7 +5,10 @@ Run directory layout:
     config.json       the resolved TrainConfig
     metrics.parquet   one row per batch
     checkpoints/      orbax checkpoints of the method's state: the last two batches, plus every keep_every-th
-    checkpoints.sha256.json   a digest of each checkpoint's files, checked before it is restored
+    checkpoint-digests/<batch>.sha256   each checkpoint's digest of its files, written after it is saved and
+                      checked before it is restored (a checkpoint without one is unverified: never restored)
+    checkpoints.sha256.json   the digests of run directories written before step 19 (read when a batch has no
+                      file of its own)
     corrupt-checkpoints/      checkpoints that failed that check or their restore, set aside
     done.json         written when the budget is spent
 """
@@ -45,12 +48,13 @@ def manager(out: Path, keep_every: int = 0) -> ocp.CheckpointManager:
     )
 
 
-DIGESTS = "checkpoints.sha256.json"  # {batch: sha256 of its checkpoint's files}, beside checkpoints/
+DIGESTS = "checkpoints.sha256.json"  # before step 19: {batch: sha256} of every checkpoint in one file
+DIGEST_DIR = "checkpoint-digests"  # one <batch>.sha256 per checkpoint: losing a file loses one proof
 SET_ASIDE = "corrupt-checkpoints"  # where a checkpoint that failed its check is moved (kept for inspection)
 
 
 class CorruptCheckpointError(ValueError):
-    """A checkpoint that fails its integrity check or its restore."""
+    """A checkpoint that fails its integrity check or its restore, or has no digest to check."""
 
 
 def checkpoint_digest(out, step: int) -> str:
@@ -65,26 +69,49 @@ def checkpoint_digest(out, step: int) -> str:
     return h.hexdigest()
 
 
-def _digests(out) -> dict:
-    path = Path(out) / DIGESTS
-    return read_json(path) if path.exists() else {}
+def digest_path(out, step: int) -> Path:
+    return Path(out) / DIGEST_DIR / f"{step}.sha256"
+
+
+def recorded_digest(out, step: int) -> str | None:
+    """The digest written with checkpoint `step`: its own file, else the older shared file's entry (ignored when
+    that file is damaged: its batches are then unverified). None when there is none."""
+    own = digest_path(out, step)
+    if own.exists():
+        text = own.read_text().strip()
+        return text if len(text) == 64 else None  # a truncated digest proves nothing
+    legacy = Path(out) / DIGESTS
+    if legacy.exists():
+        try:
+            return json.loads(legacy.read_text()).get(str(step))
+        except (ValueError, AttributeError):
+            return None
+    return None
 
 
 def record_digest(out, step: int) -> None:
-    """Write checkpoint `step`'s digest (after it is saved), forgetting checkpoints orbax has since removed."""
+    """Write checkpoint `step`'s digest file (after the checkpoint is saved), and drop the files of checkpoints
+    orbax has since removed."""
     out = Path(out)
+    io.write_text(digest_path(out, step), checkpoint_digest(out, step) + "\n")
     kept = {d.name for d in (out / "checkpoints").iterdir() if d.is_dir()}
-    digests = {k: v for k, v in _digests(out).items() if k in kept}
-    digests[str(step)] = checkpoint_digest(out, step)
-    io.write_json(digests, out / DIGESTS)
+    for f in (out / DIGEST_DIR).glob("*.sha256"):
+        if f.stem not in kept:
+            f.unlink(missing_ok=True)
 
 
 def restore(mngr: ocp.CheckpointManager, out, step: int, target):
-    """Checkpoint `step` onto `target`, after its digest check (checkpoints written before digests existed are
-    only restored). Raises CorruptCheckpointError naming it if either fails."""
+    """Checkpoint `step` onto `target`, after its digest check. Raises CorruptCheckpointError naming it if the
+    check or the restore fails, or if it has no digest (unverified: a crash between save and digest, or a lost
+    digest file)."""
     where = Path(out) / "checkpoints" / str(step)
-    want = _digests(out).get(str(step))
-    if want is not None and checkpoint_digest(out, step) != want:
+    want = recorded_digest(out, step)
+    if want is None:
+        raise CorruptCheckpointError(
+            f"checkpoint {where}: unverified, no digest in {digest_path(out, step)} (lost, or the run stopped "
+            "between saving it and its digest)"
+        )
+    if checkpoint_digest(out, step) != want:
         raise CorruptCheckpointError(f"checkpoint {where}: its files differ from the digest written with it")
     try:
         return mngr.restore(step, args=ocp.args.StandardRestore(target))

@@ -13,7 +13,6 @@ checkpoint shards.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -23,7 +22,7 @@ from ulee_core import cli, registry
 
 
 def parse(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m ulee_core.train", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="python -m ulee_core.train", description=__doc__.split("\n")[0])
     ap.add_argument("--method", required=True, help=f"one of {list(registry.METHODS)}")
     ap.add_argument("--preset", default="cpu", help="tiny, cpu or paper (ulee_core.config.PRESETS)")
     ap.add_argument("--benchmark", default=None, help="an XLand benchmark of ulee_core.benchmarks.BENCHMARKS")

@@ -204,16 +204,26 @@ def write(df: pd.DataFrame, root, *, code_version: str, config: dict, run_dir: s
     """Validate and write a run's training rows at their key under the results root (atomically)."""
     df = validate(df, "new training results")
     meta = dict(code_version=code_version, config=config, run_dir=run_dir, batches=int(df.batch.max()))
-    return io.write_parquet(df, Path(root) / key_of(df), metadata=meta)
+    path = io.write_parquet(df, Path(root) / key_of(df), metadata=meta)
+    io.record_digest(path)
+    return path
 
 
 def read(path) -> pd.DataFrame:
     path = Path(path)
+    keyed = results.in_keyed_layout(path, ("training",))
+    if keyed:
+        results.check_digest(path)
     try:
         raw = pd.read_parquet(path)
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a damaged file
         raise results.SchemaError(f"{path}: not a readable parquet file ({type(e).__name__}); export it again") from e
-    return validate(raw, str(path))
+    df = validate(raw, str(path))
+    if len(df) and keyed:  # its place must be its run's key
+        wrong = results.key_mismatch(path, key_of(df), ("folder",))
+        if wrong:
+            raise results.SchemaError(f"{path}: the file does not hold the run its place names: {wrong}")
+    return df
 
 
 def load(root, preset: str, **select) -> pd.DataFrame:
