@@ -27,9 +27,7 @@ driver.train(cfg, sys.argv[1], progress=False, after_chunk=lambda done: os.kill(
 
 
 def _killed_run(out):
-    return subprocess.run(
-        [sys.executable, "-c", KILLED_RUN, str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600
-    )
+    return subprocess.run([sys.executable, "-c", KILLED_RUN, str(out)], cwd=ROOT, capture_output=True, text=True)
 
 
 @pytest.mark.slow

@@ -271,3 +271,42 @@ def test_episode_runner_compiles_once_per_configuration(small_benchmark):
     for k in range(3):
         evaluate_once(C.preset("ulee", "tiny"), jax.random.key(3 + k))
     assert EP.compiled_programs() == size
+
+
+def test_the_minigrid_episodes_evaluate_runs_start_as_minigrid_s0_says(monkeypatch):
+    """The s0 mode is checked on the episodes' starting states in the environments evaluate ran, not on the
+    metadata it writes (a run that ignored minigrid_s0 on its way to the episodes kept the metadata right)."""
+    seen = {}
+    real = E.run_episodes
+
+    def spy(who, env, *args, **kw):
+        seen["env"] = env
+        return real(who, env, *args, **kw)
+
+    monkeypatch.setattr(E, "run_episodes", spy)
+    who = E.random_policy(0, "tiny")
+
+    def episode_starts(env, key):  # s0 of episode 1, and the state the env swapped in when episode 1 ended
+        start = env.reset(None, key)
+
+        state = lambda ts: np.concatenate([np.ravel(ts.state.grid), np.ravel(ts.state.agent.position)])
+
+        def body(st, k):
+            new = env.step(None, st, jax.random.randint(k, (), 0, 6))
+            return new, (new.timestep.last(), new.timestep.state.grid, new.timestep.state.agent.position)
+
+        _, (done, grids, pos) = jax.lax.scan(body, start, jax.random.split(key, env.max_steps + 1))
+        assert np.asarray(done).any()  # the random policy's first episode ended (250 steps at most)
+        i = int(np.argmax(done))
+        return state(start.timestep), np.concatenate([np.ravel(grids[i]), np.ravel(pos[i])])
+
+    starts = {}
+    for mode in ("per_episode", "fixed"):
+        df = E.evaluate("minigrid", who, runs=2, episodes=2, progress=False, minigrid_envs=["DoorKey-5x5"],
+                        minigrid_s0=mode, log=lambda *_: None)  # fmt: skip
+        assert df.attrs["s0"] == mode
+        starts[mode] = episode_starts(seen["env"], jax.random.key(3))
+    first, second = starts["per_episode"]
+    assert not np.array_equal(first, second)  # a fresh s0 every episode (xminigrid's default)
+    np.testing.assert_array_equal(*starts["fixed"])  # one s0 for the whole lifetime
+    np.testing.assert_array_equal(starts["fixed"][0], first)  # the same first s0 from the same key

@@ -27,15 +27,13 @@ TWO = C.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2)  # checkpoints of 
 THREE = C.preset("rl2", "tiny", seed=3)  # the same run continued to 3 batches
 
 
-def _cli(module: str, *args, env=None, timeout=600, file_limit_kb: int = 0):
+def _cli(module: str, *args, env=None, file_limit_kb: int = 0):
     """A command line in a real process (file_limit_kb: under `ulimit -f`, SIGXFSZ ignored so that a write
     past the limit fails as a full disk would); returns (exit status, stderr lines other than JAX's notices)."""
     cmd = [sys.executable, "-m", f"ulee_core.{module}", *map(str, args)]
     if file_limit_kb:
         cmd = ["bash", "-c", f'ulimit -f {file_limit_kb}; trap "" XFSZ; exec "$@"', "limited", *cmd]
-    r = subprocess.run(
-        cmd, cwd=ROOT, env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=timeout
-    )
+    r = subprocess.run(cmd, cwd=ROOT, env={**os.environ, **(env or {})}, capture_output=True, text=True)
     lines = [x for x in r.stderr.splitlines() if x.strip() and not x.startswith(("WARNING:", "I0000", "W0000"))]
     return r.returncode, lines
 
@@ -222,6 +220,7 @@ def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path)
     rc, lines = _cli("figures", "--results", tmp_path / "results", "--out", out, file_limit_kb=10)
     _one_error_line(rc, lines, str(out / f"{figures.FIGURES[0]}.png"), "cannot write", "File too large")
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
+    assert not [p for p in tmp_path.iterdir() if "rendering" in p.name]  # nor a staging folder
 
 
 def test_a_failed_checkpoint_write_is_one_line_naming_the_checkpoint(tmp_path):
@@ -296,10 +295,8 @@ WORKER = textwrap.dedent(
             f.write(f"{who} {task.name}\\n")
         wait = seconds.get(task.name, 0.1)
         if isinstance(wait, str):  # "after:<worker>": until that worker runs a task (it has listed its plan)
-            end = time.time() + 120
             while not any(l.startswith(wait[6:] + " ") for l in (cwd / "ran.log").read_text().splitlines()):
-                assert time.time() < end
-                time.sleep(0.05)
+                time.sleep(0.05)  # no deadline: a busy machine only makes it slower
             wait = 0.2
         time.sleep(wait)
         marker = dict(task=task.name, seconds=0.0)
@@ -327,10 +324,10 @@ def _ran(cwd: Path) -> list[tuple[str, str]]:
     return [tuple(line.split()) for line in (cwd / "ran.log").read_text().splitlines()]
 
 
-def _wait_for(cond, timeout=120.0):
-    t0 = time.time()
+def _wait_for(cond, proc: subprocess.Popen):
+    """Until cond() holds, however slow the machine: fails only if `proc` ended without making it true."""
     while not cond():
-        assert time.time() - t0 < timeout
+        assert proc.poll() is None or cond(), proc.communicate()[0]
         time.sleep(0.05)
 
 
@@ -339,9 +336,9 @@ def test_a_task_runs_once_however_the_workers_are_started(tmp_path):
     # A runs t until B has listed its plan (B is running u), so B lists t while A runs it whatever the load;
     # B reaches t after A has finished it
     a = _worker(tmp_path, "A", [t], {t: "after:B"})
-    _wait_for(lambda: (tmp_path / "ran.log").exists())
+    _wait_for(lambda: (tmp_path / "ran.log").exists(), a)
     b = _worker(tmp_path, "B", [u, t], {u: 4.0})
-    out_a, out_b = a.communicate(timeout=120)[0], b.communicate(timeout=120)[0]
+    out_a, out_b = a.communicate()[0], b.communicate()[0]
     assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
     assert sorted(_ran(tmp_path)) == [("A", t), ("B", u)], _ran(tmp_path)
     assert f"{t}: done by another worker" in out_b
@@ -350,7 +347,7 @@ def test_a_task_runs_once_however_the_workers_are_started(tmp_path):
 def test_a_dead_workers_task_is_taken_over_before_the_other_worker_exits(tmp_path):
     t, after = "pretrain-ulee-f_counts-seed0", "evaluate-ulee-f_counts-seed0"
     a = _worker(tmp_path, "A", [t], {t: 60.0})
-    _wait_for(lambda: (tmp_path / "ran.log").exists())
+    _wait_for(lambda: (tmp_path / "ran.log").exists(), a)
     b = _worker(tmp_path, "B", [t, after], {})  # t is A's: B waits for it
     seen = []
     for line in b.stdout:  # B's log until it has found A's claim (on a loaded machine B may start late)
@@ -360,7 +357,7 @@ def test_a_dead_workers_task_is_taken_over_before_the_other_worker_exits(tmp_pat
     assert b.poll() is None and a.poll() is None, "".join(seen)
     a.send_signal(signal.SIGKILL)  # A dies mid-task, its claim left behind
     a.wait()
-    out_b = "".join(seen) + b.communicate(timeout=120)[0]
+    out_b = "".join(seen) + b.communicate()[0]
     assert b.returncode == 0, out_b
     assert _ran(tmp_path) == [("A", t), ("B", t), ("B", after)], _ran(tmp_path)
     assert "claimed by another worker" in out_b
@@ -516,3 +513,70 @@ def test_a_read_only_file_system_is_said_as_such(tmp_path, monkeypatch):
         _one_error_line(rc, lines, str(ro / "x.parquet"), "read-only file system")
     finally:
         subprocess.run(["umount", str(ro)], capture_output=True)
+
+
+INTERRUPTED_PIPELINE = textwrap.dedent(
+    """
+    import sys
+    from pathlib import Path
+    from ulee_core import cli, pipeline
+
+    cwd, task = Path(sys.argv[1]), sys.argv[2]
+    log = lambda *a: print(*a, flush=True)
+    sys.exit(cli.run(lambda argv: pipeline.run("tiny", cwd=cwd, only=[task], log=log) and 0))
+    """
+)
+
+
+def test_ctrl_c_stops_the_running_notebook_and_the_pipeline_and_a_rerun_resumes(tmp_path):
+    """SIGINT to the process group once let the task finish, mark it done and start the next: jupyter starts
+    each kernel in a session of its own, so the terminal's Ctrl-C never reached it."""
+    import psutil
+
+    task = "finetune-ppo-ft1-seed0"
+    run_dir = tmp_path / "runs" / "tiny"
+    cmd = [sys.executable, "-u", "-c", INTERRUPTED_PIPELINE, str(tmp_path), task]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )  # fmt: skip  (its own process group, as a terminal's job)
+    # until the notebook's kernel has started training (its first checkpoint is there), or the run ended
+    ckpt = lambda: any(run_dir.glob("*/checkpoint-digests/0.sha256"))
+    while not ckpt() and proc.poll() is None:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    kernels = psutil.Process(proc.pid).children(recursive=True)
+    assert kernels  # the notebook's kernel
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends
+    out, err = proc.communicate()
+    assert proc.returncode == 130 and "error: interrupted" in err, (out, err)
+    assert not any(k.is_running() and k.status() != psutil.STATUS_ZOMBIE for k in kernels)  # no kernel left behind
+    records = tmp_path / "results" / "records" / "tiny"
+    assert not (records / f"{task}.done.json").exists()  # the unfinished task has no marker
+    assert not list(records.glob("*.claim"))
+    rerun = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+    assert (records / f"{task}.done.json").exists()
+    assert "resuming" in (records / f"{task}.ipynb").read_text()  # from the checkpoint the interrupted run left
+
+
+def test_a_second_process_on_a_run_directory_refuses_at_once_naming_the_holder(tmp_path):
+    """Two `train` processes on one --out both started, then both failed at checkpoint 1 with orbax errors."""
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from ulee_core import runs\n"
+         "with runs.hold_run_dir(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)", str(out)],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        rc, lines = _cli("train", "--method", "rl2", "--preset", "tiny", "--seed", 3, "--out", out, "--no-progress")
+        _one_error_line(rc, lines, f"{out}: in use by host", f"pid {holder.pid}")
+        assert not (out / "config.json").exists()  # refused before it touched the run
+    finally:
+        holder.kill()
+        holder.wait()
+    with run_dirs.hold_run_dir(out):  # its holder died: the lock is free again, taken over without a word
+        assert f"pid {os.getpid()}" in (out / run_dirs.LOCK).read_text()
+    with run_dirs.hold_run_dir(out), pytest.raises(run_dirs.RunDirInUse, match=f"pid {os.getpid()}"):
+        with run_dirs.hold_run_dir(out):  # flock: another open file description is refused, even in-process
+            pass

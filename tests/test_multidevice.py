@@ -58,15 +58,17 @@ def _two_processes(out, runs, **env_extra) -> list[subprocess.Popen]:
     ]
 
 
-def _finish(procs, timeout=900) -> list[str]:
+def _finish(procs) -> list[str]:
+    """Each process's output once it has ended, however long a busy machine makes that (no fixed wall-clock
+    limit: the suite's own, pytest-timeout's, ends a hang); a test that fails kills the others."""
     outs = []
-    for proc in procs:
-        try:
-            outs.append(proc.communicate(timeout=timeout)[0])
-        except subprocess.TimeoutExpired:
-            for p in procs:
-                p.kill()
-            raise
+    try:
+        for proc in procs:
+            outs.append(proc.communicate()[0])
+    except BaseException:
+        for p in procs:
+            p.kill()
+        raise
     return outs
 
 

@@ -11,6 +11,9 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib
+import matplotlib.collections
+import matplotlib.colors
 import numpy as np
 import pytest
 
@@ -706,3 +709,57 @@ def test_records_relativize_whole_path_components_only(tmp_path):
         "venv": ".venv/lib/python3.11/site-packages/x.py",
         "deeper": f"{repo}.old/x",
     }
+
+
+# ---- what is drawn, against plain means over seeds ------------------------------------------------------------
+
+
+def _plain_reached(root, method) -> dict:
+    """seed -> % of environments whose goal was reached by episode j (j = 1..E), by a plain loop over the rows."""
+    df = RS.load(root, protocol="exploration", method=method)
+    out = {}
+    for seed, g in df.groupby("seed"):
+        envs = sorted(g.env_index.unique())
+        E = int(g.episode.max())
+        curve = []
+        for j in range(1, E + 1):
+            hit = [bool(g[(g.env_index == e) & (g.episode <= j)].success.any()) for e in envs]
+            curve.append(100 * sum(hit) / len(envs))
+        out[seed] = curve
+    return out
+
+
+def test_fig2_draws_each_seed_and_their_plain_mean(fixture_results):
+    figures._style()
+    fig = figures.fig2_exploration(fixture_results / "tiny")
+    ax = fig.axes[0]
+    pal = figures.palette(["Random", "ULEE", "DIAYN"])
+    for method, lab in (("random", "Random"), ("ulee", "ULEE"), ("diayn", "DIAYN")):
+        per_seed = _plain_reached(fixture_results, method)
+        colour = matplotlib.colors.to_rgba(pal[lab])
+        drawn = [ln for ln in ax.lines if matplotlib.colors.to_rgba(ln.get_color()) == colour and len(ln.get_xdata())]
+        bold = [ln for ln in drawn if ln.get_linewidth() >= 2]
+        faint = [ln for ln in drawn if ln.get_linewidth() < 1]
+        assert len(bold) == 1 and len(faint) == len(per_seed) == 2  # one line per seed, one mean
+        np.testing.assert_allclose(bold[0].get_ydata(), np.mean(list(per_seed.values()), axis=0))
+        got = sorted(tuple(np.round(ln.get_ydata(), 9)) for ln in faint)
+        assert got == sorted(tuple(np.round(v, 9)) for v in per_seed.values())
+
+
+def test_fig3a_bands_are_mean_plus_minus_the_seeds_std(fixture_results):
+    figures._style()
+    fig = figures.fig3a_adaptation(fixture_results / "tiny")
+    ax = fig.axes[0]
+    df = RS.load(fixture_results, protocol="adaptation", method="ulee")
+    per_seed = np.array([[g[g.episode == j]["return"].mean() for j in range(1, 31)] for _, g in df.groupby("seed")])
+    mean, sd = per_seed.mean(axis=0), per_seed.std(axis=0, ddof=1)
+    colour = matplotlib.colors.to_rgba(figures.palette(["ULEE"])["ULEE"])
+    band = [c for c in ax.collections if isinstance(c, matplotlib.collections.PolyCollection)
+            and np.allclose(c.get_facecolor()[0][:3], colour[:3])]  # fmt: skip
+    assert len(band) == 1
+    verts = band[0].get_paths()[0].vertices
+    for j in range(30):  # at episode j+1 the band spans mean - sd .. mean + sd
+        ys = verts[np.isclose(verts[:, 0], j + 1), 1]
+        np.testing.assert_allclose([ys.min(), ys.max()], [mean[j] - sd[j], mean[j] + sd[j]], atol=1e-9)
+    line = [ln for ln in ax.lines if matplotlib.colors.to_rgba(ln.get_color()) == colour and len(ln.get_xdata())]
+    np.testing.assert_allclose(line[0].get_ydata(), mean)

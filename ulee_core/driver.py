@@ -16,6 +16,7 @@ Run directory layout (`out`, see ulee_core.runs):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import json
@@ -171,6 +172,14 @@ def train(
     if not primary:
         progress, log = False, lambda *a, **k: None
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a run directory")
+    # one run per directory: a second process on it refuses at once, naming the holder (the primary holds it)
+    with runs.hold_run_dir(out) if primary else contextlib.nullcontext():
+        return _train(cfg, out, progress, log, keep_every, devices, after_chunk, n_dev, primary)
+
+
+def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_dev: int, primary: bool):
     metrics_path = out / "metrics.parquet"
     if _open_run_dir(cfg, out, primary, log):
         log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")

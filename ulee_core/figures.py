@@ -853,16 +853,23 @@ def render_all(root="results", out=None, preset: str = "cpu", log=print) -> list
     # everything is drawn into a folder beside `out` first, and moved into place only when all of it was drawn:
     # a figure that fails leaves every old file as it was
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".rendering", dir=out.parent))
+
+    def staged(name: str, write) -> None:  # a failed write names the file it was for, not the staging copy
+        try:
+            write(staging / name)
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(out / name)) from e
+
     try:
         names = []
         for name in FIGURES:
             t0 = time.perf_counter()
             fig = globals()[name](source)
-            _save(fig, staging / f"{name}.png")
+            staged(f"{name}.png", lambda p, fig=fig: _save(fig, p))
             names.append((f"{name}.png", f" ({time.perf_counter() - t0:.1f}s)"))
         md, tex = minigrid_table(source)
         for ext, text in (("md", md), ("tex", tex)):
-            io.write_text(staging / f"minigrid_table.{ext}", text)
+            staged(f"minigrid_table.{ext}", lambda p, text=text: io.write_text(p, text))
             names.append((f"minigrid_table.{ext}", ""))
         written = []
         for name, took in names:

@@ -22,11 +22,14 @@ share and estimated device-hours.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import json
 import os
 import re
+import signal
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -225,6 +228,43 @@ def relativize_record(path: Path, cwd: Path, env: str | None = None) -> None:
     io.write_text(path, text)
 
 
+def kill_children(grace: float = 5.0) -> None:
+    """Stop every process this one started, its notebooks' kernels first among them: jupyter starts each kernel
+    in a session of its own, so a Ctrl-C to the terminal's process group never reaches it."""
+    import psutil
+
+    children = psutil.Process().children(recursive=True)
+    for c in children:
+        with contextlib.suppress(psutil.Error):
+            c.terminate()
+    _, alive = psutil.wait_procs(children, timeout=grace)
+    for c in alive:
+        with contextlib.suppress(psutil.Error):
+            c.kill()
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """While the plan runs, SIGINT (Ctrl-C) and SIGTERM stop it: the running notebooks' kernels are killed, so
+    their tasks fail and get no marker, no further task starts, and KeyboardInterrupt leaves `run` (the command
+    line: `error: interrupted`, exit 130). A rerun resumes each training run from its last checkpoint."""
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+
+    def stop(signum, _frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the clean-up
+        kill_children()
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    before = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
 DEVICE_NOTEBOOKS = ("pretrain", "finetune", "evaluate")  # the notebooks that take `devices`
 
 
@@ -337,7 +377,10 @@ def run(
         os.environ.setdefault(k, v)
     t_all = time.perf_counter()
     work = _Schedule(pending, [t.name for t in every], records, force, shard is not None, log)
-    markers = work.run(jobs, lambda t: execute(t, records, built, Path(cwd), devices), claim_poll, stale_claim, label)
+    with stop_on_signals():
+        markers = work.run(
+            jobs, lambda t: execute(t, records, built, Path(cwd), devices), claim_poll, stale_claim, label
+        )
     total = time.perf_counter() - t_all
     summary = dict(
         preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}
@@ -422,8 +465,9 @@ class _Schedule:
 
         markers: list[dict] = []
         self.bar = tqdm(total=len(self.pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
-        with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
-            running: dict = {}
+        pool = cf.ThreadPoolExecutor(max_workers=jobs)
+        running: dict = {}
+        try:
             while len(self.done) + len(self.skipped) < len(self.pending):
                 self._start_ready(pool, running, jobs, execute_task, stale_claim)
                 if not running:
@@ -447,6 +491,17 @@ class _Schedule:
                         del running[name]
                         self.bar.update(1)
                         self.log(f"  {name}: {marker['seconds']:.0f}s")
+        except KeyboardInterrupt:  # stop_on_signals killed the kernels: release the claims, start nothing new
+            for name in running:
+                (self.records / f"{name}.claim").unlink(missing_ok=True)
+            pool.shutdown(wait=False, cancel_futures=True)
+            self.bar.close()
+            raise
+        except BaseException:  # a failed notebook: the others running finish first, as they always did
+            pool.shutdown()
+            self.bar.close()
+            raise
+        pool.shutdown()
         self.bar.close()
         return markers
 

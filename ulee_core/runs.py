@@ -10,15 +10,19 @@ Run directory layout:
     checkpoints.sha256.json   the digests of run directories written before step 19 (read when a batch has no
                       file of its own)
     corrupt-checkpoints/      checkpoints that failed that check or their restore, set aside
+    run.lock          held by the process that trains the run (one at a time)
     done.json         written when the budget is spent
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
+import socket
 import time
 from pathlib import Path
 
@@ -139,6 +143,37 @@ def restore_newest_good(out, target, keep_every: int = 0, log=print, set_aside: 
     if failed:
         raise CorruptCheckpointError(f"no intact checkpoint in {out / 'checkpoints'} (failed: {failed})")
     return mngr, None, None
+
+
+LOCK = "run.lock"  # held (fcntl) by the process training the run; the kernel releases it when that process dies
+
+
+class RunDirInUse(ValueError):
+    """Another live process trains in this run directory."""
+
+
+@contextlib.contextmanager
+def hold_run_dir(out):
+    """Hold <out>/run.lock for the life of a run. A second process refuses at once, in one line naming the
+    holder's host and pid; a lock left by a dead process is free again (the kernel dropped it), so it is taken
+    over without a word."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    f = open(out / LOCK, "a+")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RunDirInUse(f"{out}: in use by {holder}; wait for it to finish or stop it") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"host {socket.gethostname()} pid {os.getpid()} (since {time.strftime('%Y-%m-%d %H:%M:%S')})\n")
+        f.flush()
+        yield
+    finally:
+        f.close()  # releases the lock
 
 
 def checkpoint_steps(out) -> list[int]:
