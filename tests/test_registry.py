@@ -76,3 +76,50 @@ def test_registering_twice_or_without_a_module_is_refused(toy):
     registry.unregister("toy")
     with pytest.raises(ValueError, match="unknown method 'toy'"):
         config.preset("toy", "tiny")
+
+
+def test_a_ulee_run_of_another_predictor_schedule_says_it_in_its_variant():
+    from ulee_core import config as C
+
+    cpu = C.preset("ulee", "cpu")
+    assert cpu.variant == "adversarial+bounded" == C.MAIN_ULEE  # the preset's own schedule: the plain name
+    assert cpu.ulee.predictor_schedule == C.preset_schedule("cpu") == "buffer10-epochs4-mb8"
+    other = C.preset("ulee", "cpu", **{"ulee.predictor_epochs": 1, "ulee.predictor_holdout": 5})
+    assert other.variant == "adversarial+bounded+dp-buffer10-epochs1-mb8-holdout5"
+    uniform = C.preset("ulee", "cpu", **{"ulee.sampling": "uniform", "ulee.buffer_batches": 5})
+    assert uniform.variant == "adversarial+uniform+dp-buffer5-epochs4-mb8"
+    for cfg in (other, uniform):  # the name selects the run again: variant -> overrides -> the same config
+        again = C.preset("ulee", "cpu", **C.variant_overrides("ulee", cfg.variant))
+        assert again == cfg and again.variant == cfg.variant
+    assert C.variant_overrides("ulee", "random+uniform+sed+dp-buffer5-epochs2-mb64") == {
+        "ulee.goal_search": "random",
+        "ulee.sampling": "uniform",
+        "ulee.difficulty": "sed",
+        "ulee.buffer_batches": 5,
+        "ulee.predictor_epochs": 2,
+        "ulee.predictor_minibatch": 64,
+        "ulee.predictor_holdout": 0,
+    }
+    # the same schedule is the plain name at one preset and a named variant at another
+    cpu_schedule = {"ulee.predictor_minibatch": 8, "ulee.buffer_batches": 10, "ulee.predictor_epochs": 4}
+    assert C.preset("ulee", "paper", **cpu_schedule).variant.endswith("+dp-buffer10-epochs4-mb8")
+    with pytest.raises(ValueError, match="predictor schedule 'buffer10-e4'"):
+        C.variant_overrides("ulee", "adversarial+bounded+dp-buffer10-e4")
+    with pytest.raises(ValueError, match="expected goal_search"):
+        C.variant_overrides("ulee", "adversarial+dp-buffer10-epochs4-mb8")
+
+
+def test_a_plan_names_a_predictor_schedule_variant_only_when_it_is_not_the_presets():
+    import dataclasses
+
+    from ulee_core import plans
+
+    cpu = plans.PLANS["cpu"]
+    old = plans.Pretraining("ulee", ablation="adversarial+bounded+dp-buffer5-epochs2-mb8", extend_to=(96,))
+    tasks = {t.name: t for t in plans.tasks_for(dataclasses.replace(cpu, pretraining=(*cpu.pretraining, old)))}
+    t = tasks["pretrain-ulee-adversarial-bounded-dp-buffer5-epochs2-mb8-f_counts-seed0"]
+    assert t.params["overrides"]["ulee.buffer_batches"] == 5 and t.params["overrides"]["ulee.predictor_holdout"] == 0
+    assert t.outputs[0].key.ablation == "adversarial+bounded+dp-buffer5-epochs2-mb8"  # its own results key
+    with pytest.raises(ValueError, match="names the preset's own predictor schedule"):
+        own = plans.Pretraining("ulee", ablation="adversarial+bounded+dp-buffer10-epochs4-mb8")
+        dataclasses.replace(cpu, pretraining=(*cpu.pretraining, own))

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import functools
 import math
+import re
 import typing
 from collections.abc import Sequence
 
@@ -139,6 +141,10 @@ class MethodOptions:
     def variant(self) -> str:
         """The paper's name of this variant of the method ("" = the method itself, no variants)."""
         return ""
+
+    def variant_in(self, run: TrainConfig) -> str:
+        """The variant as a run of this preset names it in results keys and run directories (default: `variant`)."""
+        return self.variant
 
     @classmethod
     def variant_overrides(cls, variant: str) -> dict:
@@ -353,15 +359,30 @@ class ULEEConfig(MethodOptions):
         name = f"buffer{self.buffer_batches}-epochs{self.predictor_epochs}-mb{self.predictor_minibatch}"
         return name + (f"-holdout{self.predictor_holdout}" if self.predictor_holdout else "")
 
+    def variant_in(self, run: TrainConfig) -> str:
+        """The ablation, and "+dp-<predictor_schedule>" when the run's Difficulty Predictor schedule is not its
+        preset's: a run of another schedule never shares a results key or a run directory with the preset's
+        (e.g. "adversarial+bounded+dp-buffer10-epochs4-mb8")."""
+        if self.predictor_schedule == preset_schedule(run.preset):
+            return self.ablation
+        return f"{self.ablation}+dp-{self.predictor_schedule}"
+
     @classmethod
     def variant_overrides(cls, variant: str) -> dict:
-        """ "goal_search+sampling[+sed]" -> the overrides of ulee.goal_search, ulee.sampling (ulee.difficulty)."""
+        """ "goal_search+sampling[+sed][+dp-<schedule>]" -> the overrides of ulee.goal_search, ulee.sampling
+        (ulee.difficulty; the predictor schedule's buffer_batches, predictor_epochs, predictor_minibatch and
+        predictor_holdout, which a schedule without "-holdout<n>" sets to 0)."""
         parts = variant.split("+")
+        schedule = parts.pop() if parts[-1].startswith("dp-") else None
         if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "sed"):
-            raise ValueError(f"ULEE variant {variant!r}: expected goal_search+sampling[+sed], e.g. random+uniform")
+            raise ValueError(
+                f"ULEE variant {variant!r}: expected goal_search+sampling[+sed][+dp-<schedule>], e.g. random+uniform"
+            )
         out = {"ulee.goal_search": parts[0], "ulee.sampling": parts[1]}
         if len(parts) == 3:
             out["ulee.difficulty"] = "sed"
+        if schedule is not None:
+            out.update(parse_schedule(schedule.removeprefix("dp-")))
         return out
 
     def extra_env_steps(self, run: TrainConfig) -> int:
@@ -385,6 +406,31 @@ class ULEEConfig(MethodOptions):
 
 PRESETS = ("tiny", "cpu", "paper")
 MAIN_ULEE = ULEEConfig().ablation  # "adversarial+bounded": ULEE itself; every other ULEEConfig is an ablation
+_SCHEDULE = re.compile(r"buffer(\d+)-epochs(\d+)-mb(\d+)(?:-holdout(\d+))?")
+
+
+def parse_schedule(name: str) -> dict:
+    """A ULEEConfig.predictor_schedule name -> its overrides (ulee.buffer_batches, ...; no held-out slice: 0)."""
+    m = _SCHEDULE.fullmatch(name)
+    if m is None:
+        raise ValueError(
+            f"predictor schedule {name!r}: expected buffer<B>-epochs<E>-mb<M>[-holdout<H>], e.g. buffer10-epochs1-mb8"
+        )
+    b, e, mb, h = m.groups()
+    return {
+        "ulee.buffer_batches": int(b),
+        "ulee.predictor_epochs": int(e),
+        "ulee.predictor_minibatch": int(mb),
+        "ulee.predictor_holdout": int(h or 0),
+    }
+
+
+@functools.cache
+def preset_schedule(name: str) -> str:
+    """The Difficulty Predictor schedule a preset trains with (its ULEE runs are named without it)."""
+    return preset("ulee", name).ulee.predictor_schedule
+
+
 # the paper's ablations of ULEE (Fig. 2, 3), and the Appendix's learning-progress scheme (not in its experiments)
 ULEE_ABLATIONS = ("random+bounded", "adversarial+uniform", "random+uniform", "adversarial+bounded+sed")
 ULEE_LEARNING_PROGRESS = "adversarial+learning_progress"
@@ -544,7 +590,7 @@ class TrainConfig:
     @property
     def variant(self) -> str:
         """The method's variant as results name it (ULEE's ablation; "" for a method without variants)."""
-        return self.options.variant if self.options is not None else ""
+        return self.options.variant_in(self) if self.options is not None else ""
 
     @property
     def updates_per_batch(self) -> int:

@@ -152,6 +152,12 @@ class Plan:
                 )
         for p in self.pretraining + self.meta_from:
             config.variant_overrides(p.method, p.variant)  # an unknown variant fails here, naming the form
+            own = f"+dp-{config.preset_schedule(self.preset)}" if p.method == "ulee" else None
+            if own and p.variant.endswith(own):  # its runs would be named without it: say the plain variant
+                raise ValueError(
+                    f"Plan {self.preset}: {p.name} names the preset's own predictor schedule; "
+                    f"allowed values: {p.variant.removesuffix(own)!r}"
+                )
             unknown = set(p.benchmarks) - set(self.benchmarks)
             if unknown:
                 raise ValueError(f"Plan {self.preset}: {p.name} names benchmarks {sorted(unknown)} not in the plan")
