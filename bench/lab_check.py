@@ -196,7 +196,11 @@ def run_all_js(path: str) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", default="results/bench/lab_check", help="folder for the screenshots")
+    ap.add_argument(
+        "--out",
+        default="runs/lab_check",
+        help="folder for the screenshots (git-ignored by default; results/bench/lab_check renews the committed ones)",
+    )
     ap.add_argument("--record", default="results/records/cpu/evaluate-random-seed0.ipynb", help="record to open")
     ap.add_argument("--timeout", type=float, default=900, help="seconds the inspect notebook may run")
     args = ap.parse_args(argv)
@@ -204,7 +208,7 @@ def main(argv=None) -> int:
     if not chromium:
         print("error: no chromium on PATH (Debian: apt-get install chromium)", file=sys.stderr)
         return 2
-    out = ROOT / args.out
+    out = (ROOT / args.out).resolve()  # an absolute --out (outside the repository) stays as given
     out.mkdir(parents=True, exist_ok=True)
     log = lambda msg: print(msg, flush=True)
     notebook = prepare_inspect_notebook(log)
@@ -281,7 +285,8 @@ def main(argv=None) -> int:
         shutil.rmtree(workspaces, ignore_errors=True)
     for what, ok, detail in results:
         print(f"{'PASS' if ok else 'FAIL'}  {what} ({detail})")
-    print(f"screenshots: {out.relative_to(ROOT)}/{{lab,record,inspect_run,inspect_gif}}.png")
+    shown = out.resolve().relative_to(ROOT) if out.resolve().is_relative_to(ROOT) else out.resolve()
+    print(f"screenshots: {shown}/{{lab,record,inspect_run,inspect_gif}}.png")
     return 0 if all(ok for _, ok, _ in results) else 1
 
 

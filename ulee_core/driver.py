@@ -221,9 +221,10 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
             after_chunk(done)
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
-            bar.set_postfix(
-                sps=f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}"
-            )
+            # the first chunk of a process includes compiling: its steps/s would read as the run's speed
+            first = done - steps0 == cfg.batches_per_chunk
+            sps = "compiling" if first else f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}"
+            bar.set_postfix(sps=sps, ret=f"{rows[-1]['episodes/return']:.3f}")
     if bar is not None:
         bar.close()
     if primary:
