@@ -580,3 +580,12 @@ def test_a_second_process_on_a_run_directory_refuses_at_once_naming_the_holder(t
     with run_dirs.hold_run_dir(out), pytest.raises(run_dirs.RunDirInUse, match=f"pid {os.getpid()}"):
         with run_dirs.hold_run_dir(out):  # flock: another open file description is refused, even in-process
             pass
+
+
+def test_the_progress_bar_says_compiling_for_the_first_chunk_not_its_speed(two_batches, tmp_path, capsys):
+    driver.train(THREE, tmp_path / "run", progress=True, log=lambda *_: None)  # 3 chunks, compiled already
+    bar = capsys.readouterr().err
+    shown = re.findall(r"sps=([^,\]]+)", bar)
+    updates = [v for i, v in enumerate(shown) if i == 0 or v != shown[i - 1]]  # tqdm may print one twice
+    assert updates[0] == "compiling" and "compiling" not in updates[1:], shown  # "sps=1" before
+    assert all(re.fullmatch(r"[\d,]+", v) for v in updates[1:]) and len(updates) >= 2, shown

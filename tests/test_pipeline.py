@@ -666,17 +666,18 @@ def test_the_cpu_plan_calibrates_each_ulee_seed_at_8_32_and_96_batches():
 
 
 def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypatch):
-    """--devices N is a parameter of every notebook that runs environments (training and evaluation), not of
-    the figures; the marker records it."""
+    """--devices N is a parameter of the notebooks that split environments over devices (training and
+    evaluation), not of the figures or the calibration (its lifetimes run on one device); the marker records
+    it."""
     import papermill
 
     seen = {}
     monkeypatch.setattr(papermill, "execute_notebook", lambda nb, out, parameters, **kw: seen.update({nb: parameters}))
     tasks = {t.notebook: t for t in plans.tasks_for(plans.PLANS["tiny"])}
-    assert set(tasks) == {"evaluate", "pretrain", "finetune", "figures"}
+    assert set(tasks) == {"evaluate", "pretrain", "finetune", "calibration", "figures"}
     for notebook, task in tasks.items():
         marker = pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path, devices=2)
-        expect = 2 if notebook != "figures" else None
+        expect = 2 if notebook in pipeline.DEVICE_NOTEBOOKS else None
         assert seen[tmp_path / f"{notebook}.ipynb"].get("devices") == expect == marker["params"].get("devices")
 
 
