@@ -166,3 +166,46 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
     # runs without a held-out slice say so instead of an empty panel
     fig = figures.curriculum_dynamics(tmp_path / "none" / "cpu")
     assert "predictor_holdout = 0" in " ".join(t.get_text() for t in fig.axes[-1].texts)
+
+
+def test_relabelling_a_variant_moves_its_files_with_every_value_kept(tmp_path):
+    """Step 18: the committed results of the old cpu predictor schedule become a named variant."""
+    from ulee_core import calibration_results as CR
+    from ulee_core import io, relabel
+    from ulee_core import results as RS
+
+    root, old, new = tmp_path / "results", "adversarial+bounded", "adversarial+bounded+dp-buffer10-epochs4-mb8"
+    ep = dict(returns=np.full((2, 3), 0.5), success=np.ones((2, 3), bool), lengths=np.full((2, 3), 16))
+    key = dict(benchmark="4rooms-trivial", goal_mapping="f_counts", seed=0, preset="cpu", train_steps=100)
+    ulee = RS.frame(ep, method="ulee", ablation=old, protocol="exploration", eval_benchmark="4rooms-trivial", **key)
+    tuned = RS.frame(
+        ep, method="ulee", ablation=old, protocol="finetune", eval_benchmark="4rooms-trivial", init_steps=900, **key
+    )  # fmt: skip  (fine-tuned from that ULEE: named by its source)
+    diayn = RS.frame(ep, method="diayn", protocol="exploration", eval_benchmark="4rooms-trivial", **key)
+    uniform = ulee.assign(ablation="adversarial+uniform")
+    paths = {}
+    for name, df in (("ulee", ulee), ("tuned", tuned), ("diayn", diayn), ("uniform", uniform)):
+        paths[name] = RS.write(df, root / RS.key_of(df), code_version="abc", config={"x": 1}, wall_seconds=2.0)
+    TR.write(_rows(old, 0, "ppo/entropy", [1.5, 1.2]), root, code_version="abc", config={}, run_dir="r")
+    CR.write(CR.frame([0.4], [0.6], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9, preset="cpu",
+                      method="ulee", ablation=old, schedule="buffer10-epochs4-mb8", benchmark="4rooms-trivial",
+                      goal_mapping="f_counts", seed=0), root, code_version="abc", config={}, run_dir="r")  # fmt: skip
+    before = {p: RS.read(p) for p in (paths["ulee"], paths["tuned"])}
+    moves = relabel.relabel_ablation(root, "cpu", "ulee", old, new, log=lambda *_: None)
+    assert len(moves) == 4  # exploration, fine-tuning from it, training, calibration; not DIAYN, not uniform
+    for src, dst in moves:
+        assert not src.exists() and dst.exists() and "dp-buffer10-epochs4-mb8" in dst.name
+        assert io.read_parquet_metadata(dst)["relabelled_from"] == str(src.relative_to(root))
+    checked = [(s, d) for s, d in moves if s in before]
+    assert len(checked) == 2
+    for src, dst in checked:
+        got = RS.read(dst)  # its digest and its key check pass at the new place
+        assert set(got.ablation) == {new}
+        pd.testing.assert_frame_equal(got.drop(columns="ablation"), before[src].drop(columns="ablation"))
+        assert RS.metadata(dst)["code_version"] == "abc" and RS.metadata(dst)["wall_seconds"] == 2.0
+    assert RS.read(paths["diayn"]).ablation.eq("").all() and RS.read(paths["uniform"]).ablation.eq(
+        "adversarial+uniform").all()  # fmt: skip
+    assert set(TR.load(root, "cpu").ablation) == {new} and set(CR.load(root, "cpu").ablation) == {new}
+    assert relabel.relabel_ablation(root, "cpu", "ulee", old, new, log=lambda *_: None) == []  # done: a no-op
+    with pytest.raises(ValueError, match="another variant name"):
+        relabel.relabel_ablation(root, "cpu", "ulee", new, new)
