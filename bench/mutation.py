@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # module -> (functions to mutate (None: every function), the fast tests that own its arithmetic)
 U, E, P, REF = "tests/test_ulee.py", "tests/test_evaluate.py", "tests/test_pipeline.py", "tests/test_references.py"
+F = "tests/test_faults.py"
 CURRICULUM_TESTS = "bounded or uniform_and or learning_progress_sampling or take or ring or first_episode or nontrivial"
 TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
     "ppo": (
@@ -61,8 +62,8 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         (f"{U} -k '{CURRICULUM_TESTS}'", f"{REF} -k own_episodes"),
     ),
     "inspection": (
-        ("calibration_table", "visitation"),
-        ("tests/test_inspection.py -k 'calibration_bins or visitation_counts'",),
+        ("calibration_table", "visitation", "calibration_key", "calibration_frame"),
+        ("tests/test_inspection.py -k 'calibration_bins or visitation_counts or calibrating_a_run'",),
     ),
     "training_results": (
         ("namespaced", "frame"),
@@ -70,8 +71,46 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
     ),
     "methods/ulee": (("learning_progress",), (f"{U} -k 'window_ago or learning_progress_sampling'",)),
     "difficulty_predictor": (
-        ("difference", "push", "masked_loss"),
-        (f"{U} -k 'difference_channel or buffer_fifo or masked_loss'",),
+        ("difference", "push", "masked_loss", "holdout_rows", "masked_mean", "band_errors", "slice_errors"),
+        (f"{U} -k 'difference_channel or buffer_fifo or masked_loss or held_out_rows or band_errors or slice_errors'",),
+    ),
+    "calibration_results": (
+        ("validate", "file_name", "key_of", "stats", "summary", "reliability"),
+        (
+            "tests/test_calibration.py -k 'by_hand or plain_loop or refuses'",
+            f"{F} -k 'training_or_calibration_file'",
+        ),
+    ),
+    # step 19: the trust machinery (digests, locks, claims, signals) and the protocol plumbing of evaluation
+    "io": (
+        ("atomic", "refuse_unwritable", "_digests", "record_digest", "forget_digest", "check_digest"),
+        ("tests/test_io.py", f"{F} -k 'flipped_bit or failed_write or umask or read_only or wrong_place'"),
+    ),
+    "runs": (
+        (
+            "checkpoint_digest",
+            "digest_path",
+            "recorded_digest",
+            "record_digest",
+            "restore",
+            "restore_newest_good",
+            "hold_run_dir",
+        ),
+        ("tests/test_runs.py",),
+    ),
+    "pipeline": (
+        ("groups", "shares", "parse_shard", "claim", "_alive", "relativize_record", "kill_children", "stop_on_signals"),
+        (
+            "tests/test_stopping.py",
+            f"{P} -k 'shares_are or claimed_task or relativize'",
+        ),
+    ),
+    "evaluate": (
+        ("eval_key", "evaluation_environments", "protocol_environments", "_mu_eval", "results_path", "run_ident"),
+        (
+            f"{E} -k 'paired_across or minigrid_s0 or schema'",
+            "tests/test_fidelity.py -k 'fresh_environments or split_seed or lifetimes_s0 or continues_the_minigrid'",
+        ),
     ),
     "goal_mappings": (("f_counts", "f_grid", "histogram"), ("tests/test_envs.py -k goal_mappings_hand_computed",)),
     "results": (

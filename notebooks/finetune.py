@@ -23,6 +23,7 @@ eval_runs = 4  # fixed: the task-set size, i.e. fixed_tasks; meta: fresh mu_eval
 eval_episodes = 30  # fixed 30 (last 10); meta 25 (last 5)
 progress = True
 devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
+progress_log = ""  # set by the pipeline: a file for one line per training chunk, streamed to its terminal
 
 # %%
 import jax
@@ -35,6 +36,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 
 from ulee_core import config, driver, evaluate, results, runs
+from ulee_core import progress as progress_lines
+
+progress_lines.use_log(progress_log)
 
 sets = dict(overrides)
 if total_steps:

@@ -19,6 +19,7 @@ curve_runs = 16  # Fig. 3c: fresh mu_eval environments per evaluation point (pap
 curve_episodes = 25  # episodes per environment (paper 25, mean of the last 5)
 progress = True
 devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
+progress_log = ""  # set by the pipeline: a file for one line per training chunk, streamed to its terminal
 
 # %%
 import jax
@@ -30,6 +31,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 
 from ulee_core import config, driver, evaluate, registry, results, training_results
+from ulee_core import progress as progress_lines
+
+progress_lines.use_log(progress_log)
 
 sets = dict(overrides)
 if total_steps:

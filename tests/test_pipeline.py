@@ -1,5 +1,6 @@
 """Notebooks under papermill, the batch driver's skip/resume, and deterministic figures from fixture results."""
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -9,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import time
+from io import StringIO
 from pathlib import Path
 
 import matplotlib
@@ -18,7 +20,7 @@ import numpy as np
 import pytest
 
 from ulee_core import calibration_results as CR
-from ulee_core import cli, figures, io, pipeline, plans
+from ulee_core import cli, config, figures, io, pipeline, plans, registry
 from ulee_core import results as RS
 from ulee_core import training_results as TR
 
@@ -319,8 +321,32 @@ def tiny_sweep(tmp_path_factory):
             shutil.copy2(pipeline.ROOT / rel, cwd / rel)
             copied[rel] = hashlib.sha256((cwd / rel).read_bytes()).hexdigest()
     (cwd / "copied.json").write_text(json.dumps(copied))
-    pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
+    terminal = StringIO()
+    with contextlib.redirect_stderr(terminal):  # what the pipeline streams while a notebook runs
+        pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
+    (cwd / "terminal.txt").write_text(terminal.getvalue())
     return cwd
+
+
+def test_a_training_task_streams_one_line_per_chunk_to_the_terminal_and_its_log(tiny_sweep):
+    import nbformat
+
+    task = "pretrain-ulee-f_counts-seed0"
+    log = (tiny_sweep / "results" / "records" / "tiny" / pipeline.LOGS / f"{task}.log").read_text().splitlines()
+    params = next(t for t in plans.tasks_for(plans.PLANS["tiny"]) if t.name == task).params
+    cfg = config.preset("ulee", "tiny", **({"total_steps": params["total_steps"]} if params["total_steps"] else {}))
+    chunks = list(range(cfg.batches_per_chunk, cfg.num_batches + 1, cfg.batches_per_chunk))
+    assert len(chunks) >= 2  # a compiling chunk and a timed one
+    assert [line.split(" sps")[0] for line in log] == [f"{task}: batch {b}/{cfg.num_batches}" for b in chunks]
+    assert "sps compiling eta ?" in log[0] and all("compiling" not in line for line in log[1:])
+    for name in registry.method("ulee").headline:
+        assert all(f" {name} " in line for line in log)
+    streamed = (tiny_sweep / "terminal.txt").read_text()
+    assert all(f"  {line}" in streamed for line in log)  # every line reached the terminal as it was written
+    # under the pipeline the log is the display: the record holds no progress bar of the training
+    nb = nbformat.read(tiny_sweep / "results" / "records" / "tiny" / f"{task}.ipynb", as_version=4)
+    outputs = [o.get("text", "") for c in nb.cells for o in c.get("outputs", []) if o.get("name") == "stderr"]
+    assert not any("training:" in t for t in outputs)
 
 
 def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(tiny_sweep):

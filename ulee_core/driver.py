@@ -35,6 +35,7 @@ import pandas as pd
 from ulee_core import config as config_lib
 from ulee_core import io, registry, runs, sharding, training_results
 from ulee_core import learner as learner_lib
+from ulee_core import progress as progress_lib
 from ulee_core.config import TrainConfig
 
 
@@ -205,6 +206,7 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
         processes=jax.process_count(),
     )
     wall0, steps0 = time.perf_counter(), done
+    timed = [0, 0.0]  # batches and seconds of this process's chunks after its first (which compiles)
     while done < cfg.num_batches:
         t0 = time.perf_counter()
         new_state, m = chunk_fn(state, train_bench)
@@ -219,12 +221,16 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
         save_checkpoint(mngr, out, done, state, primary)
         if after_chunk is not None:
             after_chunk(done)
+        # the first chunk of a process includes compiling: its steps/s would read as the run's speed
+        first = done - steps0 == cfg.batches_per_chunk
+        sps = None if first else cfg.batches_per_chunk * cfg.steps_per_batch / dt
+        if not first:
+            timed[0], timed[1] = timed[0] + cfg.batches_per_chunk, timed[1] + dt
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
-            # the first chunk of a process includes compiling: its steps/s would read as the run's speed
-            first = done - steps0 == cfg.batches_per_chunk
-            sps = "compiling" if first else f"{cfg.batches_per_chunk * cfg.steps_per_batch / dt:,.0f}"
-            bar.set_postfix(sps=sps, ret=f"{rows[-1]['episodes/return']:.3f}")
+            bar.set_postfix(sps="compiling" if sps is None else f"{sps:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}")
+        if primary:
+            _progress_line(cfg, done, sps, progress_lib.eta_seconds(done, cfg.num_batches, *timed), rows[-1])
     if bar is not None:
         bar.close()
     if primary:
@@ -395,8 +401,18 @@ def history_until(path: Path, step: int) -> list[dict]:
     return rows.to_dict("records")
 
 
+def _progress_line(cfg: TrainConfig, done: int, sps, eta, row: dict) -> None:
+    """Under the pipeline, one line per chunk in its progress log (the pipeline streams it to the terminal)."""
+    if progress_lib.log_path() is None:
+        return
+    task = os.environ.get(progress_lib.TASK_ENV) or f"{cfg.method} {cfg.preset} seed={cfg.seed}"
+    shown = {k: float(row[k]) for k in registry.method(cfg.method).headline if k in row}
+    progress_lib.append(progress_lib.batch_line(task, done, cfg.num_batches, sps, eta, shown))
+
+
 def _bar(total, initial, enabled):
-    if not enabled:
+    # under the pipeline its progress log is the display: a bar would only add lines to the notebook record
+    if not enabled or progress_lib.log_path() is not None:
         return None
     from tqdm.auto import tqdm
 

@@ -33,7 +33,7 @@ import threading
 import time
 from pathlib import Path
 
-from ulee_core import cli, io
+from ulee_core import cli, io, progress
 from ulee_core import results as results_lib
 from ulee_core.plans import PLANS, Plan, Task, batch_steps, default_budget, minibatch_envs, preset_facts, tasks_for
 
@@ -241,6 +241,7 @@ def kill_children(grace: float = 5.0) -> None:
     for c in alive:
         with contextlib.suppress(psutil.Error):
             c.kill()
+    psutil.wait_procs(alive, timeout=grace)  # return once they are gone (and reaped), not while dying
 
 
 @contextlib.contextmanager
@@ -266,6 +267,8 @@ def stop_on_signals():
 
 
 DEVICE_NOTEBOOKS = ("pretrain", "finetune", "evaluate")  # the notebooks that take `devices`
+LOGS = "logs"  # <records>/logs/<task>.log: the progress lines of each task's training (git-ignored)
+TRAINING_NOTEBOOKS = ("pretrain", "finetune")  # the notebooks that take `progress_log`
 
 
 def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0) -> dict:
@@ -280,17 +283,25 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     running = records / ".running" / f"{task.name}.ipynb"
     running.parent.mkdir(parents=True, exist_ok=True)
     params = dict(task.params, devices=devices) if devices and task.notebook in DEVICE_NOTEBOOKS else task.params
+    # papermill shows nothing until a notebook ends: a training notebook's kernel appends one line per chunk to
+    # the task's log (its parameter progress_log), streamed here to the terminal as it grows
+    log_file = records / LOGS / f"{task.name}.log"
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    given = dict(params)
+    if task.notebook in TRAINING_NOTEBOOKS:
+        given["progress_log"] = os.path.relpath(log_file.resolve(), Path(cwd).resolve())
     t0 = time.perf_counter()
     try:
-        pm.execute_notebook(
-            built / f"{task.notebook}.ipynb",
-            running,
-            parameters=params,
-            kernel_name=KERNEL,
-            cwd=str(cwd),
-            progress_bar=False,
-            log_output=False,
-        )
+        with progress.Follow(log_file, lambda line: print(f"  {line}", file=sys.stderr)):
+            pm.execute_notebook(
+                built / f"{task.notebook}.ipynb",
+                running,
+                parameters=given,
+                kernel_name=KERNEL,
+                cwd=str(cwd),
+                progress_bar=False,
+                log_output=False,
+            )
     finally:
         if running.exists():
             relativize_record(running, cwd)

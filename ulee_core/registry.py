@@ -63,6 +63,8 @@ class Method:
     options: str = ""
     """The TrainConfig field holding this method's own options (config.MethodOptions: checked against the
     run, naming its variant, adding a batch's extra environment steps); "" = none."""
+    headline: tuple[str, ...] = ("episodes/return", "ppo/entropy")
+    """Metrics (namespaced names) on each progress line of a training run under the pipeline."""
 
     def __post_init__(self):
         if self.encoder not in ENCODERS:
@@ -106,6 +108,7 @@ METHODS: dict[str, Method] = {
             "#0173b2",
             pretraining=True,
             options="ulee",
+            headline=("episodes/return", "goal_search/reward", "predictor/loss", "predictor/slice_heldout_mse"),
         ),
         Method(
             "diayn",
@@ -118,6 +121,7 @@ METHODS: dict[str, Method] = {
             steps_per_update=512,
             pretraining=True,
             options="diayn",
+            headline=("episodes/return", "skills/reward", "discriminator/loss"),
         ),
         Method(
             "finetune_meta",

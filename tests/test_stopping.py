@@ -1,0 +1,140 @@
+"""The pipeline's claims and its stopping, on plain processes (no notebook, no JAX): who holds a task, which claim
+is taken over, that Ctrl-C / SIGTERM stop every child (one that ignores SIGTERM included) and leave the handlers
+as they were. The notebook-level versions are in test_faults.py."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+from ulee_core import pipeline
+
+# a child that notes each SIGTERM in a file, then exits (polite) or goes on (stubborn: only SIGKILL ends it);
+# its exit status is not ours to read (psutil reaps the children it stops)
+CHILD = """
+import signal, sys, time
+def noted(signum, frame):
+    open(sys.argv[1], "a").write("term\\n")
+    if sys.argv[2] == "polite":
+        sys.exit(0)
+signal.signal(signal.SIGTERM, noted)
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+def _child(note, how: str = "polite") -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", CHILD, str(note), how], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"  # its handler is in place
+    return p
+
+
+def _gone(pid: int) -> bool:
+    import psutil
+
+    return not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+
+
+def test_a_claim_is_this_workers_once_and_a_live_one_is_respected(tmp_path):
+    old = os.umask(0o027)
+    try:
+        assert pipeline.claim(tmp_path / "records", "a")  # the folder is created
+    finally:
+        os.umask(old)
+    path = tmp_path / "records" / "a.claim"
+    held = json.loads(path.read_text())
+    assert held["host"] == socket.gethostname() and held["pid"] == os.getpid()
+    assert abs(held["time"] - time.time()) < 3600
+    assert path.stat().st_mode & 0o777 == 0o640  # 0o666 under the umask, like every other file
+    assert not pipeline.claim(tmp_path / "records", "a")  # held by a live process (this one)
+    assert json.loads(path.read_text()) == held
+
+
+def test_a_dead_workers_claim_or_a_silent_hosts_is_taken_over_a_fresh_one_elsewhere_is_not(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    here, records = socket.gethostname(), tmp_path
+    (records / "dead.claim").write_text(json.dumps(dict(host=here, pid=dead.pid, time=0)))
+    assert pipeline.claim(records, "dead")
+    assert json.loads((records / "dead.claim").read_text())["pid"] == os.getpid()
+
+    (records / "far.claim").write_text(json.dumps(dict(host="elsewhere", pid=dead.pid, time=0)))
+    assert not pipeline.claim(records, "far")  # another host's pid says nothing here: fresh, so it holds
+    assert not pipeline.claim(records, "far", stale_after=30.0)
+    old = time.time() - 60
+    os.utime(records / "far.claim", (old, old))  # its heartbeat stopped a minute ago
+    assert not pipeline.claim(records, "far", stale_after=120.0)
+    assert pipeline.claim(records, "far", stale_after=30.0)
+
+    (records / "garbled.claim").write_text("{not json")
+    assert not pipeline.claim(records, "garbled")  # unreadable: never taken on a guess
+    (records / "empty.claim").write_text("")  # being written by its worker right now
+    assert not pipeline.claim(records, "empty")
+
+
+def test_alive_knows_a_running_process_from_a_finished_one():
+    assert pipeline._alive(os.getpid())
+    done = subprocess.Popen([sys.executable, "-c", "pass"])
+    done.wait()
+    assert not pipeline._alive(done.pid)
+    assert not pipeline._alive(0) and not pipeline._alive(-1)  # never a process group or "every process"
+
+
+def test_kill_children_stops_every_child_the_stubborn_one_by_sigkill(tmp_path):
+    polite, stubborn = _child(tmp_path / "polite"), _child(tmp_path / "stubborn", "stubborn")
+    pipeline.kill_children(grace=1.0)
+    assert _gone(polite.pid) and _gone(stubborn.pid)
+    assert (tmp_path / "polite").read_text() == "term\n"  # asked first
+    assert (tmp_path / "stubborn").read_text() == "term\n"  # asked, refused, and still ended: killed
+
+
+STOPPER = textwrap.dedent(
+    """
+    import os, signal, subprocess, sys, time
+    from ulee_core import pipeline
+    sig = getattr(signal, sys.argv[1])
+    default_int = signal.getsignal(signal.SIGINT)
+    default_term = signal.getsignal(signal.SIGTERM)
+    import psutil
+    child = subprocess.Popen([sys.executable, "-c", "import time; print('ready', flush=True); time.sleep(600)"],
+                             stdout=subprocess.PIPE, text=True)
+    child.stdout.readline()
+    try:
+        with pipeline.stop_on_signals():
+            os.kill(os.getpid(), sig)
+            time.sleep(600)
+        print("not stopped")
+    except KeyboardInterrupt as e:
+        print("stopped", e.args[0], not psutil.pid_exists(child.pid), flush=True)
+    print("restored", signal.getsignal(signal.SIGINT) is default_int, signal.getsignal(signal.SIGTERM) is default_term)
+    """
+)
+
+
+def test_ctrl_c_and_sigterm_stop_the_block_and_its_children_and_the_handlers_come_back(tmp_path):
+    for name in ("SIGINT", "SIGTERM"):
+        out = subprocess.run(
+            [sys.executable, "-c", STOPPER, name], capture_output=True, text=True, cwd=pipeline.ROOT, check=True
+        ).stdout.split("\n")
+        assert out[0] == f"stopped {name} True", out  # interrupted, the child gone with it
+        assert out[1] == "restored True True", out
+
+
+def test_outside_the_main_thread_stop_on_signals_changes_nothing():
+    import threading
+
+    seen = []
+
+    def body():
+        before = signal.getsignal(signal.SIGINT)
+        with pipeline.stop_on_signals():
+            seen.append(signal.getsignal(signal.SIGINT) is before)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen == [True]
