@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PRESET ?= cpu
 export PYTHONHASHSEED := 0
 
-.PHONY: venv test lint reproduce figures notebooks lab bench lock clean-venv
+.PHONY: venv test lint reproduce figures notebooks lab inspect bench lock clean-venv
 
 venv: $(VENV)/.installed
 
@@ -48,6 +48,16 @@ notebooks: venv
 
 lab: notebooks
 	$(VENV)/bin/jupyter lab
+
+# Watch an agent: inspect_run on a run directory (RUN=runs/cpu/<run>, or RUN=random), its record and animation
+# under runs/inspect/. STEP=-1 is the newest intact checkpoint.
+RUN ?= random
+STEP ?= -1
+inspect: venv
+	mkdir -p runs/inspect
+	$(VENV)/bin/jupytext --to notebook --set-kernel python3 --output runs/inspect/inspect_run.ipynb notebooks/inspect_run.py
+	$(VENV)/bin/papermill --cwd . runs/inspect/inspect_run.ipynb runs/inspect/inspect_run.out.ipynb \
+	  -p run_dir $(RUN) -p step $(STEP) -p animation runs/inspect/lifetime.gif
 
 bench: venv
 	$(PY) bench/generate_benchmarks.py

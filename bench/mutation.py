@@ -150,23 +150,32 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ("best_skill", "exploration_skills", "concat_episodes", "fold_episodes"),
         (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'", f"{REF} -k 'first_state or concat or best_skill'"),
     ),
-    "figures": (
+    # the figures' data (the package ulee_core/figures/: selection, seed sets, budgets, grids, the table's bold)
+    "figures/data": (
         (
-            "select",
+            "select_rows",
+            "one_budget",
+            "equal_budget",
+            "longer_budgets",
+            "common_seeds",
+            "evaluation_grid",
             "last_k",
-            "needs",
             "exploration_curves",
             "adaptation_curves",
             "percentile_curves",
+            "first_nonzero",
             "training_curves",
-            "_one_budget",
+            "random_level",
             "minigrid_stats",
+            "minigrid_best",
         ),
         (
-            f"{REF} -k 'plotted or non_curve or needs_by_hand or lead_figure or minigrid_table'",
+            "tests/test_figure_rules.py -k 'common_seeds or bold or grid or band_is'",
+            f"{REF} -k 'plotted or non_curve or shared_budget or lead_figure or minigrid_table'",
             f"{P} -k 'paper_plan_writes'",
         ),
     ),
+    "figures/records": (("needs",), (f"{REF} -k needs_by_hand", f"{P} -k 'paper_plan_writes or papers_lines'")),
 }
 
 SWAP_BIN = {

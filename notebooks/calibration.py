@@ -29,5 +29,5 @@ calibration_results.summary(df)
 
 # %%
 root = Path(results_dir) / df.preset.iloc[0]
-fig = figures.predictor_calibration(root)  # every calibrated run of the preset, this one included
+fig = figures.render("predictor_calibration", root)  # every calibrated run of the preset, this one included
 plt.show()

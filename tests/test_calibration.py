@@ -82,8 +82,8 @@ def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_p
             d_hat, d_tilde = rng.uniform(0, 1, 64), rng.integers(0, 6, 64) / 5
             goals[seed, batch] = (d_hat, d_tilde)
             CR.write(_frame(d_hat, d_tilde, batch=batch, seed=seed), tmp_path, code_version="t", config={}, run_dir="r")
-    figures._style()
-    fig = figures.predictor_calibration(tmp_path / "cpu")
+    figures.style()
+    fig = figures.render("predictor_calibration", tmp_path / "cpu")
     ax = fig.axes[0]
     lines = [ln for ln in ax.lines if ln.get_label().startswith("batch")]
     assert [ln.get_label().split(":")[0] for ln in lines] == ["batch 8", "batch 32"]
@@ -99,7 +99,7 @@ def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_p
         assert f"in-band slope {slope:.2f}" in line.get_label()
     counts = sorted(int(t.get_text()) for t in ax.texts if t.get_text().isdigit())
     assert sum(counts) == 2 * 128  # each bin's goals written beside its point, both checkpoints
-    empty = figures.predictor_calibration(tmp_path / "none" / "cpu")
+    empty = figures.render("predictor_calibration", tmp_path / "none" / "cpu")
     assert "no calibration results yet" in " ".join(t.get_text() for t in empty.axes[0].texts)
     pd.testing.assert_frame_equal(
         figures.calibration_curves(CR.load(tmp_path, "cpu")).query("batch == 8").reset_index(drop=True)[["goals"]],

@@ -310,3 +310,33 @@ def test_the_minigrid_episodes_evaluate_runs_start_as_minigrid_s0_says(monkeypat
     assert not np.array_equal(first, second)  # a fresh s0 every episode (xminigrid's default)
     np.testing.assert_array_equal(*starts["fixed"])  # one s0 for the whole lifetime
     np.testing.assert_array_equal(starts["fixed"][0], first)  # the same first s0 from the same key
+
+
+def test_reordering_the_protocols_or_adding_one_in_front_keeps_every_protocols_environments(monkeypatch):
+    """eval_key salts with each protocol's fixed salt, not its row's position: a toy protocol inserted first and
+    the rows reversed leave every committed protocol's keys (and so its environments) as they were."""
+    import jax
+
+    from ulee_core import protocols
+
+    def keys():
+        return {
+            (p, seed, st): np.asarray(jax.random.key_data(E.eval_key(seed, p, st)))
+            for p in ("exploration", "adaptation", "pretrain", "finetune", "meta_finetune", "minigrid")
+            for seed in (0, 3)
+            for st in (0, 2_621_440)
+        }
+
+    before = keys()
+    assert [protocols.PROTOCOLS[p].salt for p in protocols.PROTOCOLS] == list(range(6))  # the committed salts
+    toy = protocols.ProtocolSpec(5, 64, 2, "mu_eval", salt=99)
+    moved = {"toy": toy, **dict(reversed(list(protocols.PROTOCOLS.items())))}
+    monkeypatch.setattr(protocols, "PROTOCOLS", moved)
+    after = keys()
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
+    assert not np.array_equal(
+        np.asarray(jax.random.key_data(E.eval_key(0, "toy"))), before[("exploration", 0, 0)]
+    )  # the toy's own environments
+    with pytest.raises(ValueError, match="salt 0 is 'exploration'"):
+        twice = protocols.PROTOCOLS["exploration"]
+        protocols.check_salts({"exploration": twice, "copy": twice})

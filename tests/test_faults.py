@@ -218,7 +218,8 @@ def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path)
     assert _cli("figures", "--results", tmp_path / "results", "--out", tmp_path / "warm")[0] == 0  # font cache
     out = tmp_path / "figs"
     rc, lines = _cli("figures", "--results", tmp_path / "results", "--out", out, file_limit_kb=10)
-    _one_error_line(rc, lines, str(out / f"{figures.FIGURES[0]}.png"), "cannot write", "File too large")
+    first = figures.outputs(next(iter(figures.FIGURES)))[0]
+    _one_error_line(rc, lines, str(out / first), "cannot write", "File too large")
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
     assert not [p for p in tmp_path.iterdir() if "rendering" in p.name]  # nor a staging folder
 

@@ -72,12 +72,12 @@ def _digest(paths):
 def test_figures_render_every_figure_deterministically(fixture_results, tmp_path):
     a = figures.render_all(fixture_results, tmp_path / "a", preset="tiny", log=lambda *_: None)
     b = figures.render_all(fixture_results, tmp_path / "b", preset="tiny", log=lambda *_: None)
-    assert sorted(p.name for p in a) == sorted(
-        [f"{n}.png" for n in figures.FIGURES] + ["minigrid_table.md", "minigrid_table.tex"]
-    )
+    assert sorted(p.name for p in a) == sorted(f for n in figures.FIGURES for f in figures.outputs(n))
+    assert {"minigrid_table.md", "minigrid_table.tex", "fig2_exploration.png"} <= {p.name for p in a}
     assert _digest(a) == _digest(b)  # same data, same bytes
     md = (tmp_path / "a" / "minigrid_table.md").read_text()
-    assert "preset tiny" in md and "ULEE (f_grid)" in md and "**" in md and "Empty-8x8" in md
+    assert "preset tiny" in md and "ULEE (f_grid)" in md and "Empty-8x8" in md
+    assert "**" not in md  # every column drew the same episodes: no best is outside the seeds' noise
     # the table's numbers are the per-seed means of the last-10 returns, averaged over seeds
     df = RS.load(fixture_results, protocol="minigrid", method="random")
     df = df[df.eval_benchmark == "DoorKey-5x5"]
@@ -94,7 +94,8 @@ def test_one_seed_prints_its_n_not_a_zero_spread(tmp_path, fixture_results):
     for m in ("random", "ulee"):
         _write(tmp_path, "minigrid", m, 0, env_names=["Empty-8x8", "DoorKey-5x5"] * 3, E=30)
     md, tex = figures.minigrid_table(tmp_path)
-    assert "(n = 1)" in md and "±" not in md and "$n = 1$" in tex and "\\pm" not in tex
+    cells = md.split("\n", 1)[1]  # below the caption (which says what ± means)
+    assert "(n = 1)" in cells and "±" not in cells and "$n = 1$" in tex and "\\pm" not in tex
     assert "n = 1 seed [0]" in md and "; 3 envs x 30 episodes" in md  # one size, not "3-3"
     md2, _ = figures.minigrid_table(fixture_results)
     assert "n = 2 seeds [0, 1]" in md2 and "(n = 1)" not in md2 and ": n = " not in md2
@@ -114,7 +115,7 @@ def test_a_narrow_figure_wraps_its_provenance_without_losing_or_splitting_a_word
 def test_missing_data_is_said_not_dropped(tmp_path):
     _write(tmp_path / "results", "exploration", "random", 0)  # one protocol only: the others say what is missing
     paths = figures.render_all(tmp_path / "results", tmp_path / "figs", preset="tiny", log=lambda *_: None)
-    assert len(paths) == len(figures.FIGURES) + 2
+    assert len(paths) == len(figures.FIGURES) + 1  # the table is two files
     assert "make reproduce" in (tmp_path / "figs" / "minigrid_table.md").read_text()
 
 
@@ -361,7 +362,8 @@ def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(t
     assert tiny and all(read(p).preset.eq("tiny").all() for p in tiny)
     assert any(Path(p).parent.name == "training" for p in tiny)  # the pretrain notebook wrote its metrics
     assert any(Path(p).parent.name == "calibration" for p in tiny)  # the calibration notebook its goals
-    assert {p.name for p in (tiny_sweep / "figures" / "tiny").iterdir()} >= {f"{f}.png" for f in figures.FIGURES}
+    every = {o for f in figures.FIGURES for o in figures.outputs(f)}
+    assert {p.name for p in (tiny_sweep / "figures" / "tiny").iterdir()} >= every
 
 
 def test_notebooks_execute_and_write_valid_results(tiny_sweep):
@@ -436,7 +438,7 @@ def _fake_worker(calls: list):
 
 
 def test_paper_plan_writes_every_series_the_figures_and_table_draw():
-    """The needs come from the figures' own selection (figures.NEEDS); the plan's tasks declare what they write."""
+    """The needs come from the figures' own records (figures.needs); the plan's tasks declare what they write."""
     plan = plans.PLANS["paper"]
     written = {o for t in plans.tasks_for(plan) for o in t.outputs}
     need = figures.needs(plan.benchmarks, plan.seeds, plan.minigrid_benchmark)
@@ -470,11 +472,13 @@ PAPER_FIGURES = {
 
 
 def test_the_figures_draw_the_papers_lines():
-    """figures.NEEDS against the paper's own list: a line missing from NEEDS (and so from the plan) fails here,
-    which the plan-covers-NEEDS test cannot see."""
-    assert set(figures.NEEDS) - set(figures.EVERY_CHECKPOINT) == set(PAPER_FIGURES)
+    """The records' series against the paper's own list: a line missing from a record (and so from the plan)
+    fails here, which the plan-covers-needs test cannot see. Names are the method labels (Fig. 4 renames them
+    for display: "PPO fine-tuned from ULEE")."""
+    beyond_paper = {"fig_lead_vs_pretraining"}
+    assert set(figures.needs_table()) - beyond_paper == set(PAPER_FIGURES)
     for fig, (everywhere, small_only) in PAPER_FIGURES.items():
-        series = figures.NEEDS[fig][1]
+        series = figures.FIGURES[fig].series
         drawn = {figures.label(s.key.method, s.key.goal_mapping, s.key.ablation): s.benchmarks for s in series}
         assert set(drawn) == everywhere | small_only, fig
         assert all(drawn[lab] == ("4rooms-small",) for lab in small_only), fig
@@ -648,6 +652,43 @@ def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evalua
     assert [name for name, _ in calls] == ["evaluate-ulee-f_counts-seed0", "figures"]
 
 
+def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained_again(tmp_path, monkeypatch):
+    """The fresh clone of the test above, with ULEE's checkpoint shipped under results/tiny/checkpoints/: its
+    evaluation and the fine-tuning from it read the shipped checkpoint; nothing is trained."""
+    calls: list = []
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    records = tmp_path / "results" / "records" / "tiny"
+    records.mkdir(parents=True)
+    waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-ft1-seed0"}
+    tasks = {t.name: t for t in plans.tasks_for(plans.PLANS["tiny"])}
+    for name in tasks:
+        if name not in waiting:
+            (records / f"{name}.done.json").write_text(json.dumps(dict(task=name)))
+    run = Path(tasks["evaluate-ulee-f_counts-seed0"].params["checkpoint"]).name
+    batch = max(tasks["evaluate-ulee-f_counts-seed0"].params["steps"])
+    shipped = tmp_path / "results" / "tiny" / RS.SHIPPED_DIR / run
+    shipped.mkdir(parents=True)
+    (shipped / RS.SHIPPED_RECORD).write_text(json.dumps(dict(batch=batch)))
+    said: list = []
+    seen, fake = {}, _fake_worker(calls)
+
+    def execute(task, *args, **kw):
+        seen[task.name] = task.params
+        return fake(task, *args, **kw)
+
+    monkeypatch.setattr(pipeline, "execute", execute)
+    pipeline.run("tiny", cwd=tmp_path, log=said.append)
+    assert [name for name, _ in calls] == [*sorted(waiting), "figures"]  # no pretrain task: nothing retrained
+    where = f"results/tiny/{RS.SHIPPED_DIR}/{run}"
+    assert seen["evaluate-ulee-f_counts-seed0"]["checkpoint"] == where
+    assert seen["finetune-finetune_meta-ft1-seed0"]["init_from"] == where
+    assert sum("reads the shipped checkpoint" in s for s in said) == 2, said
+    # a shipped checkpoint of another batch than the one a task reads is no substitute
+    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", run, [batch + 1]) is None
+    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", run, [-1]) == shipped
+    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", "another-run", []) is None
+
+
 def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve():
     plan = plans.PLANS["cpu"]
     tasks = {t.name: t for t in plans.tasks_for(plan)}
@@ -757,8 +798,8 @@ def _plain_reached(root, method) -> dict:
 
 
 def test_fig2_draws_each_seed_and_their_plain_mean(fixture_results):
-    figures._style()
-    fig = figures.fig2_exploration(fixture_results / "tiny")
+    figures.style()
+    fig = figures.render("fig2_exploration", fixture_results / "tiny")
     ax = fig.axes[0]
     pal = figures.palette(["Random", "ULEE", "DIAYN"])
     for method, lab in (("random", "Random"), ("ulee", "ULEE"), ("diayn", "DIAYN")):
@@ -773,20 +814,21 @@ def test_fig2_draws_each_seed_and_their_plain_mean(fixture_results):
         assert got == sorted(tuple(np.round(v, 9)) for v in per_seed.values())
 
 
-def test_fig3a_bands_are_mean_plus_minus_the_seeds_std(fixture_results):
-    figures._style()
-    fig = figures.fig3a_adaptation(fixture_results / "tiny")
+def test_fig3a_bands_span_the_lowest_to_the_highest_seed(fixture_results):
+    """The band is the seeds' range (a std band went below 0 for a non-negative return), the line their mean."""
+    figures.style()
+    fig = figures.render("fig3a_adaptation", fixture_results / "tiny")
     ax = fig.axes[0]
     df = RS.load(fixture_results, protocol="adaptation", method="ulee")
     per_seed = np.array([[g[g.episode == j]["return"].mean() for j in range(1, 31)] for _, g in df.groupby("seed")])
-    mean, sd = per_seed.mean(axis=0), per_seed.std(axis=0, ddof=1)
+    mean, low, high = per_seed.mean(axis=0), per_seed.min(axis=0), per_seed.max(axis=0)
     colour = matplotlib.colors.to_rgba(figures.palette(["ULEE"])["ULEE"])
     band = [c for c in ax.collections if isinstance(c, matplotlib.collections.PolyCollection)
             and np.allclose(c.get_facecolor()[0][:3], colour[:3])]  # fmt: skip
     assert len(band) == 1
     verts = band[0].get_paths()[0].vertices
-    for j in range(30):  # at episode j+1 the band spans mean - sd .. mean + sd
+    for j in range(30):  # at episode j+1 the band spans the lowest seed .. the highest
         ys = verts[np.isclose(verts[:, 0], j + 1), 1]
-        np.testing.assert_allclose([ys.min(), ys.max()], [mean[j] - sd[j], mean[j] + sd[j]], atol=1e-9)
+        np.testing.assert_allclose([ys.min(), ys.max()], [low[j], high[j]], atol=1e-9)
     line = [ln for ln in ax.lines if matplotlib.colors.to_rgba(ln.get_color()) == colour and len(ln.get_xdata())]
     np.testing.assert_allclose(line[0].get_ydata(), mean)

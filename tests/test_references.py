@@ -250,18 +250,43 @@ def test_the_plotted_training_curves_hold_every_seed_and_checkpoint():
 
 
 def test_a_non_curve_figure_draws_each_runs_latest_checkpoint_only():
+    """Fig. 3a (one evaluation per run): each method at the latest checkpoint every seed of it reached (Fig. 2
+    draws every checkpoint and picks its equal budget itself: the next test)."""
     df = _results(steps=(256, 512))
-    d = figures.select(df, "fig2_exploration")
+    d = figures.select(df, "fig3a_adaptation")
     assert set(d[d.method == "ulee"].train_steps) == {512} and set(d[d.method == "random"].train_steps) == {0}
     # seed 0 continued to 512 first: the figure stays at the budget every seed reached, never a mix of two
     early = df[(df.seed == 0) | (df.train_steps < 512)]
-    d = figures.select(early, "fig2_exploration")
+    d = figures.select(early, "fig3a_adaptation")
     assert set(zip(d[d.method == "ulee"].seed, d[d.method == "ulee"].train_steps)) == {(0, 256), (1, 256), (2, 256)}
     apart = df[((df.seed == 0) & (df.train_steps == 512)) | ((df.seed > 0) & (df.train_steps == 256))]
-    d = figures.select(apart, "fig2_exploration")  # no shared checkpoint: each run's latest
+    d = figures.select(apart, "fig3a_adaptation")  # no shared checkpoint: each run's latest
     assert set(zip(d[d.method == "ulee"].seed, d[d.method == "ulee"].train_steps)) == {(0, 512), (1, 256), (2, 256)}
     pt = figures.select(_results(methods=("ulee",), protocol="pretrain", steps=(256, 512), E=25), "fig3c_pretraining")
     assert set(pt.train_steps) == {256, 512}  # a curve keeps every checkpoint
+
+
+def test_fig2_compares_every_method_at_their_largest_shared_budget_and_the_longer_runs_apart():
+    """ULEE evaluated at 256 and 512 on every seed, DIAYN at 256 only: the equal-budget panel holds both at 256
+    (the largest each has on every seed) and random; the other holds ULEE at 512 and random, not DIAYN."""
+    df = pd.concat([_results(steps=(256, 512)), _results(methods=("diayn",), steps=(128, 256))], ignore_index=True)
+    d = figures.select(df, "fig2_exploration")
+    assert sorted(set(d.train_steps)) == [0, 128, 256, 512]  # every checkpoint: the figure chooses
+    equal, budget = figures.equal_budget(d)
+    assert budget == 256
+    assert set(zip(equal.method, equal.train_steps)) == {("random", 0), ("ulee", 256), ("diayn", 256)}
+    longer = figures.data.longer_budgets(d, budget)
+    assert set(zip(longer.method, longer.train_steps)) == {("random", 0), ("ulee", 512)}
+    assert figures.data.longer_budgets(d, 512).empty  # nothing beyond the longest
+    # seed 2 of ULEE never reached 512: 512 is not ULEE's on every seed, so its longer panel is empty
+    partial = d[~((d.method == "ulee") & (d.seed == 2) & (d.train_steps == 512))]
+    assert figures.data.longer_budgets(partial, 256).empty
+    # no budget shared by all: each keeps its own latest (said in the panel's title)
+    apart = d[~((d.method == "diayn") & (d.train_steps == 256))].assign(
+        train_steps=lambda x: np.where(x.method == "diayn", 100, x.train_steps)
+    )
+    rows, none = figures.equal_budget(apart)
+    assert none is None and set(zip(rows.method, rows.train_steps)) == {("random", 0), ("ulee", 512), ("diayn", 100)}
 
 
 def test_results_helpers_against_plain_loops():
@@ -347,7 +372,7 @@ def test_the_lead_figure_says_so_when_the_random_policy_reached_no_goal(tmp_path
     root = tmp_path / "results"
     for _, one in df.groupby("method"):  # one results file per run
         RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
-    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    fig = figures.render("fig_lead_vs_pretraining", root / "tiny")
     fig.savefig(tmp_path / "lead.png")  # draws (tight_layout ran inside)
     assert any("the random policy reached no goal" in t.get_text() for ax in fig.axes for t in ax.texts)
 
@@ -360,7 +385,7 @@ def test_the_lead_figure_marks_a_checkpoint_fewer_seeds_have_reached(tmp_path):
     root = tmp_path / "results"
     for _, one in df.groupby(["method", "seed", "train_steps"]):  # one results file per run and checkpoint
         RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
-    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    fig = figures.render("fig_lead_vs_pretraining", root / "tiny")
     fig.savefig(tmp_path / "lead.png")
     (ax,) = fig.axes
     notes = {t.get_text(): t.xy[0] for t in ax.texts}
@@ -388,10 +413,10 @@ def test_the_lead_figure_draws_two_labels_at_one_checkpoint_side_by_side(tmp_pat
     root = tmp_path / "results"
     for _, one in df.groupby(["method", "seed", "train_steps"]):
         RS.write(one, root / RS.key_of(one), code_version="test", config=None, wall_seconds=0.0)
-    fig = figures.fig_lead_vs_pretraining(root / "tiny")
+    fig = figures.render("fig_lead_vs_pretraining", root / "tiny")
     (ax,) = fig.axes
     pooled = {c.get_label(): c.lines[0].get_xdata()[0] for c in ax.containers}  # the errorbar lines, by label
-    d = figures.LEAD_DODGE
+    d = figures.beyond.LEAD_DODGE
     assert pooled == {
         "DIAYN (n = 3 seeds)": pytest.approx(256 / d**0.5),
         "ULEE (n = 3 seeds)": pytest.approx(256 * d**0.5),
@@ -437,7 +462,7 @@ def test_a_finetuning_result_is_keyed_by_its_pretrained_checkpoint():
         set(drawn[drawn.method == "ulee"].init_steps) == {96 * 256}
         and (drawn.method == "ppo").sum() == (ft.method == "ppo").sum()
     )
-    assert "fine-tuned from its checkpoints of 24,576 steps" in figures._provenance(drawn)
+    assert "fine-tuned from its checkpoints of 24,576 steps" in figures.provenance(drawn)
 
 
 def test_a_figure_caption_says_which_method_is_at_which_budget():
@@ -449,27 +474,32 @@ def test_a_figure_caption_says_which_method_is_at_which_budget():
         [_results(seeds=(0, 1), methods=("ulee",), steps=(256,)), _results(seeds=(2,), methods=("ulee",), steps=(128,))]
     )
     uniform = uniform.assign(ablation="adversarial+uniform")
-    text = figures._provenance(figures.select(pd.concat([ulee, diayn, uniform], ignore_index=True), "fig2_exploration"))
+    text = figures.provenance(figures.select(pd.concat([ulee, diayn, uniform], ignore_index=True), "fig2_exploration"))
     assert "budget per run (training steps): 512 (ULEE); 256 (DIAYN); 128-256 (ULEE (adversarial+uniform));" in text
-    two = figures._provenance(figures.select(pd.concat([ulee, diayn], ignore_index=True), "fig2_exploration"))
+    two = figures.provenance(figures.select(pd.concat([ulee, diayn], ignore_index=True), "fig2_exploration"))
     assert "; budget per run (training steps): 512 (ULEE); 256 (DIAYN);\n" in two  # two budgets are named too
-    same = figures._provenance(
+    same = figures.provenance(
         figures.select(pd.concat([ulee, diayn.assign(train_steps=512)], ignore_index=True), "fig2_exploration")
     )
     assert "; budget 512 training steps per run;" in same
 
 
 def test_a_long_caption_makes_its_figure_taller_not_its_panels_smaller():
-    """A narrow figure whose caption wraps to more than 3 lines grows by one 8-pt line per extra line; a wide one
-    whose caption fits in 3 keeps its size."""
+    """The caption on top and the footer below take their lines from the figure: a narrow figure whose text
+    wraps to more lines grows by exactly those lines (8-pt caption, 6.5-pt footer), the panels keep their
+    height."""
     import matplotlib.pyplot as plt
 
     df = figures.select(_results(methods=("random", "ulee"), steps=(512,)), "fig2_exploration")
-    wide = figures._titled(plt.figure(figsize=(14.0, 3.0)), "Fig. 2", df)
-    narrow = figures._titled(plt.figure(figsize=(3.0, 3.0)), "Fig. 2", df)
-    lines = [len(f._suptitle.get_text().split("\n")) for f in (wide, narrow)]
-    assert lines[0] <= 3 < lines[1] and wide.get_figheight() == 3.0
-    assert narrow.get_figheight() == pytest.approx(3.0 + (lines[1] - 3) * 8 * 1.25 / 72)
+    caption, footer = "what is plotted " * 12, figures.provenance(df)
+    drawn = {w: figures.draw.finish(plt.figure(figsize=(w, 3.0)), "Fig. 2", caption, footer) for w in (14.0, 3.0)}
+    for w, fig in drawn.items():
+        top = figures.title_lines(f"Fig. 2: {caption}", w, 8.0)
+        bottom = figures.title_lines(footer, w, 6.5)
+        assert fig._suptitle.get_text().split("\n") == top
+        grown = len(top) * 8.0 * 1.3 / 72 + 0.1 + len(bottom) * 6.5 * 1.3 / 72 + 0.08
+        assert fig.get_figheight() == pytest.approx(3.0 + grown)
+    assert len(figures.title_lines(f"Fig. 2: {caption}", 3.0)) > len(figures.title_lines(f"Fig. 2: {caption}", 14.0))
     plt.close("all")
 
 
@@ -763,16 +793,18 @@ def test_a_small_presets_figure_draws_only_its_benchmarks_and_names_the_rest(tmp
     benchmarks; the paper preset keeps all three panels; steps read as the paper writes them; an all-zero panel
     says so."""
     df = figures.select(_results(seeds=(0,), steps=(2_621_440,)), "fig2_exploration")
-    assert figures._panels(df) == ["4rooms-small"]
+    assert figures.panels(df) == ["4rooms-small"]
     assert figures.missing_benchmarks(df) == ["4rooms-trivial", "6rooms-small"]
-    assert figures._panels(df.assign(preset="paper")) == list(figures.BENCHMARKS)
-    assert figures._panels(df.iloc[:0]) == list(figures.BENCHMARKS)  # nothing at all: every panel says what is missing
+    assert figures.panels(df.assign(preset="paper")) == list(figures.BENCHMARKS)
+    assert figures.panels(df.iloc[:0]) == list(figures.BENCHMARKS)  # nothing at all: every panel says what is missing
     root = tmp_path / "tiny" / "exploration"
     root.mkdir(parents=True)
     for _, g in _results(seeds=(0,), steps=(2_621_440,)).groupby(["method"]):
         RS.write(g, tmp_path / RS.key_of(g), code_version="test", config={}, wall_seconds=0.0)
-    fig = figures.fig2_exploration(tmp_path / "tiny")
-    assert len(fig.axes) == 1 and "not run at this preset: 4rooms-trivial, 6rooms-small" in fig._suptitle.get_text()
+    fig = figures.render("fig2_exploration", tmp_path / "tiny")
+    footer = " ".join(t.get_text() for t in fig.texts).replace("\n", " ")
+    assert len(fig.axes) == 2  # one benchmark: its equal-budget panel and its longer-budget panel
+    assert "not run at this preset: 4rooms-trivial, 6rooms-small" in footer
     assert [figures.millions(x) for x in (0, 2_621_440, 10_485_760, 1e9)] == ["0", "2.62M", "10.5M", "1B"]
     ft = _results(seeds=(0,), methods=("ppo",), steps=(0, 256), protocol="finetune").assign(
         success=False, **{"return": 0.0}
@@ -780,5 +812,5 @@ def test_a_small_presets_figure_draws_only_its_benchmarks_and_names_the_rest(tmp
     for _, g in ft.groupby("train_steps"):
         (tmp_path / "tiny" / "finetune").mkdir(exist_ok=True)
         RS.write(g, tmp_path / RS.key_of(g), code_version="test", config={}, wall_seconds=0.0)
-    fig4 = figures.fig4_finetuning(tmp_path / "tiny")
+    fig4 = figures.render("fig4_finetuning", tmp_path / "tiny")
     assert all("every value is 0 at this budget" in [t.get_text() for t in ax.texts] for ax in fig4.axes)

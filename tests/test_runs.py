@@ -68,6 +68,7 @@ def test_the_digest_file_wins_a_truncated_one_proves_nothing_and_old_runs_read_t
 
 def test_record_digest_writes_the_checkpoints_digest_and_drops_those_of_removed_checkpoints(tmp_path):
     _run_with_checkpoints(tmp_path, steps=(1, 2))
+    runs.record_digest(str(tmp_path), 1)  # a str path works as a Path
     for s in (1, 2):
         assert runs.digest_path(tmp_path, s).read_text() == runs.checkpoint_digest(tmp_path, s) + "\n"
     assert runs.checkpoint_digest(tmp_path, 1) != runs.checkpoint_digest(tmp_path, 2)
@@ -86,7 +87,7 @@ def test_the_newest_intact_checkpoint_is_restored_and_each_bad_one_is_named_and_
 
     _flip_a_byte(tmp_path, 3)  # corrupt
     runs.digest_path(tmp_path, 2).unlink()  # unverified
-    mngr, step, state = runs.restore_newest_good(tmp_path, _state(0), keep_every=1, log=said.append)
+    mngr, step, state = runs.restore_newest_good(str(tmp_path), _state(0), keep_every=1, log=said.append)
     assert step == 1 and state["b"].tolist() == [1, 2]
     assert len(said) == 2 and "checkpoints/3" in said[0] and "differ" in said[0]
     assert "checkpoints/2" in said[1] and "unverified" in said[1]
@@ -108,8 +109,21 @@ def test_without_setting_aside_the_bad_checkpoints_stay_and_no_intact_one_is_an_
 
 
 def test_a_run_without_checkpoints_restores_nothing(tmp_path):
-    mngr, step, state = runs.restore_newest_good(tmp_path, _state(0), log=pytest.fail)
+    mngr, step, state = runs.restore_newest_good(str(tmp_path), _state(0), log=pytest.fail)  # a str path too
     assert step is None and state is None and mngr is not None
+
+
+def test_the_manager_handed_back_keeps_the_last_two_unless_told_to_keep_every_nth(tmp_path):
+    for keep_every, kept in ((0, [4, 5]), (2, [2, 4, 5])):
+        out = tmp_path / str(keep_every)
+        _run_with_checkpoints(out, steps=(1, 2))
+        mngr, step, _ = runs.restore_newest_good(str(out), _state(0), log=pytest.fail, **(
+            {"keep_every": keep_every} if keep_every else {}))  # fmt: skip
+        assert step == 2
+        for s in (3, 4, 5):
+            mngr.save(s, args=ocp.args.StandardSave(_state(s)))
+        mngr.wait_until_finished()
+        assert sorted(mngr.all_steps()) == kept
 
 
 def test_a_checkpoint_that_does_not_restore_is_named_even_with_a_matching_digest(tmp_path):
@@ -121,6 +135,8 @@ def test_a_checkpoint_that_does_not_restore_is_named_even_with_a_matching_digest
 
 
 def test_the_run_lock_refuses_a_second_holder_naming_the_first_and_is_free_after(tmp_path):
+    with runs.hold_run_dir(str(tmp_path / "new" / "run")):  # a run directory not made yet, as a str
+        assert (tmp_path / "new" / "run" / runs.LOCK).exists()
     with runs.hold_run_dir(tmp_path):
         text = (tmp_path / runs.LOCK).read_text()
         assert f"pid {os.getpid()}" in text and "host " in text

@@ -130,14 +130,14 @@ def test_curriculum_dynamics_draws_seeds_faint_and_their_mean(tmp_path):
     TR.write(
         _rows("adversarial+uniform", 0, "ppo/entropy", [1.7, 0.2, 0.1]), root, code_version="t", config={}, run_dir="u"
     )
-    figures._style()
-    fig = figures.curriculum_dynamics(root / "cpu")
+    figures.style()
+    fig = figures.render("curriculum_dynamics", root / "cpu")
     ax = fig.axes[0]
     bold = {line.get_label(): line.get_ydata() for line in ax.lines if line.get_linewidth() > 1}
     np.testing.assert_allclose(bold["ULEE (n = 2)"], np.mean([per_seed[0], per_seed[1]], axis=0))
     np.testing.assert_allclose(bold["ULEE (adversarial+uniform) (n = 1)"], [1.7, 0.2, 0.1])
     assert sum(line.get_linewidth() < 1 for line in ax.lines) == 3  # one faint line per (variant, seed)
-    title = fig.texts[0].get_text() if fig.texts else fig._suptitle.get_text()
+    title = " ".join(t.get_text() for t in fig.texts) + fig._suptitle.get_text()  # the footer and the caption
     assert "CPU-scale" in title and "adversarial+learning_progress" in title  # the variant without results is named
     assert "no training results" in " ".join(t.get_text() for t in fig.axes[1].texts)  # a metric with no rows
 
@@ -153,8 +153,8 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
     for seed, metrics in values.items():
         df = pd.concat([_rows("adversarial+bounded", seed, m, v) for m, v in metrics.items()])
         TR.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
-    figures._style()
-    fig = figures.curriculum_dynamics(root / "cpu")
+    figures.style()
+    fig = figures.render("curriculum_dynamics", root / "cpu")
     ax = fig.axes[-1]
     style = {m: ls for m, _, ls in figures.PREDICTOR_PANEL}
     drawn = {line.get_linestyle(): line.get_ydata() for line in ax.lines if len(line.get_xdata())}
@@ -164,7 +164,7 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
     curves = figures.predictor_slice_curves(TR.load(root, "cpu"))
     assert set(curves.seeds) == {2}
     # runs without a held-out slice say so instead of an empty panel
-    fig = figures.curriculum_dynamics(tmp_path / "none" / "cpu")
+    fig = figures.render("curriculum_dynamics", tmp_path / "none" / "cpu")
     assert "predictor_holdout = 0" in " ".join(t.get_text() for t in fig.axes[-1].texts)
 
 

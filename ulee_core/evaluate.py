@@ -60,7 +60,7 @@ def eval_key(seed: int, protocol: str, train_steps: int = 0) -> jax.Array:
     """The evaluation key of a (training seed, protocol): independent of the method. Curve protocols fold in
     the evaluated checkpoint's training steps (a fresh environment set per evaluation point); the others
     ignore train_steps, so a run's final checkpoint and the random policy see the same environments."""
-    key = jax.random.fold_in(jax.random.key(EVAL_SEED_OFFSET + seed), list(PROTOCOLS).index(protocol))
+    key = jax.random.fold_in(jax.random.key(EVAL_SEED_OFFSET + seed), protocol_spec(protocol).salt)
     if protocol_spec(protocol).curve:
         # fold_in takes 32 bits: fold the step count in two halves (paper budgets exceed 2^32)
         key = jax.random.fold_in(jax.random.fold_in(key, int(train_steps) >> 32), int(train_steps) & 0xFFFFFFFF)

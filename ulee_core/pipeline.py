@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -301,6 +302,9 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
                 cwd=str(cwd),
                 progress_bar=False,
                 log_output=False,
+                # the kernel's own start-up warnings ("running over TCP without encryption": a kernel on this
+                # machine only) said once per notebook buried the progress lines
+                extra_arguments=["--IPKernelApp.log_level=ERROR"],
             )
     finally:
         if running.exists():
@@ -322,12 +326,23 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
 def _with_lost_runs(pending: list[Task], every: list[Task], cwd: Path, log) -> list[Task]:
     """Add back the finished tasks whose run directory a pending task reads but which is gone: markers and
     results live in git, run directories (checkpoints) do not, so a fresh clone that evaluates a committed
-    pre-training run has to train it again first."""
+    pre-training run has to train it again first, unless the checkpoint it reads is shipped
+    (results/<preset>/checkpoints/<run>, runs.ship): then the task reads that instead."""
     by_name = {t.name: t for t in every}
     again = {}
-    for t in pending:
-        path = t.params.get("checkpoint") or t.params.get("init_from")
+    pending = list(pending)  # tasks that read a shipped checkpoint are replaced in this copy
+    for i, t in enumerate(pending):
+        key = "checkpoint" if t.params.get("checkpoint") else "init_from"
+        path = t.params.get(key)
         if not path or path == "random" or (cwd / path / "done.json").exists():
+            continue
+        steps = t.params.get("steps") or [t.params.get("init_step", -1)]
+        preset = t.params.get("preset") or Path(path).parent.name
+        root = cwd / t.params.get("results_dir", "results")
+        shipped = results_lib.shipped_checkpoint(root, preset, Path(path).name, steps)
+        if shipped is not None:  # the checkpoint it reads is in the box: no retraining
+            pending[i] = dataclasses.replace(t, params={**t.params, key: str(shipped.relative_to(cwd))})
+            log(f"  {t.name}: {path} is gone; it reads the shipped checkpoint {pending[i].params[key]}")
             continue
         for dep in t.after:
             if dep not in again and all(p.name != dep for p in pending):

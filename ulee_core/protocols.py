@@ -28,9 +28,15 @@ class ProtocolSpec:
     """Episodes averaged for the protocol's summary number."""
     source: str
     """"mu_eval" (fresh environments), "fixed" (the seed's fine-tuning task set) or "minigrid"."""
+    salt: int
+    """Folded into the evaluation key (evaluate.eval_key): fixed per protocol, so that adding or reordering rows
+    never changes another protocol's environments (the committed results are paired on them). Unique."""
     curve: bool = False
     """Evaluated at many checkpoints of a run, each on a fresh set of environments (paper: "at each evaluation
     point, we sample a fresh set")."""
+    initialised: bool = False
+    """Its runs may start from a pre-trained checkpoint (fine-tuning): results name them by that checkpoint's
+    method and carry its training steps (init_steps)."""
 
     @property
     def along_training(self) -> bool:
@@ -48,14 +54,27 @@ class ProtocolSpec:
 
 SOURCES = ("mu_eval", "fixed", "minigrid")
 
+# salts: the rows' positions when the committed results were evaluated (the key was salted by position then)
 PROTOCOLS: dict[str, ProtocolSpec] = {
-    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval"),
-    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval"),
-    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval", curve=True),
-    "finetune": ProtocolSpec(30, 2_048, 10, "fixed"),
-    "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval", curve=True),
-    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid"),
+    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval", salt=0),
+    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval", salt=1),
+    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval", salt=2, curve=True),
+    "finetune": ProtocolSpec(30, 2_048, 10, "fixed", salt=3, initialised=True),
+    "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval", salt=4, curve=True, initialised=True),
+    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid", salt=5),
 }
+
+
+def check_salts(table: dict[str, ProtocolSpec]) -> None:
+    """Two protocols with one salt would evaluate on the same environments."""
+    seen: dict[int, str] = {}
+    for name, spec in table.items():
+        if spec.salt in seen:
+            raise ValueError(f"protocol {name!r}: salt {spec.salt} is {seen[spec.salt]!r}'s; give it another")
+        seen[spec.salt] = name
+
+
+check_salts(PROTOCOLS)
 
 
 def protocol_spec(name: str) -> ProtocolSpec:

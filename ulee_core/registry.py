@@ -156,7 +156,17 @@ METHODS: dict[str, Method] = {
 # Method ids in results files: every method that is its own source, plus the random policy.
 RANDOM = Method("random", "Random", "", "standard", "episodic", 0.0, "#949494")
 RESULT_METHODS: dict[str, Method] = {"random": RANDOM, **{n: m for n, m in METHODS.items() if not m.results_as_source}}
-VARIANT_COLOURS = {"ULEE (f_grid)": "#56b4e9", "DIAYN (f_grid)": "#ece133"}
+# variants that share a method's figures get colours of their own (colourblind palette; dashes tell them apart
+# in greyscale too)
+VARIANT_COLOURS = {
+    "ULEE (f_grid)": "#56b4e9",
+    "DIAYN (f_grid)": "#ece133",
+    "ULEE (adversarial+learning_progress)": "#d55e00",
+    "ULEE (adversarial+uniform)": "#7a5195",
+    "ULEE (random+bounded)": "#fbafe4",
+    "ULEE (random+uniform)": "#3d3d3d",
+    "ULEE (adversarial+bounded+sed)": "#00a2a5",
+}
 
 
 def register(m: Method) -> Method:

@@ -133,7 +133,7 @@ def curve_table(source, benchmark: str, figure: str) -> pd.DataFrame:
     """A training-curve figure's numbers (Figs. 3c, 4, 5: figures.training_curves' mean): rows (label, seed),
     columns the training steps of each evaluated checkpoint, each cell the mean over tasks of the last-k return.
     source: a results root or a frame of the figure's protocol."""
-    protocol = figures.NEEDS[figure][0]
+    protocol = figures.FIGURES[figure].protocol
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol=protocol)
     df = figures.select(df, figure)
     df = df[df.eval_benchmark == benchmark]

@@ -8,6 +8,7 @@ One row = one episode of one evaluation lifetime.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -83,7 +84,8 @@ class SchemaError(ValueError):
     """A results frame or file does not follow docs/results-schema.md."""
 
 
-INITIALISED = ("finetune", "meta_finetune")  # the protocols of runs that may start from a pre-trained checkpoint
+# the protocols of runs that may start from a pre-trained checkpoint (ProtocolSpec.initialised)
+INITIALISED = tuple(name for name, spec in protocols.PROTOCOLS.items() if spec.initialised)
 
 
 def _legacy_init_steps(df: pd.DataFrame) -> pd.DataFrame:
@@ -212,6 +214,21 @@ def key_of(df: pd.DataFrame, where: str = "results") -> str:
         one[col] = values[0].item() if hasattr(values[0], "item") else values[0]
     evals = df.eval_benchmark.unique()
     return file_name(**one, eval_benchmark=str(evals[0]) if len(evals) == 1 else "")
+
+
+SHIPPED_DIR = "checkpoints"  # results/<preset>/checkpoints/<run>: shipped checkpoints (runs.ship), one per run
+SHIPPED_RECORD = "shipped.json"  # in each: its batch, training steps, sha256 (runs.SHIPPED)
+
+
+def shipped_checkpoint(root, preset: str, run_name: str, steps=()) -> Path | None:
+    """The shipped checkpoint of run `run_name` under <root>/<preset>/checkpoints/, if there is one and it holds
+    every batch in `steps` (a shipped checkpoint holds one batch; () or [-1]: any)."""
+    where = Path(root) / preset / SHIPPED_DIR / run_name
+    if not (where / SHIPPED_RECORD).exists():
+        return None
+    batch = int(json.loads((where / SHIPPED_RECORD).read_text())["batch"])
+    wanted = {int(s) for s in steps} - {-1}
+    return where if wanted <= {batch} else None
 
 
 def preset_root(root, preset: str) -> Path:

@@ -29,7 +29,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from ulee_core import benchmarks, io, registry
+from ulee_core import benchmarks, io, registry, results
 from ulee_core import config as config_lib
 from ulee_core import envs as envs_lib
 from ulee_core.config import TrainConfig
@@ -177,8 +177,95 @@ def hold_run_dir(out):
 
 
 def checkpoint_steps(out) -> list[int]:
-    """Batches with a kept checkpoint in a run directory, ascending."""
+    """Batches with a kept checkpoint in a run directory (a shipped checkpoint: its one batch), ascending."""
+    if is_shipped(out):
+        return [int(read_json(Path(out) / SHIPPED)["batch"])]
     return sorted(manager(Path(out)).all_steps())
+
+
+# ---- shipped checkpoints: a run's parameters without its optimiser state, small enough for git -----------------
+# <dir>/config.json (the run's), <dir>/params.msgpack (every leaf of the state under a `params` field: the
+# policy's and, for ULEE, the goal search's and the Difficulty Predictor's networks), <dir>/shipped.json (batch,
+# training steps, the file's sha256, what is left out). It is evaluated, fine-tuned from and inspected like a
+# run directory; pre-training cannot resume from it (no optimiser state, no environment carry).
+
+SHIPPED = results.SHIPPED_RECORD
+PARAMS = "params.msgpack"
+
+
+def is_shipped(path) -> bool:
+    return (Path(path) / SHIPPED).exists()
+
+
+def _param_path(path) -> bool:
+    """A leaf of the state that is a network's parameter (not an optimiser's moment, not a carry)."""
+    names = [str(getattr(k, "name", getattr(k, "key", k))) for k in path]
+    return "params" in names and not any(n.startswith("opt_state") for n in names)
+
+
+def _key(path) -> str:
+    return jax.tree_util.keystr(path)
+
+
+def ship(run_dir, out, step: int | None = None, log=print) -> Path:
+    """Write run_dir's checkpoint (`step`, default the newest intact one) as a shipped checkpoint in `out`:
+    parameters only, with the run's config, its batch and training steps, and the file's sha256."""
+    import flax.serialization
+    import numpy as np
+
+    src = load_state(run_dir, step=step, log=log)
+    leaves = jax.tree_util.tree_flatten_with_path(src.state)[0]
+    params = {_key(p): np.asarray(jax.device_get(v)) for p, v in leaves if _param_path(p)}
+    if not params:
+        raise ValueError(f"{run_dir}: its state has no parameters to ship")
+    out = Path(out)
+    io.write_text(out / "config.json", (Path(run_dir) / "config.json").read_text())
+    io.atomic(out / PARAMS, lambda tmp: Path(tmp).write_bytes(flax.serialization.msgpack_serialize(params)))
+    record = dict(
+        batch=int(src.step),
+        train_steps=int(src.step) * src.config.steps_per_batch,
+        method=src.config.method,
+        sha256={PARAMS: io.sha256_file(out / PARAMS), "config.json": io.sha256_file(out / "config.json")},
+        leaves=len(params),
+        bytes=int(sum(v.nbytes for v in params.values())),
+        left_out="optimiser state and environment carry: evaluate and fine-tune from it; pre-training cannot resume",
+        source=Path(run_dir).name,
+    )
+    io.write_json(record, out / SHIPPED)
+    return out
+
+
+def _load_shipped(out: Path, step: int | None, log=print) -> Checkpoint:
+    """A shipped checkpoint as a Checkpoint: the method's freshly initialised state (its pure init from the
+    run's seed) with every parameter replaced by the shipped one; the files checked against their sha256."""
+    import flax.serialization
+    import numpy as np
+
+    record = read_json(out / SHIPPED)
+    for name, want in record["sha256"].items():
+        if io.sha256_file(out / name) != want:
+            raise CorruptCheckpointError(f"shipped checkpoint {out / name}: its bytes differ from {out / SHIPPED}")
+    if step is not None and step != record["batch"]:
+        raise ValueError(f"{out}: a shipped checkpoint of batch {record['batch']}; allowed values: [{record['batch']}]")
+    cfg = load_config(out)
+    train_bench, eval_bench = load_splits(cfg)
+    state = registry.implementation(cfg.method).init_state(cfg, train_bench, eval_bench, jax.random.key(cfg.seed))
+    params = flax.serialization.msgpack_restore((out / PARAMS).read_bytes())
+    leaves, tree = jax.tree_util.tree_flatten_with_path(state)
+    filled, used = [], 0
+    for p, v in leaves:
+        if _param_path(p):
+            shipped = params[_key(p)]
+            if shipped.shape != v.shape or shipped.dtype != v.dtype:
+                raise ValueError(f"{out / PARAMS}: {_key(p)} is {shipped.dtype}{list(shipped.shape)}, the run's "
+                                 f"network needs {v.dtype}{list(v.shape)}")  # fmt: skip
+            filled.append(jax.numpy.asarray(np.asarray(shipped)))
+            used += 1
+        else:
+            filled.append(v)
+    if used != len(params):
+        raise ValueError(f"{out / PARAMS}: {len(params) - used} parameters the run's network does not have")
+    return Checkpoint(config=cfg, state=jax.tree_util.tree_unflatten(tree, filled), step=int(record["batch"]))
 
 
 def load_config(out: str | os.PathLike) -> TrainConfig:
@@ -228,6 +315,8 @@ def on_one_device(abstract, device=None):
 def load_state(out: str | os.PathLike, step: int | None = None, log=print) -> Checkpoint:
     """The latest intact checkpoint (or batch `step`, which must be intact) of a run directory."""
     out = Path(out)
+    if is_shipped(out):
+        return _load_shipped(out, step, log)
     cfg = load_config(out)
     train_bench, eval_bench = load_splits(cfg)
     mngr = manager(out)
