@@ -142,3 +142,11 @@ def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
     eval_rows = {bytes(r) for r in np.asarray(eval_b.init_tiles).reshape(eval_b.num_rulesets(), -1)}
     tiles = np.asarray(s1.carry.rulesets.init_tiles).reshape(cfg.fixed_tasks, -1)
     assert all(bytes(r) in eval_rows for r in tiles)
+
+
+def test_the_cpu_presets_benchmark_is_the_cpu_plans():
+    """`train --preset cpu` without --benchmark trains what the cpu plan trains (4Rooms-Trivial)."""
+    from ulee_core import plans
+
+    assert C.preset("ulee", "cpu").benchmark == "4rooms-trivial" == plans.PLANS["cpu"].benchmarks[0]
+    assert C.preset("ulee", "paper").benchmark == "4rooms-small"  # the paper's default stays

@@ -607,6 +607,7 @@ TINY_NET = NetworkConfig(num_layers=1, hidden=32, num_heads=2, memory_len=16, he
 # (docs/cpu-scale.md, the network sweep; docs/deviations.md 27)
 CPU_NET = NetworkConfig(hidden=128, num_heads=4, memory_len=64, head_hidden=(128, 128))
 CPU_BATCHES = 32  # the cpu preset's budget: 32 batches x 64 envs x 5120 steps (docs/cpu-scale.md)
+CPU_BENCHMARK = "4rooms-trivial"  # the cpu preset's (and plan's) benchmark (docs/cpu-scale.md)
 
 
 def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig:
@@ -640,6 +641,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
         )
     elif name == "cpu":
         base.update(
+            benchmark=CPU_BENCHMARK,  # the cpu plan's: `train --preset cpu` trains what the plan trains
             num_rulesets=1_000_000,
             num_envs=64,
             lifetime=5120,

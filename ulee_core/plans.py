@@ -246,7 +246,7 @@ PLANS = {
     # sampling and learning-progress variants, DIAYN (to 96) and the random policy, sized for 2-core hosts
     "cpu": Plan(
         "cpu",
-        ("4rooms-trivial",),
+        (config.CPU_BENCHMARK,),
         (0, 1, 2),
         64 * 5120 * 32,
         64 * 5120 * 8,
