@@ -51,7 +51,8 @@ def exploration(source, steps: int | None = None) -> pd.DataFrame:
     """Fig. 2's rows, labelled: from a results root, or from an already loaded frame of exploration results;
     steps: every trained run at that checkpoint (at_checkpoint), None: each run's latest."""
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol="exploration")
-    return figures.select(at_checkpoint(df, steps), "fig2_exploration")
+    # Fig. 2 draws every checkpoint and picks its panels' budgets itself; the report reads one per run
+    return figures.data.one_budget(figures.select(at_checkpoint(df, steps), "fig2_exploration"))
 
 
 def exploration_table(source, benchmark: str, episode: int = 20, steps: int | None = None) -> pd.DataFrame:
@@ -135,7 +136,7 @@ def curve_table(source, benchmark: str, figure: str) -> pd.DataFrame:
     source: a results root or a frame of the figure's protocol."""
     protocol = figures.FIGURES[figure].protocol
     df = source if isinstance(source, pd.DataFrame) else results.load(source, protocol=protocol)
-    df = figures.select(df, figure)
+    df = figures.select(df, figure, display_names=False)  # rows by method label ("PPO", not "PPO from scratch")
     df = df[df.eval_benchmark == benchmark]
     if df.empty:
         raise NoResults(f"no {protocol} results for benchmark {benchmark!r}")

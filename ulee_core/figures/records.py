@@ -57,8 +57,9 @@ class Figure:
         return self.draw(self, self.rows(root))
 
 
-def selected(rec: Figure, df):
-    return data.select_rows(df, rec.protocol, rec.series, rec.every_checkpoint, dict(rec.names))
+def selected(rec: Figure, df, display_names: bool = True):
+    names = dict(rec.names) if display_names else None
+    return data.select_rows(df, rec.protocol, rec.series, rec.every_checkpoint, names)
 
 
 def _with_random_adaptation(rec: Figure, root: Path):
@@ -244,9 +245,10 @@ def needs(benchmarks, seeds, minigrid_benchmark: str) -> set[results.Output]:
     return out
 
 
-def select(df, name: str):
-    """The rows of a protocol's results that figure `name` draws (its series), labelled."""
-    return selected(FIGURES[name], df)
+def select(df, name: str, display_names: bool = True):
+    """The rows of a protocol's results that figure `name` draws (its series), labelled (display_names: with
+    the figure's own names for its lines, else the methods' labels)."""
+    return selected(FIGURES[name], df, display_names)
 
 
 def render(name: str, root) -> Any:
