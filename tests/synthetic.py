@@ -48,5 +48,5 @@ def run_frame(
 
 
 def write(root, df) -> Path:
-    """A frame written at its key under `root` (a preset's results folder), digest recorded."""
+    """A frame written at its key (<preset>/<protocol>/<file>) under the results root `root`, digest recorded."""
     return RS.write(df, Path(root) / RS.key_of(df), code_version="test", config={}, wall_seconds=0.0)

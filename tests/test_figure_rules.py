@@ -22,8 +22,9 @@ CHECKPOINTS = [STEP * k for k in range(1, 13)]  # 12 crowded checkpoints on the 
 def drawn(tmp_path_factory):
     """Every record drawn from a synthetic tiny results root shaped like the cpu one: DIAYN fine-tuned on 3
     seeds where the others have 2, pre-training checkpoints with the resume leftover (31 of 32 batches)."""
-    root = tmp_path_factory.mktemp("rules") / "results" / "tiny"
-    w = lambda *a, **k: synthetic.write(root, synthetic.run_frame(*a, **k))
+    results_root = tmp_path_factory.mktemp("rules") / "results"
+    root = results_root / "tiny"  # what a figure reads: <results>/<preset>
+    w = lambda *a, **k: synthetic.write(results_root, synthetic.run_frame(*a, **k))
     for seed in (0, 1, 2):
         w("random", seed, "exploration")
         w("random", seed, "adaptation", E=30)
@@ -184,3 +185,33 @@ def test_bold_only_where_the_best_seed_range_clears_every_other():
         columns=["eval_benchmark", "label", "mean", "count", "min", "max"],
     )
     assert figures.minigrid_best(stats) == {("E8", "ULEE")}
+
+
+def test_a_new_figure_is_one_record_that_render_all_draws(tmp_path):
+    """A toy figure registered from this test module alone: its needs join the plan's checks, render_all
+    writes it beside the others, and it is gone again once unregistered."""
+    root = tmp_path / "results"
+    for seed in (0, 1):
+        synthetic.write(root, synthetic.run_frame("random", seed, "exploration"))
+
+    def draw(rec, df):
+        fig, ax = plt.subplots(figsize=(3, 2))
+        per_seed = df.groupby("seed")["return"].mean()
+        ax.bar(per_seed.index, per_seed.to_numpy())
+        return figures.draw.finish(fig, rec.title, rec.caption, figures.provenance(df))
+
+    toy = figures.Figure("toy_returns", "Toy", "the random policy's mean return per seed", draw, "exploration",
+                         (figures.Series.of("random"),))  # fmt: skip
+    figures.register(toy)
+    try:
+        assert figures.outputs("toy_returns") == ["toy_returns.png"]
+        assert ("toy_returns", ("exploration", toy.series)) in figures.needs_table().items()
+        written = figures.render_all(root, tmp_path / "figs", preset="tiny", log=lambda *_: None)
+        assert tmp_path / "figs" / "toy_returns.png" in written
+        with pytest.raises(ValueError, match="already registered"):
+            figures.register(toy)
+    finally:
+        figures.unregister("toy_returns")
+    assert "toy_returns" not in figures.FIGURES
+    with pytest.raises(ValueError, match="give a protocol"):
+        figures.Figure("bad", "Bad", "no data", draw)
