@@ -9,7 +9,8 @@
 run_dir = "random"  # a training run directory (runs/<preset>/<run>), or "random"
 step = -1  # checkpoint batch to inspect (-1: the newest intact one)
 benchmark = ""  # evaluation benchmark ("": the run's own; required for the random policy)
-env_index = 0  # which of the exploration protocol's mu_eval environments to watch
+env_index = -1  # which of the exploration protocol's mu_eval environments to watch (-1: the first with a success)
+success_search = 16  # env_index -1: environments 0, 1, ... tried in order for a lifetime that reaches its goal
 episodes = 3  # episodes of the lifetime to record
 seed = 0  # (random policy) the training seed whose environments are used
 preset = "cpu"  # (random policy) the preset whose episode horizon and benchmark size are used
@@ -32,7 +33,15 @@ if run_dir == "random":
 else:
     checkpoint = inspection.load_checkpoint(run_dir, None if step < 0 else step)
     who = evaluate.from_checkpoint(run_dir, checkpoint.step)
-record = inspection.record_lifetime(who, benchmark or None, env_index=env_index, episodes=episodes)
+if env_index < 0:  # the rule: the first environment in index order whose lifetime reaches its goal
+    env_index, record, found = inspection.record_first_success(who, benchmark or None, episodes, success_search)
+    print(
+        f"environment {env_index}: the first of 0..{success_search - 1} whose lifetime reaches its goal"
+        if found
+        else f"none of environments 0..{success_search - 1} reaches its goal in {episodes} episodes: environment 0"
+    )
+else:
+    record = inspection.record_lifetime(who, benchmark or None, env_index=env_index, episodes=episodes)
 print(f"{record.label}: {record.num_steps} steps, {record.num_episodes} episodes")
 print("goal:", inspection.describe_goal(record.goal))
 print("episode returns:", record.episode_returns().round(3).tolist())

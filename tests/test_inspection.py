@@ -177,3 +177,36 @@ def test_the_inspect_run_notebook_shows_a_ulee_run(pretrained, tmp_path):
     assert any("image/gif" in o["data"] for o in shown)  # the animation, inline
     assert sum("image/png" in o["data"] for o in shown) >= 4  # strip, heat maps, curriculum, calibration
     assert (tmp_path / "inspect_lifetime.gif").exists()
+
+
+def test_the_first_lifetime_with_a_success_is_found_by_the_stated_rule(monkeypatch):
+    """record_first_success: the first environment in index order whose recorded lifetime reaches its goal;
+    none in range gives environment 0's record and found False (the real tiny random policy reaches no goal
+    in its first environments: that case runs for real, the rule itself on stand-in records)."""
+    who = evaluate.random_policy(0, "tiny")
+    i, rec, found = inspection.record_first_success(who, "4rooms-trivial", EPISODES, search=2)
+    assert (i, found) == (0, False) and not rec.reached().any()
+    np.testing.assert_array_equal(rec.pos, inspection.record_lifetime(who, "4rooms-trivial", 0, EPISODES).pos)
+
+    class Stub:
+        def __init__(self, index, hit):
+            self.index, self.hit = index, hit
+
+        def reached(self):
+            return np.array([False, self.hit])
+
+    tried = []
+    hits = {3, 5}
+
+    def fake(who_, benchmark, env_index, episodes):
+        tried.append(env_index)
+        return Stub(env_index, env_index in hits)
+
+    monkeypatch.setattr(inspection, "record_lifetime", fake)
+    i, rec, found = inspection.record_first_success(who, "4rooms-trivial", EPISODES, search=8)
+    assert (i, rec.index, found) == (3, 3, True) and tried == [0, 1, 2, 3]  # in order, stopping at the first
+    tried.clear()
+    i, rec, found = inspection.record_first_success(who, "4rooms-trivial", EPISODES, search=3)
+    assert (i, rec.index, found) == (0, 0, False) and tried == [0, 1, 2]
+    with pytest.raises(ValueError, match="search=0"):
+        inspection.record_first_success(who, "4rooms-trivial", EPISODES, search=0)

@@ -157,6 +157,23 @@ def record_lifetime(
     )
 
 
+def record_first_success(
+    who: evaluate.Evaluated, benchmark: str | None = None, episodes: int = 4, search: int = 16
+) -> tuple[int, LifetimeRecord, bool]:
+    """(env_index, record, found): the first of the protocol's environments, in index order 0, 1, ...,
+    search - 1, whose recorded lifetime reaches its goal at least once; env 0's when none of them does
+    (found False). The rule a notebook states when it shows "a lifetime with a success"."""
+    if search < 1:
+        raise ValueError(f"search={search}; allowed values: >= 1")
+    first = None
+    for i in range(search):
+        record = record_lifetime(who, benchmark, env_index=i, episodes=episodes)
+        first = record if first is None else first
+        if record.reached().any():
+            return i, record, True
+    return 0, first, False
+
+
 def visitation(pos: np.ndarray, groups: np.ndarray, num_groups: int, shape: tuple[int, int]) -> np.ndarray:
     """Steps spent on each cell, per group (an episode, a skill). pos: (T, 2) (row, col); groups: (T,) in
     [0, num_groups) -> (num_groups, H, W) counts."""
