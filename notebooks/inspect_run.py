@@ -59,8 +59,9 @@ if path.suffix == ".gif":
     display(Image(data=path.read_bytes(), format="gif"))
 
 # %% [markdown]
-# ## The first step of each episode
-# With a fixed s0 every episode starts from the same state: what changes is what the agent does.
+# ## How each episode ends
+# With a fixed s0 every episode starts from the same state; its last step shows where the agent got to, and
+# whether it reached the goal or ran out of steps.
 
 # %%
 views.episode_strip(record)

@@ -50,7 +50,12 @@ def test_visitation_counts_match_a_plain_loop(random_record):
     np.testing.assert_array_equal(counts, plain)
     assert counts.sum() == rec.num_steps
     views.heatmaps(counts[[0, -1]], rec.grid[0], ["first", "last"])
-    views.episode_strip(rec)
+    # the strip shows each episode's last step: its done step, the step before the next episode's first
+    ends = rec.last_steps()
+    assert len(ends) == EPISODES and rec.done[ends].all() and list(ends[:-1] + 1) == list(rec.first_steps()[1:])
+    fig = views.episode_strip(rec)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert len(titles) == EPISODES and all(("goal reached" in t) != ("out of steps" in t) for t in titles)
 
 
 def test_goal_sentences_read_xminigrid_encodings():

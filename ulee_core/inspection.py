@@ -71,6 +71,10 @@ class LifetimeRecord:
         """(E,) index of each episode's first step."""
         return np.flatnonzero(np.r_[True, self.done[:-1]])
 
+    def last_steps(self) -> np.ndarray:
+        """(E,) index of each episode's last step (where it reached the goal or ran out of steps)."""
+        return np.flatnonzero(self.done)
+
     def reached(self) -> np.ndarray:
         """(T,) bool: the step reached the goal (positive reward)."""
         return self.reward > 0

@@ -114,14 +114,16 @@ def write_animation(frames: list[np.ndarray], path, fps: int = 10) -> Path:
 
 
 def episode_strip(record: LifetimeRecord, tile_size: int = 12, max_panels: int = 10) -> plt.Figure:
-    """The first step of each episode (up to max_panels), titled with the episode's return."""
-    starts = record.first_steps()[:max_panels]
+    """The last step of each episode (up to max_panels): where it ended, titled with its return and whether it
+    reached the goal (every episode starts from the same s0 on XLand, so its first steps are all alike)."""
+    ends = record.last_steps()[:max_panels]
     returns = record.episode_returns()
-    fig, axes = plt.subplots(1, len(starts), figsize=(2.2 * len(starts), 2.6), squeeze=False)
-    for ax, t in zip(axes[0], starts):
+    fig, axes = plt.subplots(1, len(ends), figsize=(2.2 * len(ends), 2.6), squeeze=False)
+    for ax, t in zip(axes[0], ends):
         ep = int(record.episode[t])
         ax.imshow(grid_image(record.grid[t], record.pos[t], record.direction[t], tile_size))
-        ax.set_title(f"episode {ep + 1}: return {returns[ep]:.2f}", fontsize=8)
+        how = "goal reached" if record.reached()[t] else "out of steps"
+        ax.set_title(f"episode {ep + 1}: {how}\nreturn {returns[ep]:.2f}", fontsize=8)
         ax.axis("off")
     fig.suptitle(f"{record.label}: {describe_goal(record.goal)}", fontsize=9)
     fig.tight_layout()
