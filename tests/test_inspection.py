@@ -115,7 +115,10 @@ def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
     assert cal.mean_abs_error == pytest.approx(np.abs(cal.d_hat - cal.d_tilde).mean())
     zero = inspection.load_checkpoint(run, 0)  # the tiny run keeps its last two checkpoints: a fresh state
     assert zero.step == 0 and int(zero.state.batch) == 0
-    views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
+    fig = views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
+    written = sorted(int(t.get_text()) for t in fig.axes[0].texts)  # each bin's goals beside its point
+    both = [inspection.calibration(zero, rounds=1).table, cal.table]
+    assert written == sorted(int(g) for t in both for g in t.goals[t.goals > 0])
     with pytest.raises(ValueError, match="sampling='gaussian'"):
         inspection.calibration(ck, sampling="gaussian")
 

@@ -195,13 +195,15 @@ def curriculum_figure(sample: CurriculumSample, env: int = 0, tile_size: int = 8
 
 def calibration_figure(calibrations: dict[str, Calibration]) -> plt.Figure:
     """Binned mean d_hat against the realised failure rate, with the diagonal, one line per checkpoint label;
-    the mean absolute error in the legend, the goals per bin as marker size."""
+    the mean absolute error in the legend, the goals per bin as marker size and written beside its point."""
     fig, ax = plt.subplots(figsize=(4.4, 4.0))
     ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfectly calibrated")
     for name, cal in calibrations.items():
         t = cal.table[cal.table.goals > 0]
         ax.plot(t.mean_predicted, t.realised, marker="o", lw=1.2, label=f"{name} (MAE {cal.mean_abs_error:.3f})")
         ax.scatter(t.mean_predicted, t.realised, s=8 + 60 * t.goals / t.goals.max(), alpha=0.3)
+        for x, y, n in zip(t.mean_predicted, t.realised, t.goals):  # the goals behind each point
+            ax.annotate(str(int(n)), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=6)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xlabel("predicted difficulty d\u0302 (bin mean)")
