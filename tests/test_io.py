@@ -95,3 +95,22 @@ def test_the_digests_lock_lives_outside_the_folder(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", io.DIGESTS]
     with io._folder_lock(tmp_path) as lock:
         assert Path(lock.name).parent == Path(__import__("tempfile").gettempdir())
+
+
+def test_str_paths_work_as_paths_and_the_temporary_file_is_a_hidden_tmp_beside_the_target(tmp_path):
+    target = str(tmp_path / "a" / "b" / "f.json")  # two folders that do not exist yet, as a str
+    seen = []
+
+    def write(tmp):
+        seen.append(Path(tmp))
+        Path(tmp).write_text("{}")
+
+    io.atomic(target, write)
+    (tmp,) = seen
+    assert tmp.parent == Path(target).parent and tmp.name.startswith(".f.json.") and tmp.name.endswith(".tmp")
+    assert Path(target).read_text() == "{}" and not tmp.exists()  # ignored by git (*.tmp) while it exists
+    io.record_digest(target)
+    io.check_digest(target)
+    io.forget_digest(target)
+    with pytest.raises(io.DigestError, match="no digest"):
+        io.check_digest(target)
