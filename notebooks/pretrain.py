@@ -31,9 +31,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 
 from ulee_core import config, driver, evaluate, registry, results, training_results
-from ulee_core import progress as progress_lines
+from ulee_core import progress as progress_lib
 
-progress_lines.use_log(progress_log)
+progress_lib.use_log(progress_log)
 
 sets = dict(overrides)
 if total_steps:
