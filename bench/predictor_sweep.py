@@ -9,8 +9,10 @@ of the goal buffer (every 5th environment of each batch, `ulee.predictor_holdout
 <name> (resumable: a killed run continues from its last checkpoint). Then its per-batch training metrics go to
 results/cpu_predictor_sweep/<name>_training.parquet and the calibration protocol (`inspection.calibration`: 512
 goals drawn uniformly from the goal search's candidates of fresh mu_unsup environments, each lived for one
-lifetime) at batches 8 and 32 to <name>_calibration.parquet. `--summary` applies the criterion and writes
-summary.json. Each step is skipped when its output exists, so rerunning the command continues the sweep.
+lifetime) at batches 32 and 8 (32 first: C2 reads it) to <name>_calibration.parquet. `--summary` applies the
+criterion and writes summary.json. Each step is skipped when its output exists, so rerunning the command
+continues the sweep; a schedule whose run folder was lost (a new machine) but whose training file exists is
+trained again for its checkpoints, and the log gives the rerun's largest difference from the kept file.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from ulee_core import calibration_results, io, training_results  # noqa: E402
 
 BENCH, SEED, BATCHES, HOLDOUT = "4rooms-trivial", 0, 32, 5
-CALIBRATION_BATCHES, CALIBRATION_ROUNDS = (8, 32), 8  # 8 rounds x 64 environments = 512 goals
+CALIBRATION_BATCHES, CALIBRATION_ROUNDS = (32, 8), 8  # 8 rounds x 64 environments = 512 goals; 32 first: C2 reads it
 ENVS = 64
 # name -> (buffer batches, epochs, minibatch rows); every schedule also holds out every 5th environment
 SCHEDULES = {
@@ -71,6 +73,7 @@ def train(name: str, runs: Path, log) -> Path:
     run = runs / name
     if (run / "done.json").exists():
         return run
+
     cmd = [sys.executable, "-m", "ulee_core.train", "--method", "ulee", "--preset", "cpu", "--benchmark", BENCH]
     cmd += ["--seed", str(SEED), "--out", str(run), "--keep-every", "8", "--no-progress"]
     cmd += ["--set", f"total_steps={ENVS * 5120 * BATCHES}"]
@@ -85,8 +88,6 @@ def export_training(name: str, run: Path, out: Path) -> Path:
     from ulee_core import driver, runs
 
     path = out / f"{name}_training.parquet"
-    if path.exists():
-        return path
     cfg = runs.load_config(run)
     m = driver.read_metrics(run / "metrics.parquet")
     ident = dict(
@@ -98,6 +99,13 @@ def export_training(name: str, run: Path, out: Path) -> Path:
         preset=cfg.preset,
     )
     df = training_results.frame(m, **ident)
+    if path.exists():
+        # a run folder lost with its machine was trained again for its checkpoints: keep the committed file and
+        # say how far the rerun's metrics are from it (0 when the CPU run is deterministic)
+        old = training_results.read(path).set_index(["metric", "batch"]).value
+        new = df.set_index(["metric", "batch"]).value.reindex(old.index)
+        print(f"{name}: rerun vs {path.name}: max |diff| {float((new - old).abs().max()):.3g}", flush=True)
+        return path
     meta = dict(code_version=io.code_version(), schedule=cfg.ulee.predictor_schedule, run_dir=str(run), sweep=name)
     return io.write_parquet(df, path, metadata=meta)
 
