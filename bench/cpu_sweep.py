@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from ulee_core import io, report  # noqa: E402
-from ulee_core import results as RS  # noqa: E402
+from ulee_core import results as results  # noqa: E402
 
 BENCH = "4rooms-trivial"
 # (name, --set overrides, batches or None = the first configuration's CPU time)
@@ -88,8 +88,8 @@ def evaluate(target: str, out: Path, runs_n: int, log) -> float:
         cmd = [sys.executable, "-m", "ulee_core.evaluate", "exploration", *who, "--runs", str(runs_n), "--no-progress"]
         log(" ".join(cmd[1:] + ["--out", str(out)]))
         subprocess.run(cmd + ["--out", str(out)], cwd=ROOT, check=True)
-    df = RS.read(out)
-    return float(RS.reached_curve(RS.episodes_matrix(df, "success"))[-1])
+    df = results.read(out)
+    return float(results.reached_curve(results.episodes_matrix(df, "success"))[-1])
 
 
 def main():
@@ -122,7 +122,7 @@ def main():
                 t["cpu_s"] = args.reference_batch_s * t["batches"]
             budget = t["cpu_s"]
         reached = evaluate(str(runs / name), out / f"{name}.parquet", args.eval_runs, log)
-        pair = pd.concat([RS.read(out / "random_seed0.parquet"), RS.read(out / f"{name}.parquet")])
+        pair = pd.concat([results.read(out / "random_seed0.parquet"), results.read(out / f"{name}.parquet")])
         ratio, lo, hi = report.ratio_ci(pair, BENCH, "ULEE", "Random")
         t.update(
             ratio_to_random_ep20=ratio,

@@ -13,14 +13,15 @@ sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 from common import timed  # noqa: E402
 
-from ulee_core import benchmarks, envs  # noqa: E402
+from ulee_core import benchmarks  # noqa: E402
+from ulee_core import envs as envs_lib
 
 
-def make_runner(env: envs.LifetimeEnv, num_envs: int, steps: int):
+def make_runner(env: envs_lib.LifetimeEnv, num_envs: int, steps: int):
     @jax.jit
     def run(bench, key):
         k_rs, k_reset, k_act = jax.random.split(key, 3)
-        rulesets = envs.sample_rulesets(bench, k_rs, num_envs)
+        rulesets = envs_lib.sample_rulesets(bench, k_rs, num_envs)
         states = jax.vmap(env.reset)(rulesets, jax.random.split(k_reset, num_envs))
 
         def body(s, k):
@@ -35,7 +36,7 @@ def make_runner(env: envs.LifetimeEnv, num_envs: int, steps: int):
 
 
 def measure(benchmark: str, num_envs: int, bench_arrays, steps: int = 256) -> tuple[float, float]:
-    env = envs.LifetimeEnv.xland(benchmark, "extrinsic")
+    env = envs_lib.LifetimeEnv.xland(benchmark, "extrinsic")
     first, med, _ = timed(make_runner(env, num_envs, steps), bench_arrays, jax.random.key(0))
     return num_envs * steps / med, first
 
@@ -45,7 +46,7 @@ def main():
     ap.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--rulesets", type=int, default=100_000, help="rulesets of small-1m to sample from")
     args = ap.parse_args()
-    bench = envs.load_benchmark("small-1m", num=args.rulesets)
+    bench = envs_lib.load_benchmark("small-1m", num=args.rulesets)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; small-1m rulesets (R=4, T=10)")
     results = {}
     for benchmark in ("4rooms-small", "6rooms-small"):

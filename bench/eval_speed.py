@@ -21,7 +21,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from common import paper_size_policy, peak_rss_gib  # noqa: E402
 
-from ulee_core import evaluate as E  # noqa: E402
+from ulee_core import evaluate as evaluate  # noqa: E402
 
 
 def _sizes(args) -> dict:
@@ -39,9 +39,9 @@ def _sizes(args) -> dict:
 
 def timed(who, args):
     kw = _sizes(args)
-    E.evaluate("adaptation", who, **kw)  # compile
+    evaluate.evaluate("adaptation", who, **kw)  # compile
     t0 = time.perf_counter()
-    df = E.evaluate("adaptation", who, **kw)
+    df = evaluate.evaluate("adaptation", who, **kw)
     dt = time.perf_counter() - t0
     return len(df) / dt, int(df.length.sum()) / dt
 
@@ -49,13 +49,13 @@ def timed(who, args):
 def scaling(who, args):
     """Exploration episodes/s on 1 device and on args.devices, alternated args.repeats times (medians)."""
     kw = _sizes(args)
-    first = {d: E.evaluate("exploration", who, devices=d, **kw) for d in (1, args.devices)}  # compile both
+    first = {d: evaluate.evaluate("exploration", who, devices=d, **kw) for d in (1, args.devices)}  # compile both
     same = first[1].equals(first[args.devices])
     rates = {1: [], args.devices: []}
     for _ in range(args.repeats):
         for d in rates:
             t0 = time.perf_counter()
-            df = E.evaluate("exploration", who, devices=d, **kw)
+            df = evaluate.evaluate("exploration", who, devices=d, **kw)
             rates[d].append(len(df) / (time.perf_counter() - t0))
     one, n = (float(np.median(rates[d])) for d in rates)
     print(
@@ -78,7 +78,7 @@ def main():
     who = paper_size_policy(args.benchmark)
     if args.devices > 1:
         return scaling(who, args)
-    r_eps, r_sps = timed(E.random_policy(0), args)
+    r_eps, r_sps = timed(evaluate.random_policy(0), args)
     p_eps, p_sps = timed(who, args)
     print(
         f"adaptation protocol on {jax.devices()[0].device_kind}, {args.num_envs} envs x {args.episodes} episodes "

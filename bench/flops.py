@@ -166,25 +166,25 @@ def cross_check(cfg, num_envs: int = 8) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from ulee_core import networks as N
+    from ulee_core import networks as networks
 
     net, T = cfg.network, cfg.ppo.chunk_len
-    model = N.ActorCritic(net)
-    variables = N.init_params(net, jax.random.key(0))
-    x1 = N.dummy_input((num_envs,))
-    cache = N.empty_cache(net, num_envs)
+    model = networks.ActorCritic(net)
+    variables = networks.init_params(net, jax.random.key(0))
+    x1 = networks.dummy_input((num_envs,))
+    cache = networks.empty_cache(net, num_envs)
     table = model.apply(variables, method=model.position_table)
     seg = jnp.zeros((num_envs,), jnp.int32)
     step = lambda v, x, c, p: model.apply(v, x, c, p, jnp.int32(5), seg, method=model.step)
-    xT = N.dummy_input((num_envs, T))
+    xT = networks.dummy_input((num_envs, T))
     memory = jnp.zeros((num_envs, net.memory_len, net.num_layers, net.hidden))
     times = jnp.broadcast_to(jnp.arange(T) + net.memory_len, (num_envs, T))
     seq = lambda v, x, m: model.apply(v, x, m, times, jnp.zeros_like(times), method=model.sequence)
-    from ulee_core import difficulty_predictor as dp
+    from ulee_core import difficulty_predictor as difficulty_predictor
     from ulee_core.curriculum import FullState
 
     pairs = FullState(grid=jnp.zeros((num_envs, 13, 13, 2), jnp.uint8), pos=jnp.zeros((num_envs, 2), jnp.int32))
-    pred = dp.make_predictor(cfg.ulee.predictor_hidden)
+    pred = difficulty_predictor.make_predictor(cfg.ulee.predictor_hidden)
     pred_vars = pred.init(jax.random.key(0), pairs, pairs)
     return dict(
         predictor_analytic=predictor_flops(cfg.ulee.predictor_hidden),
@@ -202,13 +202,13 @@ def main():
     import sys
 
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-    from ulee_core import config as config_lib
+    from ulee_core import config as config
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--method", default="rl2", choices=list(config_lib.METHODS))
+    ap.add_argument("--method", default="rl2", choices=list(config.METHODS))
     ap.add_argument("--preset", default="cpu")
     args = ap.parse_args()
-    cfg = config_lib.preset(args.method, args.preset)
+    cfg = config.preset(args.method, args.preset)
     acc = policy_account(cfg)
     print(
         f"{args.method} {args.preset}: per policy step rollout {acc.rollout / 1e6:.2f} MFLOP, PPO {acc.ppo / 1e6:.2f}, "

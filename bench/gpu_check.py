@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from common import paper_size_policy, peak_device_gib  # noqa: E402
 
 from ulee_core import config, driver, registry  # noqa: E402
-from ulee_core import evaluate as E  # noqa: E402
+from ulee_core import evaluate as evaluate  # noqa: E402
 
 TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset
 
@@ -65,9 +65,11 @@ def smoke(tmp: Path) -> tuple[int, int, str]:
     one = driver.train(cfg, tmp / "rl2-one", progress=False, log=lambda *_: None, devices=1)
     all_ = driver.train(cfg, tmp / "rl2-all", progress=False, log=lambda *_: None, devices=n)
     diff = float(np.abs(driver.learning_metrics(one).to_numpy() - driver.learning_metrics(all_).to_numpy()).max())
-    who = E.from_checkpoint(tmp / "ulee")
+    who = evaluate.from_checkpoint(tmp / "ulee")
     kw = dict(runs=4 * n, episodes=3, progress=False, log=lambda *_: None)
-    same = E.evaluate("exploration", who, devices=1, **kw).equals(E.evaluate("exploration", who, devices=n, **kw))
+    same = evaluate.evaluate("exploration", who, devices=1, **kw).equals(
+        evaluate.evaluate("exploration", who, devices=n, **kw)
+    )
     verdict = "ok" if diff < 1e-5 and same else "FAILED"
     say(f"  1 vs {n} devices: rl2 metrics max |diff| {diff:.2e}; exploration episodes identical: {same} -> {verdict}")
     return passed, len(order), verdict
@@ -93,10 +95,10 @@ def exploration(envs: int, episodes: int, benchmark: str, num_rulesets: int) -> 
     who = paper_size_policy(benchmark)
     kw = dict(runs=envs, env_chunk=envs, progress=False, num_rulesets=num_rulesets, log=lambda *_: None)
     t0 = time.perf_counter()
-    E.evaluate("exploration", who, episodes=1, **kw)  # compiles the step chunk every episode count shares
+    evaluate.evaluate("exploration", who, episodes=1, **kw)  # compiles the step chunk every episode count shares
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    df = E.evaluate("exploration", who, episodes=episodes, **kw)
+    df = evaluate.evaluate("exploration", who, episodes=episodes, **kw)
     dt = time.perf_counter() - t0
     res = dict(compile_s=compile_s, seconds=dt, eps=len(df) / dt, sps=float(df.length.sum()) / dt)
     say(

@@ -38,32 +38,32 @@ PAPER_RANDOM = {
 
 def order_by_cost():
     """Environments by default horizon, cheapest first (a random policy mostly runs episodes out)."""
-    from ulee_core import evaluate as E
+    from ulee_core import evaluate as evaluate
 
-    return sorted(PAPER_RANDOM, key=lambda n: E.minigrid_env(n, "default").max_steps)
+    return sorted(PAPER_RANDOM, key=lambda n: evaluate.minigrid_env(n, "default").max_steps)
 
 
 def report(out: Path, runs: int, episodes: int, doc: str | None):
     import numpy as np
 
-    from ulee_core import results as RS
+    from ulee_core import results as results
 
     lines = [
         f"| environment | default max_steps | ours: mean of the last 10 of {episodes} (± s.e.) | paper Random | "
         "wall s |",
         "|---|---|---|---|---|",
     ]
-    from ulee_core import evaluate as E
+    from ulee_core import evaluate as evaluate
 
     done = 0
     for name in PAPER_RANDOM:
         path = out / f"{name}.parquet"
-        horizon = E.minigrid_env(name, "default").max_steps
+        horizon = evaluate.minigrid_env(name, "default").max_steps
         if not path.exists():
             lines.append(f"| {name} | {horizon} | (not run yet) | {PAPER_RANDOM[name]:.2f} | |")
             continue
-        df, meta = RS.read(path), RS.metadata(path)
-        per_env = RS.last_k_mean(RS.episodes_matrix(df), min(10, int(df.episode.max())))
+        df, meta = results.read(path), results.metadata(path)
+        per_env = results.last_k_mean(results.episodes_matrix(df), min(10, int(df.episode.max())))
         se = per_env.std(ddof=1) / np.sqrt(len(per_env))
         lines.append(
             f"| {name} | {horizon} | {per_env.mean():.3f} ± {se:.3f} ({len(per_env)} runs, s0 "
@@ -101,7 +101,7 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
     if not args.report:
-        from ulee_core import evaluate as E
+        from ulee_core import evaluate as evaluate
 
         out.mkdir(parents=True, exist_ok=True)
         for name in order_by_cost():
@@ -110,7 +110,7 @@ def main():
                 print(f"{name}: done ({path})")
                 continue
             t0 = time.perf_counter()
-            E.main(
+            evaluate.main(
                 [
                     "minigrid",
                     "--policy",

@@ -35,7 +35,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # module -> (functions to mutate (None: every function), the fast tests that own its arithmetic)
-U, E, P, REF = "tests/test_ulee.py", "tests/test_evaluate.py", "tests/test_pipeline.py", "tests/test_references.py"
+U, E, P = "tests/test_ulee.py", "tests/test_evaluate.py", "tests/test_pipeline.py"
+FD, RP, RES = "tests/test_figure_data.py", "tests/test_report.py", "tests/test_results.py"
 F = "tests/test_faults.py"
 CURRICULUM_TESTS = "bounded or uniform_and or learning_progress_sampling or take or ring or first_episode or nontrivial"
 TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
@@ -43,10 +44,10 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ("gae", "ppo_loss"),
         (
             "tests/test_agent_core.py -k 'gae or ppo_loss'",
-            f"{REF} -k 'normalises or value_loss'",
+            "tests/test_ppo.py",
         ),
     ),
-    "learner": (("run_updates",), (f"{REF} -k 'gae or hooks'",)),
+    "learner": (("run_updates",), ("tests/test_learner.py",)),
     "curriculum": (
         (
             "valid_candidates",
@@ -59,7 +60,7 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "nontrivial",
             "nontrivial_goal_stats",
         ),
-        (f"{U} -k '{CURRICULUM_TESTS}'", f"{REF} -k own_episodes"),
+        (f"{U} -k '{CURRICULUM_TESTS}'", "tests/test_episodes.py -k own_episodes"),
     ),
     "inspection": (
         ("calibration_table", "visitation", "calibration_key", "calibration_frame"),
@@ -99,12 +100,11 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ("tests/test_runs.py",),
     ),
     "pipeline": (
-        ("groups", "shares", "parse_shard", "claim", "_alive", "relativize_record", "kill_children", "stop_on_signals"),
-        (
-            "tests/test_stopping.py",
-            f"{P} -k 'shares_are or claimed_task or relativize'",
-        ),
+        ("relativize_record", "kill_children", "stop_on_signals"),
+        ("tests/test_stopping.py", f"{P} -k relativize"),
     ),
+    "schedule": (("claim", "_alive"), ("tests/test_stopping.py", f"{P} -k claimed_task")),
+    "estimates": (("groups", "shares", "parse_shard"), (f"{P} -k shares_are",)),
     "evaluate": (
         ("eval_key", "evaluation_environments", "protocol_environments", "_mu_eval", "results_path", "run_ident"),
         (
@@ -124,7 +124,8 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "hierarchical_ratio_ci",
         ),
         (
-            f"{REF} -k 'results_helpers or plotted or key_of or nested or shuffled or hierarchical'",
+            RES,
+            f"{FD} -k plotted",
             f"{E} -k 'reached_curve or last_k or schema'",
             f"{P} -k 'results_key or migrates'",
         ),
@@ -144,11 +145,14 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
             "lead_table",
             "later_checkpoints",
         ),
-        (f"{REF} -k 'report or by_hand or lead_figure'", f"{P} -k report"),
+        (RP, f"{FD} -k lead_figure", f"{RES} -k by_hand", f"{P} -k report"),
     ),
     "episodes": (
         ("best_skill", "exploration_skills", "concat_episodes", "fold_episodes"),
-        (f"{E} -k 'fold_episodes or diayn_schedule or best_skill'", f"{REF} -k 'first_state or concat or best_skill'"),
+        (
+            f"{E} -k 'fold_episodes or diayn_schedule or best_skill'",
+            "tests/test_episodes.py -k 'first_state or concat or best_skill'",
+        ),
     ),
     # the figures' data (the package ulee_core/figures/: selection, seed sets, budgets, grids, the table's bold)
     "figures/data": (
@@ -171,11 +175,12 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ),
         (
             "tests/test_figure_rules.py -k 'common_seeds or bold or grid or band_is'",
-            f"{REF} -k 'plotted or non_curve or shared_budget or lead_figure or minigrid_table'",
+            f"{FD} -k 'plotted or non_curve or shared_budget or lead_figure'",
+            f"{RP} -k minigrid_table",
             f"{P} -k 'paper_plan_writes'",
         ),
     ),
-    "figures/records": (("needs",), (f"{REF} -k needs_by_hand", f"{P} -k 'paper_plan_writes or papers_lines'")),
+    "figures/records": (("needs",), (f"{FD} -k needs_by_hand", f"{P} -k 'paper_plan_writes or papers_lines'")),
 }
 
 SWAP_BIN = {

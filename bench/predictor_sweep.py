@@ -69,8 +69,8 @@ def passes_per_row(name: str) -> int:
     return buf * ep
 
 
-def train(name: str, runs: Path, log) -> Path:
-    run = runs / name
+def train(name: str, runs_dir: Path, log) -> Path:
+    run = runs_dir / name
     if (run / "done.json").exists():
         return run
 
@@ -79,16 +79,17 @@ def train(name: str, runs: Path, log) -> Path:
     cmd += ["--set", f"total_steps={ENVS * 5120 * BATCHES}"]
     cmd += [a for k, v in overrides(name).items() for a in ("--set", f"{k}={v}")]
     log(" ".join(cmd[1:]))
-    with open(runs / f"{name}.log", "a") as out:
+    with open(runs_dir / f"{name}.log", "a") as out:
         subprocess.run(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, check=True)
     return run
 
 
 def export_training(name: str, run: Path, out: Path) -> Path:
-    from ulee_core import driver, runs
+    from ulee_core import driver
+    from ulee_core import runs as run_dirs
 
     path = out / f"{name}_training.parquet"
-    cfg = runs.load_config(run)
+    cfg = run_dirs.load_config(run)
     m = driver.read_metrics(run / "metrics.parquet")
     ident = dict(
         method="ulee",
@@ -246,15 +247,15 @@ def main():
     ap.add_argument("--calibrate-one", nargs=2, metavar=("NAME", "BATCH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     os.chdir(ROOT)  # paths relative to the repository: results' metadata carries no machine paths
-    runs, out = Path(args.runs_dir), Path(args.out)
+    runs_dir, out = Path(args.runs_dir), Path(args.out)
     log = lambda msg: print(time.strftime("%H:%M:%S"), msg, flush=True)
     if args.calibrate_one:
         name, batch = args.calibrate_one
-        return calibrate_one(name, int(batch), runs, out)
+        return calibrate_one(name, int(batch), runs_dir, out)
     out.mkdir(parents=True, exist_ok=True)
     if args.summary:
         return summary(out, log)
-    runs.mkdir(parents=True, exist_ok=True)
+    runs_dir.mkdir(parents=True, exist_ok=True)
     names = args.only or list(SCHEDULES)
     unknown = sorted(set(names) - set(SCHEDULES))
     if unknown:
@@ -262,7 +263,7 @@ def main():
 
     def one(name):
         t0 = time.time()
-        run = train(name, runs, log)
+        run = train(name, runs_dir, log)
         export_training(name, run, out)
         calibrate(name, run, out, log)
         log(f"{name}: done in {time.time() - t0:.0f} s")

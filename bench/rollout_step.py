@@ -15,9 +15,10 @@ sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 from common import timed  # noqa: E402
 
-from ulee_core import config as config_lib  # noqa: E402
+from ulee_core import config as config  # noqa: E402
 from ulee_core import learner as learner_lib  # noqa: E402
-from ulee_core import ppo, registry, rollout, runs  # noqa: E402
+from ulee_core import ppo, registry, rollout  # noqa: E402
+from ulee_core import runs as run_dirs
 
 
 def main():
@@ -30,7 +31,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--trace", default=None, help="write a jax.profiler trace of one call to this folder")
     args = ap.parse_args()
-    cfg = config_lib.preset(
+    cfg = config.preset(
         "rl2",
         "cpu",
         num_envs=args.num_envs,
@@ -40,7 +41,7 @@ def main():
         total_steps=20 * args.steps * args.num_envs,
         **{"ppo.num_minibatches": args.minibatches},
     )
-    train_bench, eval_bench = runs.load_splits(cfg)
+    train_bench, eval_bench = run_dirs.load_splits(cfg)
     policy, env = learner_lib.learner_of(cfg).policy, learner_lib.env_of(cfg)
 
     ts = registry.implementation(cfg.method).init_state(cfg, train_bench, eval_bench, jax.random.key(0)).policy

@@ -33,13 +33,14 @@ import flops  # noqa: E402
 from common import peak_device_gib, peak_rss_gib, timed  # noqa: E402
 from env_steps import measure  # noqa: E402
 
-from ulee_core import config as config_lib  # noqa: E402
-from ulee_core import driver, registry, runs, sharding  # noqa: E402
+from ulee_core import config as config  # noqa: E402
+from ulee_core import driver, registry, sharding  # noqa: E402
+from ulee_core import runs as run_dirs
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--method", default="rl2", choices=list(config_lib.METHODS))
+    ap.add_argument("--method", default="rl2", choices=list(config.METHODS))
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--lifetime", type=int, default=5120)
     ap.add_argument("--benchmark", default="4rooms-small")
@@ -72,7 +73,7 @@ def main():
     overrides = dict(item.split("=", 1) for item in args.set)
     args.minibatches = args.minibatches or max(1, args.num_envs // 16)
 
-    cfg = config_lib.preset(
+    cfg = config.preset(
         args.method,
         args.preset,
         num_envs=args.num_envs,
@@ -83,7 +84,7 @@ def main():
         **({"ppo.num_minibatches": args.minibatches} if args.minibatches else {}),
         **overrides,
     )
-    train_bench, eval_bench = runs.load_splits(cfg)
+    train_bench, eval_bench = run_dirs.load_splits(cfg)
     impl = registry.implementation(cfg.method)
     state = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     fn = driver.jit_chunk(cfg)  # one batch per chunk (batches_per_chunk=1): what the driver runs
@@ -113,7 +114,7 @@ def main():
         account(cfg, state, train_bench, eval_bench, dt)
     if args.devices > 1:
         driver.check_divisible(cfg, args.devices)
-        layout = driver.Layout(sharding.env_mesh(args.devices), runs.abstract_state(cfg, train_bench, eval_bench))
+        layout = driver.Layout(sharding.env_mesh(args.devices), run_dirs.abstract_state(cfg, train_bench, eval_bench))
         fresh = impl.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
         state_n = sharding.put(fresh, layout.state)
         bench_n = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))

@@ -31,8 +31,9 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import probes  # noqa: E402
 
-from ulee_core import config as C  # noqa: E402
-from ulee_core import driver, io, runs
+from ulee_core import config as config  # noqa: E402
+from ulee_core import driver, io
+from ulee_core import runs as run_dirs
 from ulee_core.methods import ulee  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,7 +42,7 @@ SAMPLINGS = ("bounded", "uniform")
 
 def configs(args):
     return {
-        s: C.preset(
+        s: config.preset(
             "ulee",
             "cpu",
             benchmark=args.benchmark,
@@ -153,7 +154,7 @@ def probe(args, cfgs, batches):
     """Intrinsic success of each kept checkpoint's frozen Pre-trained Policy (and batch 0, and the random
     policy) on the fixed probe tasks, per episode of a fresh lifetime. Cached per checkpoint in the run dir."""
     cfg = cfgs["bounded"]  # the probe tasks depend on the benchmark, mapping and horizon only: shared
-    train_bench, eval_bench = runs.load_splits(cfg)
+    train_bench, eval_bench = run_dirs.load_splits(cfg)
     tasks = jax.jit(lambda k: probes.probe_tasks(cfg, train_bench, k, args.probe_tasks))(
         jax.random.key(args.seed + PROBE_KEY_OFFSET)
     )
@@ -190,7 +191,7 @@ def probe(args, cfgs, batches):
             )
             cache = cache[same]
         steps = [0] + [
-            b for b in runs.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches) and b <= batches
+            b for b in run_dirs.checkpoint_steps(rd) if (b % args.keep_every == 0 or b == batches) and b <= batches
         ]
         new = []
         for b in steps:
@@ -199,7 +200,7 @@ def probe(args, cfgs, batches):
             if b == 0:  # the run's initial parameters, as driver.train creates them
                 variables = ulee.init_state(cfg_s, train_bench, eval_bench, jax.random.key(cfg_s.seed)).policy.variables
             else:
-                variables = runs.load_state(rd, step=b).state.policy.variables
+                variables = run_dirs.load_state(rd, step=b).state.policy.variables
             success = probes.self_goal_success(
                 ulee.pretrained_learner(cfg_s).policy,
                 variables,

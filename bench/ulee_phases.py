@@ -13,8 +13,9 @@ import time
 sys.path.insert(0, os.path.dirname(__file__))
 import jax  # noqa: E402
 
-from ulee_core import config as config_lib  # noqa: E402
-from ulee_core import curriculum, runs
+from ulee_core import config as config  # noqa: E402
+from ulee_core import curriculum
+from ulee_core import runs as run_dirs
 from ulee_core.methods import ulee  # noqa: E402
 
 PHASES = ("search_goals", "predict_difficulties", "live_lifetimes", "train_difficulty_predictor", "train_goal_search")
@@ -46,7 +47,7 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
     args = ap.parse_args()
     overrides = dict(item.split("=", 1) for item in args.set)
-    cfg = config_lib.preset(
+    cfg = config.preset(
         "ulee",
         args.preset,
         num_envs=args.num_envs,
@@ -57,7 +58,7 @@ def main():
         **{"ppo.num_minibatches": max(1, args.num_envs // 16)},
         **overrides,
     )
-    train_bench, eval_bench = runs.load_splits(cfg)
+    train_bench, eval_bench = run_dirs.load_splits(cfg)
     state = ulee.init_state(cfg, train_bench, eval_bench, jax.random.key(0))
     keys = jax.random.split(jax.random.key(1), 8)
     times = {}

@@ -17,7 +17,8 @@ import jax
 import numpy as np
 import pandas as pd
 
-from ulee_core import benchmarks, envs, inspection, inspection_views
+from ulee_core import benchmarks, inspection, inspection_views
+from ulee_core import envs as envs_lib
 
 # %% [markdown]
 # ## Fig. 1: environments of the benchmarks at s0
@@ -37,15 +38,15 @@ fig
 
 # %%
 spec = benchmarks.benchmark_spec(benchmark)
-bench = envs.load_benchmark(spec.benchmark, num=num_rulesets)
-mu_train, mu_eval = envs.split(bench, split_seed)
+bench = envs_lib.load_benchmark(spec.benchmark, num=num_rulesets)
+mu_train, mu_eval = envs_lib.split(bench, split_seed)
 print(
     f"{spec.name}: {bench.num_rulesets():,} rulesets -> mu_train {mu_train.num_rulesets():,}, "
     f"mu_eval {mu_eval.num_rulesets():,}"
 )
 
 # %%
-rulesets = envs.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # the environments of Fig. 1's row
+rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # the environments of Fig. 1's row
 
 # %% [markdown]
 # Goals and rules are xminigrid encodings: the first entry is the goal/rule type id, the rest its arguments

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from ulee_core import calibration_results, figures, inspection, runs
+from ulee_core import calibration_results, figures, inspection
+from ulee_core import runs as run_dirs
 
-chosen = list(steps) or [runs.checkpoint_steps(run_dir)[-1]]
+chosen = list(steps) or [run_dirs.checkpoint_steps(run_dir)[-1]]
 path = inspection.calibrate_run(run_dir, chosen, results_dir, rounds)
 path
 

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from ulee_core import config, driver, evaluate, results, runs
+from ulee_core import config, driver, evaluate, results
 from ulee_core import progress as progress_lib
+from ulee_core import runs as run_dirs
 
 progress_lib.use_log(progress_log)
 
@@ -57,7 +58,7 @@ metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, d
 # %%
 protocol = "finetune" if kind == "fixed" else "meta_finetune"
 written = []
-kept = runs.checkpoint_steps(run_dir)
+kept = run_dirs.checkpoint_steps(run_dir)
 missing = sorted(set(eval_steps) - set(kept))
 if missing:
     raise ValueError(f"eval_steps {missing} are not kept checkpoints of {run_dir} (kept: {kept})")

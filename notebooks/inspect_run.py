@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 from IPython.display import Image, display
 
 from ulee_core import evaluate, inspection
-from ulee_core import inspection_views as views
+from ulee_core import inspection_views as inspection_views
 
 if run_dir == "random":
     who = evaluate.random_policy(seed, preset)
@@ -52,8 +52,8 @@ print("episode returns:", record.episode_returns().round(3).tolist())
 # that reaches the goal.
 
 # %%
-frames = views.frame_images(record, tile_size=tile_size)
-path = views.write_animation(frames, animation, fps=fps)
+frames = inspection_views.frame_images(record, tile_size=tile_size)
+path = inspection_views.write_animation(frames, animation, fps=fps)
 print(f"{len(frames)} frames -> {path}")
 if path.suffix == ".gif":
     display(Image(data=path.read_bytes(), format="gif"))
@@ -64,7 +64,7 @@ if path.suffix == ".gif":
 # whether it reached the goal or ran out of steps.
 
 # %%
-views.episode_strip(record)
+inspection_views.episode_strip(record)
 plt.show()
 
 # %% [markdown]
@@ -74,12 +74,14 @@ plt.show()
 
 # %%
 counts = inspection.episode_visitation(record)
-views.heatmaps(counts[[0, -1]], record.grid[0], ["first episode", "last episode"], suptitle=record.label)
+inspection_views.heatmaps(counts[[0, -1]], record.grid[0], ["first episode", "last episode"], suptitle=record.label)
 plt.show()
 if who.num_skills:
     per_skill = inspection.skill_visitation(record, who.num_skills)
     used = [s for s in range(who.num_skills) if per_skill[s].any()]
-    views.heatmaps(per_skill[used], record.grid[0], [f"skill {s}" for s in used], suptitle="DIAYN: steps per skill")
+    inspection_views.heatmaps(
+        per_skill[used], record.grid[0], [f"skill {s}" for s in used], suptitle="DIAYN: steps per skill"
+    )
     plt.show()
 
 # %% [markdown]
@@ -93,7 +95,7 @@ is_ulee = checkpoint is not None and checkpoint.config.method == "ulee"
 if is_ulee:
     sample = inspection.curriculum_sample(checkpoint, num_envs=curriculum_envs)
     for e in range(curriculum_envs):
-        views.curriculum_figure(sample, e)
+        inspection_views.curriculum_figure(sample, e)
         plt.show()
 else:
     print("the curriculum belongs to ULEE runs; this is", who.ident["method"])
@@ -111,6 +113,6 @@ if is_ulee:
     }
     for name, cal in cals.items():
         print(f"{name}: {len(cal.d_hat)} goals, mean |d_hat - d_tilde| = {cal.mean_abs_error:.3f}")
-    views.calibration_figure(cals)
+    inspection_views.calibration_figure(cals)
     plt.show()
     display(cals[f"batch {checkpoint.step}"].table)

@@ -42,7 +42,9 @@ _COSTLIEST_FIRST = (
     "test_readme.py",
     "test_driver.py",
     "test_faults.py",
-    "test_references.py",
+    "test_figure_data.py",
+    "test_learner.py",
+    "test_report.py",
     "test_agent_core.py",
     "test_evaluate.py",
     "test_envs.py",
@@ -57,16 +59,16 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def small_benchmark():
-    from ulee_core import envs
+    from ulee_core import envs as envs_lib
 
-    return envs.load_benchmark("small-1m", num=4000, verbose=False)
+    return envs_lib.load_benchmark("small-1m", num=4000, verbose=False)
 
 
 @pytest.fixture(scope="session")
 def trivial_benchmark():
-    from ulee_core import envs
+    from ulee_core import envs as envs_lib
 
-    return envs.load_benchmark("trivial-1m", num=4000, verbose=False)
+    return envs_lib.load_benchmark("trivial-1m", num=4000, verbose=False)
 
 
 TINY_STEPS = 4 * 64 * 2  # two batches of the tiny preset (4 environments x 64-step lifetimes)
@@ -135,8 +137,9 @@ def _check_tiny_ulee_run(cfg, out, metrics):
     import jax
     import numpy as np
 
-    from ulee_core import driver, runs, training_results
-    from ulee_core import networks as N
+    from ulee_core import driver, training_results
+    from ulee_core import networks as networks
+    from ulee_core import runs as run_dirs
 
     learning = driver.learning_metrics(metrics)
     sometimes = [c for c in learning.columns if c in training_results.UNDEFINED_SOMETIMES]
@@ -153,8 +156,10 @@ def _check_tiny_ulee_run(cfg, out, metrics):
     in_bounds = metrics["curriculum/frac_goals_in_bounds"]  # the driver writes namespaced names
     assert ((in_bounds >= 0) & (in_bounds <= 1)).all()
     assert ("goal_search/loss" in metrics) == (cfg.ulee.goal_search == "adversarial")
-    policy = runs.load_state(out).state.policy
-    assert N.count_params(policy.params) == N.count_params(N.init_params(cfg.network, jax.random.key(0))["params"])
+    policy = run_dirs.load_state(out).state.policy
+    assert networks.count_params(policy.params) == networks.count_params(
+        networks.init_params(cfg.network, jax.random.key(0))["params"]
+    )
 
 
 @pytest.fixture(scope="session")

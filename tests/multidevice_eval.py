@@ -14,7 +14,8 @@ jax.config.update("jax_num_cpu_devices", 2)
 
 import numpy as np  # noqa: E402
 
-from ulee_core import evaluate, registry, runs, sharding  # noqa: E402  (after the device count)
+from ulee_core import evaluate, registry, sharding  # noqa: E402  (after the device count)
+from ulee_core import runs as run_dirs  # noqa: E402
 from ulee_core.methods import extrinsic_ppo  # noqa: E402
 
 SIZES = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
@@ -35,10 +36,10 @@ def main(out: str, jobs: list[str]) -> None:
                 df.to_parquet(out / f"{Path(run).name}-{protocol}-{devices}.parquet")
     # DIAYN's best-skill choice before fine-tuning, its selection episodes on 1 and on 2 devices
     tuned = next(Path(j.partition(":")[0]) for j in jobs if Path(j.partition(":")[0]).name == "finetune_diayn")
-    cfg = runs.load_config(tuned)
-    train_b, eval_b = runs.load_splits(cfg)
+    cfg = run_dirs.load_config(tuned)
+    train_b, eval_b = run_dirs.load_splits(cfg)
     start = registry.implementation(cfg.method).init_state(
-        cfg, train_b, eval_b, jax.random.key(cfg.seed), pretrained=runs.pretrained_variables(cfg)
+        cfg, train_b, eval_b, jax.random.key(cfg.seed), pretrained=run_dirs.pretrained_variables(cfg)
     )
     k_aux = jax.random.split(jax.random.key(cfg.seed), 4)[1]
     for devices in (1, 2):

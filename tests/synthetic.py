@@ -6,8 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
-from ulee_core import results as RS
+from ulee_core import results as results
 
 
 def run_frame(
@@ -44,9 +45,39 @@ def run_frame(
         protocol=protocol,
         **extra,
     )
-    return RS.frame(ep, **ident, eval_benchmark=eval_benchmark)
+    return results.frame(ep, **ident, eval_benchmark=eval_benchmark)
 
 
 def write(root, df) -> Path:
     """A frame written at its key (<preset>/<protocol>/<file>) under the results root `root`, digest recorded."""
-    return RS.write(df, Path(root) / RS.key_of(df), code_version="test", config={}, wall_seconds=0.0)
+    return results.write(df, Path(root) / results.key_of(df), code_version="test", config={}, wall_seconds=0.0)
+
+
+def episodes_frame(ep, method, seed, protocol="exploration", train_steps=0):
+    """A schema frame of one run (ULEE's main variant, a method without a goal mapping (ppo), or the random
+    policy) on 4rooms-small."""
+    return results.frame(
+        ep,
+        method=method,
+        ablation="adversarial+bounded" if method == "ulee" else "",
+        benchmark="" if method == "random" else "4rooms-small",
+        goal_mapping="f_counts" if method in ("ulee", "diayn") else "",
+        seed=seed,
+        preset="tiny",
+        train_steps=train_steps,
+        protocol=protocol,
+        eval_benchmark="4rooms-small",
+    )
+
+
+def results_table(seeds=(0, 1, 2), methods=("random", "ulee"), protocol="exploration", steps=(0,), E=20, N=7):
+    frames = []
+    for seed in seeds:
+        for m in methods:
+            for st in steps if m != "random" else (0,):
+                rng = np.random.default_rng([seed, len(m), st])
+                success = rng.random((N, E)) < (0.1 if m == "random" else 0.25)
+                ret = np.where(success, rng.uniform(0.2, 1.0, (N, E)), 0.0)
+                ep = dict(returns=ret, success=success, lengths=np.where(success, 9, 16))
+                frames.append(episodes_frame(ep, m, seed, protocol, st))
+    return pd.concat(frames, ignore_index=True)

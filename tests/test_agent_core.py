@@ -9,16 +9,19 @@ import pytest
 from flax import struct
 from xminigrid.types import TimeStep
 
-from ulee_core import config, envs, ppo
-from ulee_core import networks as N
-from ulee_core import rollout as R
+from ulee_core import config, ppo
+from ulee_core import envs as envs_lib
+from ulee_core import networks as networks
+from ulee_core import rollout as rollout
 from ulee_core.config import TINY_NET
 
 
 def test_parameter_counts_match_the_authors():
     # reference: ulee-authors-code.md §3.5 (flax init of the authors' networks); shapes only (jax.eval_shape):
     # the paper-size orthogonal initialisers would otherwise run eagerly, ~10 s of the suite for four counts
-    count = lambda cfg: N.count_params(jax.eval_shape(lambda k: N.init_params(cfg, k), jax.random.key(0))["params"])
+    count = lambda cfg: networks.count_params(
+        jax.eval_shape(lambda k: networks.init_params(cfg, k), jax.random.key(0))["params"]
+    )
     assert count(config.NetworkConfig()) == 1_704_103
     assert count(config.NetworkConfig(encoder="standard")) == 1_708_823
     assert count(config.NetworkConfig(encoder="standard", num_critics=2)) == 1_824_280
@@ -32,7 +35,7 @@ def test_patch_conv_equals_flax_conv(k, padding):
     import flax.linen as nn
 
     x = jax.random.normal(jax.random.key(0), (6, 7, 5, 3))
-    ours, ref = N.Conv(4, (k, k), padding=padding), nn.Conv(4, (k, k), padding=padding)
+    ours, ref = networks.Conv(4, (k, k), padding=padding), nn.Conv(4, (k, k), padding=padding)
     p_ours, p_ref = ours.init(jax.random.key(1), x), ref.init(jax.random.key(1), x)
     assert jax.tree.structure(p_ours) == jax.tree.structure(p_ref)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_ours), jax.tree.leaves(p_ref)))
@@ -47,15 +50,15 @@ def test_patch_conv_equals_flax_conv(k, padding):
 
 def test_patch_conv_rejects_same_padding_beyond_1x1():
     with pytest.raises(ValueError, match="padding"):
-        N.Conv(4, (2, 2), padding="SAME").init(jax.random.key(0), jnp.zeros((1, 5, 5, 3)))
+        networks.Conv(4, (2, 2), padding="SAME").init(jax.random.key(0), jnp.zeros((1, 5, 5, 3)))
 
 
 def test_gate_order_switch_changes_the_function():
-    x = N.dummy_input((1, 3)).replace(obs=jnp.ones((1, 3, 5, 5, 2), jnp.uint8))
+    x = networks.dummy_input((1, 3)).replace(obs=jnp.ones((1, 3, 5, 5, 2), jnp.uint8))
     cfg_a, cfg_b = TINY_NET, config.NetworkConfig(**{**TINY_NET.__dict__, "gate2_order": "authors"})
-    v = N.init_params(cfg_a, jax.random.key(0))
-    la, _ = N.ActorCritic(cfg_a).apply(v, x)
-    lb, _ = N.ActorCritic(cfg_b).apply(v, x)
+    v = networks.init_params(cfg_a, jax.random.key(0))
+    la, _ = networks.ActorCritic(cfg_a).apply(v, x)
+    lb, _ = networks.ActorCritic(cfg_b).apply(v, x)
     assert not np.allclose(la, lb)
     with pytest.raises(ValueError, match="allowed values"):
         config.NetworkConfig(gate2_order="sideways")
@@ -64,9 +67,9 @@ def test_gate_order_switch_changes_the_function():
 def test_attention_mask_rule():
     # query at t=5, window 3, segment from 4: keys 4 and 5 visible, 2-3 outside the segment, 6 in the future
     key_time = jnp.arange(8)
-    m = N.attention_mask(5, 4, key_time, 3)
+    m = networks.attention_mask(5, 4, key_time, 3)
     assert np.flatnonzero(np.asarray(m)).tolist() == [4, 5]
-    m = N.attention_mask(5, 0, key_time, 3)
+    m = networks.attention_mask(5, 0, key_time, 3)
     assert np.flatnonzero(np.asarray(m)).tolist() == [2, 3, 4, 5]
 
 
@@ -74,7 +77,7 @@ def test_relative_shift_lays_out_distances_by_key():
     # a plain loop over queries i (step t0+i) and keys k (step t0-M+k): distance i + M - k, kept where 0..M
     T, M = 5, 7
     scores = np.random.default_rng(0).normal(size=(2, T, M + 1)).astype(np.float32)
-    out = np.asarray(N.relative_shift(jnp.asarray(scores)))
+    out = np.asarray(networks.relative_shift(jnp.asarray(scores)))
     assert out.shape == (2, T, M + T)
     for i in range(T):
         for k in range(M + T):
@@ -88,13 +91,13 @@ def test_dense_equals_flax_dense_in_values_and_gradients(features, axis, shape):
 
     ref = nn.DenseGeneral(features, axis=axis) if axis != -1 or not isinstance(features, int) else nn.Dense(features)
     x = jax.random.normal(jax.random.key(0), shape)
-    v_ref, v = ref.init(jax.random.key(1), x), N.Dense(features, axis=axis).init(jax.random.key(1), x)
+    v_ref, v = ref.init(jax.random.key(1), x), networks.Dense(features, axis=axis).init(jax.random.key(1), x)
     assert jax.tree.map(jnp.shape, v) == jax.tree.map(jnp.shape, v_ref)
     for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(v_ref)):
         np.testing.assert_array_equal(a, b)  # same initial values
     loss = lambda mod: lambda v, x: jnp.sum(jnp.sin(mod.apply(v, x)))
-    np.testing.assert_allclose(loss(N.Dense(features, axis=axis))(v, x), loss(ref)(v, x), rtol=1e-6)
-    g, g_ref = jax.grad(loss(N.Dense(features, axis=axis)), (0, 1))(v, x), jax.grad(loss(ref), (0, 1))(v_ref, x)
+    np.testing.assert_allclose(loss(networks.Dense(features, axis=axis))(v, x), loss(ref)(v, x), rtol=1e-6)
+    g, g_ref = jax.grad(loss(networks.Dense(features, axis=axis)), (0, 1))(v, x), jax.grad(loss(ref), (0, 1))(v_ref, x)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
@@ -115,7 +118,7 @@ def recompute_logp_values(pol, variables, tr, window, chunk):
             full[:, c * chunk : c * chunk + M],
             times,
             jnp.swapaxes(tr.seg_start[sl], 0, 1),
-            method=N.ActorCritic.sequence,
+            method=networks.ActorCritic.sequence,
         )
         lps.append(
             jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.swapaxes(tr.action[sl], 0, 1)[..., None], -1)[..., 0]
@@ -127,15 +130,15 @@ def recompute_logp_values(pol, variables, tr, window, chunk):
 @pytest.mark.parametrize("mode", ["lifetime", "episodic"])
 def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
     # episodes of 11 steps, memory 16, windows of 24 steps in chunks of 8: crosses episode and window bounds
-    env = envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
     B, T, ch = 4, 24, 8
-    rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B)
+    rs = envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), B)
     net = dataclasses.replace(TINY_NET, num_layers=2)  # the paper's depth: layer 2 attends to layer 1's memory
-    pol = R.Policy(net, mode)
-    var = N.init_params(net, jax.random.key(1))
+    pol = rollout.Policy(net, mode)
+    var = networks.init_params(net, jax.random.key(1))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(2), B))
-    ag, window = R.init_agent(net, B), R.empty_window(net, B)
-    collect = jax.jit(lambda es, ag, k: R.collect(pol, var, env, rs, es, ag, k, T))
+    ag, window = rollout.init_agent(net, B), rollout.empty_window(net, B)
+    collect = jax.jit(lambda es, ag, k: rollout.collect(pol, var, env, rs, es, ag, k, T))
     worst, ends = 0.0, 0
     for w in range(3):
         es, ag, tr = collect(es, ag, jax.random.key(10 + w))
@@ -146,7 +149,7 @@ def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
             float(jnp.abs(lp - jnp.swapaxes(tr.logp, 0, 1)).max()),
             float(jnp.abs(values - jnp.swapaxes(tr.value, 0, 1)).max()),
         )
-        window = R.next_window(window, tr.memory_out)
+        window = rollout.next_window(window, tr.memory_out)
     assert ends > 0 and worst < 1e-5
     if mode == "episodic":  # each episode's first step has its own segment start
         starts = np.asarray(tr.seg_start)
@@ -160,7 +163,7 @@ def test_gae_matches_python_loop():
     d = rng.random((T, B)) < 0.3
     last = rng.normal(size=B).astype(np.float32)
     adv, tgt = ppo.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), g, lam)
-    from test_references import _numpy_gae  # the one plain-Python GAE of the suite (tests/ is on sys.path)
+    from test_learner import _numpy_gae  # the one plain-Python GAE of the suite (tests/ is on sys.path)
 
     ref = _numpy_gae(r, v, d, last, g, lam)
     np.testing.assert_allclose(adv, ref, rtol=1e-5, atol=1e-5)
@@ -207,7 +210,7 @@ class ProbeEnv:
 
     def reset(self, ruleset, key):
         ts = self._ts(key, jnp.asarray(0.0), False)
-        return envs.EnvState(timestep=ts, initial=ts)
+        return envs_lib.EnvState(timestep=ts, initial=ts)
 
     def step(self, ruleset, state, action, goal=None):
         s = state.timestep.state
@@ -216,22 +219,22 @@ class ProbeEnv:
 
 
 def test_ppo_learns_probe_task():
-    from ulee_core import config as C
-    from ulee_core import learner
+    from ulee_core import config as config
+    from ulee_core import learner as learner_lib
 
-    cfg = C.preset(
+    cfg = config.preset(
         "ppo", "tiny", fixed_tasks=16, steps_per_update=16, lifetime=16, **{"ppo.lr": 1e-3, "ppo.num_minibatches": 2}
     )
     env = ProbeEnv()
-    pol = learner.policy_of(cfg)
-    ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
-    carry = learner.LifetimeCarry(
+    pol = learner_lib.policy_of(cfg)
+    ts = ppo.create_train_state(pol, networks.init_params(cfg.network, jax.random.key(0)), cfg.ppo)
+    carry = learner_lib.LifetimeCarry(
         rulesets=None,
         env=jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(1), 16)),
-        agent=R.init_agent(cfg.network, 16),
-        window=R.empty_window(cfg.network, 16),
+        agent=rollout.init_agent(cfg.network, 16),
+        window=rollout.empty_window(cfg.network, 16),
     )
-    run = jax.jit(lambda ts, c, k: learner.run_updates(learner.learner_of(cfg), ts, c, k, 12, env))
+    run = jax.jit(lambda ts, c, k: learner_lib.run_updates(learner_lib.learner_of(cfg), ts, c, k, 12, env))
     rewards = []
     for i in range(3):  # 3 x 12 updates x 16 steps x 16 envs ~ 9k steps
         out = run(ts, carry, jax.random.key(100 + i))

@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import calibration_results as CR
+from ulee_core import calibration_results as calibration_results
 from ulee_core import figures
 from ulee_core.results import SchemaError
 
@@ -14,14 +14,15 @@ KEY = dict(preset="cpu", method="ulee", ablation="adversarial+bounded", schedule
 
 
 def _frame(d_hat, d_tilde, batch=8, seed=0, **key):
-    return CR.frame(d_hat, d_tilde, batch=batch, train_steps=batch * 1000, lower_bound=0.1, upper_bound=0.9,
-                    **{**KEY, **key}, seed=seed)  # fmt: skip
+    bounds = dict(lower_bound=0.1, upper_bound=0.9)
+    return calibration_results.frame(d_hat, d_tilde, batch=batch, train_steps=batch * 1000, **bounds,
+                                     **{**KEY, **key}, seed=seed)  # fmt: skip
 
 
 def test_stats_by_hand():
     d_hat = [0.05, 0.2, 0.4, 0.6, 0.95]
     d_tilde = [0.0, 0.2, 0.6, 0.6, 1.0]
-    st = CR.stats(d_hat, d_tilde, 0.1, 0.9)
+    st = calibration_results.stats(d_hat, d_tilde, 0.1, 0.9)
     assert st["goals"] == 5 and st["in_band_goals"] == 3  # 0.2, 0.4, 0.6
     assert st["mse"] == pytest.approx((0.05**2 + 0 + 0.2**2 + 0 + 0.05**2) / 5)
     assert st["mae"] == pytest.approx((0.05 + 0 + 0.2 + 0 + 0.05) / 5)
@@ -30,11 +31,15 @@ def test_stats_by_hand():
     # in band: x = 0.2, 0.4, 0.6 (mean 0.4), y = 0.2, 0.6, 0.6 (mean 0.4667): slope = 0.08 / 0.08 = 1.0
     assert st["in_band_slope"] == pytest.approx(((-0.2) * (-0.2667) + 0 + 0.2 * 0.1333) / 0.08, rel=1e-3)
     assert st["in_band_constant_mse"] == pytest.approx(np.var([0.2, 0.6, 0.6]))
-    flat = CR.stats([0.3, 0.5, 0.7], [0.5, 0.5, 0.5], 0.1, 0.9)  # realised difficulty does not move with d_hat
+    flat = calibration_results.stats(
+        [0.3, 0.5, 0.7], [0.5, 0.5, 0.5], 0.1, 0.9
+    )  # realised difficulty does not move with d_hat
     assert flat["in_band_slope"] == 0.0
-    none = CR.stats([0.0, 1.0], [0.0, 1.0], 0.1, 0.9)  # nothing in band: the in-band numbers are absent
+    none = calibration_results.stats(
+        [0.0, 1.0], [0.0, 1.0], 0.1, 0.9
+    )  # nothing in band: the in-band numbers are absent
     assert none["in_band_goals"] == 0 and np.isnan(none["in_band_slope"]) and np.isnan(none["in_band_mse"])
-    one = CR.stats([0.5, 0.5], [0.0, 1.0], 0.1, 0.9)  # one distinct d_hat: no slope
+    one = calibration_results.stats([0.5, 0.5], [0.0, 1.0], 0.1, 0.9)  # one distinct d_hat: no slope
     assert np.isnan(one["in_band_slope"])
 
 
@@ -42,7 +47,7 @@ def test_reliability_bins_match_a_plain_loop():
     rng = np.random.default_rng(0)
     d_hat, d_tilde = rng.uniform(0, 1, 200), rng.integers(0, 6, 200) / 5
     d_hat[:3] = [0.0, 1.0, 0.5]  # the edges: 0 in the first bin, 1 in the last (closed), 0.5 opens bin 3 of 5
-    t = CR.reliability(d_hat, d_tilde, bins=5)
+    t = calibration_results.reliability(d_hat, d_tilde, bins=5)
     for i in range(5):
         lo, hi = i / 5, (i + 1) / 5
         inside = [(h, r) for h, r in zip(d_hat, d_tilde) if lo <= h < hi or (i == 4 and h == 1.0)]
@@ -53,25 +58,29 @@ def test_reliability_bins_match_a_plain_loop():
 
 def test_a_file_adds_checkpoints_and_refuses_another_run_or_bad_values(tmp_path):
     a = _frame([0.2, 0.5], [0.0, 1.0], batch=8)
-    path = CR.write(a, tmp_path, code_version="t", config={}, run_dir="r")
+    path = calibration_results.write(a, tmp_path, code_version="t", config={}, run_dir="r")
     assert (
         path
         == tmp_path
         / "cpu/calibration/ulee-adversarial-bounded_buffer10-epochs1-mb8-holdout5_4rooms-trivial_f_counts_seed0.parquet"
     )  # noqa: E501
-    CR.write(_frame([0.3, 0.6, 0.9], [0.2, 0.4, 1.0], batch=32), tmp_path, code_version="t", config={}, run_dir="r")
-    CR.write(_frame([0.25, 0.5], [0.2, 1.0], batch=8), tmp_path, code_version="t", config={}, run_dir="r")  # again
-    df = CR.read(path)
+    calibration_results.write(
+        _frame([0.3, 0.6, 0.9], [0.2, 0.4, 1.0], batch=32), tmp_path, code_version="t", config={}, run_dir="r"
+    )
+    calibration_results.write(
+        _frame([0.25, 0.5], [0.2, 1.0], batch=8), tmp_path, code_version="t", config={}, run_dir="r"
+    )  # again
+    df = calibration_results.read(path)
     assert df.groupby("batch").size().to_dict() == {8: 2, 32: 3}  # batch 8 replaced, not appended
     assert list(df[df.batch == 8].d_hat) == [0.25, 0.5]
     other = _frame([0.5], [0.5], batch=8, schedule="buffer10-epochs4-mb8")
     with pytest.raises(SchemaError, match="holds run"):
-        CR.write(other, tmp_path, code_version="t", config={}, run_dir="r", path=path)
+        calibration_results.write(other, tmp_path, code_version="t", config={}, run_dir="r", path=path)
     with pytest.raises(SchemaError, match="d_tilde"):
         _frame([0.5], [1.2])
     with pytest.raises(SchemaError, match="unknown preset"):
         _frame([0.5], [0.5], preset="gpu")
-    assert len(CR.load(tmp_path, "cpu", batch=32)) == 3
+    assert len(calibration_results.load(tmp_path, "cpu", batch=32)) == 3
 
 
 def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_path):
@@ -81,7 +90,9 @@ def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_p
         for batch in (8, 32):
             d_hat, d_tilde = rng.uniform(0, 1, 64), rng.integers(0, 6, 64) / 5
             goals[seed, batch] = (d_hat, d_tilde)
-            CR.write(_frame(d_hat, d_tilde, batch=batch, seed=seed), tmp_path, code_version="t", config={}, run_dir="r")
+            calibration_results.write(
+                _frame(d_hat, d_tilde, batch=batch, seed=seed), tmp_path, code_version="t", config={}, run_dir="r"
+            )
     figures.style()
     fig = figures.render("predictor_calibration", tmp_path / "cpu")
     ax = fig.axes[0]
@@ -90,18 +101,20 @@ def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_p
     for line, batch in zip(lines, (8, 32)):  # the drawn points are both seeds' goals pooled, bin by bin
         d_hat = np.concatenate([goals[s, batch][0] for s in (0, 1)])
         d_tilde = np.concatenate([goals[s, batch][1] for s in (0, 1)])
-        t = CR.reliability(d_hat, d_tilde, figures.CALIBRATION_BINS)
+        t = calibration_results.reliability(d_hat, d_tilde, figures.CALIBRATION_BINS)
         t = t[t.goals > 0]
         np.testing.assert_allclose(line.get_xdata(), t.mean_predicted)
         np.testing.assert_allclose(line.get_ydata(), t.realised)
         assert "n = 2 seeds, 128 goals" in line.get_label()
-        slope = CR.stats(d_hat, d_tilde, 0.1, 0.9)["in_band_slope"]
+        slope = calibration_results.stats(d_hat, d_tilde, 0.1, 0.9)["in_band_slope"]
         assert f"in-band slope {slope:.2f}" in line.get_label()
     counts = sorted(int(t.get_text()) for t in ax.texts if t.get_text().isdigit())
     assert sum(counts) == 2 * 128  # each bin's goals written beside its point, both checkpoints
     empty = figures.render("predictor_calibration", tmp_path / "none" / "cpu")
     assert "no calibration results yet" in " ".join(t.get_text() for t in empty.axes[0].texts)
     pd.testing.assert_frame_equal(
-        figures.calibration_curves(CR.load(tmp_path, "cpu")).query("batch == 8").reset_index(drop=True)[["goals"]],
-        CR.reliability(np.concatenate([goals[s, 8][0] for s in (0, 1)]), np.zeros(128), 10)[["goals"]],
+        figures.calibration_curves(calibration_results.load(tmp_path, "cpu"))
+        .query("batch == 8")
+        .reset_index(drop=True)[["goals"]],
+        calibration_results.reliability(np.concatenate([goals[s, 8][0] for s in (0, 1)]), np.zeros(128), 10)[["goals"]],
     )

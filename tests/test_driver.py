@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ulee_core import config as C
+from ulee_core import config as config
 from ulee_core import driver
 from ulee_core import runs as run_dirs
 
@@ -35,7 +35,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     a, b = tmp_path / "uninterrupted", tmp_path / "killed"
     # the reference run in this process (the CLI's own config: same programs, same results); the killed run is
     # a real process, killed by SIGKILL after its first chunk; the resume, here, has only what it left on disk
-    cfg = C.preset("rl2", "tiny", seed=3)
+    cfg = config.preset("rl2", "tiny", seed=3)
     driver.train(cfg, a, progress=False, log=lambda *_: None)
     r = _killed_run(b)
     assert r.returncode == -signal.SIGKILL
@@ -49,24 +49,24 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     for x, y in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     said = []
-    driver.train(C.preset("rl2", "tiny", seed=3), b, progress=False, log=said.append)
+    driver.train(config.preset("rl2", "tiny", seed=3), b, progress=False, log=said.append)
     assert "already finished" in said[0]
 
 
 def test_config_errors_name_the_field(tmp_path):
     with pytest.raises(ValueError, match="unknown field 'lr'.*allowed values"):
-        C.preset("rl2", "tiny", lr=1e-3)
+        config.preset("rl2", "tiny", lr=1e-3)
     with pytest.raises(ValueError, match="unknown preset"):
-        C.preset("rl2", "huge")
+        config.preset("rl2", "huge")
     with pytest.raises(ValueError, match="TrainConfig.method.*allowed values"):
-        C.TrainConfig(method="dqn")
+        config.TrainConfig(method="dqn")
     with pytest.raises(ValueError, match="lifetime"):
-        C.preset("rl2", "tiny", lifetime=50)
-    assert C.preset("rl2", "tiny", **{"ppo.lr": "1e-3"}).ppo.lr == 1e-3
+        config.preset("rl2", "tiny", lifetime=50)
+    assert config.preset("rl2", "tiny", **{"ppo.lr": "1e-3"}).ppo.lr == 1e-3
 
 
 def test_paper_preset_values():
-    cfg = C.preset("rl2", "paper")
+    cfg = config.preset("rl2", "paper")
     assert (cfg.num_envs, cfg.lifetime, cfg.steps_per_update, cfg.updates_per_batch) == (2048, 5120, 256, 20)
     assert cfg.num_batches == 477 and cfg.ppo.num_minibatches == 16 and cfg.ppo.ent_coef == 0.005
     assert cfg.network.memory_len == 128 and cfg.ppo.chunk_len == 64
@@ -74,9 +74,9 @@ def test_paper_preset_values():
 
 def test_a_finished_run_continued_to_a_larger_budget_equals_one_trained_to_it(tmp_path):
     full, extended = tmp_path / "three", tmp_path / "two_then_three"
-    cfg = C.preset("rl2", "tiny", seed=3)  # 3 batches
+    cfg = config.preset("rl2", "tiny", seed=3)  # 3 batches
     driver.train(cfg, full, progress=False, log=lambda *_: None)
-    driver.train(C.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2), extended, progress=False, log=print)
+    driver.train(config.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2), extended, progress=False, log=print)
     assert (extended / "done.json").exists()
     said = []
     driver.train(cfg, extended, progress=False, log=said.append)
@@ -85,18 +85,18 @@ def test_a_finished_run_continued_to_a_larger_budget_equals_one_trained_to_it(tm
     pd.testing.assert_frame_equal(ma, mb)  # the history of batches 1-2 kept, batch 3 as in the full run
     assert run_dirs.load_config(extended) == cfg
     with pytest.raises(ValueError, match=r"different config \(fields \['total_steps'\]\)"):
-        driver.train(C.preset("rl2", "tiny", seed=3, total_steps=4 * 64), extended, progress=False)  # shorter: no
+        driver.train(config.preset("rl2", "tiny", seed=3, total_steps=4 * 64), extended, progress=False)  # shorter: no
 
 
 def test_different_config_in_same_dir_is_refused(tmp_path):
-    cfg = C.preset("rl2", "tiny")
+    cfg = config.preset("rl2", "tiny")
     (tmp_path / "config.json").write_text('{"method": "ppo"}')
     with pytest.raises(ValueError, match="different config"):
         driver.train(cfg, tmp_path, progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
-    cfg = C.preset("rl2", "tiny", total_steps=4 * 64 * 2)
+    cfg = config.preset("rl2", "tiny", total_steps=4 * 64 * 2)
     real = driver.compiled_chunk
 
     def poisoned(cfg_, layout=None):
@@ -120,7 +120,7 @@ def test_ppo_from_scratch_runs_on_fixed_eval_tasks(tmp_path, small_benchmark):
 
     import shutil
 
-    cfg = C.preset("ppo", "tiny", total_steps=4 * 64 * 2)
+    cfg = config.preset("ppo", "tiny", total_steps=4 * 64 * 2)
     metrics = driver.train(cfg, tmp_path / "a", progress=False)
     assert len(metrics) == 2 and metrics.train_steps.tolist() == [256, 512]
     # its carried environments come back from a checkpoint as they went in: the resumed run ends bit for bit
@@ -148,5 +148,5 @@ def test_the_cpu_presets_benchmark_is_the_cpu_plans():
     """`train --preset cpu` without --benchmark trains what the cpu plan trains (4Rooms-Trivial)."""
     from ulee_core import plans
 
-    assert C.preset("ulee", "cpu").benchmark == "4rooms-trivial" == plans.PLANS["cpu"].benchmarks[0]
-    assert C.preset("ulee", "paper").benchmark == "4rooms-small"  # the paper's default stays
+    assert config.preset("ulee", "cpu").benchmark == "4rooms-trivial" == plans.PLANS["cpu"].benchmarks[0]
+    assert config.preset("ulee", "paper").benchmark == "4rooms-small"  # the paper's default stays

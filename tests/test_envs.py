@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ulee_core import benchmarks, envs, goal_mappings
+from ulee_core import benchmarks, goal_mappings
+from ulee_core import envs as envs_lib
 
 R_STEP1 = 1.0 - 0.9 / 256
 
@@ -37,7 +38,7 @@ def test_goal_mappings_hand_computed():
 
 @pytest.mark.parametrize("mapping,action", [("f_grid", 1), ("f_grid", 2), ("f_counts", 1), ("f_counts", 2)])
 def test_goal_of_s0_is_met_on_step_one(ruleset, mapping, action):
-    env = envs.LifetimeEnv.xland("4rooms-small", "self_goal", mapping)
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "self_goal", mapping)
     st = env.reset(ruleset, jax.random.key(0))
     s = st.timestep.state
     # a turn changes neither the grid nor the position (and triggers no rule): counts and grid are preserved
@@ -50,7 +51,7 @@ def test_goal_of_s0_is_met_on_step_one(ruleset, mapping, action):
 
 
 def test_f_grid_is_not_met_by_moving(ruleset):
-    env = envs.LifetimeEnv.xland("4rooms-small", "self_goal", "f_grid")
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "self_goal", "f_grid")
     st = env.reset(ruleset, jax.random.key(0))
     goal = env.goal_of(st)
     # turn until facing a free cell, then a forward step changes the agent position -> not the s0 goal
@@ -70,7 +71,7 @@ def test_f_grid_is_not_met_by_moving(ruleset):
 
 
 def test_no_goal_episode_is_256_steps_and_restores_s0(ruleset):
-    env = envs.LifetimeEnv.xland("4rooms-small", "no_goal")
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "no_goal")
     st0 = env.reset(ruleset, jax.random.key(3))
 
     def body(s, a):
@@ -92,8 +93,8 @@ def test_no_goal_episode_is_256_steps_and_restores_s0(ruleset):
 def test_extrinsic_reward_formula_and_reset(small_benchmark):
     # random play on 64 rulesets: every reward is exactly 1 - 0.9 t / 256 at a successful episode end,
     # every other episode lasts 256 steps, and every end restores s0
-    env = envs.LifetimeEnv.xland("4rooms-small", "extrinsic")
-    rulesets = envs.sample_rulesets(small_benchmark, jax.random.key(0), 64)
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "extrinsic")
+    rulesets = envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), 64)
     states = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.key(1), 64))
 
     def body(s, key):
@@ -119,19 +120,19 @@ def test_extrinsic_reward_formula_and_reset(small_benchmark):
 
 @pytest.mark.parametrize("name", list(benchmarks.MINIGRID_ENVS))
 def test_minigrid_envs(name):
-    env = envs.LifetimeEnv.minigrid(name)
+    env = envs_lib.LifetimeEnv.minigrid(name)
     st = env.reset(None, jax.random.key(0))
     assert st.timestep.observation.shape == (5, 5, 2)
     assert env.max_steps == {"FourRooms": 100, "LockedRoom": 190, "MemoryS8": 320, "Empty-8x8": 256}.get(
         name, env.max_steps
     )
-    assert envs.LifetimeEnv.minigrid(name, horizon="authors").max_steps == 256
+    assert envs_lib.LifetimeEnv.minigrid(name, horizon="authors").max_steps == 256
 
 
 def test_bad_env_arguments():
     with pytest.raises(ValueError, match="allowed values"):
-        envs.LifetimeEnv.xland("8rooms-huge")
+        envs_lib.LifetimeEnv.xland("8rooms-huge")
     with pytest.raises(ValueError, match="reward mode"):
-        envs.LifetimeEnv.xland("4rooms-small", "dense")
+        envs_lib.LifetimeEnv.xland("4rooms-small", "dense")
     with pytest.raises(ValueError, match="allowed values"):
-        envs.LifetimeEnv.minigrid("Empty-5x5")
+        envs_lib.LifetimeEnv.minigrid("Empty-5x5")

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 
 from ulee_core import cli
-from ulee_core import episodes as EP
-from ulee_core import evaluate as E
-from ulee_core import results as RS
-from ulee_core import rollout as R
+from ulee_core import episodes as episodes_lib
+from ulee_core import evaluate as evaluate
+from ulee_core import results as results
+from ulee_core import rollout as rollout
 from ulee_core.config import TINY_NET
 
 # ---- aggregations --------------------------------------------------------------------------------------------
@@ -22,15 +22,15 @@ from ulee_core.config import TINY_NET
 def test_reached_curve_hand_made():
     success = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1]], bool)
     # reached by episode j: env1 from 1, env0 from 3, env3 from 4, env2 never
-    np.testing.assert_allclose(RS.reached_curve(success), [0.25, 0.25, 0.5, 0.75])
+    np.testing.assert_allclose(results.reached_curve(success), [0.25, 0.25, 0.5, 0.75])
 
 
 def test_last_k_against_numpy():
     returns = np.arange(24, dtype=float).reshape(4, 6) / 10  # rows 0.0..0.5, 0.6..1.1, ...
-    np.testing.assert_allclose(RS.last_k_mean(returns, 2), [0.45, 1.05, 1.65, 2.25])
-    np.testing.assert_allclose(RS.last_k_mean(returns, 6), returns.mean(1))
+    np.testing.assert_allclose(results.last_k_mean(returns, 2), [0.45, 1.05, 1.65, 2.25])
+    np.testing.assert_allclose(results.last_k_mean(returns, 6), returns.mean(1))
     with pytest.raises(ValueError, match="k=7"):
-        RS.last_k_mean(returns, 7)
+        results.last_k_mean(returns, 7)
 
 
 def test_fold_episodes_against_python_loop():
@@ -38,9 +38,9 @@ def test_fold_episodes_against_python_loop():
     T, B, Ep = 60, 5, 4
     done = rng.random((T, B)) < 0.15
     reward = np.where(done & (rng.random((T, B)) < 0.5), rng.random((T, B)), 0.0).astype(np.float32)
-    log = EP.empty_log(B, Ep)
-    log = EP.fold_episodes(log, jnp.asarray(reward[:25]), jnp.asarray(done[:25]))  # two windows = one
-    log = EP.fold_episodes(log, jnp.asarray(reward[25:]), jnp.asarray(done[25:]))
+    log = episodes_lib.empty_log(B, Ep)
+    log = episodes_lib.fold_episodes(log, jnp.asarray(reward[:25]), jnp.asarray(done[:25]))  # two windows = one
+    log = episodes_lib.fold_episodes(log, jnp.asarray(reward[25:]), jnp.asarray(done[25:]))
     for b in range(B):
         ret, length, succ, ep = np.zeros(Ep), np.zeros(Ep, int), np.zeros(Ep, bool), 0
         for t in range(T):
@@ -61,8 +61,8 @@ def test_fold_episodes_against_python_loop():
 
 def test_diayn_schedule_each_skill_once_before_any_repeat():
     S = 10
-    a = EP.exploration_skills(jax.random.key(0), 16, S)
-    b = EP.exploration_skills(jax.random.key(1), 16, S)
+    a = episodes_lib.exploration_skills(jax.random.key(0), 16, S)
+    b = episodes_lib.exploration_skills(jax.random.key(1), 16, S)
     assert a.shape == (16, 20)
     for row in a:
         assert sorted(row[:S]) == list(range(S)) and sorted(row[S:]) == list(range(S))
@@ -74,22 +74,22 @@ def test_diayn_schedule_each_skill_once_before_any_repeat():
 def test_best_skill_argmax_ties_lowest():
     skills = np.array([[2, 0, 1, 1, 0, 2], [0, 1, 2, 0, 1, 2]])
     returns = np.array([[0.5, 0.2, 0.0, 0.0, 0.2, 0.5], [0.3, 0.3, 0.0, 0.3, 0.3, 0.0]])
-    np.testing.assert_array_equal(EP.best_skill(skills, returns, 3), [2, 0])
+    np.testing.assert_array_equal(episodes_lib.best_skill(skills, returns, 3), [2, 0])
 
 
 def test_collect_follows_skill_schedule():
     from tests.test_agent_core import ProbeEnv
-    from ulee_core import networks as N
+    from ulee_core import networks as networks
 
     net = TINY_NET.__class__(**{**TINY_NET.__dict__, "encoder": "skill", "num_skills": 3})
-    pol = R.Policy(net, "episodic")
+    pol = rollout.Policy(net, "episodic")
     env = ProbeEnv()
     B, T = 4, 24
     sched = jnp.asarray([[0, 1, 2, 0, 1, 2, 0, 1]] * B)
     es = jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(0), B))
-    ag = R.init_agent(net, B).replace(skill=sched[:, 0])
-    _, _, tr = R.collect(
-        pol, N.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T, skill_schedule=sched
+    ag = rollout.init_agent(net, B).replace(skill=sched[:, 0])
+    _, _, tr = rollout.collect(
+        pol, networks.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T, skill_schedule=sched
     )
     done = np.asarray(tr.done)
     before = np.cumsum(done, 0) - done
@@ -131,8 +131,8 @@ def empty8x8_random_walk_expectation(max_steps=256):
 
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
-    ep = EP.run_lifetimes(
-        None, None, E.minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
+    ep = episodes_lib.run_lifetimes(
+        None, None, evaluate.minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
     )
     n = ep.returns.size  # 2,048 episodes: the 4-standard-error bounds below are ~0.01 wide
     assert ep.returns.shape == (512, 4)
@@ -154,7 +154,7 @@ def _frame(method="ulee"):
         success=np.array([[0, 1], [1, 1]], bool),
         lengths=np.array([[256, 10], [1, 20]]),
     )
-    return RS.frame(
+    return results.frame(
         ep,
         method=method,
         ablation="adversarial+bounded",
@@ -170,47 +170,49 @@ def _frame(method="ulee"):
 
 def test_schema_round_trip(tmp_path):
     df = _frame()
-    assert list(df.columns) == list(RS.COLUMNS) and len(df) == 4
-    path = tmp_path / RS.key_of(df)
+    assert list(df.columns) == list(results.COLUMNS) and len(df) == 4
+    path = tmp_path / results.key_of(df)
     assert path.relative_to(tmp_path).parts[:2] == ("tiny", "adaptation")
-    RS.write(df, path, code_version="abc", config={"x": 1}, wall_seconds=1.5)
-    back = RS.read(path)
+    results.write(df, path, code_version="abc", config={"x": 1}, wall_seconds=1.5)
+    back = results.read(path)
     pd.testing.assert_frame_equal(back, df)
-    meta = RS.metadata(path)
+    meta = results.metadata(path)
     assert meta["code_version"] == "abc" and meta["config"] == {"x": 1} and meta["wall_seconds"] == 1.5
     # no temporary file left behind; the folder's digests beside the file
     assert sorted(p.name for p in path.parent.iterdir()) == sorted([path.name, "digests.json"])
-    sel = RS.load(tmp_path, protocol="adaptation", seed=3)
-    assert len(sel) == 4 and RS.load(tmp_path, seed=4).empty
-    np.testing.assert_allclose(RS.episodes_matrix(sel), [[0.0, 0.5], [1.0, 0.25]])
+    sel = results.load(tmp_path, protocol="adaptation", seed=3)
+    assert len(sel) == 4 and results.load(tmp_path, seed=4).empty
+    np.testing.assert_allclose(results.episodes_matrix(sel), [[0.0, 0.5], [1.0, 0.25]])
     with pytest.raises(ValueError, match="unknown selection.*allowed values"):
-        RS.load(tmp_path, colour="red")
+        results.load(tmp_path, colour="red")
 
 
 def test_schema_violations_name_the_problem(tmp_path):
     df = _frame()
-    with pytest.raises(RS.SchemaError, match=r"missing column\(s\) \['length'\]"):
-        RS.validate(df.drop(columns="length"))
-    with pytest.raises(RS.SchemaError, match="column 'seed' has dtype float64, expected int64"):
-        RS.validate(df.astype({"seed": float}))
-    with pytest.raises(RS.SchemaError, match=r"unknown method value\(s\) \['dqn'\]; allowed values"):
-        RS.validate(df.assign(method="dqn"))
-    with pytest.raises(RS.SchemaError, match="unknown column"):
-        RS.validate(df.assign(extra=1))
+    with pytest.raises(results.SchemaError, match=r"missing column\(s\) \['length'\]"):
+        results.validate(df.drop(columns="length"))
+    with pytest.raises(results.SchemaError, match="column 'seed' has dtype float64, expected int64"):
+        results.validate(df.astype({"seed": float}))
+    with pytest.raises(results.SchemaError, match=r"unknown method value\(s\) \['dqn'\]; allowed values"):
+        results.validate(df.assign(method="dqn"))
+    with pytest.raises(results.SchemaError, match="unknown column"):
+        results.validate(df.assign(extra=1))
     # a bad file on disk fails on read, naming the file and the column
     bad = tmp_path / "adaptation" / "bad.parquet"
     bad.parent.mkdir()
     df.drop(columns="success").to_parquet(bad)
-    with pytest.raises(RS.SchemaError, match=r"bad.parquet: missing column\(s\) \['success'\]"):
-        RS.read(bad)
-    with pytest.raises(RS.SchemaError):
-        RS.write(df.assign(protocol="zero-shot"), tmp_path / "x.parquet", code_version="a", config={}, wall_seconds=0)
+    with pytest.raises(results.SchemaError, match=r"bad.parquet: missing column\(s\) \['success'\]"):
+        results.read(bad)
+    with pytest.raises(results.SchemaError):
+        results.write(
+            df.assign(protocol="zero-shot"), tmp_path / "x.parquet", code_version="a", config={}, wall_seconds=0
+        )
     assert not (tmp_path / "x.parquet").exists()
 
 
 def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
     out = tmp_path / "r.parquet"
-    E.main(
+    evaluate.main(
         [
             "minigrid",
             "--policy",
@@ -231,17 +233,17 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "Empty-8x8" in text and "DoorKey-5x5" in text and "episodes/s" in text
-    df = RS.read(out)
+    df = results.read(out)
     assert set(df.eval_benchmark) == {"Empty-8x8", "DoorKey-5x5"} and len(df) == 2 * 4 * 3
     assert (df.method == "random").all()
     with pytest.raises(cli.UserError, match="--runs"):  # one error line through cli.run, not a usage block
-        E.main(["minigrid", "--policy", "random", "--runs", "0", "--out", str(out)])
+        evaluate.main(["minigrid", "--policy", "random", "--runs", "0", "--out", str(out)])
 
 
 def test_eval_environments_paired_across_methods_independent_across_seeds(small_benchmark):
-    env, a, keys = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, b, _ = E.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, c, _ = E.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
+    env, a, keys = evaluate.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, b, _ = evaluate.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
+    _, c, _ = evaluate.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
     assert keys is None  # fresh environments: s0 comes from the evaluation key
     np.testing.assert_array_equal(a.goal, b.goal)
     assert not np.array_equal(a.goal, c.goal)
@@ -250,12 +252,12 @@ def test_eval_environments_paired_across_methods_independent_across_seeds(small_
 def test_episode_runner_compiles_once_per_configuration(small_benchmark):
     """The runner's compiled functions are keyed by the environment's configuration, not by a fresh object per
     call: repeated evaluations of one run (ULEE's probe, one evaluation per checkpoint) reuse one compile."""
-    from ulee_core import config as C
+    from ulee_core import config as config
     from ulee_core import envs as envs_lib
-    from ulee_core import learner
+    from ulee_core import learner as learner_lib
 
-    cfg = C.preset("ulee", "tiny")
-    assert learner.env_of(cfg, "self_goal") is learner.env_of(C.preset("ulee", "tiny"), "self_goal")
+    cfg = config.preset("ulee", "tiny")
+    assert learner_lib.env_of(cfg, "self_goal") is learner_lib.env_of(config.preset("ulee", "tiny"), "self_goal")
     batch = envs_lib.EnvBatch(
         rulesets=envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), 3),
         reset_keys=jax.random.split(jax.random.key(1), 3),
@@ -263,28 +265,30 @@ def test_episode_runner_compiles_once_per_configuration(small_benchmark):
     goals = jnp.zeros((3, 156), jnp.int32)
 
     def evaluate_once(cfg, key):  # a frozen random policy under given goals, from each environment's s0
-        env = learner.env_of(cfg, "self_goal")
-        return EP.run_lifetimes(None, None, env, batch.rulesets, key, 3, 2, reset_keys=batch.reset_keys, goals=goals)
+        env = learner_lib.env_of(cfg, "self_goal")
+        return episodes_lib.run_lifetimes(
+            None, None, env, batch.rulesets, key, 3, 2, reset_keys=batch.reset_keys, goals=goals
+        )
 
     evaluate_once(cfg, jax.random.key(2))
-    size = EP.compiled_programs()
+    size = episodes_lib.compiled_programs()
     for k in range(3):
-        evaluate_once(C.preset("ulee", "tiny"), jax.random.key(3 + k))
-    assert EP.compiled_programs() == size
+        evaluate_once(config.preset("ulee", "tiny"), jax.random.key(3 + k))
+    assert episodes_lib.compiled_programs() == size
 
 
 def test_the_minigrid_episodes_evaluate_runs_start_as_minigrid_s0_says(monkeypatch):
     """The s0 mode is checked on the episodes' starting states in the environments evaluate ran, not on the
     metadata it writes (a run that ignored minigrid_s0 on its way to the episodes kept the metadata right)."""
     seen = {}
-    real = E.run_episodes
+    real = evaluate.run_episodes
 
     def spy(who, env, *args, **kw):
         seen["env"] = env
         return real(who, env, *args, **kw)
 
-    monkeypatch.setattr(E, "run_episodes", spy)
-    who = E.random_policy(0, "tiny")
+    monkeypatch.setattr(evaluate, "run_episodes", spy)
+    who = evaluate.random_policy(0, "tiny")
 
     def episode_starts(env, key):  # s0 of episode 1, and the state the env swapped in when episode 1 ended
         start = env.reset(None, key)
@@ -302,7 +306,7 @@ def test_the_minigrid_episodes_evaluate_runs_start_as_minigrid_s0_says(monkeypat
 
     starts = {}
     for mode in ("per_episode", "fixed"):
-        df = E.evaluate("minigrid", who, runs=2, episodes=2, progress=False, minigrid_envs=["DoorKey-5x5"],
+        df = evaluate.evaluate("minigrid", who, runs=2, episodes=2, progress=False, minigrid_envs=["DoorKey-5x5"],
                         minigrid_s0=mode, log=lambda *_: None)  # fmt: skip
         assert df.attrs["s0"] == mode
         starts[mode] = episode_starts(seen["env"], jax.random.key(3))
@@ -321,7 +325,7 @@ def test_reordering_the_protocols_or_adding_one_in_front_keeps_every_protocols_e
 
     def keys():
         return {
-            (p, seed, st): np.asarray(jax.random.key_data(E.eval_key(seed, p, st)))
+            (p, seed, st): np.asarray(jax.random.key_data(evaluate.eval_key(seed, p, st)))
             for p in ("exploration", "adaptation", "pretrain", "finetune", "meta_finetune", "minigrid")
             for seed in (0, 3)
             for st in (0, 2_621_440)
@@ -335,7 +339,7 @@ def test_reordering_the_protocols_or_adding_one_in_front_keeps_every_protocols_e
     after = keys()
     assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     assert not np.array_equal(
-        np.asarray(jax.random.key_data(E.eval_key(0, "toy"))), before[("exploration", 0, 0)]
+        np.asarray(jax.random.key_data(evaluate.eval_key(0, "toy"))), before[("exploration", 0, 0)]
     )  # the toy's own environments
     with pytest.raises(ValueError, match="salt 0 is 'exploration'"):
         twice = protocols.PROTOCOLS["exploration"]

@@ -18,13 +18,13 @@ import pandas as pd
 import pytest
 
 from ulee_core import cli, driver, figures, io, plans
-from ulee_core import config as C
-from ulee_core import results as RS
+from ulee_core import config as config
+from ulee_core import results as results
 from ulee_core import runs as run_dirs
 
 ROOT = Path(__file__).resolve().parent.parent
-TWO = C.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2)  # checkpoints of batches 1 and 2
-THREE = C.preset("rl2", "tiny", seed=3)  # the same run continued to 3 batches
+TWO = config.preset("rl2", "tiny", seed=3, total_steps=4 * 64 * 2)  # checkpoints of batches 1 and 2
+THREE = config.preset("rl2", "tiny", seed=3)  # the same run continued to 3 batches
 
 
 def _cli(module: str, *args, env=None, file_limit_kb: int = 0):
@@ -203,8 +203,10 @@ def test_evaluate_names_a_missing_step_a_missing_run_and_an_unwritable_out(two_b
 
 def test_a_truncated_results_file_is_one_line_naming_it(tmp_path):
     ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
-    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
-    path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    df = results.frame(
+        ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial"
+    )
+    path = results.write(df, tmp_path / results.key_of(df), code_version="t", config={}, wall_seconds=0.0)
     path.write_bytes(path.read_bytes()[:100])
     rc, lines = _cli("report", "--results", tmp_path)
     _one_error_line(rc, lines, str(path), "differ from the digest recorded when it was written")
@@ -213,8 +215,10 @@ def test_a_truncated_results_file_is_one_line_naming_it(tmp_path):
 def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path):
     """A file-size limit (as a full disk) while the figures are written."""
     ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
-    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
-    RS.write(df, tmp_path / "results" / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    df = results.frame(
+        ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial"
+    )
+    results.write(df, tmp_path / "results" / results.key_of(df), code_version="t", config={}, wall_seconds=0.0)
     assert _cli("figures", "--results", tmp_path / "results", "--out", tmp_path / "warm")[0] == 0  # font cache
     out = tmp_path / "figs"
     rc, lines = _cli("figures", "--results", tmp_path / "results", "--out", out, file_limit_kb=10)
@@ -227,7 +231,7 @@ def test_a_failed_write_is_one_line_naming_the_file_and_leaves_nothing(tmp_path)
 def test_a_failed_checkpoint_write_is_one_line_naming_the_checkpoint(tmp_path):
     # the tiny benchmark from the tests' cache; no compilation cache (its own writes would meet the limit first)
     env = {"ULEE_DATA_DIR": str(ROOT / ".pytest_cache" / "data"), "JAX_ENABLE_COMPILATION_CACHE": "false"}
-    run_dirs.load_splits(C.preset("rl2", "tiny"))  # its cache is written here first, without a limit
+    run_dirs.load_splits(config.preset("rl2", "tiny"))  # its cache is written here first, without a limit
     out = tmp_path / "run"
     rc, lines = _cli(
         "train", "--method", "rl2", "--preset", "tiny", "--out", out, "--no-progress", env=env, file_limit_kb=40
@@ -251,17 +255,17 @@ def test_files_get_the_umask_mode_and_debug_keeps_the_traceback(tmp_path):
 @pytest.mark.parametrize("value", ["4.7", "1e400", "inf", "nan", "four"])
 def test_an_integer_field_refuses_a_non_integer_or_non_finite_value(value):
     with pytest.raises(ValueError, match=rf"field 'num_envs' expects an integer, got '{value}'"):
-        C.preset("rl2", "tiny", num_envs=value)
+        config.preset("rl2", "tiny", num_envs=value)
 
 
 def test_integer_fields_written_as_numbers_still_parse():
-    assert C.preset("rl2", "tiny", num_envs="8").num_envs == 8
-    assert C.preset("rl2", "tiny", total_steps="1e6").total_steps == 1_000_000
-    assert C.preset("rl2", "tiny", total_steps=2048.0).total_steps == 2048
+    assert config.preset("rl2", "tiny", num_envs="8").num_envs == 8
+    assert config.preset("rl2", "tiny", total_steps="1e6").total_steps == 1_000_000
+    assert config.preset("rl2", "tiny", total_steps=2048.0).total_steps == 2048
     with pytest.raises(ValueError, match="expects an integer, got '4.5'"):
-        C.preset("rl2", "tiny", num_envs=4.5)
+        config.preset("rl2", "tiny", num_envs=4.5)
     with pytest.raises(ValueError, match="'ppo.lr'|field 'lr' expects a finite number"):
-        C.preset("rl2", "tiny", **{"ppo.lr": "inf"})
+        config.preset("rl2", "tiny", **{"ppo.lr": "inf"})
 
 
 def test_train_and_pipeline_refuse_bad_values_in_one_line():
@@ -272,11 +276,11 @@ def test_train_and_pipeline_refuse_bad_values_in_one_line():
 
 
 def test_the_pipelines_device_rule_is_the_configs():
-    for preset in C.PRESETS:
+    for preset in config.PRESETS:
         envs = plans.minibatch_envs(preset)
         per_minibatch = set()
         for method in ("rl2", "ulee", "diayn", "ppo", "rnd", "finetune_meta", "finetune_diayn"):
-            cfg = C.preset(method, preset, **({"init_from": "a-run"} if method.startswith("finetune") else {}))
+            cfg = config.preset(method, preset, **({"init_from": "a-run"} if method.startswith("finetune") else {}))
             per_minibatch.add(cfg.batch_envs // cfg.ppo.num_minibatches)
         assert np.gcd.reduce(sorted(per_minibatch)) == envs, (preset, per_minibatch)
 
@@ -378,10 +382,10 @@ def test_a_results_file_in_the_wrong_place_is_an_error_naming_the_field(tmp_path
     """A tiny exploration file copied under a cpu file's name once read as the cpu run (report: 'per seed inf')."""
     ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
     key = dict(method="ulee", ablation="adversarial+bounded", benchmark="4rooms-trivial", goal_mapping="f_counts")
-    tiny = RS.frame(ep, **key, seed=0, preset="tiny", protocol="exploration", train_steps=768,
+    tiny = results.frame(ep, **key, seed=0, preset="tiny", protocol="exploration", train_steps=768,
                     eval_benchmark="4rooms-trivial")  # fmt: skip
     cpu = tiny.assign(preset="cpu", train_steps=np.int64(31457280))
-    place = tmp_path / RS.key_of(cpu)
+    place = tmp_path / results.key_of(cpu)
     cases = {  # what was copied there -> the field the error must name
         "preset": tiny,
         "seed": cpu.assign(seed=np.int64(1)),
@@ -390,41 +394,43 @@ def test_a_results_file_in_the_wrong_place_is_an_error_naming_the_field(tmp_path
         "protocol": cpu.assign(protocol="adaptation"),
     }
     for field, df in cases.items():
-        RS.write(df, place, code_version="t", config={}, wall_seconds=0.0)
-        with pytest.raises(RS.SchemaError, match=re.escape(f"does not hold the results its place names: {field}")):
-            RS.read(place)
-    RS.write(cpu, place, code_version="t", config={}, wall_seconds=0.0)
-    assert len(RS.read(place)) == 6  # in its own place it reads
-    elsewhere = RS.write(tiny, tmp_path / "quick" / "random.parquet", code_version="t", config={}, wall_seconds=0.0)
-    assert len(RS.read(elsewhere)) == 6  # an --out outside the keyed layout has no place to disagree with
-    RS.write(tiny, place, code_version="t", config={}, wall_seconds=0.0)
+        results.write(df, place, code_version="t", config={}, wall_seconds=0.0)
+        with pytest.raises(results.SchemaError, match=re.escape(f"does not hold the results its place names: {field}")):
+            results.read(place)
+    results.write(cpu, place, code_version="t", config={}, wall_seconds=0.0)
+    assert len(results.read(place)) == 6  # in its own place it reads
+    elsewhere = results.write(
+        tiny, tmp_path / "quick" / "random.parquet", code_version="t", config={}, wall_seconds=0.0
+    )
+    assert len(results.read(elsewhere)) == 6  # an --out outside the keyed layout has no place to disagree with
+    results.write(tiny, place, code_version="t", config={}, wall_seconds=0.0)
     rc, lines = _cli("report", "--results", tmp_path, "--preset", "cpu")
     _one_error_line(rc, lines, str(place), "preset")
 
 
 def test_a_training_or_calibration_file_in_the_wrong_place_is_an_error(tmp_path):
-    from ulee_core import calibration_results as CR
-    from ulee_core import training_results as TR
+    from ulee_core import calibration_results as calibration_results
+    from ulee_core import training_results as training_results
 
     rows = pd.DataFrame(dict(batch=[1, 2], train_steps=[10, 20], env_steps=[12, 24], loss=[0.5, 0.4]))
     ident = dict(method="ulee", ablation="adversarial+bounded", benchmark="4rooms-trivial", goal_mapping="f_counts")
-    one = TR.frame(rows, **ident, seed=1, preset="cpu")
-    path = TR.write(one, tmp_path, code_version="t", config={}, run_dir="r")
+    one = training_results.frame(rows, **ident, seed=1, preset="cpu")
+    path = training_results.write(one, tmp_path, code_version="t", config={}, run_dir="r")
     wrong = path.with_name(path.name.replace("seed1", "seed0"))
     shutil.copy(path, wrong)
-    with pytest.raises(RS.SchemaError, match="no digest"):  # copied in by hand: unverified
-        TR.read(wrong)
+    with pytest.raises(results.SchemaError, match="no digest"):  # copied in by hand: unverified
+        training_results.read(wrong)
     io.record_digest(wrong)  # even with a digest, its rows are another run's
-    with pytest.raises(RS.SchemaError, match="does not hold the run its place names: seed"):
-        TR.read(wrong)
-    cal = CR.frame([0.5], [0.4], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9, **ident, seed=0,
-                   preset="cpu", schedule="buffer10-epochs4-mb8")  # fmt: skip
-    cpath = CR.write(cal, tmp_path, code_version="t", config={}, run_dir="r")
+    with pytest.raises(results.SchemaError, match="does not hold the run its place names: seed"):
+        training_results.read(wrong)
+    cal = calibration_results.frame([0.5], [0.4], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9,
+                                    **ident, seed=0, preset="cpu", schedule="buffer10-epochs4-mb8")  # fmt: skip
+    cpath = calibration_results.write(cal, tmp_path, code_version="t", config={}, run_dir="r")
     other = cpath.with_name(cpath.name.replace("buffer10-epochs4-mb8", "buffer5-epochs2-mb8"))
     shutil.copy(cpath, other)
     io.record_digest(other)
-    with pytest.raises(RS.SchemaError, match="does not hold the run its place names: schedule"):
-        CR.read(other)
+    with pytest.raises(results.SchemaError, match="does not hold the run its place names: schedule"):
+        calibration_results.read(other)
 
 
 def test_every_flipped_bit_of_a_results_file_is_an_error_naming_it(tmp_path):
@@ -432,10 +438,12 @@ def test_every_flipped_bit_of_a_results_file_is_an_error_naming_it(tmp_path):
     rng = np.random.default_rng(0)
     ep = dict(returns=rng.uniform(0, 1, (16, 20)), success=rng.uniform(0, 1, (16, 20)) > 0.5,
               lengths=rng.integers(1, 256, (16, 20)))  # fmt: skip
-    df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial")
-    path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+    df = results.frame(
+        ep, method="random", seed=0, preset="cpu", protocol="exploration", eval_benchmark="4rooms-trivial"
+    )
+    path = results.write(df, tmp_path / results.key_of(df), code_version="t", config={}, wall_seconds=0.0)
     good = path.read_bytes()
-    want = RS.read(path)
+    want = results.read(path)
     positions = np.unique(np.linspace(0, len(good) * 8 - 1, 300).astype(int))  # spread over the whole file
     outcomes = {"error naming the file": 0, "data unchanged": 0}
     for bit in positions:
@@ -443,8 +451,8 @@ def test_every_flipped_bit_of_a_results_file_is_an_error_naming_it(tmp_path):
         bad[bit // 8] ^= 1 << (bit % 8)
         path.write_bytes(bytes(bad))
         try:
-            got = RS.read(path)
-        except RS.SchemaError as e:
+            got = results.read(path)
+        except results.SchemaError as e:
             assert str(path) in str(e)
             outcomes["error naming the file"] += 1
             continue
@@ -453,10 +461,10 @@ def test_every_flipped_bit_of_a_results_file_is_an_error_naming_it(tmp_path):
     assert outcomes["error naming the file"] == len(positions)  # a whole-file digest: no flip goes unnoticed
     path.write_bytes(good)
     (path.parent / "digests.json").unlink()  # without its digest the file is unverified: named, not read
-    with pytest.raises(RS.SchemaError, match="no digest"):
-        RS.read(path)
-    RS.record_digests(tmp_path, "cpu", log=lambda *_: None)  # what the committed files got once
-    pd.testing.assert_frame_equal(RS.read(path), want)
+    with pytest.raises(results.SchemaError, match="no digest"):
+        results.read(path)
+    results.record_digests(tmp_path, "cpu", log=lambda *_: None)  # what the committed files got once
+    pd.testing.assert_frame_equal(results.read(path), want)
 
 
 def test_every_command_line_error_is_one_line_argparse_included(tmp_path):
@@ -478,8 +486,10 @@ def test_a_report_section_that_fails_ends_the_report_with_exit_2(tmp_path):
     """An unreadable adaptation file was printed inside the Fig. 3a section, and the report exited 0."""
     ep = dict(returns=np.zeros((2, 3)), success=np.zeros((2, 3), bool), lengths=np.full((2, 3), 16))
     for protocol in ("exploration", "adaptation"):
-        df = RS.frame(ep, method="random", seed=0, preset="cpu", protocol=protocol, eval_benchmark="4rooms-trivial")
-        path = RS.write(df, tmp_path / RS.key_of(df), code_version="t", config={}, wall_seconds=0.0)
+        df = results.frame(
+            ep, method="random", seed=0, preset="cpu", protocol=protocol, eval_benchmark="4rooms-trivial"
+        )
+        path = results.write(df, tmp_path / results.key_of(df), code_version="t", config={}, wall_seconds=0.0)
     path.write_bytes(path.read_bytes()[:-10])  # the adaptation file
     rc, lines = _cli("report", "--results", tmp_path)
     _one_error_line(rc, lines, str(path))

@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 
 from tests.test_agent_core import recompute_logp_values
-from ulee_core import config as C
-from ulee_core import envs, learner, ppo
-from ulee_core import episodes as EP
-from ulee_core import evaluate as E
-from ulee_core import networks as N
-from ulee_core import rollout as R
+from ulee_core import config as config
+from ulee_core import envs as envs_lib
+from ulee_core import episodes as episodes_lib
+from ulee_core import evaluate as evaluate
+from ulee_core import learner as learner_lib
+from ulee_core import networks as networks
+from ulee_core import ppo
+from ulee_core import rollout as rollout
 from ulee_core import runs as run_dirs
 from ulee_core.config import TINY_NET
 from ulee_core.methods import rnd
@@ -36,9 +38,9 @@ def _diayn_evaluated(episode_steps=16):
         preset="tiny",
         train_steps=0,
     )
-    return E.Evaluated(
-        R.Policy(net, "episodic"),
-        N.init_params(net, jax.random.key(0)),
+    return evaluate.Evaluated(
+        rollout.Policy(net, "episodic"),
+        networks.init_params(net, jax.random.key(0)),
         ident,
         num_skills=3,
         episode_steps=episode_steps,
@@ -48,9 +50,9 @@ def _diayn_evaluated(episode_steps=16):
 
 def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
     who = _diayn_evaluated()
-    env, rulesets, _ = E.protocol_environments("adaptation", who, 8)
+    env, rulesets, _ = evaluate.protocol_environments("adaptation", who, 8)
     # 3 skills x 2 episodes, then 4 episodes with the best skill
-    ep = E.run_episodes(who, env, rulesets, jax.random.key(3), 8, 10, record_starts=True)
+    ep = evaluate.run_episodes(who, env, rulesets, jax.random.key(3), 8, 10, record_starts=True)
     s0 = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.split(jax.random.key(3))[0], 9)[:8])
     grid0 = np.asarray(s0.timestep.state.grid)
     pos0, dir0 = np.asarray(s0.timestep.state.agent.position), np.asarray(s0.timestep.state.agent.direction)
@@ -64,10 +66,10 @@ def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
 def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
     # with a fresh s0 per episode, episodes 7-10 of the two-phase run are those of one 10-episode lifetime
     who = _diayn_evaluated()
-    env = E.minigrid_env("EmptyRandom-8x8", "authors")
+    env = evaluate.minigrid_env("EmptyRandom-8x8", "authors")
     key = jax.random.key(5)
-    ep = E.run_episodes(who, env, None, key, 6, 10, record_starts=True)
-    one = EP.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
+    ep = evaluate.run_episodes(who, env, None, key, 6, 10, record_starts=True)
+    one = episodes_lib.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
     np.testing.assert_array_equal(ep.starts.pos, one.starts.pos)
     np.testing.assert_array_equal(ep.starts.direction, one.starts.direction)
 
@@ -77,18 +79,20 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
 
 def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
     kw = dict(num_envs=16, episodes=4, record_starts=True)
-    default = EP.run_lifetimes(None, None, E.minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw)
-    fixed = EP.run_lifetimes(
-        None, None, E.minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
+    default = episodes_lib.run_lifetimes(
+        None, None, evaluate.minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw
+    )
+    fixed = episodes_lib.run_lifetimes(
+        None, None, evaluate.minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
     )
     same = lambda ep: np.all(ep.starts.pos[:, 1:] == ep.starts.pos[:, :1], axis=-1)  # (16, 3)
     assert same(fixed).all()
     assert same(default).mean() < 0.2  # 36 interior cells: a repeat has probability 1/36
     np.testing.assert_array_equal(default.starts.pos[:, 0], fixed.starts.pos[:, 0])  # the same first s0
     assert (
-        E.evaluate(
+        evaluate.evaluate(
             "minigrid",
-            E.random_policy(0, "tiny"),
+            evaluate.random_policy(0, "tiny"),
             runs=2,
             episodes=1,
             minigrid_envs=["Empty-8x8"],
@@ -98,7 +102,7 @@ def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
         == "per_episode"
     )
     with pytest.raises(ValueError, match="allowed values"):
-        envs.LifetimeEnv.minigrid("Empty-8x8", s0="sometimes")
+        envs_lib.LifetimeEnv.minigrid("Empty-8x8", s0="sometimes")
 
 
 def test_per_episode_s0_follows_xminigrids_own_auto_reset_wrapper():
@@ -108,7 +112,7 @@ def test_per_episode_s0_follows_xminigrids_own_auto_reset_wrapper():
 
     base, params = xminigrid.make("MiniGrid-EmptyRandom-8x8", view_size=5, max_steps=7)
     ref = GymAutoResetWrapper(base)
-    ours = envs.LifetimeEnv(base, params, "extrinsic", "f_counts", "per_episode")
+    ours = envs_lib.LifetimeEnv(base, params, "extrinsic", "f_counts", "per_episode")
     B, T = 8, 40
     keys = jax.random.split(jax.random.key(1), B)
     actions = jax.random.randint(jax.random.key(2), (T, B), 0, 6)
@@ -143,20 +147,22 @@ def test_per_episode_s0_follows_xminigrids_own_auto_reset_wrapper():
 
 
 def test_rollout_after_an_update_matches_the_recomputation_under_new_parameters(small_benchmark):
-    cfg = C.preset("rl2", "tiny", steps_per_update=32, **{"ppo.lr": 1e-3})
-    pol, env = learner.policy_of(cfg), envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
+    cfg = config.preset("rl2", "tiny", steps_per_update=32, **{"ppo.lr": 1e-3})
+    pol, env = learner_lib.policy_of(cfg), envs_lib.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
     B = cfg.num_envs
-    rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B)
-    ts = ppo.create_train_state(pol, N.init_params(cfg.network, jax.random.key(1)), cfg.ppo)
-    batch = envs.EnvBatch(rulesets=rs, reset_keys=jax.random.split(jax.random.key(2), B))
-    carry = learner.new_lifetimes(cfg.network, env, batch)
+    rs = envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), B)
+    ts = ppo.create_train_state(pol, networks.init_params(cfg.network, jax.random.key(1)), cfg.ppo)
+    batch = envs_lib.EnvBatch(rulesets=rs, reset_keys=jax.random.split(jax.random.key(2), B))
+    carry = learner_lib.new_lifetimes(cfg.network, env, batch)
     # a reward so that the update moves the parameters: the step's action id, scaled
     reward_fn = lambda aux, tr, es: (aux, (tr.action.astype(jnp.float32) / 5.0)[..., None])
-    out = learner.run_updates(learner.learner_of(cfg), ts, carry, jax.random.key(3), 1, env, reward_fn=reward_fn)
+    out = learner_lib.run_updates(
+        learner_lib.learner_of(cfg), ts, carry, jax.random.key(3), 1, env, reward_fn=reward_fn
+    )
     ts1, carry1 = out.state, out.carry
     moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(ts.params), jax.tree.leaves(ts1.params)))
     assert moved > 1e-4
-    _, _, tr = R.collect(pol, ts1.variables, env, rs, carry1.env, carry1.agent, jax.random.key(4), 32)
+    _, _, tr = rollout.collect(pol, ts1.variables, env, rs, carry1.env, carry1.agent, jax.random.key(4), 32)
     lp, vals = recompute_logp_values(pol, ts1.variables, tr, carry1.window, cfg.ppo.chunk_len)
     np.testing.assert_allclose(np.asarray(tr.logp).T, lp, atol=1e-5)
     np.testing.assert_allclose(np.swapaxes(np.asarray(tr.value), 0, 1), vals, atol=1e-5)
@@ -165,18 +171,18 @@ def test_rollout_after_an_update_matches_the_recomputation_under_new_parameters(
 def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(small_benchmark):
     # the same lifetime prefix collected with parameters B from the start: its cache must equal parameters A's
     # cache after refresh_cache(B) (keys, values and slot times), including the not yet filled slots' times
-    env = envs.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
+    env = envs_lib.LifetimeEnv.xland("4rooms-small", "no_goal", max_steps=11)
     net = dataclasses.replace(TINY_NET, num_layers=2)  # the paper's depth: a cache per layer
-    pol, B_ = R.Policy(net), 3
-    rs = envs.sample_rulesets(small_benchmark, jax.random.key(0), B_)
-    va, vb = N.init_params(net, jax.random.key(1)), N.init_params(net, jax.random.key(2))
+    pol, B_ = rollout.Policy(net), 3
+    rs = envs_lib.sample_rulesets(small_benchmark, jax.random.key(0), B_)
+    va, vb = networks.init_params(net, jax.random.key(1)), networks.init_params(net, jax.random.key(2))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(3), B_))
     for steps in (10, 21):  # before and after the ring (16 past steps + the current one: 17 slots) wraps
-        ag, window = R.init_agent(net, B_), R.empty_window(net, B_)
-        _, ag_a, tr = R.collect(pol, va, env, rs, es, ag, jax.random.key(4), steps)
-        window = R.next_window(window, tr.memory_out)
-        refreshed = R.refresh_cache(pol, vb, ag_a, window).cache
-        keys, values = pol.model.apply(vb, window, method=N.ActorCritic.project_memory)
+        ag, window = rollout.init_agent(net, B_), rollout.empty_window(net, B_)
+        _, ag_a, tr = rollout.collect(pol, va, env, rs, es, ag, jax.random.key(4), steps)
+        window = rollout.next_window(window, tr.memory_out)
+        refreshed = rollout.refresh_cache(pol, vb, ag_a, window).cache
+        keys, values = pol.model.apply(vb, window, method=networks.ActorCritic.project_memory)
         t = steps - 16 + np.arange(16)
         slots = t % 17
         expect_time = np.full(17, -1)
@@ -195,8 +201,8 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
 
 
 def test_curve_points_get_fresh_environments_and_a_point_is_reproducible(small_benchmark):
-    who = E.random_policy(0, "tiny")
-    at = lambda steps, protocol="pretrain": E.protocol_environments(
+    who = evaluate.random_policy(0, "tiny")
+    at = lambda steps, protocol="pretrain": evaluate.protocol_environments(
         protocol, dataclasses.replace(who, ident={**who.ident, "train_steps": steps}), 32, "4rooms-small"
     )[1]
     a, b, a2 = at(1024), at(2048), at(1024)
@@ -224,14 +230,14 @@ def _rows(rulesets):
 
 def test_evaluation_uses_the_runs_split_seed(small_benchmark):
 
-    cfg = C.preset("rl2", "tiny", split_seed=7)
+    cfg = config.preset("rl2", "tiny", split_seed=7)
     mu_train, mu_eval = run_dirs.load_splits(cfg)
     train_rows = _rows(jax.vmap(mu_train.get_ruleset)(jnp.arange(mu_train.num_rulesets())))
     eval_rows = set(_rows(jax.vmap(mu_eval.get_ruleset)(jnp.arange(mu_eval.num_rulesets()))))
     train_only = set(train_rows) - eval_rows  # duplicates in both halves tell nothing
-    for who in (E.random_policy(0, "tiny", split_seed=7), dataclasses.replace(_diayn_evaluated(), split_seed=7)):
+    for who in (evaluate.random_policy(0, "tiny", split_seed=7), dataclasses.replace(_diayn_evaluated(), split_seed=7)):
         for protocol in ("adaptation", "pretrain", "finetune"):
-            rows = _rows(E.protocol_environments(protocol, who, 64, "4rooms-small")[1])
+            rows = _rows(evaluate.protocol_environments(protocol, who, 64, "4rooms-small")[1])
             assert not set(rows) & train_only, protocol
 
 
@@ -239,20 +245,20 @@ def test_evaluation_uses_the_runs_split_seed(small_benchmark):
 
 
 def test_diayn_output_layers_use_fan_in_uniform_init():
-    net = C.preset("diayn", "paper").network  # the paper network: fan-in 256, enough entries for the statistics
+    net = config.preset("diayn", "paper").network  # the paper network: fan-in 256, enough entries for the statistics
     assert net.output_init == "fan_in_uniform"
-    p = N.init_params(net, jax.random.key(0))["params"]
+    p = networks.init_params(net, jax.random.key(0))["params"]
     bound = np.sqrt(3.0 / 256)  # variance_scaling(1.0, fan_in, uniform): U(-sqrt(3/fan_in), +sqrt(3/fan_in))
     for w in (np.asarray(p["actor_out"]["kernel"]), np.asarray(p["critic_out_0"]["kernel"])):
         assert np.abs(w).max() <= bound and np.abs(w).max() > 0.9 * bound
         assert abs(w.std() / (bound / np.sqrt(3)) - 1) < 0.15
     # the other policies keep orthogonal(0.01) logits (tiny)
-    meta = N.init_params(C.preset("rl2", "paper").network, jax.random.key(0))["params"]
+    meta = networks.init_params(config.preset("rl2", "paper").network, jax.random.key(0))["params"]
     assert np.abs(np.asarray(meta["actor_out"]["kernel"])).max() < 0.01
 
 
 def test_rnd_f_grid_networks_match_the_authors_layer_shapes():
-    cfg = C.preset("rnd", "tiny", goal_mapping="f_grid", **{"rnd.output_dim": 64})
+    cfg = config.preset("rnd", "tiny", goal_mapping="f_grid", **{"rnd.output_dim": 64})
     params = rnd.network_of(cfg).init(jax.random.key(0), jnp.zeros((1, 5, 5, 2), jnp.uint8))["params"]
     conv = lambda k, cin, cout: k * k * cin * cout + cout
     dense = lambda i, o: i * o + o
@@ -267,26 +273,26 @@ def test_rnd_f_grid_networks_match_the_authors_layer_shapes():
         + dense(256, 256)
         + dense(256, 64)
     )
-    assert N.count_params(params) == expected == 169_104  # the authors' count (ulee-authors-code.md §3.5)
+    assert networks.count_params(params) == expected == 169_104  # the authors' count (ulee-authors-code.md §3.5)
 
 
 # ---- 8. DIAYN's skill bias: frozen, orthogonal x 8, added to the logits per skill -----------------------------
 
 
 def test_skill_bias_is_frozen_orthogonal_times_8_and_added_per_skill():
-    net = C.preset("diayn", "tiny").network
-    v = N.init_params(net, jax.random.key(0))
+    net = config.preset("diayn", "tiny").network
+    v = networks.init_params(net, jax.random.key(0))
     assert "skill_bias" not in v["params"]  # in "constants": never in the gradient
     bias = np.asarray(v["constants"]["skill_bias"])
     assert bias.shape == (10, 6)
     # 10 skills > 6 actions: the columns are orthonormal x 8 (B^T B = 64 I)
     np.testing.assert_allclose(bias.T @ bias, 64 * np.eye(6), atol=1e-4)
-    x = N.dummy_input((10, 1)).replace(obs=jnp.ones((10, 1, 5, 5, 2), jnp.uint8), skill=jnp.arange(10)[:, None])
-    model = N.ActorCritic(net)
+    x = networks.dummy_input((10, 1)).replace(obs=jnp.ones((10, 1, 5, 5, 2), jnp.uint8), skill=jnp.arange(10)[:, None])
+    model = networks.ActorCritic(net)
     with_bias, _ = model.apply(v, x)
     without, _ = model.apply({**v, "constants": {"skill_bias": jnp.zeros_like(bias)}}, x)
     np.testing.assert_allclose(np.asarray(with_bias - without)[:, 0], bias, atol=1e-5)
     # and a PPO update leaves it untouched
-    ts = ppo.create_train_state(R.Policy(net, "episodic"), v, C.preset("diayn", "tiny").ppo)
+    ts = ppo.create_train_state(rollout.Policy(net, "episodic"), v, config.preset("diayn", "tiny").ppo)
     grads = jax.tree.map(jnp.ones_like, ts.params)
     assert np.array_equal(np.asarray(ts.apply_gradients(grads=grads).constants["skill_bias"]), bias)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from ulee_core import calibration_results as CR
-from ulee_core import evaluate, inspection, runs
-from ulee_core import inspection_views as views
+from ulee_core import calibration_results as calibration_results
+from ulee_core import evaluate, inspection
+from ulee_core import inspection_views as inspection_views
+from ulee_core import runs as run_dirs
 
 EPISODES = 3
 
@@ -30,14 +31,14 @@ def test_a_lifetime_record_has_its_episodes_and_one_frame_per_step(random_record
     # within an episode the agent moves at most one cell per step
     inside = ~np.r_[True, rec.done[:-1]]
     assert (np.abs(np.diff(rec.pos, axis=0)).sum(1)[inside[1:]] <= 1).all()
-    frames = views.frame_images(rec, tile_size=8)
+    frames = inspection_views.frame_images(rec, tile_size=8)
     assert len(frames) == rec.num_steps and len({f.shape for f in frames}) == 1
-    path = views.write_animation(frames, tmp_path / "lifetime.gif", fps=20)
+    path = inspection_views.write_animation(frames, tmp_path / "lifetime.gif", fps=20)
     import imageio.v3 as iio
 
     assert iio.imread(path, index=None).shape[0] == rec.num_steps  # every step a frame, none merged
     with pytest.raises(ValueError, match="allowed suffixes"):
-        views.write_animation(frames, tmp_path / "lifetime.avi")
+        inspection_views.write_animation(frames, tmp_path / "lifetime.avi")
     assert not list(tmp_path.glob(".*.tmp"))
 
 
@@ -49,11 +50,11 @@ def test_visitation_counts_match_a_plain_loop(random_record):
         plain[e, r, c] += 1
     np.testing.assert_array_equal(counts, plain)
     assert counts.sum() == rec.num_steps
-    views.heatmaps(counts[[0, -1]], rec.grid[0], ["first", "last"])
+    inspection_views.heatmaps(counts[[0, -1]], rec.grid[0], ["first", "last"])
     # the strip shows each episode's last step: its done step, the step before the next episode's first
     ends = rec.last_steps()
     assert len(ends) == EPISODES and rec.done[ends].all() and list(ends[:-1] + 1) == list(rec.first_steps()[1:])
-    fig = views.episode_strip(rec)
+    fig = inspection_views.episode_strip(rec)
     titles = [ax.get_title() for ax in fig.axes]
     assert len(titles) == EPISODES and all(("goal reached" in t) != ("out of steps" in t) for t in titles)
 
@@ -103,7 +104,7 @@ def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
         assert s.picks[b, s.chosen[b]] > 0
         if inside[b].any():
             assert s.picks[b][~inside[b]].sum() == 0
-    views.curriculum_figure(s, 0)
+    inspection_views.curriculum_figure(s, 0)
 
     cal = inspection.calibration(ck, rounds=2, bins=4)
     n = 2 * ck.config.num_envs
@@ -115,7 +116,7 @@ def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
     assert cal.mean_abs_error == pytest.approx(np.abs(cal.d_hat - cal.d_tilde).mean())
     zero = inspection.load_checkpoint(run, 0)  # the tiny run keeps its last two checkpoints: a fresh state
     assert zero.step == 0 and int(zero.state.batch) == 0
-    fig = views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
+    fig = inspection_views.calibration_figure({"batch 0": inspection.calibration(zero, rounds=1), "last": cal})
     written = sorted(int(t.get_text()) for t in fig.axes[0].texts)  # each bin's goals beside its point
     both = [inspection.calibration(zero, rounds=1).table, cal.table]
     assert written == sorted(int(g) for t in both for g in t.goals[t.goals > 0])
@@ -125,12 +126,12 @@ def test_the_curriculum_and_calibration_of_a_ulee_checkpoint(pretrained):
 
 def test_calibrating_a_run_writes_each_checkpoint_once_as_calibration_results(pretrained, tmp_path):
     run = pretrained.run("ulee")
-    kept = runs.checkpoint_steps(run)
+    kept = run_dirs.checkpoint_steps(run)
     said = []
     path = inspection.calibrate_run(run, [kept[-1]], tmp_path, rounds=1, log=said.append)
-    df = CR.read(path)
-    cfg = runs.load_config(run)
-    assert path == tmp_path / CR.file_name(**inspection.calibration_key(cfg))
+    df = calibration_results.read(path)
+    cfg = run_dirs.load_config(run)
+    assert path == tmp_path / calibration_results.file_name(**inspection.calibration_key(cfg))
     assert list(df.batch.unique()) == [kept[-1]] and len(df) == cfg.num_envs  # one goal per environment
     assert set(df.schedule) == {cfg.ulee.predictor_schedule} and set(df.train_steps) == {kept[-1] * cfg.steps_per_batch}
     # the rows are the protocol's own goals: the same key, the same environments, the same d_hat and d_tilde

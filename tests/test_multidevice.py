@@ -25,8 +25,9 @@ import pytest
 from conftest import TINY_STEPS, VARIANTS
 from jax.sharding import PartitionSpec as P
 
-from ulee_core import config as C
-from ulee_core import driver, registry, runs, sharding
+from ulee_core import config as config
+from ulee_core import driver, registry, sharding
+from ulee_core import runs as run_dirs
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("rl2", "ulee", "diayn", "ppo", "rnd")  # ppo, rnd: fixed-task runs, whose carried environments are split
@@ -47,13 +48,13 @@ def _start(args, **env_extra) -> subprocess.Popen:
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _two_processes(out, runs, **env_extra) -> list[subprocess.Popen]:
-    """The 2 jax.distributed processes of tests/multiprocess_runs.py training `runs` into `out`;
+def _two_processes(out, methods, **env_extra) -> list[subprocess.Popen]:
+    """The 2 jax.distributed processes of tests/multiprocess_runs.py training `methods` into `out`;
     env_extra[i] (a dict) goes to process i only."""
     port = str(_free_port())
     script = str(ROOT / "tests" / "multiprocess_runs.py")
     return [
-        _start([sys.executable, script, port, "2", str(i), str(out), *runs], **env_extra.get(f"p{i}", {}))
+        _start([sys.executable, script, port, "2", str(i), str(out), *methods], **env_extra.get(f"p{i}", {}))
         for i in range(2)
     ]
 
@@ -116,7 +117,7 @@ def test_two_devices_match_one(method, multidevice_runs, pretrained):
     assert list(m1.columns) == list(m2.columns) and len(m1) == len(m2) == 2
     np.testing.assert_allclose(m2.to_numpy(), m1.to_numpy(), rtol=0, atol=TOL)
     assert not np.array_equal(m2.to_numpy(), np.zeros_like(m2.to_numpy()))
-    p1, p2 = runs.load_state(one).state.policy.params, runs.load_state(two).state.policy.params
+    p1, p2 = run_dirs.load_state(one).state.policy.params, run_dirs.load_state(two).state.policy.params
     assert _max_param_diff(p1, p2) < TOL
     assert json.loads((Path(two) / "done.json").read_text())["devices"] == 2
     assert (pd.read_parquet(Path(two) / "metrics.parquet")["host/devices"] == 2).all()  # each batch's device count
@@ -139,13 +140,16 @@ def test_two_device_checkpoint_resumes_on_one(multidevice_runs, pretrained, tmp_
     shutil.rmtree(run / "checkpoints" / "2")
     (run / "done.json").unlink()
     said = []
-    cfg = C.preset("ppo", "tiny", total_steps=TINY_STEPS)
+    cfg = config.preset("ppo", "tiny", total_steps=TINY_STEPS)
     m = driver.train(cfg, run, progress=False, log=said.append, devices=1)
     assert any("resuming" in s and "batch 1/2" in s for s in said), said
     assert m["host/devices"].tolist() == [2, 1]  # batch 1 ran on 2 devices, batch 2 on 1
     ref = pretrained.run("ppo")
     np.testing.assert_allclose(driver.learning_metrics(m).to_numpy(), _metrics(ref).to_numpy(), rtol=0, atol=TOL)
-    assert _max_param_diff(runs.load_state(run).state.policy.params, runs.load_state(ref).state.policy.params) < TOL
+    assert (
+        _max_param_diff(run_dirs.load_state(run).state.policy.params, run_dirs.load_state(ref).state.policy.params)
+        < TOL
+    )
 
 
 def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretrained, tmp_path):
@@ -162,7 +166,7 @@ def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretr
     except subprocess.TimeoutExpired:
         first[0].kill()
         first[0].communicate()
-    assert max(runs.checkpoint_steps(out / "rl2")) == 1 and not (out / "rl2" / "done.json").exists()
+    assert max(run_dirs.checkpoint_steps(out / "rl2")) == 1 and not (out / "rl2" / "done.json").exists()
     again = _two_processes(out, ["rl2"])
     said = _finish(again)
     assert [p.returncode for p in again] == [0, 0], said[0][-3000:] + said[1][-3000:]
@@ -170,8 +174,8 @@ def test_a_lost_process_resumes_from_the_last_checkpoint(multidevice_runs, pretr
     m = _metrics(out / "rl2")
     for ref in (multidevice_runs[0]["rl2"], pretrained.run("rl2")):
         np.testing.assert_allclose(m.to_numpy(), _metrics(ref).to_numpy(), rtol=0, atol=TOL)
-        p_ref = runs.load_state(ref).state.policy.params
-        assert _max_param_diff(runs.load_state(out / "rl2").state.policy.params, p_ref) < TOL
+        p_ref = run_dirs.load_state(ref).state.policy.params
+        assert _max_param_diff(run_dirs.load_state(out / "rl2").state.policy.params, p_ref) < TOL
 
 
 # every evaluation protocol, on the runs it is used for (DIAYN: both phases of its adaptation protocol)
@@ -215,7 +219,7 @@ def test_evaluation_devices_from_the_command_line(two_device_evaluations, pretra
     # DIAYN's best skill per task before fine-tuning: the same choice from its episodes on 2 devices
     one, two = (np.load(two_device_evaluations / f"skills-{d}.npy") for d in (1, 2))
     assert one.shape == (4,) and np.array_equal(one, two)
-    fixed = runs.load_state(pretrained.run("finetune_diayn")).state.carry.agent.skill  # the 1-device run's own
+    fixed = run_dirs.load_state(pretrained.run("finetune_diayn")).state.carry.agent.skill  # the 1-device run's own
     assert np.array_equal(one, np.asarray(fixed))
     refused = (two_device_evaluations / "refused.txt").read_text()
     assert "runs=3" in refused and "devices=2" in refused
@@ -224,9 +228,9 @@ def test_evaluation_devices_from_the_command_line(two_device_evaluations, pretra
 def test_layout_splits_only_per_environment_arrays(small_benchmark):
     """Per-environment arrays of a carried lifetime (env axis first) are split; parameters, optimiser state,
     rng, counters, the K/V ring's slot times and the lifetime step are replicated."""
-    cfg = C.preset("ppo", "tiny")
-    train, eval_ = runs.load_splits(cfg)
-    layout = driver.Layout(sharding.env_mesh(1), runs.abstract_state(cfg, train, eval_))
+    cfg = config.preset("ppo", "tiny")
+    train, eval_ = run_dirs.load_splits(cfg)
+    layout = driver.Layout(sharding.env_mesh(1), run_dirs.abstract_state(cfg, train, eval_))
     carry = layout.state.carry
     assert carry.window.spec == P("envs") and carry.agent.prev_action.spec == P("envs")
     assert all(s.spec == P("envs") for s in carry.agent.cache.keys)
@@ -237,7 +241,7 @@ def test_layout_splits_only_per_environment_arrays(small_benchmark):
 
 
 def test_sizes_that_do_not_divide_are_refused():
-    cfg = C.preset("rl2", "tiny")  # 4 environments, 2 minibatches
+    cfg = config.preset("rl2", "tiny")  # 4 environments, 2 minibatches
     with pytest.raises(ValueError, match=r"num_envs=4 .* devices x ppo.num_minibatches = 3 x 2 = 6"):
         driver.check_divisible(cfg, 3)
     with pytest.raises(ValueError, match=r"devices=5: this run sees 1 device"):

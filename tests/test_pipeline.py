@@ -19,10 +19,10 @@ import matplotlib.colors
 import numpy as np
 import pytest
 
-from ulee_core import calibration_results as CR
-from ulee_core import cli, config, figures, io, pipeline, plans, registry
-from ulee_core import results as RS
-from ulee_core import training_results as TR
+from ulee_core import calibration_results as calibration_results
+from ulee_core import cli, config, estimates, figures, io, pipeline, plans, registry, schedule
+from ulee_core import results as results
+from ulee_core import training_results as training_results
 
 # ---- figures from a fixture results set ----------------------------------------------------------------------
 
@@ -42,8 +42,8 @@ def _write(root, protocol, method, seed, mapping="f_counts", steps=0, env_names=
         train_steps=steps,
         protocol=protocol,
     )
-    df = RS.frame(ep, **ident, eval_benchmark="4rooms-small" if env_names is None else np.asarray(env_names))
-    RS.write(df, Path(root) / RS.key_of(df), code_version="test", config={}, wall_seconds=0.0)
+    df = results.frame(ep, **ident, eval_benchmark="4rooms-small" if env_names is None else np.asarray(env_names))
+    results.write(df, Path(root) / results.key_of(df), code_version="test", config={}, wall_seconds=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -79,11 +79,11 @@ def test_figures_render_every_figure_deterministically(fixture_results, tmp_path
     assert "preset tiny" in md and "ULEE (f_grid)" in md and "Empty-8x8" in md
     assert "**" not in md  # every column drew the same episodes: no best is outside the seeds' noise
     # the table's numbers are the per-seed means of the last-10 returns, averaged over seeds
-    df = RS.load(fixture_results, protocol="minigrid", method="random")
+    df = results.load(fixture_results, protocol="minigrid", method="random")
     df = df[df.eval_benchmark == "DoorKey-5x5"]
     per_seed = [
-        RS.last_k_mean(
-            RS.episodes_matrix(g.assign(env_index=g.env_index.rank(method="dense").astype("int64"))), 10
+        results.last_k_mean(
+            results.episodes_matrix(g.assign(env_index=g.env_index.rank(method="dense").astype("int64"))), 10
         ).mean()
         for _, g in df.groupby("seed")
     ]
@@ -143,7 +143,7 @@ def test_figures_that_fail_half_way_leave_every_old_file_untouched(fixture_resul
     shutil.copytree(fixture_results, root)
     late = sorted((root / "tiny" / "finetune").glob("*.parquet"))[0]  # read by Fig. 4, after Figs. 2-3c
     late.write_bytes(late.read_bytes()[:200])
-    with pytest.raises(RS.SchemaError, match=re.escape(str(late))):
+    with pytest.raises(results.SchemaError, match=re.escape(str(late))):
         figures.render_all(root, out, preset="tiny", log=lambda *_: None)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == {
         **{p.name: b"old " + p.name.encode() for p in first},
@@ -154,18 +154,18 @@ def test_figures_that_fail_half_way_leave_every_old_file_untouched(fixture_resul
 
 def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
     key = dict(protocol="exploration", method="random", seed=0, train_steps=0)
-    tiny = RS.file_name(preset="tiny", eval_benchmark="4rooms-small", **key)
-    cpu = RS.file_name(preset="cpu", eval_benchmark="4rooms-trivial", **key)
-    other = RS.file_name(preset="cpu", eval_benchmark="4rooms-small", **key)
+    tiny = results.file_name(preset="tiny", eval_benchmark="4rooms-small", **key)
+    cpu = results.file_name(preset="cpu", eval_benchmark="4rooms-trivial", **key)
+    other = results.file_name(preset="cpu", eval_benchmark="4rooms-small", **key)
     assert tiny == "tiny/exploration/random_none_none_on-4rooms-small_seed0.parquet"
     assert len({tiny, cpu, other}) == 3  # the bug: all three were exploration/random_none_none_seed0.parquet
     ulee = dict(protocol="exploration", preset="cpu", method="ulee", seed=1, benchmark="4rooms-trivial")
-    at32, at96 = (RS.file_name(**ulee, ablation="adversarial+bounded", train_steps=n) for n in (32, 96))
+    at32, at96 = (results.file_name(**ulee, ablation="adversarial+bounded", train_steps=n) for n in (32, 96))
     assert at32 != at96 and at32.endswith("ulee-adversarial-bounded_4rooms-trivial_none_seed1_step32.parquet")
-    same = RS.file_name(**ulee, eval_benchmark="4rooms-trivial", train_steps=32)
+    same = results.file_name(**ulee, eval_benchmark="4rooms-trivial", train_steps=32)
     assert "_on-" not in same  # evaluated where it trained: no suffix
     with pytest.raises(ValueError, match="preset='cpux'.*allowed values"):
-        RS.file_name(protocol="exploration", preset="cpux", method="random", seed=0, train_steps=0)
+        results.file_name(protocol="exploration", preset="cpux", method="random", seed=0, train_steps=0)
 
 
 def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):
@@ -175,12 +175,12 @@ def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):
     for f in (tmp_path / "new").rglob("*.parquet"):  # the old layout: <protocol>/<name without preset/step>
         (flat / f.parent.name).mkdir(parents=True, exist_ok=True)
         (flat / f.parent.name / f"old_{f.name}").write_bytes(f.read_bytes())
-    moved = RS.migrate_flat_layout(flat, log=lambda *_: None)
+    moved = results.migrate_flat_layout(flat, log=lambda *_: None)
     assert len(moved) == 2
     for f in (tmp_path / "new").rglob("*.parquet"):
         assert (flat / f.relative_to(tmp_path / "new")).read_bytes() == f.read_bytes()
     assert not (flat / "exploration").exists() and not (flat / "pretrain").exists()
-    assert RS.migrate_flat_layout(flat, log=lambda *_: None) == []  # idempotent
+    assert results.migrate_flat_layout(flat, log=lambda *_: None) == []  # idempotent
 
 
 # ---- the batch driver ------------------------------------------------------------------------------------------
@@ -357,8 +357,8 @@ def test_the_tiny_plan_leaves_every_committed_result_and_figure_byte_identical(t
     changed = [r for r, before in committed.items() if digest(r) != before]
     assert changed == []
     tiny = sorted(str(p.relative_to(tiny_sweep)) for p in (tiny_sweep / "results" / "tiny").rglob("*.parquet"))
-    readers = {"training": TR.read, "calibration": CR.read}
-    read = lambda p: readers.get(Path(p).parent.name, RS.read)(tiny_sweep / p)
+    readers = {"training": training_results.read, "calibration": calibration_results.read}
+    read = lambda p: readers.get(Path(p).parent.name, results.read)(tiny_sweep / p)
     assert tiny and all(read(p).preset.eq("tiny").all() for p in tiny)
     assert any(Path(p).parent.name == "training" for p in tiny)  # the pretrain notebook wrote its metrics
     assert any(Path(p).parent.name == "calibration" for p in tiny)  # the calibration notebook its goals
@@ -377,7 +377,7 @@ def test_notebooks_execute_and_write_valid_results(tiny_sweep):
         assert json.loads((records / f"{name}.done.json").read_text())["task"] == name
         for f in (records / f"{name}.ipynb", records / f"{name}.done.json"):  # no machine paths in records
             assert str(tiny_sweep.resolve()) not in f.read_text() and str(pipeline.ROOT) not in f.read_text()
-    df = RS.load(tiny_sweep / "results", preset="tiny")
+    df = results.load(tiny_sweep / "results", preset="tiny")
     assert set(df.protocol) == {"exploration", "adaptation", "minigrid", "pretrain", "finetune"}
     assert set(df.method) == {"random", "ulee", "ppo"}
     assert (tiny_sweep / "figures" / "tiny" / "fig2_exploration.png").exists()
@@ -489,19 +489,19 @@ def test_shares_are_whole_dependency_groups_covering_the_plan():
     plan = plans.PLANS["paper"]
     tasks = plans.tasks_for(plan)
     for n in (1, 3, 4, 7):
-        where = pipeline.shares(tasks, plan, n)
-        assert where == pipeline.shares(plans.tasks_for(plan), plan, n)  # deterministic
+        where = estimates.shares(tasks, plan, n)
+        assert where == estimates.shares(plans.tasks_for(plan), plan, n)  # deterministic
         assert set(where) == {t.name for t in tasks if t.notebook != "figures"}
         assert set(where.values()) <= set(range(n))
         for t in tasks:  # no share waits for another
             assert all(where[d] == where[t.name] for d in t.after if t.notebook != "figures")
-        loads = [sum(pipeline.estimate_hours(t, plan) for t in tasks if where.get(t.name) == i) for i in range(n)]
-        biggest = max(sum(pipeline.estimate_hours(t, plan) for t in g) for g in pipeline.groups(tasks))
+        loads = [sum(estimates.estimate_hours(t, plan) for t in tasks if where.get(t.name) == i) for i in range(n)]
+        biggest = max(sum(estimates.estimate_hours(t, plan) for t in g) for g in estimates.groups(tasks))
         assert max(loads) - min(loads) <= biggest + 1e-9  # greedy (LPT) balance bound
     with pytest.raises(ValueError, match="I must lie in 0..3"):
-        pipeline.parse_shard("4/4")
+        estimates.parse_shard("4/4")
     with pytest.raises(ValueError, match="expected I/N"):
-        pipeline.parse_shard("two")
+        estimates.parse_shard("two")
 
 
 def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path, monkeypatch):
@@ -522,25 +522,25 @@ def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path,
 
 def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
     records = tmp_path / "records"
-    assert pipeline.claim(records, "a") and not pipeline.claim(records, "a")
+    assert schedule.claim(records, "a") and not schedule.claim(records, "a")
     assert (records / "a.claim").stat().st_mode & 0o777 == io.FILE_MODE  # the umask's mode, as every file (not 0755)
     # a claim by a dead process of this host is taken over; a live one is respected
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     import socket
 
     (records / "b.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=int(dead.stdout))))
-    assert pipeline.claim(records, "b")
+    assert schedule.claim(records, "b")
     (records / "c.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=os.getpid())))
-    assert not pipeline.claim(records, "c")
+    assert not schedule.claim(records, "c")
     # racing workers: exactly one wins
     import concurrent.futures as cf
 
     with cf.ThreadPoolExecutor(8) as pool:
-        wins = list(pool.map(lambda _: pipeline.claim(records, "d"), range(16)))
+        wins = list(pool.map(lambda _: schedule.claim(records, "d"), range(16)))
     assert sum(wins) == 1
     # a stale claim (its host stopped refreshing it) is taken over
     (records / "e.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
-    assert not pipeline.claim(records, "e") and pipeline.claim(records, "e", stale_after=-1.0)
+    assert not schedule.claim(records, "e") and schedule.claim(records, "e", stale_after=-1.0)
     # a task claimed by a live worker elsewhere is waited for, not run: once its marker appears, its
     # dependents run here and the figures last
     calls: list = []
@@ -585,10 +585,10 @@ def test_report_exploration_table_and_paired_ratio(fixture_results):
 
     table = report.exploration_table(fixture_results, "4rooms-small", episode=20)
     # by hand: per seed, the share of environments with a success in any of the 20 episodes
-    df = RS.load(fixture_results, protocol="exploration")
+    df = results.load(fixture_results, protocol="exploration")
     for (method, seed), g in df.groupby(["method", "seed"]):
         lab = figures.label(method, g.goal_mapping.iloc[0], g.ablation.iloc[0])
-        expect = 100 * RS.reached_curve(RS.episodes_matrix(g, "success"))[-1]
+        expect = 100 * results.reached_curve(results.episodes_matrix(g, "success"))[-1]
         assert np.isclose(table.loc[lab, seed], expect)
     assert np.isclose(table.loc["ULEE", "std"], np.std([table.loc["ULEE", 0], table.loc["ULEE", 1]], ddof=1))
     r, lo, hi = report.ratio_ci(fixture_results, "4rooms-small", "ULEE", "Random", resamples=2000)
@@ -605,10 +605,10 @@ def test_report_adaptation_and_pretraining_tables_match_a_plain_loop(fixture_res
     from ulee_core import report
 
     ad = report.adaptation_table(fixture_results, "4rooms-small")
-    df = RS.load(fixture_results, protocol="adaptation")
+    df = results.load(fixture_results, protocol="adaptation")
     for (method, seed), g in df.groupby(["method", "seed"]):
         lab = figures.label(method, g.goal_mapping.iloc[0], g.ablation.iloc[0])
-        m = RS.episodes_matrix(g)  # (N, 30): every environment runs every episode, so the cell is the plain mean
+        m = results.episodes_matrix(g)  # (N, 30): every environment runs every episode, so the cell is the plain mean
         assert np.isclose(ad.loc[lab, seed], m.mean())
         if seed == 0:
             first0, last0 = m[:, 0].mean(), m[:, -1].mean()
@@ -618,10 +618,10 @@ def test_report_adaptation_and_pretraining_tables_match_a_plain_loop(fixture_res
     assert np.isclose(ad.loc["ULEE", "std"], np.std(ad.loc["ULEE", [0, 1]], ddof=1))
 
     pt = report.pretraining_table(fixture_results, "4rooms-small")
-    df = RS.load(fixture_results, protocol="pretrain")
+    df = results.load(fixture_results, protocol="pretrain")
     assert list(pt.columns) == [0, 1000, 2000]
     for (seed, steps), g in df.groupby(["seed", "train_steps"]):
-        m = RS.episodes_matrix(g)  # (N, 25): the figure's curve is the mean of each lifetime's last 5 episodes
+        m = results.episodes_matrix(g)  # (N, 25): the figure's curve is the mean of each lifetime's last 5 episodes
         assert np.isclose(pt.loc[("ULEE", seed), steps], m[:, -5:].mean())
     assert "| ULEE, seed 1 |" in report.markdown(pt, digits=3)
     with pytest.raises(ValueError, match="no pretrain results for benchmark .6rooms-small."):
@@ -666,9 +666,9 @@ def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained
             (records / f"{name}.done.json").write_text(json.dumps(dict(task=name)))
     run = Path(tasks["evaluate-ulee-f_counts-seed0"].params["checkpoint"]).name
     batch = max(tasks["evaluate-ulee-f_counts-seed0"].params["steps"])
-    shipped = tmp_path / "results" / "tiny" / RS.SHIPPED_DIR / run
+    shipped = tmp_path / "results" / "tiny" / results.SHIPPED_DIR / run
     shipped.mkdir(parents=True)
-    (shipped / RS.SHIPPED_RECORD).write_text(json.dumps(dict(batch=batch)))
+    (shipped / results.SHIPPED_RECORD).write_text(json.dumps(dict(batch=batch)))
     said: list = []
     seen, fake = {}, _fake_worker(calls)
 
@@ -679,14 +679,14 @@ def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained
     monkeypatch.setattr(pipeline, "execute", execute)
     pipeline.run("tiny", cwd=tmp_path, log=said.append)
     assert [name for name, _ in calls] == [*sorted(waiting), "figures"]  # no pretrain task: nothing retrained
-    where = f"results/tiny/{RS.SHIPPED_DIR}/{run}"
+    where = f"results/tiny/{results.SHIPPED_DIR}/{run}"
     assert seen["evaluate-ulee-f_counts-seed0"]["checkpoint"] == where
     assert seen["finetune-finetune_meta-ft1-seed0"]["init_from"] == where
     assert sum("reads the shipped checkpoint" in s for s in said) == 2, said
     # a shipped checkpoint of another batch than the one a task reads is no substitute
-    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", run, [batch + 1]) is None
-    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", run, [-1]) == shipped
-    assert RS.shipped_checkpoint(tmp_path / "results", "tiny", "another-run", []) is None
+    assert results.shipped_checkpoint(tmp_path / "results", "tiny", run, [batch + 1]) is None
+    assert results.shipped_checkpoint(tmp_path / "results", "tiny", run, [-1]) == shipped
+    assert results.shipped_checkpoint(tmp_path / "results", "tiny", "another-run", []) is None
 
 
 def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve():
@@ -727,7 +727,7 @@ def test_the_cpu_plan_calibrates_each_ulee_seed_at_8_32_and_96_batches():
             f"/cpu/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed{seed}"
         )
     assert not [n for n in tasks if n.startswith("calibrate-") and "uniform" in n]  # ULEE itself only
-    assert pipeline.estimate_hours(tasks["calibrate-ulee-f_counts-seed0"], plan) > 0
+    assert estimates.estimate_hours(tasks["calibrate-ulee-f_counts-seed0"], plan) > 0
     with pytest.raises(ValueError, match=r"calibration_steps \[12\] are not kept checkpoints"):
         dataclasses.replace(plan, calibration_steps=(12,))
 
@@ -784,7 +784,7 @@ def test_records_relativize_whole_path_components_only(tmp_path):
 
 def _plain_reached(root, method) -> dict:
     """seed -> % of environments whose goal was reached by episode j (j = 1..E), by a plain loop over the rows."""
-    df = RS.load(root, protocol="exploration", method=method)
+    df = results.load(root, protocol="exploration", method=method)
     out = {}
     for seed, g in df.groupby("seed"):
         envs = sorted(g.env_index.unique())
@@ -819,7 +819,7 @@ def test_fig3a_bands_span_the_lowest_to_the_highest_seed(fixture_results):
     figures.style()
     fig = figures.render("fig3a_adaptation", fixture_results / "tiny")
     ax = fig.axes[0]
-    df = RS.load(fixture_results, protocol="adaptation", method="ulee")
+    df = results.load(fixture_results, protocol="adaptation", method="ulee")
     per_seed = np.array([[g[g.episode == j]["return"].mean() for j in range(1, 31)] for _, g in df.groupby("seed")])
     mean, low, high = per_seed.mean(axis=0), per_seed.min(axis=0), per_seed.max(axis=0)
     colour = matplotlib.colors.to_rgba(figures.palette(["ULEE"])["ULEE"])

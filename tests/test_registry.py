@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ulee_core import config, driver, evaluate, figures, pipeline, plans, registry, results
+from ulee_core import config, driver, estimates, evaluate, figures, plans, registry, results
 from ulee_core.methods import extrinsic_ppo
 
 # ---- the toy method: its module is this one ---------------------------------------------------------------------
@@ -64,7 +64,7 @@ def test_a_registered_method_is_planned_and_listed(toy):
     assert "pretrain-toy-f_counts-seed0" in names and "evaluate-toy-f_counts-seed0" in names
     pre = tasks[names.index("pretrain-toy-f_counts-seed0")]
     assert pre.params["method"] == "toy" and pre.params["overrides"] == {}
-    listing = "\n".join(pipeline.listing(plan, tasks))  # an unmeasured method is estimated at RL2's rate
+    listing = "\n".join(estimates.listing(plan, tasks))  # an unmeasured method is estimated at RL2's rate
     assert "pretrain-toy-f_counts-seed0" in listing and "total" in listing
 
 
@@ -79,19 +79,19 @@ def test_registering_twice_or_without_a_module_is_refused(toy):
 
 
 def test_a_ulee_run_of_another_predictor_schedule_says_it_in_its_variant():
-    from ulee_core import config as C
+    from ulee_core import config as config
 
-    cpu = C.preset("ulee", "cpu")
-    assert cpu.variant == "adversarial+bounded" == C.MAIN_ULEE  # the preset's own schedule: the plain name
-    assert cpu.ulee.predictor_schedule == C.preset_schedule("cpu") == "buffer10-epochs4-mb8"
-    other = C.preset("ulee", "cpu", **{"ulee.predictor_epochs": 1, "ulee.predictor_holdout": 5})
+    cpu = config.preset("ulee", "cpu")
+    assert cpu.variant == "adversarial+bounded" == config.MAIN_ULEE  # the preset's own schedule: the plain name
+    assert cpu.ulee.predictor_schedule == config.preset_schedule("cpu") == "buffer10-epochs4-mb8"
+    other = config.preset("ulee", "cpu", **{"ulee.predictor_epochs": 1, "ulee.predictor_holdout": 5})
     assert other.variant == "adversarial+bounded+dp-buffer10-epochs1-mb8-holdout5"
-    uniform = C.preset("ulee", "cpu", **{"ulee.sampling": "uniform", "ulee.buffer_batches": 5})
+    uniform = config.preset("ulee", "cpu", **{"ulee.sampling": "uniform", "ulee.buffer_batches": 5})
     assert uniform.variant == "adversarial+uniform+dp-buffer5-epochs4-mb8"
     for cfg in (other, uniform):  # the name selects the run again: variant -> overrides -> the same config
-        again = C.preset("ulee", "cpu", **C.variant_overrides("ulee", cfg.variant))
+        again = config.preset("ulee", "cpu", **config.variant_overrides("ulee", cfg.variant))
         assert again == cfg and again.variant == cfg.variant
-    assert C.variant_overrides("ulee", "random+uniform+sed+dp-buffer5-epochs2-mb64") == {
+    assert config.variant_overrides("ulee", "random+uniform+sed+dp-buffer5-epochs2-mb64") == {
         "ulee.goal_search": "random",
         "ulee.sampling": "uniform",
         "ulee.difficulty": "sed",
@@ -102,11 +102,11 @@ def test_a_ulee_run_of_another_predictor_schedule_says_it_in_its_variant():
     }
     # the same schedule is the plain name at one preset and a named variant at another
     cpu_schedule = {"ulee.predictor_minibatch": 8, "ulee.buffer_batches": 10, "ulee.predictor_epochs": 4}
-    assert C.preset("ulee", "paper", **cpu_schedule).variant.endswith("+dp-buffer10-epochs4-mb8")
+    assert config.preset("ulee", "paper", **cpu_schedule).variant.endswith("+dp-buffer10-epochs4-mb8")
     with pytest.raises(ValueError, match="predictor schedule 'buffer10-e4'"):
-        C.variant_overrides("ulee", "adversarial+bounded+dp-buffer10-e4")
+        config.variant_overrides("ulee", "adversarial+bounded+dp-buffer10-e4")
     with pytest.raises(ValueError, match="expected goal_search"):
-        C.variant_overrides("ulee", "adversarial+dp-buffer10-epochs4-mb8")
+        config.variant_overrides("ulee", "adversarial+dp-buffer10-epochs4-mb8")
 
 
 def test_a_plan_names_a_predictor_schedule_variant_only_when_it_is_not_the_presets():
@@ -123,3 +123,20 @@ def test_a_plan_names_a_predictor_schedule_variant_only_when_it_is_not_the_prese
     with pytest.raises(ValueError, match="names the preset's own predictor schedule"):
         own = plans.Pretraining("ulee", ablation="adversarial+bounded+dp-buffer10-epochs4-mb8")
         dataclasses.replace(cpu, pretraining=(*cpu.pretraining, own))
+
+
+def test_the_random_policy_is_named_by_the_registry_only():
+    """Every comparison with the random policy reads registry.RANDOM, so renaming it is one edit. config.py's
+    "random" is the Goal-search mode (uniform actions), another thing."""
+    import ast
+    from pathlib import Path
+
+    root = Path(registry.__file__).parent
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        if path.name in ("registry.py", "config.py"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value == "random":
+                found.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert found == []

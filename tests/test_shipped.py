@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from ulee_core import config
-from ulee_core import evaluate as E
+from ulee_core import evaluate as evaluate
 from ulee_core import runs as run_dirs
 
 
@@ -52,8 +52,8 @@ def test_a_shipped_checkpoint_holds_every_parameter_and_no_optimiser_state(shipp
 def test_evaluating_a_shipped_checkpoint_gives_the_run_directorys_rows_bit_for_bit(shipped, method):
     run, ship = shipped[method]
     kw = dict(runs=4, episodes=3, progress=False, log=lambda *_: None)
-    a = E.evaluate("exploration", E.from_checkpoint(run), **kw)
-    b = E.evaluate("exploration", E.from_checkpoint(ship), **kw)
+    a = evaluate.evaluate("exploration", evaluate.from_checkpoint(run), **kw)
+    b = evaluate.evaluate("exploration", evaluate.from_checkpoint(ship), **kw)
     pd.testing.assert_frame_equal(a, b)
 
 

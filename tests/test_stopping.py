@@ -11,7 +11,7 @@ import sys
 import textwrap
 import time
 
-from ulee_core import pipeline
+from ulee_core import pipeline, schedule
 
 # a child that notes each SIGTERM in a file, then exits (polite) or goes on (stubborn: only SIGKILL ends it);
 # its exit status is not ours to read (psutil reaps the children it stops)
@@ -42,7 +42,7 @@ def _gone(pid: int) -> bool:
 def test_a_claim_is_this_workers_once_and_a_live_one_is_respected(tmp_path):
     old = os.umask(0o027)
     try:
-        assert pipeline.claim(tmp_path / "records", "a")  # the folder is created
+        assert schedule.claim(tmp_path / "records", "a")  # the folder is created
     finally:
         os.umask(old)
     path = tmp_path / "records" / "a.claim"
@@ -50,7 +50,7 @@ def test_a_claim_is_this_workers_once_and_a_live_one_is_respected(tmp_path):
     assert held["host"] == socket.gethostname() and held["pid"] == os.getpid()
     assert abs(held["time"] - time.time()) < 3600
     assert path.stat().st_mode & 0o777 == 0o640  # 0o666 under the umask, like every other file
-    assert not pipeline.claim(tmp_path / "records", "a")  # held by a live process (this one)
+    assert not schedule.claim(tmp_path / "records", "a")  # held by a live process (this one)
     assert json.loads(path.read_text()) == held
 
 
@@ -59,29 +59,29 @@ def test_a_dead_workers_claim_or_a_silent_hosts_is_taken_over_a_fresh_one_elsewh
     dead.wait()
     here, records = socket.gethostname(), tmp_path
     (records / "dead.claim").write_text(json.dumps(dict(host=here, pid=dead.pid, time=0)))
-    assert pipeline.claim(records, "dead")
+    assert schedule.claim(records, "dead")
     assert json.loads((records / "dead.claim").read_text())["pid"] == os.getpid()
 
     (records / "far.claim").write_text(json.dumps(dict(host="elsewhere", pid=dead.pid, time=0)))
-    assert not pipeline.claim(records, "far")  # another host's pid says nothing here: fresh, so it holds
-    assert not pipeline.claim(records, "far", stale_after=30.0)
+    assert not schedule.claim(records, "far")  # another host's pid says nothing here: fresh, so it holds
+    assert not schedule.claim(records, "far", stale_after=30.0)
     old = time.time() - 60
     os.utime(records / "far.claim", (old, old))  # its heartbeat stopped a minute ago
-    assert not pipeline.claim(records, "far", stale_after=120.0)
-    assert pipeline.claim(records, "far", stale_after=30.0)
+    assert not schedule.claim(records, "far", stale_after=120.0)
+    assert schedule.claim(records, "far", stale_after=30.0)
 
     (records / "garbled.claim").write_text("{not json")
-    assert not pipeline.claim(records, "garbled")  # unreadable: never taken on a guess
+    assert not schedule.claim(records, "garbled")  # unreadable: never taken on a guess
     (records / "empty.claim").write_text("")  # being written by its worker right now
-    assert not pipeline.claim(records, "empty")
+    assert not schedule.claim(records, "empty")
 
 
 def test_alive_knows_a_running_process_from_a_finished_one():
-    assert pipeline._alive(os.getpid())
+    assert schedule._alive(os.getpid())
     done = subprocess.Popen([sys.executable, "-c", "pass"])
     done.wait()
-    assert not pipeline._alive(done.pid)
-    assert not pipeline._alive(0) and not pipeline._alive(-1)  # never a process group or "every process"
+    assert not schedule._alive(done.pid)
+    assert not schedule._alive(0) and not schedule._alive(-1)  # never a process group or "every process"
 
 
 def test_kill_children_stops_every_child_the_stubborn_one_by_sigkill(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from conftest import VARIANTS
 
 from ulee_core import evaluate, figures, registry
-from ulee_core import training_results as TR
+from ulee_core import training_results as training_results
 from ulee_core.results import SchemaError
 
 EVERY_RUN = tuple(registry.METHODS) + tuple(VARIANTS)
@@ -19,16 +19,18 @@ def test_every_methods_metrics_export_as_training_results(pretrained, name, tmp_
     wide = pd.read_parquet(run / "metrics.parquet")
     path = evaluate.export_training(run, tmp_path)
     assert path.parent == tmp_path / "tiny" / "training"
-    long = TR.read(path)
+    long = training_results.read(path)
     assert set(long.preset) == {"tiny"} and set(long.seed) == {0}
     # every cell of the run's table is one row, under its namespaced name, with its value (a plain loop)
     got = {(m, b): v for m, b, v in zip(long.metric, long.batch, long.value)}
     for _, row in wide.iterrows():
         for col in wide.columns:
-            if col in TR.INDEX or pd.isna(row[col]):
+            if col in training_results.INDEX or pd.isna(row[col]):
                 continue
-            assert got[(TR.namespaced(col), int(row.batch))] == pytest.approx(float(row[col]), rel=0, abs=0)
-    cells = int(wide.drop(columns=list(TR.INDEX)).notna().sum().sum())
+            assert got[(training_results.namespaced(col), int(row.batch))] == pytest.approx(
+                float(row[col]), rel=0, abs=0
+            )
+    cells = int(wide.drop(columns=list(training_results.INDEX)).notna().sum().sum())
     assert len(long) == cells
     ident = evaluate.run_ident(run)
     assert long.method.iloc[0] == ident["method"] and long.ablation.iloc[0] == ident["ablation"]
@@ -36,24 +38,31 @@ def test_every_methods_metrics_export_as_training_results(pretrained, name, tmp_
 
 
 def test_metric_names_are_one_table_read_in_either_form():
-    assert TR.namespaced("dp_heldout_mse") == TR.namespaced("predictor/heldout_mse") == "predictor/heldout_mse"
-    assert TR.namespaced("entropy") == "ppo/entropy" and TR.namespaced("search_reward") == "goal_search/reward"
-    flats = [flat for flat, _ in TR.METRICS.values()]
+    assert (
+        training_results.namespaced("dp_heldout_mse")
+        == training_results.namespaced("predictor/heldout_mse")
+        == "predictor/heldout_mse"
+    )
+    assert (
+        training_results.namespaced("entropy") == "ppo/entropy"
+        and training_results.namespaced("search_reward") == "goal_search/reward"
+    )
+    flats = [flat for flat, _ in training_results.METRICS.values()]
     assert len(set(flats)) == len(flats)  # no two names read from one flat column
     with pytest.raises(SchemaError, match="unknown training metric 'mystery'.*training_results.METRICS"):
-        TR.namespaced("mystery")
+        training_results.namespaced("mystery")
 
 
 def test_frame_fills_what_the_caller_leaves_out_and_keeps_a_trainer_of_its_own():
     wide = pd.DataFrame(
         dict(batch=[1, 2], train_steps=[10, 20], env_steps=[12, 24], loss=[0.5, 0.4], entropy=[1.7, np.nan])
     )
-    long = TR.frame(wide, method="ulee", preset="tiny")
+    long = training_results.frame(wide, method="ulee", preset="tiny")
     assert len(long) == 3  # the missing entropy of batch 2 is no row
     assert set(long.trainer) == {"ulee"}  # trained by the method itself unless said
     assert set(long.ablation) == {""} and set(long.goal_mapping) == {""}
     assert set(long.seed) == {0} and set(long.init_steps) == {0}
-    tuned = TR.frame(wide, method="ulee", preset="tiny", trainer="finetune_meta", seed=2, init_steps=96)
+    tuned = training_results.frame(wide, method="ulee", preset="tiny", trainer="finetune_meta", seed=2, init_steps=96)
     assert set(tuned.trainer) == {"finetune_meta"} and set(tuned.seed) == {2} and set(tuned.init_steps) == {96}
     assert sorted(set(tuned.metric)) == ["ppo/entropy", "ppo/loss"]
 
@@ -66,11 +75,15 @@ def test_the_driver_writes_namespaced_metrics_and_reads_and_resumes_flat_ones(pr
 
     run = pretrained.run("rl2")
     wide = pd.read_parquet(run / "metrics.parquet")
-    assert all(c in TR.INDEX or c in TR.METRICS for c in wide.columns) and "ppo/loss" in wide
+    assert (
+        all(c in training_results.INDEX or c in training_results.METRICS for c in wide.columns) and "ppo/loss" in wide
+    )
     # a run directory from before the names were namespaced: the same table under the flat names
     old = tmp_path / "old"
     shutil.copytree(run, old)
-    wide.rename(columns={n: flat for n, (flat, _) in TR.METRICS.items()}).to_parquet(old / "metrics.parquet")
+    wide.rename(columns={n: flat for n, (flat, _) in training_results.METRICS.items()}).to_parquet(
+        old / "metrics.parquet"
+    )
     assert "loss" in pd.read_parquet(old / "metrics.parquet")
     pd.testing.assert_frame_equal(driver.read_metrics(old / "metrics.parquet"), wide)
     # resumed from its first batch, it continues under the namespaced names, the old history included
@@ -105,20 +118,22 @@ def _rows(ablation, seed, metric, values, method="ulee", preset="cpu"):
 
 def test_training_results_refuse_unknown_values():
     good = _rows("adversarial+bounded", 0, "ppo/entropy", [1.0, 0.5])
-    TR.validate(good)
+    training_results.validate(good)
     with pytest.raises(SchemaError, match="unknown metric value"):
-        TR.validate(good.assign(metric="loss"))  # files hold namespaced names only
+        training_results.validate(good.assign(metric="loss"))  # files hold namespaced names only
     with pytest.raises(SchemaError, match="unknown preset value.*allowed values"):
-        TR.validate(good.assign(preset="laptop"))
+        training_results.validate(good.assign(preset="laptop"))
     with pytest.raises(SchemaError, match="unknown column"):
-        TR.validate(good.assign(extra=1))
+        training_results.validate(good.assign(extra=1))
     with pytest.raises(SchemaError, match="unknown trainer value"):
-        TR.validate(good.assign(trainer="sgd"))
+        training_results.validate(good.assign(trainer="sgd"))
     # a policy fine-tuned from ULEE and ULEE's own pre-training are two files
     tuned = good.assign(trainer="finetune_meta")
-    assert TR.key_of(tuned) != TR.key_of(good) and "finetune_meta-from-ulee" in TR.key_of(tuned)
+    assert training_results.key_of(tuned) != training_results.key_of(
+        good
+    ) and "finetune_meta-from-ulee" in training_results.key_of(tuned)
     with pytest.raises(SchemaError, match="one seed"):
-        TR.key_of(pd.concat([good, good.assign(seed=np.int64(1))]))
+        training_results.key_of(pd.concat([good, good.assign(seed=np.int64(1))]))
 
 
 def test_curriculum_dynamics_draws_seeds_faint_and_their_mean(tmp_path):
@@ -126,8 +141,8 @@ def test_curriculum_dynamics_draws_seeds_faint_and_their_mean(tmp_path):
     per_seed = {0: [1.6, 1.0, 0.6], 1: [1.7, 1.2, 1.0]}
     for seed, values in per_seed.items():
         df = _rows("adversarial+bounded", seed, "ppo/entropy", values)
-        TR.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
-    TR.write(
+        training_results.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
+    training_results.write(
         _rows("adversarial+uniform", 0, "ppo/entropy", [1.7, 0.2, 0.1]), root, code_version="t", config={}, run_dir="u"
     )
     figures.style()
@@ -152,7 +167,7 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
     }  # fmt: skip
     for seed, metrics in values.items():
         df = pd.concat([_rows("adversarial+bounded", seed, m, v) for m, v in metrics.items()])
-        TR.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
+        training_results.write(df, root, code_version="test", config={}, run_dir=f"r{seed}")
     figures.style()
     fig = figures.render("curriculum_dynamics", root / "cpu")
     ax = fig.axes[-1]
@@ -161,7 +176,7 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
     for metric in style:  # each quantity's drawn line is the plain mean over the two seeds, batch by batch
         want = np.mean([values[0][metric], values[1][metric]], axis=0)
         np.testing.assert_allclose(drawn[style[metric]], want)
-    curves = figures.predictor_slice_curves(TR.load(root, "cpu"))
+    curves = figures.predictor_slice_curves(training_results.load(root, "cpu"))
     assert set(curves.seeds) == {2}
     # runs without a held-out slice say so instead of an empty panel
     fig = figures.render("curriculum_dynamics", tmp_path / "none" / "cpu")
@@ -170,27 +185,33 @@ def test_the_predictor_panel_draws_train_slice_and_constant_as_the_seed_means(tm
 
 def test_relabelling_a_variant_moves_its_files_with_every_value_kept(tmp_path):
     """Step 18: the committed results of the old cpu predictor schedule become a named variant."""
-    from ulee_core import calibration_results as CR
+    from ulee_core import calibration_results as calibration_results
     from ulee_core import io, relabel
-    from ulee_core import results as RS
+    from ulee_core import results as results
 
     root, old, new = tmp_path / "results", "adversarial+bounded", "adversarial+bounded+dp-buffer10-epochs4-mb8"
     ep = dict(returns=np.full((2, 3), 0.5), success=np.ones((2, 3), bool), lengths=np.full((2, 3), 16))
     key = dict(benchmark="4rooms-trivial", goal_mapping="f_counts", seed=0, preset="cpu", train_steps=100)
-    ulee = RS.frame(ep, method="ulee", ablation=old, protocol="exploration", eval_benchmark="4rooms-trivial", **key)
-    tuned = RS.frame(
+    ulee = results.frame(
+        ep, method="ulee", ablation=old, protocol="exploration", eval_benchmark="4rooms-trivial", **key
+    )
+    tuned = results.frame(
         ep, method="ulee", ablation=old, protocol="finetune", eval_benchmark="4rooms-trivial", init_steps=900, **key
     )  # fmt: skip  (fine-tuned from that ULEE: named by its source)
-    diayn = RS.frame(ep, method="diayn", protocol="exploration", eval_benchmark="4rooms-trivial", **key)
+    diayn = results.frame(ep, method="diayn", protocol="exploration", eval_benchmark="4rooms-trivial", **key)
     uniform = ulee.assign(ablation="adversarial+uniform")
     paths = {}
     for name, df in (("ulee", ulee), ("tuned", tuned), ("diayn", diayn), ("uniform", uniform)):
-        paths[name] = RS.write(df, root / RS.key_of(df), code_version="abc", config={"x": 1}, wall_seconds=2.0)
-    TR.write(_rows(old, 0, "ppo/entropy", [1.5, 1.2]), root, code_version="abc", config={}, run_dir="r")
-    CR.write(CR.frame([0.4], [0.6], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9, preset="cpu",
-                      method="ulee", ablation=old, schedule="buffer10-epochs4-mb8", benchmark="4rooms-trivial",
-                      goal_mapping="f_counts", seed=0), root, code_version="abc", config={}, run_dir="r")  # fmt: skip
-    before = {p: RS.read(p) for p in (paths["ulee"], paths["tuned"])}
+        paths[name] = results.write(
+            df, root / results.key_of(df), code_version="abc", config={"x": 1}, wall_seconds=2.0
+        )
+    training_results.write(_rows(old, 0, "ppo/entropy", [1.5, 1.2]), root, code_version="abc", config={}, run_dir="r")
+    cal = calibration_results.frame(
+        [0.4], [0.6], batch=8, train_steps=80, lower_bound=0.1, upper_bound=0.9, preset="cpu", method="ulee",
+        ablation=old, schedule="buffer10-epochs4-mb8", benchmark="4rooms-trivial", goal_mapping="f_counts", seed=0,
+    )  # fmt: skip
+    calibration_results.write(cal, root, code_version="abc", config={}, run_dir="r")
+    before = {p: results.read(p) for p in (paths["ulee"], paths["tuned"])}
     moves = relabel.relabel_ablation(root, "cpu", "ulee", old, new, log=lambda *_: None)
     assert len(moves) == 4  # exploration, fine-tuning from it, training, calibration; not DIAYN, not uniform
     for src, dst in moves:
@@ -199,13 +220,15 @@ def test_relabelling_a_variant_moves_its_files_with_every_value_kept(tmp_path):
     checked = [(s, d) for s, d in moves if s in before]
     assert len(checked) == 2
     for src, dst in checked:
-        got = RS.read(dst)  # its digest and its key check pass at the new place
+        got = results.read(dst)  # its digest and its key check pass at the new place
         assert set(got.ablation) == {new}
         pd.testing.assert_frame_equal(got.drop(columns="ablation"), before[src].drop(columns="ablation"))
-        assert RS.metadata(dst)["code_version"] == "abc" and RS.metadata(dst)["wall_seconds"] == 2.0
-    assert RS.read(paths["diayn"]).ablation.eq("").all() and RS.read(paths["uniform"]).ablation.eq(
+        assert results.metadata(dst)["code_version"] == "abc" and results.metadata(dst)["wall_seconds"] == 2.0
+    assert results.read(paths["diayn"]).ablation.eq("").all() and results.read(paths["uniform"]).ablation.eq(
         "adversarial+uniform").all()  # fmt: skip
-    assert set(TR.load(root, "cpu").ablation) == {new} and set(CR.load(root, "cpu").ablation) == {new}
+    assert set(training_results.load(root, "cpu").ablation) == {new} and set(
+        calibration_results.load(root, "cpu").ablation
+    ) == {new}
     assert relabel.relabel_ablation(root, "cpu", "ulee", old, new, log=lambda *_: None) == []  # done: a no-op
     with pytest.raises(ValueError, match="another variant name"):
         relabel.relabel_ablation(root, "cpu", "ulee", new, new)

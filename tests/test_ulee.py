@@ -10,11 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ulee_core import config as C
-from ulee_core import curriculum, driver, learner
-from ulee_core import difficulty_predictor as DP
-from ulee_core import networks as N
-from ulee_core import rollout as R
+from ulee_core import config as config
+from ulee_core import curriculum, driver
+from ulee_core import difficulty_predictor as difficulty_predictor
+from ulee_core import learner as learner_lib
+from ulee_core import networks as networks
+from ulee_core import rollout as rollout
 from ulee_core.curriculum import FullState
 from ulee_core.methods import ulee
 
@@ -23,7 +24,7 @@ from ulee_core.methods import ulee
 
 def test_candidates_35_per_env_and_include_s0(small_benchmark):
     # the paper's sizes: 2 episodes x 256 steps, every 15th state from t = 0 -> t = 0, 15, ..., 510
-    cfg = C.preset(
+    cfg = config.preset(
         "ulee",
         "tiny",
         episode_steps=256,
@@ -38,9 +39,9 @@ def test_candidates_35_per_env_and_include_s0(small_benchmark):
     np.testing.assert_array_equal(cands.grid[:, 0], xi.grid)
     np.testing.assert_array_equal(cands.pos[:, 0], xi.pos)
     # candidate 2 is the state after 30 random actions: replay them by hand
-    env = learner.env_of(cfg, "no_goal")
-    start = learner.new_lifetimes(cfg.network, env, envs)
-    _, _, tr = R.collect(
+    env = learner_lib.env_of(cfg, "no_goal")
+    start = learner_lib.new_lifetimes(cfg.network, env, envs)
+    _, _, tr = rollout.collect(
         None,
         None,
         env,
@@ -65,7 +66,7 @@ def _draws(cfg, d_hat, n=4000):
 
 
 def test_bounded_sampling_stays_in_bounds_and_is_uniform():
-    cfg = C.ULEEConfig()
+    cfg = config.ULEEConfig()
     d_hat = jnp.asarray(
         [
             [0.05, 0.1, 0.5, 0.9, 0.95, 0.99],  # valid: 1, 2, 3 (bounds inclusive)
@@ -85,22 +86,22 @@ def test_bounded_sampling_stays_in_bounds_and_is_uniform():
 
 def test_uniform_and_gaussian_schemes():
     d_hat = jnp.asarray([[0.0, 0.2, 0.6, 1.0]], jnp.float32)
-    uni = _draws(C.ULEEConfig(sampling="uniform"), d_hat)[:, 0]
+    uni = _draws(config.ULEEConfig(sampling="uniform"), d_hat)[:, 0]
     assert np.all(np.abs(np.bincount(uni, minlength=4) / len(uni) - 0.25) < 0.04)
     w = np.exp(-((np.asarray(d_hat[0]) - 0.6) ** 2) / (2 * 0.2**2))
-    gw = _draws(C.ULEEConfig(sampling="gaussian_weights"), d_hat)[:, 0]
+    gw = _draws(config.ULEEConfig(sampling="gaussian_weights"), d_hat)[:, 0]
     np.testing.assert_allclose(np.bincount(gw, minlength=4) / len(gw), w / w.sum(), atol=0.03)
     # nearest to a N(0.6, 0.2) target: the midpoints 0.1, 0.4, 0.8 split the real line between candidates
     import math
 
     cdf = lambda x: 0.5 * (1 + math.erf((x - 0.6) / (0.2 * math.sqrt(2))))
     expect = np.diff([0.0, cdf(0.1), cdf(0.4), cdf(0.8), 1.0])  # 0.006, 0.153, 0.683, 0.159
-    ga = _draws(C.ULEEConfig(sampling="gaussian"), d_hat)[:, 0]
+    ga = _draws(config.ULEEConfig(sampling="gaussian"), d_hat)[:, 0]
     np.testing.assert_allclose(np.bincount(ga, minlength=4) / len(ga), expect, atol=0.025)
 
 
 def test_learning_progress_sampling_is_proportional_to_progress_plus_floor():
-    cfg = C.ULEEConfig(sampling="learning_progress", lp_floor=0.01)
+    cfg = config.ULEEConfig(sampling="learning_progress", lp_floor=0.01)
     lp = jnp.asarray([[0.0, 0.1, 0.3, 0.0], [0.0, 0.0, 0.0, 0.0]], jnp.float32)
     # hand-computed: (0.01, 0.11, 0.31, 0.01) / 0.44; no progress anywhere: uniform
     expect = np.array([[0.01, 0.11, 0.31, 0.01], [0.25] * 4]) / np.array([[0.44], [1.0]])
@@ -110,7 +111,7 @@ def test_learning_progress_sampling_is_proportional_to_progress_plus_floor():
     for row in range(2):
         np.testing.assert_allclose(np.bincount(picks[:, row], minlength=4) / len(picks), expect[row], atol=0.012)
     with pytest.raises(ValueError, match="lp_floor must be > 0"):
-        C.ULEEConfig(lp_floor=0.0)
+        config.ULEEConfig(lp_floor=0.0)
     with pytest.raises(ValueError, match="needs the candidates' learning-progress scores"):
         curriculum.sample_goals(cfg, lp, keys[0])
 
@@ -119,10 +120,10 @@ def test_learning_progress_compares_with_the_predictor_of_exactly_a_window_ago()
     """Walk batches 0..8 with Delta tau = 3 and a predictor that moves every batch (P_t = P_0 + 0.04 t, a
     hand-made sequence): the score at batch t is |d_hat(P_t) - d_hat(P_max(t - 3, 0))| of each candidate, per a
     plain list of the predictors by batch; it is an absolute value whichever of the two is larger."""
-    from ulee_core import difficulty_predictor as dp_lib
+    from ulee_core import difficulty_predictor as difficulty_predictor
     from ulee_core.methods import ulee
 
-    cfg = C.preset("ulee", "tiny", **{"ulee.sampling": "learning_progress", "ulee.lp_window": 3})
+    cfg = config.preset("ulee", "tiny", **{"ulee.sampling": "learning_progress", "ulee.lp_window": 3})
     state = ulee.init_state(cfg, *runs_splits(cfg), jax.random.key(0))
     p0 = state.predictor.params
     size = ulee.grid_size(cfg)
@@ -132,7 +133,7 @@ def test_learning_progress_compares_with_the_predictor_of_exactly_a_window_ago()
     model = ulee.predictor_model(cfg)
     flat = lambda t: jax.tree.map(lambda x: x.reshape(8, *x.shape[2:]), t)
     s0 = jax.tree.map(lambda x: jnp.repeat(x, 2, axis=0), xi)
-    d_of = lambda params: np.asarray(dp_lib.predict(model, params, s0, flat(cands), 64)).reshape(4, 2)
+    d_of = lambda params: np.asarray(difficulty_predictor.predict(model, params, s0, flat(cands), 64)).reshape(4, 2)
     by_batch = []  # the reference: the predictor of every batch, in a plain list
     signs = set()
     for t in range(9):
@@ -158,9 +159,9 @@ def test_learning_progress_compares_with_the_predictor_of_exactly_a_window_ago()
 
 
 def runs_splits(cfg):
-    from ulee_core import runs
+    from ulee_core import runs as run_dirs
 
-    return runs.load_splits(cfg)
+    return run_dirs.load_splits(cfg)
 
 
 def test_take_picks_the_chosen_candidate():
@@ -211,7 +212,7 @@ def test_nontrivial_goal_stats_by_hand():
     start = jnp.zeros((4, 3), jnp.int32)
     goals = start.at[0, 1].set(2).at[2, 0].set(1)
     d = jnp.asarray([0.4, 0.0, 1.0, 0.2])
-    in_bounds = curriculum.valid_candidates(C.ULEEConfig(), d)  # [0.1, 0.9]: 0.4 and 0.2
+    in_bounds = curriculum.valid_candidates(config.ULEEConfig(), d)  # [0.1, 0.9]: 0.4 and 0.2
     np.testing.assert_array_equal(in_bounds, [True, False, False, True])
     s = curriculum.nontrivial_goal_stats(goals, start, d, in_bounds)
     assert float(s["frac_nontrivial_goals"]) == pytest.approx(0.5)
@@ -225,11 +226,13 @@ def test_nontrivial_goal_stats_by_hand():
 
 
 def test_predictor_size_and_difference_channel():
-    st = DP.create_state(DP.make_predictor(), jax.random.key(0), 1e-4)
-    assert N.count_params(st.params) == 503_393  # the authors' judge
+    st = difficulty_predictor.create_state(difficulty_predictor.make_predictor(), jax.random.key(0), 1e-4)
+    assert networks.count_params(st.params) == 503_393  # the authors' judge
     a, b = jnp.asarray([[1, 5]], jnp.uint8), jnp.asarray([[3, 5]], jnp.uint8)
-    np.testing.assert_array_equal(DP.difference(a, b, signed=True), [[-2.0, 0.0]])
-    np.testing.assert_array_equal(DP.difference(a, b, signed=False), [[254.0, 0.0]])  # the authors' wrap
+    np.testing.assert_array_equal(difficulty_predictor.difference(a, b, signed=True), [[-2.0, 0.0]])
+    np.testing.assert_array_equal(
+        difficulty_predictor.difference(a, b, signed=False), [[254.0, 0.0]]
+    )  # the authors' wrap
 
 
 def _states(n, fill):
@@ -237,9 +240,9 @@ def _states(n, fill):
 
 
 def test_goal_buffer_fifo_over_batches():
-    buf = DP.empty_buffer(6)  # capacity 3 batches of 2
+    buf = difficulty_predictor.empty_buffer(6)  # capacity 3 batches of 2
     for b in range(4):
-        buf = DP.push(buf, _states(2, b), _states(2, 10 + b), jnp.full(2, b, jnp.float32))
+        buf = difficulty_predictor.push(buf, _states(2, b), _states(2, 10 + b), jnp.full(2, b, jnp.float32))
         assert int(buf.size) == min(2 * (b + 1), 6)
     np.testing.assert_array_equal(buf.target, [3, 3, 2, 2, 1, 1])  # newest first, batch 0 dropped
     np.testing.assert_array_equal(buf.goal.grid[:, 0, 0, 0], [13, 13, 12, 12, 11, 11])
@@ -250,14 +253,16 @@ def test_masked_loss_ignores_empty_rows():
     pred = jnp.asarray([0.5, 0.2, 0.9, 0.1])
     target = jnp.asarray([1.0, 0.0, 123.0, -7.0])
     mask = jnp.asarray([True, True, False, False])
-    assert float(DP.masked_loss(pred, target, mask)) == pytest.approx((0.25 + 0.04) / 2)
-    assert float(DP.masked_loss(pred, target, jnp.zeros(4, bool))) == 0.0
+    assert float(difficulty_predictor.masked_loss(pred, target, mask)) == pytest.approx((0.25 + 0.04) / 2)
+    assert float(difficulty_predictor.masked_loss(pred, target, jnp.zeros(4, bool))) == 0.0
     # training on a half-empty buffer: whatever sits in the empty rows changes nothing
-    model = DP.make_predictor(hidden=16)
-    st = DP.create_state(model, jax.random.key(0), 1e-3)
-    buf = DP.push(DP.empty_buffer(8), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0]))
+    model = difficulty_predictor.make_predictor(hidden=16)
+    st = difficulty_predictor.create_state(model, jax.random.key(0), 1e-3)
+    buf = difficulty_predictor.push(
+        difficulty_predictor.empty_buffer(8), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0])
+    )
     junk = buf.replace(target=buf.target.at[4:].set(99.0), goal=buf.goal.replace(grid=buf.goal.grid.at[4:].set(7)))
-    train = jax.jit(lambda s, b: DP.train(model, s, b, jax.random.key(1), 2, 4))
+    train = jax.jit(lambda s, b: difficulty_predictor.train(model, s, b, jax.random.key(1), 2, 4))
     a, b = train(st, buf), train(st, junk)
     assert float(a.loss) == float(b.loss)
     for x, y in zip(jax.tree.leaves(a.state.params), jax.tree.leaves(b.state.params)):
@@ -266,26 +271,28 @@ def test_masked_loss_ignores_empty_rows():
 
 def test_held_out_rows_are_every_nth_environment_of_each_pushed_batch():
     # capacity 3 batches of 4 environments, every 2nd held out: environments 0 and 2 of each batch
-    np.testing.assert_array_equal(DP.holdout_rows(12, 4, 2), [1, 0, 1, 0] * 3)
-    np.testing.assert_array_equal(DP.holdout_rows(10, 5, 5), [1, 0, 0, 0, 0] * 2)
-    assert not DP.holdout_rows(8, 4, 0).any()
+    np.testing.assert_array_equal(difficulty_predictor.holdout_rows(12, 4, 2), [1, 0, 1, 0] * 3)
+    np.testing.assert_array_equal(difficulty_predictor.holdout_rows(10, 5, 5), [1, 0, 0, 0, 0] * 2)
+    assert not difficulty_predictor.holdout_rows(8, 4, 0).any()
     # after any number of pushes, a row holds the same environment index of its batch: the slice stays put
-    buf = DP.empty_buffer(12)
+    buf = difficulty_predictor.empty_buffer(12)
     for b in range(5):
         env_index = jnp.arange(4, dtype=jnp.float32) + 10 * b
-        buf = DP.push(buf, _states(4, b), _states(4, b), env_index)
-    held = np.asarray(DP.holdout_rows(12, 4, 2))
+        buf = difficulty_predictor.push(buf, _states(4, b), _states(4, b), env_index)
+    held = np.asarray(difficulty_predictor.holdout_rows(12, 4, 2))
     assert set(np.asarray(buf.target)[held] % 10) == {0.0, 2.0}
     with pytest.raises(ValueError, match="predictor_holdout"):
-        C.ULEEConfig(predictor_holdout=1)
+        config.ULEEConfig(predictor_holdout=1)
 
 
 def test_held_out_rows_never_move_the_predictor():
-    model = DP.make_predictor(hidden=16)
-    st = DP.create_state(model, jax.random.key(0), 1e-3)
-    buf = DP.push(DP.empty_buffer(4), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0]))
-    held = DP.holdout_rows(4, 4, 2)  # rows 0 and 2
-    train = jax.jit(lambda s, b, h: DP.train(model, s, b, jax.random.key(1), 2, 2, h))
+    model = difficulty_predictor.make_predictor(hidden=16)
+    st = difficulty_predictor.create_state(model, jax.random.key(0), 1e-3)
+    buf = difficulty_predictor.push(
+        difficulty_predictor.empty_buffer(4), _states(4, 1), _states(4, 2), jnp.asarray([0.0, 0.2, 0.4, 1.0])
+    )
+    held = difficulty_predictor.holdout_rows(4, 4, 2)  # rows 0 and 2
+    train = jax.jit(lambda s, b, h: difficulty_predictor.train(model, s, b, jax.random.key(1), 2, 2, h))
     base = train(st, buf, held)
     moved_held = train(st, buf.replace(target=buf.target.at[0].set(0.9).at[2].set(0.1)), held)
     moved_train = train(st, buf.replace(target=buf.target.at[1].set(0.9)), held)
@@ -303,7 +310,10 @@ def test_band_errors_against_a_plain_loop():
     d_hat = [0.05, 0.1, 0.5, 0.9, 0.95, 0.3]
     d_tilde = [0.0, 0.4, 1.0, 0.6, 1.0, 0.2]
     const = 0.35
-    got = {k: float(v) for k, v in DP.band_errors(jnp.asarray(d_hat), jnp.asarray(d_tilde), const, 0.1, 0.9).items()}
+    got = {
+        k: float(v)
+        for k, v in difficulty_predictor.band_errors(jnp.asarray(d_hat), jnp.asarray(d_tilde), const, 0.1, 0.9).items()
+    }
     inside = [0.1 <= d <= 0.9 for d in d_hat]  # both bounds inclusive: 0.1 and 0.9 are in the band
     err = [(a - b) ** 2 for a, b in zip(d_hat, d_tilde)]
     cerr = [(const - b) ** 2 for b in d_tilde]
@@ -314,7 +324,7 @@ def test_band_errors_against_a_plain_loop():
     assert got["dp_heldout_mse_out_band"] == pytest.approx(_plain_mean(err, outside))
     assert got["dp_prior_constant_mse_out_band"] == pytest.approx(_plain_mean(cerr, outside))
     # batch 1: no constant yet (NaN); a part without goals reports nothing (NaN), never 0
-    first = DP.band_errors(jnp.asarray([0.5, 0.6]), jnp.asarray([1.0, 0.0]), jnp.nan, 0.1, 0.9)
+    first = difficulty_predictor.band_errors(jnp.asarray([0.5, 0.6]), jnp.asarray([1.0, 0.0]), jnp.nan, 0.1, 0.9)
     assert np.isnan(first["dp_prior_constant_mse_in_band"]) and np.isnan(first["dp_heldout_mse_out_band"])
     assert float(first["dp_heldout_mse_in_band"]) == pytest.approx((0.25 + 0.36) / 2)
 
@@ -324,7 +334,7 @@ def test_slice_errors_against_a_plain_loop():
     target = [0.0, 0.6, 0.0, 1.0, 0.2, 1.0, 0.4, 9.0]  # the last row is empty: never read
     filled = [True] * 7 + [False]
     held = [i % 2 == 0 for i in range(8)]  # rows 0, 2, 4, 6
-    got = DP.slice_errors(*(jnp.asarray(x) for x in (pred, target, filled, held)), 0.1, 0.9)
+    got = difficulty_predictor.slice_errors(*(jnp.asarray(x) for x in (pred, target, filled, held)), 0.1, 0.9)
     got = {k: float(v) for k, v in got.items()}
     train_rows = [f and not h for f, h in zip(filled, held)]
     held_rows = [f and h for f, h in zip(filled, held)]
@@ -341,8 +351,8 @@ def test_slice_errors_against_a_plain_loop():
 
 
 def test_predictor_chunked_equals_direct():
-    model = DP.make_predictor(hidden=16)
-    st = DP.create_state(model, jax.random.key(0), 1e-3)
+    model = difficulty_predictor.make_predictor(hidden=16)
+    st = difficulty_predictor.create_state(model, jax.random.key(0), 1e-3)
     rng = np.random.default_rng(1)
     s0 = FullState(
         grid=jnp.asarray(rng.integers(0, 12, (7, 13, 13, 2)), jnp.uint8),
@@ -353,17 +363,19 @@ def test_predictor_chunked_equals_direct():
         pos=jnp.asarray(rng.integers(0, 13, (7, 2)), jnp.int32),
     )
     direct = model.apply({"params": st.params}, s0, g)
-    np.testing.assert_allclose(DP.predict(model, st.params, s0, g, chunk=3), direct, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        difficulty_predictor.predict(model, st.params, s0, g, chunk=3), direct, rtol=1e-5, atol=1e-6
+    )
 
 
 def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
-    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
+    cfg = config.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
     state = ulee.init_state(cfg, None, None, jax.random.key(0))
     envs = ulee.sample_environments(cfg, small_benchmark, jax.random.key(1))
     xi = ulee.initial_states(cfg, envs)
-    env = learner.env_of(cfg, "no_goal")
-    start = learner.new_lifetimes(cfg.network, env, envs)
-    _, _, tr = R.collect(
+    env = learner_lib.env_of(cfg, "no_goal")
+    start = learner_lib.new_lifetimes(cfg.network, env, envs)
+    _, _, tr = rollout.collect(
         None,
         None,
         env,
@@ -390,7 +402,7 @@ def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
 
 
 def test_sed_difficulty_from_fresh_single_episodes(small_benchmark):
-    cfg = C.preset(
+    cfg = config.preset(
         "ulee",
         "tiny",
         num_envs=2,
@@ -414,7 +426,7 @@ def test_probe_tasks_pick_nontrivial_candidates_and_goals_reach_the_env(small_be
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
     import probes
 
-    cfg = C.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
+    cfg = config.preset("ulee", "tiny", num_envs=2, **{"ulee.predictor_minibatch": 2})
     key, n = jax.random.key(5), 6
     tasks = probes.probe_tasks(cfg, small_benchmark, key, n)
     envs, goals, valid = tasks.envs, tasks.goals, tasks.valid
@@ -471,7 +483,7 @@ ABLATIONS = {
 
 @pytest.mark.parametrize("name", list(ABLATIONS))
 def test_one_tiny_batch_per_ablation(name, tmp_path, check_tiny_ulee_run):
-    cfg = C.preset("ulee", "tiny", total_steps=4 * 64 * 2, **ABLATIONS[name])
+    cfg = config.preset("ulee", "tiny", total_steps=4 * 64 * 2, **ABLATIONS[name])
     metrics = driver.train(cfg, tmp_path / name, progress=False, log=lambda *_: None)
     check_tiny_ulee_run(cfg, tmp_path / name, metrics)
     if cfg.ulee.sampling == "learning_progress":  # snapshot taken at batch 0 (index 0), kept at batch 1

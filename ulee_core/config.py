@@ -610,20 +610,21 @@ CPU_BATCHES = 32  # the cpu preset's budget: 32 batches x 64 envs x 5120 steps (
 CPU_BENCHMARK = "4rooms-trivial"  # the cpu preset's (and plan's) benchmark (docs/cpu-scale.md)
 
 
-def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig:
-    """A TrainConfig for a method at a named preset, with field overrides (nested: "ppo.lr", "network.hidden")."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; allowed values: {list(PRESETS)}")
-    spec = registry.method(method)
-    # entropy coefficients of the paper's table (DIAYN fine-tuning uses 0.01 as the paper says)
-    ent = {method: spec.ent_coef}
-    base: dict = dict(method=method, preset=name)
+def _preset_network(spec: registry.Method, name: str) -> NetworkConfig:
+    """The preset's network with the method's encoder, critics and (DIAYN) skill conditioning."""
     net = {"tiny": TINY_NET, "cpu": CPU_NET}.get(name, NetworkConfig())
     skill = dict(num_skills=DIAYNConfig().num_skills, skill_bias_scale=8.0, output_init="fan_in_uniform")
-    net = dataclasses.replace(
+    return dataclasses.replace(
         net, encoder=spec.encoder, num_critics=spec.num_critics, **(skill if spec.skill_policy else {})
     )
+
+
+def _preset_fields(spec: registry.Method, name: str) -> dict:
+    """TrainConfig fields of a method at a named preset, before overrides."""
+    net = _preset_network(spec, name)
+    ent = spec.ent_coef  # the entropy coefficients of the paper's table (DIAYN fine-tuning: 0.01, as it says)
     spu = spec.steps_per_update  # DIAYN updates every 512 steps
+    base: dict = dict(method=spec.name, preset=name)
     if name == "tiny":
         base.update(
             num_rulesets=4000,
@@ -634,7 +635,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
             episode_steps=16,
             fixed_tasks=4,
             network=net,
-            ppo=PPOConfig(ent_coef=ent[method], num_minibatches=2, chunk_len=16),
+            ppo=PPOConfig(ent_coef=ent, num_minibatches=2, chunk_len=16),
             ulee=ULEEConfig(subsample=5, predictor_minibatch=4, predictor_chunk=64, predictor_holdout=2),
             diayn=DIAYNConfig(discriminator_minibatches=2, skill_episodes=2),
             rnd=RNDConfig(predictor_minibatches=2),
@@ -649,7 +650,7 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
             total_steps=64 * 5120 * CPU_BATCHES,
             fixed_tasks=64,
             network=net,
-            ppo=PPOConfig(ent_coef=ent[method], num_minibatches=4),
+            ppo=PPOConfig(ent_coef=ent, num_minibatches=4),
             # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
             # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
             # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
@@ -659,19 +660,27 @@ def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig
         base.update(
             steps_per_update=spu,
             network=net,
-            ppo=PPOConfig(ent_coef=ent[method]),
+            ppo=PPOConfig(ent_coef=ent),
             total_steps=1_000_000_000 if spec.fixed_tasks else 5_000_000_000,
         )
+    return base
+
+
+def preset(method: str = "rl2", name: str = "paper", **overrides) -> TrainConfig:
+    """A TrainConfig for a method at a named preset, with field overrides (nested: "ppo.lr", "network.hidden")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; allowed values: {list(PRESETS)}")
+    spec = registry.method(method)
+    base = dict(_preset_fields(spec, name), method=method)
     overrides = dict(overrides)
     if "init_from" in overrides:  # validated together with the method
         base["init_from"] = str(overrides.pop("init_from"))
     cfg = apply_overrides(TrainConfig(**base), overrides)
-    spec_options = registry.method(method).options
-    if spec_options:  # the method's options as the paper sets them for this goal mapping (RND with f_grid)
-        given = {k.split(".", 1)[1] for k in overrides if k.startswith(spec_options + ".")}
+    if spec.options:  # the method's options as the paper sets them for this goal mapping (RND with f_grid)
+        given = {k.split(".", 1)[1] for k in overrides if k.startswith(spec.options + ".")}
         adapted = cfg.options.for_mapping(cfg.goal_mapping, given)
         if adapted is not cfg.options:
-            cfg = dataclasses.replace(cfg, **{spec_options: adapted})
+            cfg = dataclasses.replace(cfg, **{spec.options: adapted})
     return cfg
 
 

@@ -32,10 +32,11 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pandas as pd
 
-from ulee_core import config as config_lib
-from ulee_core import io, registry, runs, sharding, training_results
+from ulee_core import config as config
+from ulee_core import io, registry, sharding, training_results
 from ulee_core import learner as learner_lib
 from ulee_core import progress as progress_lib
+from ulee_core import runs as run_dirs
 from ulee_core.config import TrainConfig
 
 
@@ -115,7 +116,7 @@ class Layout:
 def _saved_config(saved: dict):
     """A run directory's config.json as a TrainConfig (None if it is not one)."""
     try:
-        return config_lib.from_dict(saved)
+        return config.from_dict(saved)
     except (KeyError, TypeError, ValueError):
         return None
 
@@ -137,14 +138,14 @@ def check_divisible(cfg: TrainConfig, num_devices: int) -> None:
         )
 
 
-def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: runs.Checkpoint | None = None, mesh=None):
+def initial_state(cfg: TrainConfig, train_bench, eval_bench, source: run_dirs.Checkpoint | None = None, mesh=None):
     """A fresh run's state: the method's pure init from key(seed) (with the policy variables of init_from's
     checkpoint, `source` if already loaded), then its host-side preparation step, if it has one (DIAYN
     fine-tuning picks each task's skill, its episodes split over `mesh` when given)."""
     impl = registry.implementation(cfg.method)
     key = jax.random.key(cfg.seed)
     if cfg.init_from and source is None:
-        source = runs.pretrained_checkpoint(cfg)
+        source = run_dirs.pretrained_checkpoint(cfg)
     pretrained = source.state.policy.variables if source is not None else None
     state = impl.init_state(cfg, train_bench, eval_bench, key, pretrained=pretrained)
     if hasattr(impl, "prepare"):
@@ -176,7 +177,7 @@ def train(
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: is a file, not a run directory")
     # one run per directory: a second process on it refuses at once, naming the holder (the primary holds it)
-    with runs.hold_run_dir(out) if primary else contextlib.nullcontext():
+    with run_dirs.hold_run_dir(out) if primary else contextlib.nullcontext():
         return _train(cfg, out, progress, log, keep_every, devices, after_chunk, n_dev, primary)
 
 
@@ -186,8 +187,8 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
         log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
         return read_metrics(metrics_path)
 
-    train_bench, eval_bench = runs.load_splits(cfg)
-    abstract = runs.abstract_state(cfg, train_bench, eval_bench)
+    train_bench, eval_bench = run_dirs.load_splits(cfg)
+    abstract = run_dirs.abstract_state(cfg, train_bench, eval_bench)
     # one device in one process: the plain program (no mesh, no sharding constraints)
     layout = Layout(sharding.env_mesh(n_dev), abstract) if n_dev > 1 or jax.process_count() > 1 else None
     if layout is not None:
@@ -197,14 +198,7 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
     chunk_fn = compiled_chunk(cfg, layout)
     done = int(sharding.fetch(state.batch))
     bar = _bar(cfg.num_batches, done, progress)
-    meta = dict(
-        config=cfg.to_dict(),
-        code_version=io.code_version(),
-        jax=jax.__version__,
-        device=jax.devices()[0].device_kind,
-        devices=n_dev,
-        processes=jax.process_count(),
-    )
+    meta = _metrics_metadata(cfg, n_dev)
     wall0, steps0 = time.perf_counter(), done
     timed = [0, 0.0]  # batches and seconds of this process's chunks after its first (which compiles)
     while done < cfg.num_batches:
@@ -234,16 +228,33 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
     if bar is not None:
         bar.close()
     if primary:
-        done_record = dict(
-            batches=done,
-            train_steps=done * cfg.steps_per_batch,
-            wall_seconds=time.perf_counter() - wall0,
-            batches_this_session=done - steps0,
-            devices=n_dev,
-            processes=jax.process_count(),
-        )
-        io.write_json(done_record, out / "done.json")
+        _write_done(cfg, out, done, time.perf_counter() - wall0, done - steps0, n_dev)
     return pd.DataFrame(rows)
+
+
+def _metrics_metadata(cfg: TrainConfig, n_dev: int) -> dict:
+    """What metrics.parquet records of the run besides its rows: config, code, JAX, devices."""
+    return dict(
+        config=cfg.to_dict(),
+        code_version=io.code_version(),
+        jax=jax.__version__,
+        device=jax.devices()[0].device_kind,
+        devices=n_dev,
+        processes=jax.process_count(),
+    )
+
+
+def _write_done(cfg: TrainConfig, out: Path, done: int, wall: float, this_session: int, n_dev: int) -> None:
+    """done.json: the run finished its budget (a later `train` on this folder does nothing)."""
+    record = dict(
+        batches=done,
+        train_steps=done * cfg.steps_per_batch,
+        wall_seconds=wall,
+        batches_this_session=this_session,
+        devices=n_dev,
+        processes=jax.process_count(),
+    )
+    io.write_json(record, out / "done.json")
 
 
 def _open_run_dir(cfg: TrainConfig, out: Path, primary: bool, log) -> bool:
@@ -256,7 +267,7 @@ def _open_run_dir(cfg: TrainConfig, out: Path, primary: bool, log) -> bool:
     cfg_path = out / "config.json"
     cfg_dict = cfg.to_dict()
     if cfg_path.exists():
-        saved = runs.read_json(cfg_path)
+        saved = run_dirs.read_json(cfg_path)
         prev = _saved_config(saved)
         # compared as configs: a run saved before a field existed resumes while that field keeps its default
         if prev is not None and prev != cfg and _continues(prev, cfg):
@@ -279,24 +290,24 @@ def _start(cfg, out: Path, layout, abstract, train_bench, eval_bench, keep_every
     digest check and restores (a corrupt one is named and set aside), or a fresh state (initial_state, placed
     like a restored one so that fresh and resumed runs share one compile)."""
     if layout is None:
-        target = runs.on_one_device(abstract)
+        target = run_dirs.on_one_device(abstract)
         place = lambda tree: jax.device_put(tree, jax.local_devices()[0])
     else:
         target = layout.abstract(abstract)
         place = lambda tree: sharding.put(tree, layout.state)
-    mngr, step, state = runs.restore_newest_good(out, target, keep_every, log=log, set_aside=primary)
+    mngr, step, state = run_dirs.restore_newest_good(out, target, keep_every, log=log, set_aside=primary)
     if step is not None:
         rows = history_until(out / "metrics.parquet", step)
         n_dev = int(layout.mesh.devices.size) if layout is not None else 1
         log(f"resuming {out} from batch {step}/{cfg.num_batches}" + (f" on {n_dev} devices" if layout else ""))
         return mngr, state, rows
-    source = runs.pretrained_checkpoint(cfg) if cfg.init_from else None
+    source = run_dirs.pretrained_checkpoint(cfg) if cfg.init_from else None
     # the preparation's episodes over this process's devices (their log is read back on the host, which a
     # multi-process mesh cannot do)
     prep_mesh = layout.mesh if layout is not None and jax.process_count() == 1 else None
     state = place(initial_state(cfg, train_bench, eval_bench, source, mesh=prep_mesh))
     if source is not None and primary:  # which checkpoint it was: its results are keyed by it
-        io.write_json(runs.init_record(cfg, source), out / runs.INIT_FILE)
+        io.write_json(run_dirs.init_record(cfg, source), out / run_dirs.INIT_FILE)
     if keep_every:  # the starting point of evaluation curves (e.g. a fine-tuning run before any update)
         save_checkpoint(mngr, out, 0, state, primary)
     return mngr, state, []
@@ -357,7 +368,7 @@ def save_checkpoint(mngr, out: Path, step: int, state, primary: bool) -> None:
         cause = next((c for c in ("No space left on device", "File too large", "Permission denied") if c in why), why)
         raise OSError(errno.EIO, f"cannot write checkpoint {step}: {cause}", where) from e
     if primary:
-        runs.record_digest(out, step)
+        run_dirs.record_digest(out, step)
 
 
 # metrics columns that describe the host a batch ran on, not what it learned: a run on N devices (or resumed on

@@ -158,17 +158,63 @@ def run_lifetimes(
     record_starts: bool = False,
     mesh: jax.sharding.Mesh | None = None,
 ) -> EpisodeLog:
-    """num_envs fresh lifetimes of `episodes` episodes each.
+    """num_envs fresh lifetimes of `episodes` episodes each; policy=None acts uniformly at random.
 
-    policy=None acts uniformly at random. rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a
-    MiniGrid environment (one layout). skills: (num_envs, episodes) skill of each episode (DIAYN). s0 comes
-    from `reset_keys` (num_envs,) when given (the fixed tasks' own keys), else from `key`; `initial` (batched
-    EnvState) starts from given states instead. first_episode: the lifetime's episode the run starts at (a
-    later phase of a lifetime; only per-episode s0 environments start elsewhere than s0). goals:
-    (num_envs, goal_dim) for a self_goal environment (ULEE's intrinsic-success probe).
-    mesh: split each chunk's environments over its devices (every chunk's size must divide evenly).
+    rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a MiniGrid environment (one layout).
+    skills: (num_envs, episodes) skill of each episode (DIAYN). s0 comes from `reset_keys` (num_envs,) when
+    given (the fixed tasks' own keys), else from `key`; `initial` (batched EnvState) starts from given states
+    instead. first_episode: the lifetime's episode the run starts at (a later phase of a lifetime; only
+    per-episode s0 environments start elsewhere than s0). goals: (num_envs, goal_dim) for a self_goal
+    environment (ULEE's intrinsic-success probe). mesh: split each chunk's environments over its devices.
     Returns an EpisodeLog of numpy arrays (returns/success/lengths (num_envs, episodes)); with record_starts
     its `starts` hold each episode's initial state."""
+    shards = _check_chunks(num_envs, env_chunk, mesh)
+    split = (lambda tree: tree) if shards == 1 else functools.partial(_split_envs, mesh)
+    if shards > 1 and variables is not None:  # a checkpoint's variables sit on one device: copy them to every one
+        variables = sharding.put(variables, jax.tree.map(lambda _: sharding.replicated(mesh), variables))
+    max_steps = episodes * env.max_steps  # every episode ends by max_steps
+    reset = _reset_fn(env, rulesets is not None, first_episode)  # fresh, per-episode or later-phase s0
+    grid_shape = (int(env.params.height), int(env.params.width)) if record_starts else None
+    bar = _bar(num_envs * episodes, progress, desc)
+    keys = jax.random.split(key, num_envs + 1)  # one s0 key per environment (or the tasks' own), one for acting
+    keys = keys if reset_keys is None else jnp.concatenate([reset_keys, keys[-1:]])
+    logs = []
+    for start in range(0, num_envs, env_chunk):
+        n = min(env_chunk, num_envs - start)
+        sl = slice(start, start + n)
+        rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
+        env_state = reset(rs, keys[sl]) if initial is None else jax.tree.map(lambda x: x[sl], initial)
+        sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
+        agent = _start_agent(policy, n, sched, mesh if shards > 1 else None)
+        log = empty_log(n, episodes, grid_shape)
+        sched_in = sched if sched is not None else jnp.zeros((n, 1), jnp.int32)
+        goals_in = None if goals is None else goals[sl]
+        rs, env_state, log, sched_in, goals_in = split((rs, env_state, log, sched_in, goals_in))
+        fn = _advance_fn(policy, env, min(step_chunk, max_steps), sched is not None, record_starts)
+        k = jax.random.fold_in(keys[-1], start)
+        step = lambda env_state, agent, log, sub: fn(variables, rs, env_state, agent, log, sub, sched_in, goals_in)
+        log = _until_done(step, (env_state, agent, log), k, max_steps, min(step_chunk, max_steps), episodes, bar)
+        logs.append(jax.device_get(log))
+    if bar is not None:
+        bar.close()
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *logs)
+
+
+def _start_agent(policy: rollout.Policy | None, n: int, sched, mesh):
+    """A fresh agent for n environments (random without a network), on its first episode's skill (DIAYN), its
+    per-environment arrays split over the mesh when there is one."""
+    agent = rollout.init_agent(policy.net, n) if policy is not None else random_agent(n)
+    if sched is not None:
+        agent = agent.replace(skill=sched[:, 0])
+    if mesh is not None:  # the agent's K/V slot times and lifetime step are shared by all environments
+        agent = sharding.put(
+            agent, agent.map_env(lambda _: sharding.env_sharded(mesh), lambda _: sharding.replicated(mesh))
+        )
+    return agent
+
+
+def _check_chunks(num_envs: int, env_chunk: int, mesh) -> int:
+    """The devices each chunk of environments splits over; refuses chunk sizes they do not divide."""
     shards = 1 if mesh is None else int(mesh.devices.size)
     sizes = sorted({min(env_chunk, num_envs - s) for s in range(0, num_envs, env_chunk)})
     if any(n % shards for n in sizes):
@@ -176,52 +222,26 @@ def run_lifetimes(
             f"runs={num_envs} in chunks of env_chunk={env_chunk} (sizes {sizes}) do not split evenly over "
             f"devices={shards}; use a number of runs (and env_chunk) divisible by {shards}"
         )
-    split = (lambda tree: tree) if shards == 1 else functools.partial(_split_envs, mesh)
-    if shards > 1 and variables is not None:  # a checkpoint's variables sit on one device: copy them to every one
-        variables = sharding.put(variables, jax.tree.map(lambda _: sharding.replicated(mesh), variables))
-    logs = []
-    net = policy.net if policy is not None else None
-    max_steps = episodes * env.max_steps  # every episode ends by max_steps
-    reset = _reset_fn(env, rulesets is not None, first_episode)
-    grid_shape = (int(env.params.height), int(env.params.width)) if record_starts else None
-    bar = _bar(num_envs * episodes, progress, desc)
-    keys = jax.random.split(key, num_envs + 1)
-    if reset_keys is not None:
-        keys = jnp.concatenate([reset_keys, keys[-1:]])
-    for start in range(0, num_envs, env_chunk):
-        n = min(env_chunk, num_envs - start)
-        sl = slice(start, start + n)
-        rs = None if rulesets is None else jax.tree.map(lambda x: x[sl], rulesets)
-        env_state = reset(rs, keys[sl]) if initial is None else jax.tree.map(lambda x: x[sl], initial)
-        agent = rollout.init_agent(net, n) if net is not None else random_agent(n)
-        sched = None if skills is None else jnp.asarray(skills[sl], jnp.int32)
-        if sched is not None:
-            agent = agent.replace(skill=sched[:, 0])
-        log = empty_log(n, episodes, grid_shape)
-        sched_in = sched if sched is not None else jnp.zeros((n, 1), jnp.int32)
-        goals_in = None if goals is None else goals[sl]
-        rs, env_state, log, sched_in, goals_in = split((rs, env_state, log, sched_in, goals_in))
-        if shards > 1:  # the agent's K/V slot times and lifetime step are shared by all environments
-            agent = sharding.put(
-                agent, agent.map_env(lambda _: sharding.env_sharded(mesh), lambda _: sharding.replicated(mesh))
-            )
-        fn = _advance_fn(policy, env, min(step_chunk, max_steps), sched is not None, record_starts)
-        k = jax.random.fold_in(keys[-1], start)
-        done_before, t = 0, 0
-        while t < max_steps:
-            k, sub = jax.random.split(k)
-            env_state, agent, log = fn(variables, rs, env_state, agent, log, sub, sched_in, goals_in)
-            t += min(step_chunk, max_steps)
-            finished = int(jnp.minimum(log.count, episodes).sum())
-            if bar is not None:
-                bar.update(finished - done_before)
-            done_before = finished
-            if finished == n * episodes:
-                break
-        logs.append(jax.device_get(log))
-    if bar is not None:
-        bar.close()
-    return jax.tree.map(lambda *xs: np.concatenate(xs), *logs)
+    return shards
+
+
+def _until_done(step, carry, key, max_steps: int, chunk: int, episodes: int, bar) -> EpisodeLog:
+    """Advance one chunk of environments `chunk` steps at a time until each finished `episodes` episodes (or
+    max_steps passed); returns its log. step(env_state, agent, log, key) -> (env_state, agent, log)."""
+    env_state, agent, log = carry
+    n = log.count.shape[0]
+    done_before, t = 0, 0
+    while t < max_steps:
+        key, sub = jax.random.split(key)
+        env_state, agent, log = step(env_state, agent, log, sub)
+        t += chunk
+        finished = int(jnp.minimum(log.count, episodes).sum())
+        if bar is not None:
+            bar.update(finished - done_before)
+        done_before = finished
+        if finished == n * episodes:
+            break
+    return log
 
 
 def _split_envs(mesh: jax.sharding.Mesh, tree):

@@ -24,10 +24,10 @@ import sys
 if __name__ == "__main__":
     # `python -m ulee_core.evaluate --devices N`: N virtual CPU devices exist only if asked for before xminigrid
     # (imported below) starts JAX's backends
-    from ulee_core import cli as _cli
-    from ulee_core import sharding as _sharding
+    from ulee_core import cli as cli
+    from ulee_core import sharding as sharding
 
-    _sharding.start_cpu_devices(_cli.devices_in(sys.argv[1:]))
+    sharding.start_cpu_devices(cli.devices_in(sys.argv[1:]))
 
 import dataclasses
 import functools
@@ -52,6 +52,7 @@ from ulee_core.episodes import (
     run_lifetimes,
 )
 from ulee_core.protocols import PROTOCOLS, protocol_spec
+from ulee_core.registry import RANDOM
 
 EVAL_SEED_OFFSET = 10_000  # evaluation keys: key(EVAL_SEED_OFFSET + seed), folded with the protocol
 
@@ -106,7 +107,7 @@ def random_policy(seed: int, preset: str = "cpu", split_seed: int = -1) -> Evalu
     return Evaluated(
         None,
         None,
-        dict(results.RunKey("random", seed=seed).columns(), preset=preset, train_steps=0),
+        dict(results.RunKey(RANDOM.name, seed=seed).columns(), preset=preset, train_steps=0),
         episode_steps=sized.episode_steps,
         num_rulesets=sized.num_rulesets,
         split_seed=sized.resolved_split_seed,
@@ -219,6 +220,32 @@ def _xland_env(benchmark: str, episode_steps: int) -> envs_lib.LifetimeEnv:
     return envs_lib.LifetimeEnv.xland(benchmark, "extrinsic", max_steps=episode_steps)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Target:
+    """One environment family a protocol runs: a MiniGrid environment, or the benchmark's fixed tasks."""
+
+    eval_benchmark: str
+    env: envs_lib.LifetimeEnv
+    rulesets: object  # batched RuleSet (runs, ...), None on MiniGrid
+    key: jax.Array
+    reset_keys: object = None  # (runs,) each task's own s0 key, None for fresh s0
+    desc: str = ""  # the progress bar's
+    label: str = ""  # the log line's
+
+
+def _minigrid_targets(key, names, horizon: str, s0: str):
+    """Every MiniGrid environment in order, each built when its turn comes, with its own key."""
+    for i, name in enumerate(list(names or benchmarks.MINIGRID_ENVS)):
+        env = minigrid_env(name, horizon, s0)
+        yield _Target(name, env, None, jax.random.fold_in(key, i), desc=name, label=f"{name:22s}")
+
+
+def _xland_targets(protocol: str, who, key, runs: int, benchmark, num_rulesets: int, episode_steps: int):
+    bench = benchmark or who.ident["benchmark"]
+    env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
+    yield _Target(bench, env, rulesets, key, reset_keys, desc=protocol, label=f"{protocol} on {bench}:")
+
+
 def evaluate(
     protocol: str,
     who: Evaluated,
@@ -248,44 +275,29 @@ def evaluate(
         raise ValueError(f"minigrid_s0={minigrid_s0!r}; allowed values: {list(envs_lib.S0_MODES)}")
     runs = runs or spec.runs
     episodes = episodes or spec.episodes
-    seed = who.ident["seed"]
-    key = eval_key(seed, protocol, who.ident["train_steps"])
-    frames = []
+    key = eval_key(who.ident["seed"], protocol, who.ident["train_steps"])
     if spec.source == "minigrid":
-        names = list(minigrid_envs or benchmarks.MINIGRID_ENVS)
-        for i, name in enumerate(names):
-            env = minigrid_env(name, minigrid_horizon, minigrid_s0)
-            k = jax.random.fold_in(key, i)
-            ep = run_episodes(
-                who, env, None, k, runs, episodes, env_chunk=env_chunk, progress=progress, desc=name, mesh=mesh
-            )
-            frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=name))
-            k = min(spec.last_k, episodes)
-            log(
-                f"{name:22s} mean return over the last {k} of {episodes} episodes: "
-                f"{results.last_k_mean(ep.returns, k).mean():.4f}"
-            )
+        where = _minigrid_targets(key, minigrid_envs, minigrid_horizon, minigrid_s0)
     else:
-        bench = benchmark or who.ident["benchmark"]
-        env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
+        where = _xland_targets(protocol, who, key, runs, benchmark, num_rulesets, episode_steps)
+    frames, k = [], min(spec.last_k, episodes)
+    for t in where:
         ep = run_episodes(
             who,
-            env,
-            rulesets,
-            key,
+            t.env,
+            t.rulesets,
+            t.key,
             runs,
             episodes,
             env_chunk=env_chunk,
             progress=progress,
-            desc=protocol,
-            reset_keys=reset_keys,
+            desc=t.desc,
+            reset_keys=t.reset_keys,
             mesh=mesh,
         )
-        frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=bench))
-        log(
-            f"{protocol} on {bench}: mean return over the last {min(spec.last_k, episodes)} of {episodes} "
-            f"episodes {results.last_k_mean(ep.returns, min(spec.last_k, episodes)).mean():.4f}"
-        )
+        frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=t.eval_benchmark))
+        mean = results.last_k_mean(ep.returns, k).mean()
+        log(f"{t.label} mean return over the last {k} of {episodes} episodes: {mean:.4f}")
     import pandas as pd
 
     df = pd.concat(frames, ignore_index=True)
@@ -450,10 +462,8 @@ def export_main(argv) -> None:
         print(f"wrote {export_training(run_dir, args.results)}")
 
 
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["training"]:
-        return export_main(argv[1:])
+def _parser() -> cli.ArgumentParser:
+    """The command line of `python -m ulee_core.evaluate PROTOCOL` (the `training` export has its own)."""
     ap = cli.ArgumentParser(
         prog="python -m ulee_core.evaluate",
         description="Run an evaluation protocol of the paper and write its results parquet (docs/results-schema.md).",
@@ -461,7 +471,7 @@ def main(argv=None):
     ap.add_argument("protocol", choices=list(PROTOCOLS), help="(or `training RUN_DIR...`: export runs' metrics)")
     who = ap.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", help="a training run directory (its latest checkpoint)")
-    who.add_argument("--policy", choices=["random"], help="evaluate the uniform random policy")
+    who.add_argument("--policy", choices=[registry.RANDOM.name], help="evaluate the uniform random policy")
     ap.add_argument("--step", type=int, default=None, help="checkpoint batch to load (default: the latest)")
     ap.add_argument("--benchmark", default=None, help=f"XLand benchmark, one of {sorted(benchmarks.BENCHMARKS)}")
     ap.add_argument("--runs", type=int, default=None, help="environments (default: the protocol's paper size)")
@@ -493,6 +503,14 @@ def main(argv=None):
     )
     ap.add_argument("--out", required=True, help="output parquet file")
     ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["training"]:
+        return export_main(argv[1:])
+    ap = _parser()
     args = ap.parse_args(argv)
     for name in ("runs", "episodes", "env_chunk", "devices"):
         v = getattr(args, name)

@@ -19,21 +19,22 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from ulee_core import benchmarks, calibration_results, curriculum, driver, evaluate, io, rollout, runs
+from ulee_core import benchmarks, calibration_results, curriculum, driver, evaluate, io, rollout
 from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
+from ulee_core import runs as run_dirs
 from ulee_core.methods import ulee
 
 # ---- which checkpoint ------------------------------------------------------------------------------------------
 
 
-def load_checkpoint(run_dir, step: int | None = None) -> runs.Checkpoint:
+def load_checkpoint(run_dir, step: int | None = None) -> run_dirs.Checkpoint:
     """A run's checkpoint (the newest intact one by default). Batch 0 is the method's fresh state from the run's
     seed (what the run started from) when the run kept no checkpoint of it."""
-    if step == 0 and 0 not in runs.checkpoint_steps(run_dir):
-        cfg = runs.load_config(run_dir)
-        return runs.Checkpoint(config=cfg, state=driver.initial_state(cfg, *runs.load_splits(cfg)), step=0)
-    return runs.load_state(run_dir, step=step, log=lambda *_: None)
+    if step == 0 and 0 not in run_dirs.checkpoint_steps(run_dir):
+        cfg = run_dirs.load_config(run_dir)
+        return run_dirs.Checkpoint(config=cfg, state=driver.initial_state(cfg, *run_dirs.load_splits(cfg)), step=0)
+    return run_dirs.load_state(run_dir, step=step, log=lambda *_: None)
 
 
 # ---- one lifetime, step by step ---------------------------------------------------------------------------------
@@ -294,7 +295,7 @@ class CurriculumSample:
     batch: int  # batches the checkpoint had trained
 
 
-def _require_ulee(checkpoint: runs.Checkpoint) -> None:
+def _require_ulee(checkpoint: run_dirs.Checkpoint) -> None:
     if checkpoint.config.method != "ulee":
         raise ValueError(f"the curriculum belongs to ULEE runs; this run's method={checkpoint.config.method!r}")
 
@@ -309,7 +310,7 @@ def _fresh_batch(cfg, state, train_bench, key, num_envs: int):
 
 
 def curriculum_sample(
-    checkpoint: runs.Checkpoint, num_envs: int = 4, key: jax.Array | None = None, draws: int = 256
+    checkpoint: run_dirs.Checkpoint, num_envs: int = 4, key: jax.Array | None = None, draws: int = 256
 ) -> CurriculumSample:
     """num_envs fresh mu_unsup environments, their candidate goals (the checkpoint's goal search), d_hat of each,
     one goal drawn by the run's sampling scheme and the pick frequencies over `draws` draws."""
@@ -317,7 +318,7 @@ def curriculum_sample(
     cfg, state = checkpoint.config, checkpoint.state
     key = jax.random.key(cfg.seed) if key is None else key
     k_batch, k_pick = jax.random.split(key)
-    train_bench, _ = runs.load_splits(cfg)
+    train_bench, _ = run_dirs.load_splits(cfg)
     _, xi, candidates, d_hat = _fresh_batch(cfg, state, train_bench, k_batch, num_envs)
     lp = None
     if cfg.ulee.sampling == "learning_progress":
@@ -380,7 +381,7 @@ def _calibration_fn(cfg):
 
 
 def calibration(
-    checkpoint: runs.Checkpoint,
+    checkpoint: run_dirs.Checkpoint,
     key: jax.Array | None = None,
     rounds: int = 1,
     bins: int = 10,
@@ -398,7 +399,7 @@ def calibration(
     cfg = checkpoint.config
     cfg = dataclasses.replace(cfg, ulee=dataclasses.replace(cfg.ulee, sampling=sampling))
     key = jax.random.key(cfg.seed) if key is None else key
-    train_bench, _ = runs.load_splits(cfg)
+    train_bench, _ = run_dirs.load_splits(cfg)
     state = ulee.ULEEState(**{f.name: getattr(checkpoint.state, f.name) for f in dataclasses.fields(ulee.ULEEState)})
     fn = _calibration_fn(cfg)
     pairs = [jax.device_get(fn(state, train_bench, jax.random.fold_in(key, r))) for r in range(rounds)]
@@ -422,7 +423,7 @@ def calibration_key(cfg) -> dict:
     )
 
 
-def calibration_frame(checkpoint: runs.Checkpoint, cal: Calibration) -> pd.DataFrame:
+def calibration_frame(checkpoint: run_dirs.Checkpoint, cal: Calibration) -> pd.DataFrame:
     """A checkpoint's calibration goals as calibration results rows (calibration_results.COLUMNS)."""
     cfg = checkpoint.config
     return calibration_results.frame(
@@ -440,10 +441,10 @@ def calibrate_run(run_dir, steps, results_dir="results", rounds: int = 8, log=pr
     """The calibration protocol at each of a ULEE run's checkpoints `steps` (rounds x num_envs goals each, the
     same fresh environments at every checkpoint), added to its file under <results_dir>/<preset>/calibration/.
     A checkpoint the file already holds is not measured again. Returns the file's path."""
-    cfg = runs.load_config(run_dir)
+    cfg = run_dirs.load_config(run_dir)
     if cfg.method != "ulee":
         raise ValueError(f"{run_dir}: calibration needs a ULEE run (it has a Difficulty Predictor), got {cfg.method!r}")
-    kept = runs.checkpoint_steps(run_dir)
+    kept = run_dirs.checkpoint_steps(run_dir)
     absent = [s for s in steps if s not in kept and s != 0]
     if absent:
         raise ValueError(f"{run_dir}: no checkpoint of batch(es) {absent}; kept: {kept}")

@@ -116,6 +116,20 @@ class Updates(struct.PyTreeNode):
     aux: object  # the hooks' carried value
 
 
+def head_advantages(learner: Learner, rewards, tr, last_v):
+    """GAE per value head (episodic heads cut at episode ends, lifetime heads at none), the advantages summed with
+    the heads' critic coefficients. rewards: (T, B, C); last_v: (B, C). Returns (advantages (T, B), targets
+    (T, B, C))."""
+    cfg = learner.ppo
+    advs, tgts = [], []
+    for h, episodic in enumerate(learner.episodic):
+        dones = tr.done if episodic else jnp.zeros_like(tr.done)
+        adv, tgt = ppo.gae(rewards[..., h], tr.value[..., h], dones, last_v[:, h], cfg.gamma, cfg.gae_lambda)
+        advs.append(learner.critic_coefs[h] * adv)
+        tgts.append(tgt)
+    return sum(advs), jnp.stack(tgts, -1)
+
+
 def run_updates(
     learner: Learner,
     ts: AgentTrainState,
@@ -164,13 +178,8 @@ def run_updates(
         if observe is not None:
             aux = observe(aux, tr, es)
         last_v = rollout.bootstrap_value(policy, ts.variables, es, ag)  # (B, C)
-        advs, tgts = [], []
-        for h, episodic in enumerate(learner.episodic):
-            dones = tr.done if episodic else jnp.zeros_like(tr.done)
-            adv, tgt = ppo.gae(rewards[..., h], tr.value[..., h], dones, last_v[:, h], cfg.gamma, cfg.gae_lambda)
-            advs.append(learner.critic_coefs[h] * adv)
-            tgts.append(tgt)
-        ts, info = ppo.update(policy, ts, tr, carry.window, sum(advs), jnp.stack(tgts, -1), cfg, k_upd)
+        adv, targets = head_advantages(learner, rewards, tr, last_v)
+        ts, info = ppo.update(policy, ts, tr, carry.window, adv, targets, cfg, k_upd)
         window = rollout.next_window(carry.window, tr.memory_out)
         # the next window acts with the new parameters from its first step (the cache held the old K/V)
         carry = carry.replace(env=es, agent=rollout.refresh_cache(policy, ts.variables, ag, window), window=window)

@@ -11,6 +11,7 @@ import functools
 from pathlib import Path
 
 from ulee_core import benchmarks, config, registry
+from ulee_core.registry import RANDOM
 from ulee_core.results import Output, RunKey
 
 
@@ -445,9 +446,9 @@ class _Where:
 
 
 def _random_task(w: _Where) -> Task:
-    rand_key = lambda pr: RunKey("random", benchmark=w.bench if pr != "minigrid" else "", seed=w.seed)
+    rand_key = lambda pr: RunKey(RANDOM.name, benchmark=w.bench if pr != "minigrid" else "", seed=w.seed)
     outs = tuple(Output(pr, rand_key(pr)) for pr in w.protocols)
-    params = dict(w.ev, checkpoint="random", protocols=w.protocols)
+    params = dict(w.ev, checkpoint=RANDOM.name, protocols=w.protocols)
     return Task(f"evaluate-random{w.b}-{w.s}", "evaluate", params, (), outs)
 
 

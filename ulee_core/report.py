@@ -12,6 +12,7 @@ draws, as a table.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import pandas as pd
 from scipy import stats
 
 from ulee_core import cli, figures, plans, results
+from ulee_core.registry import RANDOM
 
 
 def reached_by(df: pd.DataFrame, episode: int) -> pd.DataFrame:
@@ -40,9 +42,9 @@ def at_checkpoint(df: pd.DataFrame, steps: int | None) -> pd.DataFrame:
     side by side: at 32 batches a run continued to 96 is read at its 32-batch evaluation."""
     if steps is None or df.empty:
         return df
-    keep = (df.method == "random") | (df.train_steps == steps)
-    if not (keep & (df.method != "random")).any():
-        have = sorted(set(df.train_steps[df.method != "random"].tolist()))
+    keep = (df.method == RANDOM.name) | (df.train_steps == steps)
+    if not (keep & (df.method != RANDOM.name)).any():
+        have = sorted(set(df.train_steps[df.method != RANDOM.name].tolist()))
         raise NoResults(f"no trained run was evaluated at {steps:,} training steps; allowed values: {have}")
     return df[keep]
 
@@ -217,8 +219,8 @@ def later_checkpoints(frame: pd.DataFrame, shown: pd.DataFrame) -> str:
     """The seeds evaluated past the checkpoint a table shows (figures.select's: the latest every seed of a
     method reached), e.g. a run continued on one seed first; '' when none."""
     run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
-    latest = frame[frame.method != "random"].groupby(run, dropna=False).train_steps.max()
-    now = shown[shown.method != "random"].groupby(run, dropna=False).train_steps.max()
+    latest = frame[frame.method != RANDOM.name].groupby(run, dropna=False).train_steps.max()
+    now = shown[shown.method != RANDOM.name].groupby(run, dropna=False).train_steps.max()
     later = latest[now.reindex(latest.index) < latest]
     return "; ".join(
         f"{figures.label(m, g, a)} seed {seed} at {st:,}" for (m, a, g, _, seed), st in later.sort_index().items()
@@ -232,7 +234,8 @@ def markdown_text(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None):
+def _arguments(argv) -> tuple[argparse.Namespace, int | None]:
+    """The parsed command line, its results root narrowed to the preset's, and the checkpoint in steps."""
     ap = cli.ArgumentParser(prog="python -m ulee_core.report", description=__doc__.split("\n")[0])
     ap.add_argument("--results", default="results", help="results root (the preset's files are in <root>/<preset>)")
     ap.add_argument("--preset", default="cpu", choices=list(results.PRESETS), help="whose results to report")
@@ -255,9 +258,12 @@ def main(argv=None):
     args.results = results.preset_root(args.results, args.preset)  # one preset's results, never a mix
     if not args.results.is_dir():
         raise cli.UserError(f"--results {root}: no results of preset {args.preset!r} (no folder {args.results})")
-    frame = results.load(args.results, protocol="exploration")
+    return args, steps
+
+
+def _print_exploration(frame: pd.DataFrame, args, steps: int | None, at: str) -> None:
+    """The exploration table, its ratios with both intervals and the lead over the random policy."""
     table = exploration_table(frame, args.benchmark, args.episode, steps)
-    at = "the latest checkpoint of all seeds" if steps is None else f"{args.batches} batches ({steps:,} steps)"
     print(f"% of goals reached by episode {args.episode} on {args.benchmark}, at {at}\n")
     later = later_checkpoints(frame, exploration(frame)) if steps is None else ""
     if later:
@@ -283,17 +289,24 @@ def main(argv=None):
             "ratio of the means, 95% hierarchical bootstrap interval, seeds, per-seed ratios)\n"
         )
         print(markdown_text(lead))
+
+
+def _print_minigrid(args, steps: int | None, at: str) -> None:
     try:
         mg = minigrid_table(args.results, steps)
     except NoResults as e:
         print(f"\nMiniGrid: {e}")
-    else:
-        labels = [c for c in mg.columns if not c.endswith((" std", " n"))]
-        print(f"\nMiniGrid (the table's statistic, {at}): mean over seeds of the last-k return\n")
-        print(markdown(mg[labels], digits=3))
-        if {"ULEE", "Random"} <= set(labels):
-            envs = above(mg, "ULEE", "Random")
-            print(f"\nULEE above Random on {len(envs)} of {len(mg)}: {', '.join(envs)}")
+        return
+    labels = [c for c in mg.columns if not c.endswith((" std", " n"))]
+    print(f"\nMiniGrid (the table's statistic, {at}): mean over seeds of the last-k return\n")
+    print(markdown(mg[labels], digits=3))
+    if {"ULEE", "Random"} <= set(labels):
+        envs = above(mg, "ULEE", "Random")
+        print(f"\nULEE above Random on {len(envs)} of {len(mg)}: {', '.join(envs)}")
+
+
+def _print_curves(args, steps: int | None) -> None:
+    """Figs. 3a, 3c, 4 and 5 as tables; a protocol with no results yet says so and the rest still print."""
     for title, fn in (
         ("Fast adaptation (Fig. 3a): mean return per episode", lambda root, b: adaptation_table(root, b, steps)),
         ("Pre-training curve (Fig. 3c): last-k few-shot return; columns: training steps", pretraining_table),
@@ -308,11 +321,20 @@ def main(argv=None):
     ):
         try:
             t = fn(args.results, args.benchmark)
-        except NoResults as e:  # a protocol with no results yet: say so, print the rest
+        except NoResults as e:
             print(f"\n{title}: {e}")
             continue
         print(f"\n{title} on {args.benchmark}\n")
         print(markdown(t, digits=3))
+
+
+def main(argv=None):
+    args, steps = _arguments(argv)
+    frame = results.load(args.results, protocol="exploration")
+    at = "the latest checkpoint of all seeds" if steps is None else f"{args.batches} batches ({steps:,} steps)"
+    _print_exploration(frame, args, steps, at)
+    _print_minigrid(args, steps, at)
+    _print_curves(args, steps)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import pandas as pd
 
 from ulee_core import cli, io, protocols, registry
 from ulee_core.config import PRESETS
+from ulee_core.registry import RANDOM
 
 PROTOCOLS = tuple(protocols.PROTOCOLS)
 
@@ -188,7 +189,7 @@ def file_name(
     parts.append(f"seed{seed}")
     if init_steps > 0:
         parts.append(f"from{init_steps}")
-    if method != "random":
+    if method != RANDOM.name:
         parts.append(f"step{train_steps}")
     return f"{preset}/{protocol}/{'_'.join(parts)}.parquet".replace("+", "-")
 

@@ -29,8 +29,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from ulee_core import benchmarks, io, registry, results
-from ulee_core import config as config_lib
+from ulee_core import benchmarks, config, io, registry, results
 from ulee_core import envs as envs_lib
 from ulee_core.config import TrainConfig
 
@@ -272,7 +271,7 @@ def load_config(out: str | os.PathLike) -> TrainConfig:
     out = Path(out)
     if not (out / "config.json").exists():
         raise FileNotFoundError(f"{out} is not a training run directory (no config.json)")
-    return config_lib.from_dict(read_json(out / "config.json"))
+    return config.from_dict(read_json(out / "config.json"))
 
 
 def read_json(path: Path) -> dict:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ulee_core import cli, results, runs
+from ulee_core import cli, results
+from ulee_core import runs as run_dirs
 
 
 def main(argv=None):
@@ -23,9 +24,9 @@ def main(argv=None):
     run = Path(args.run)
     if not (run / "config.json").exists():
         ap.error(f"run: {run} is not a run directory (no config.json)")
-    cfg = runs.load_config(run)
+    cfg = run_dirs.load_config(run)
     out = Path(args.out) if args.out else Path(args.results) / cfg.preset / results.SHIPPED_DIR / run.name
-    runs.ship(run, out, step=None if args.step < 0 else args.step)
+    run_dirs.ship(run, out, step=None if args.step < 0 else args.step)
     size = sum(f.stat().st_size for f in out.iterdir())
     print(f"shipped {run} to {out} ({size / 2**20:.1f} MiB)")
 

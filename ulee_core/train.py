@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         return 2
     import jax
 
-    from ulee_core import config as config_lib
+    from ulee_core import config as config
     from ulee_core import driver
 
     overrides = {}
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     if args.benchmark:
         overrides["benchmark"] = args.benchmark
     try:
-        cfg = config_lib.preset(args.method, args.preset, **overrides)
+        cfg = config.preset(args.method, args.preset, **overrides)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

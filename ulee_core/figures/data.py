@@ -1,6 +1,6 @@
 """What the figures plot, without drawing: which results rows a figure draws (its series, one budget, one seed
 set), the labels, and one function per figure's data (one row per plotted point). Public and tested against
-plain loops (tests/test_references.py, tests/test_figure_rules.py). No matplotlib.
+plain loops (tests/test_figure_data.py, tests/test_figure_rules.py). No matplotlib.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import pandas as pd
 
 from ulee_core import benchmarks, calibration_results, config, registry, results
 from ulee_core.protocols import PROTOCOLS
+from ulee_core.registry import RANDOM
 
 BENCHMARKS = tuple(benchmarks.BENCHMARKS)  # one panel each, in the paper's order
 MAIN = config.MAIN_ULEE  # ULEE itself
@@ -108,7 +109,7 @@ def equal_budget(df: pd.DataFrame) -> tuple[pd.DataFrame, int | None]:
     """(rows, budget): every trained series at the largest budget that each of them was evaluated at on every
     seed (the random policy's rows kept), as the paper compares its methods; (rows, None) when the series share
     no budget (then each keeps its own: one_budget)."""
-    trained = df[df.method != "random"]
+    trained = df[df.method != RANDOM.name]
     if trained.empty:
         return df, None
     method = ["method", "ablation", "goal_mapping", "benchmark"]
@@ -119,15 +120,15 @@ def equal_budget(df: pd.DataFrame) -> tuple[pd.DataFrame, int | None]:
     if not shared:
         return one_budget(df), None
     budget = max(shared)
-    return df[(df.method == "random") | (df.train_steps == budget)], int(budget)
+    return df[(df.method == RANDOM.name) | (df.train_steps == budget)], int(budget)
 
 
 def longer_budgets(df: pd.DataFrame, budget: int) -> pd.DataFrame:
     """The series evaluated beyond `budget` on every seed, each at its own latest shared checkpoint, with the
     random policy (Fig. 2's second panel: ULEE and DIAYN at 96 batches); empty when none is."""
-    latest = one_budget(df[df.method != "random"])
+    latest = one_budget(df[df.method != RANDOM.name])
     longer = latest[latest.train_steps > budget]
-    return pd.concat([df[df.method == "random"], longer]) if len(longer) else longer
+    return pd.concat([df[df.method == RANDOM.name], longer]) if len(longer) else longer
 
 
 def common_seeds(df: pd.DataFrame) -> tuple[pd.DataFrame, list[int], dict[str, list[int]]]:
@@ -231,7 +232,7 @@ def training_curves(d: pd.DataFrame, protocol: str, q: float | None = None) -> p
 def random_level(adaptation: pd.DataFrame, benchmark: str) -> float | None:
     """Fig. 3c's reference: the random policy's mean return per episode on a benchmark's mu_eval (its
     fast-adaptation runs; it does not learn, so every episode estimates the same level). None without them."""
-    d = adaptation[(adaptation.method == "random") & (adaptation.eval_benchmark == benchmark)]
+    d = adaptation[(adaptation.method == RANDOM.name) & (adaptation.eval_benchmark == benchmark)]
     return None if d.empty else float(d["return"].mean())
 
 
@@ -356,7 +357,7 @@ def provenance(df: pd.DataFrame) -> str:
     scale = " (CPU-scale results)" if "paper" not in presets else ""
     benches = ",".join(sorted(b for b in df.benchmark.unique() if b)) or "-"  # '' = the random policy
     seeds = sorted(df.seed.unique().tolist())
-    trained = df[df.method != "random"]
+    trained = df[df.method != RANDOM.name]
     # each run's budget (curves: their last evaluation point); runs of different budgets show the span
     per_run = trained.groupby(["label", "seed"]).train_steps.max() if len(trained) else pd.Series([0])
     budget = f"budget {span(per_run)} training steps per run"

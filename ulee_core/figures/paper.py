@@ -9,6 +9,7 @@ import pandas as pd
 
 from ulee_core import results
 from ulee_core.figures import data, draw
+from ulee_core.registry import RANDOM
 
 
 LEGEND_INCHES = 2.6  # the legend right of the last panel (outside the data)
@@ -68,7 +69,7 @@ def fig2(rec, df: pd.DataFrame) -> plt.Figure:
             draw.episode_axis(ax)
             draw.legend_outside(ax)
         if budget is not None and len(beyond):
-            trained = beyond[beyond.method != "random"].groupby("label").train_steps.max()
+            trained = beyond[beyond.method != RANDOM.name].groupby("label").train_steps.max()
             steps = ", ".join(f"{lab} {draw.millions(s)}" for lab, s in trained.items())
             notes.append(f"right panel: {steps}")
     return draw.finish(fig, rec.title, rec.caption, _footer(df, "; ".join(notes)))

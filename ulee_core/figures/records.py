@@ -13,6 +13,7 @@ from typing import Any
 from ulee_core import config, results
 from ulee_core.figures import beyond, data, paper
 from ulee_core.figures.data import MAIN, ULEE_VARIANTS, Series
+from ulee_core.registry import RANDOM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +66,7 @@ def selected(rec: Figure, df, display_names: bool = True):
 def _with_random_adaptation(rec: Figure, root: Path):
     """Fig. 3c's rows and the random policy's fast-adaptation rows (its level)."""
     adaptation = results.load(root, protocol="adaptation")
-    return selected(rec, results.load(root, protocol=rec.protocol)), adaptation[adaptation.method == "random"]
+    return selected(rec, results.load(root, protocol=rec.protocol)), adaptation[adaptation.method == RANDOM.name]
 
 
 def _with_root(rec: Figure, root: Path):
@@ -89,7 +90,7 @@ FIGURES: dict[str, Figure] = {
             beyond.lead,
             "exploration",
             (
-                Series.of("random"),
+                Series.of(RANDOM.name),
                 Series.of("ulee", MAIN, "f_counts"),
                 Series.of("ulee", config.ULEE_LEARNING_PROGRESS, "f_counts"),
                 Series.of("diayn", "", "f_counts"),
@@ -104,7 +105,7 @@ FIGURES: dict[str, Figure] = {
             "paper compares equal budgets); right: the methods trained beyond it, at their own budget",
             paper.fig2,
             "exploration",
-            (Series.of("random"), *PRETRAINED),
+            (Series.of(RANDOM.name), *PRETRAINED),
             every_checkpoint=True,
         ),
         # Fig. 3a-c also compare ULEE's f_grid pre-training on 4Rooms-Small ("across all views, using f_counts
@@ -116,7 +117,7 @@ FIGURES: dict[str, Figure] = {
             f"mean over seeds, {SEED_RANGE}",
             paper.fig3a,
             "adaptation",
-            (Series.of("random"), *PRETRAINED, ULEE_GRID),
+            (Series.of(RANDOM.name), *PRETRAINED, ULEE_GRID),
         ),
         Figure(
             "fig3b_percentiles",
@@ -125,7 +126,7 @@ FIGURES: dict[str, Figure] = {
             f"seeds, {SEED_RANGE}",
             paper.fig3b,
             "adaptation",
-            (Series.of("random"), *PRETRAINED, ULEE_GRID),
+            (Series.of(RANDOM.name), *PRETRAINED, ULEE_GRID),
         ),
         Figure(
             "fig3c_pretraining",
@@ -197,7 +198,7 @@ FIGURES: dict[str, Figure] = {
             paper.minigrid_table,
             "minigrid",
             (
-                Series.of("random"),
+                Series.of(RANDOM.name),
                 Series.of("diayn", "", "f_counts"),
                 Series.of("diayn", "", "f_grid"),
                 Series.of("ulee", MAIN, "f_counts"),
@@ -234,7 +235,7 @@ def needs(benchmarks, seeds, minigrid_benchmark: str) -> set[results.Output]:
     for protocol, series in needs_table().values():
         for sr in series:
             if protocol == "minigrid":
-                b = [minigrid_benchmark if sr.key.method != "random" else ""]
+                b = [minigrid_benchmark if sr.key.method != RANDOM.name else ""]
             else:
                 b = [x for x in benchmarks if not sr.benchmarks or x in sr.benchmarks]
             out |= {

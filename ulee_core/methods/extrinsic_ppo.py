@@ -20,8 +20,9 @@ import numpy as np
 from flax import struct
 
 from ulee_core import envs as envs_lib
-from ulee_core import episodes, networks, ppo
+from ulee_core import episodes as episodes_lib
 from ulee_core import learner as learner_lib
+from ulee_core import networks, ppo
 from ulee_core.config import TrainConfig
 from ulee_core.envs import EnvBatch
 from ulee_core.learner import LifetimeCarry
@@ -70,7 +71,7 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
     S, k = cfg.network.num_skills, cfg.diayn.skill_episodes
     B = cfg.batch_envs
     sched = np.repeat(np.arange(S), k)[None].repeat(B, 0)  # each skill k times in a row
-    ep = episodes.run_lifetimes(
+    ep = episodes_lib.run_lifetimes(
         learner_lib.policy_of(cfg),
         ts.variables,
         learner_lib.env_of(cfg),
@@ -82,7 +83,7 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
         initial=carry.env,
         mesh=mesh,
     )
-    return jnp.asarray(episodes.best_skill(sched, ep.returns, S), jnp.int32)
+    return jnp.asarray(episodes_lib.best_skill(sched, ep.returns, S), jnp.int32)
 
 
 class BatchKeys(struct.PyTreeNode):

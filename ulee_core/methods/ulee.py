@@ -25,7 +25,7 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from ulee_core import curriculum, goal_mappings, networks, ppo, rollout, sharding
-from ulee_core import difficulty_predictor as dp_lib
+from ulee_core import difficulty_predictor as difficulty_predictor
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core.config import NetworkConfig, TrainConfig
@@ -88,8 +88,8 @@ def search_learner(cfg: TrainConfig) -> learner_lib.Learner:
     )
 
 
-def predictor_model(cfg: TrainConfig) -> dp_lib.DifficultyPredictor:
-    return dp_lib.make_predictor(cfg.ulee.predictor_hidden, cfg.ulee.signed_difference)
+def predictor_model(cfg: TrainConfig) -> difficulty_predictor.DifficultyPredictor:
+    return difficulty_predictor.make_predictor(cfg.ulee.predictor_hidden, cfg.ulee.signed_difference)
 
 
 def grid_size(cfg: TrainConfig) -> int:
@@ -111,8 +111,8 @@ def init_state(cfg: TrainConfig, train_bench, eval_bench, key: jax.Array, pretra
     state = ULEEState(
         policy=pi,
         goal_search=gs,
-        predictor=dp_lib.create_state(predictor_model(cfg), k_dp, cfg.ulee.predictor_lr, size),
-        buffer=dp_lib.empty_buffer(cfg.ulee.buffer_batches * cfg.num_envs, size),
+        predictor=difficulty_predictor.create_state(predictor_model(cfg), k_dp, cfg.ulee.predictor_lr, size),
+        buffer=difficulty_predictor.empty_buffer(cfg.ulee.buffer_batches * cfg.num_envs, size),
         rng=jax.random.key_data(k_run),
         batch=jnp.asarray(0, jnp.int32),
     )
@@ -166,7 +166,7 @@ def predict_difficulties(cfg: TrainConfig, predictor: TrainState, xi: FullState,
     B, C = states.pos.shape[:2]
     s0 = jax.tree.map(lambda x: jnp.repeat(x, C, axis=0), xi)  # pairs in (env, candidate) order
     flat = jax.tree.map(lambda x: x.reshape(B * C, *x.shape[2:]), states)
-    d = dp_lib.predict(predictor_model(cfg), predictor.params, s0, flat, cfg.ulee.predictor_chunk)
+    d = difficulty_predictor.predict(predictor_model(cfg), predictor.params, s0, flat, cfg.ulee.predictor_chunk)
     return d.reshape(B, C)
 
 
@@ -242,15 +242,17 @@ def train_difficulty_predictor(
 ):
     """Push this batch's triples into B_g and fit Eq. 5 on its rows outside the held-out slice."""
     u = cfg.ulee
-    buffer = dp_lib.push(buffer, xi, goal_states, d_tilde)
+    buffer = difficulty_predictor.push(buffer, xi, goal_states, d_tilde)
     holdout = holdout_rows(cfg, buffer)
-    fit = dp_lib.train(predictor_model(cfg), predictor, buffer, key, u.predictor_epochs, u.predictor_minibatch, holdout)
+    fit = difficulty_predictor.train(
+        predictor_model(cfg), predictor, buffer, key, u.predictor_epochs, u.predictor_minibatch, holdout
+    )
     return PredictorUpdate(predictor=fit.state, buffer=buffer, loss=fit.loss)
 
 
 def holdout_rows(cfg: TrainConfig, buffer: GoalBuffer) -> jax.Array:
     """(capacity,) bool: B_g's held-out slice (ulee.predictor_holdout; all False when 0)."""
-    return dp_lib.holdout_rows(buffer.target.shape[0], cfg.num_envs, cfg.ulee.predictor_holdout)
+    return difficulty_predictor.holdout_rows(buffer.target.shape[0], cfg.num_envs, cfg.ulee.predictor_holdout)
 
 
 def predictor_checks(cfg: TrainConfig, update: PredictorUpdate, prior: GoalBuffer, d_hat_goal, d_tilde) -> dict:
@@ -259,13 +261,19 @@ def predictor_checks(cfg: TrainConfig, update: PredictorUpdate, prior: GoalBuffe
     on the slice against the training rows' mean. d_hat_goal, d_tilde: (B,)."""
     u = cfg.ulee
     filled_before = jnp.arange(prior.target.shape[0]) < prior.size
-    constant = dp_lib.masked_mean(prior.target, filled_before)  # NaN at batch 1: the buffer is still empty
-    out = dp_lib.band_errors(d_hat_goal, d_tilde, constant, u.lower_bound, u.upper_bound)
+    constant = difficulty_predictor.masked_mean(
+        prior.target, filled_before
+    )  # NaN at batch 1: the buffer is still empty
+    out = difficulty_predictor.band_errors(d_hat_goal, d_tilde, constant, u.lower_bound, u.upper_bound)
     if u.predictor_holdout:
         buf = update.buffer
-        pred = dp_lib.predict(predictor_model(cfg), update.predictor.params, buf.s0, buf.goal, u.predictor_chunk)
+        pred = difficulty_predictor.predict(
+            predictor_model(cfg), update.predictor.params, buf.s0, buf.goal, u.predictor_chunk
+        )
         filled = jnp.arange(buf.target.shape[0]) < buf.size
-        out |= dp_lib.slice_errors(pred, buf.target, filled, holdout_rows(cfg, buf), u.lower_bound, u.upper_bound)
+        out |= difficulty_predictor.slice_errors(
+            pred, buf.target, filled, holdout_rows(cfg, buf), u.lower_bound, u.upper_bound
+        )
     return out
 
 
@@ -314,6 +322,43 @@ def learning_progress(cfg: TrainConfig, state: ULEEState, xi: FullState, candida
 # ---- one batch ---------------------------------------------------------------------------
 
 
+def _buffer_mean(buffer) -> jax.Array:
+    """The mean target of the buffer's filled rows (0 while it is empty: batch 1's prior constant)."""
+    filled = jnp.arange(buffer.target.shape[0]) < buffer.size
+    return jnp.sum(buffer.target * filled) / jnp.maximum(buffer.size, 1)
+
+
+def _goal_search_step(cfg: TrainConfig, goal_search, predictor, envs, xi, key):
+    """The Goal-search Policy's PPO updates on predicted difficulty, and their metrics (none with random search)."""
+    if goal_search is None:
+        return None, {}
+    gs = train_goal_search(cfg, goal_search, predictor, envs, xi, key)
+    metrics = dict(
+        search_reward=gs.stats.reward / (cfg.ulee.search_updates * cfg.episode_steps * cfg.num_envs),
+        search_loss=gs.infos.total.mean(),
+        search_entropy=gs.infos.entropy.mean(),
+    )
+    return gs.state, metrics
+
+
+def _lifetime_metrics(cfg: TrainConfig, life, xi, goals, d_tilde) -> dict:
+    """The batch's lifetimes: PPO diagnostics, return and success per episode, realised difficulty and how many
+    goals were in the band or trivial."""
+    stats = life.stats
+    episodes = jnp.maximum(stats.episodes, 1)
+    in_range = curriculum.valid_candidates(cfg.ulee, d_tilde)  # (B,) goals with LB <= d_tilde <= UB
+    start_goals = jax.vmap(goal_mappings.get(cfg.goal_mapping))(xi.grid, xi.pos)  # f(s0)
+    return dict(
+        **learner_lib.loss_metrics(life.infos),
+        episode_return=stats.reward / episodes,
+        success_rate=stats.successes / episodes,
+        episodes_per_env=stats.episodes / cfg.num_envs,
+        difficulty_mean=d_tilde.mean(),
+        frac_goals_in_bounds=in_range.mean(),
+        **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, in_range),
+    )
+
+
 def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
     """One iteration of Algorithm 1. Returns (state, metrics)."""
     u = cfg.ulee
@@ -332,42 +377,23 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         lp_metrics["lp_chosen_mean"] = jnp.take_along_axis(lp, idx[:, None], axis=1).mean()
 
     life = live_lifetimes(cfg, state.policy, envs, goals, k_life)
-    policy, stats = life.state, life.stats
-    if u.difficulty == "sed":
+    policy = life.state
+    if u.difficulty == "sed":  # d~ from one extra episode per goal (the ablation), else the lifetime's ring
         d_tilde = single_episode_difficulty(cfg, policy, envs, goals, k_sed)
     else:
         d_tilde = curriculum.ring_difficulty(life.aux)
 
     # held-out check: predictions made before the predictor saw these goals, against the best constant
     d_hat_goal = jnp.take_along_axis(d_hat, idx[:, None], axis=1)[:, 0]
-    prior_mean = jnp.sum(state.buffer.target * (jnp.arange(state.buffer.target.shape[0]) < state.buffer.size)) / (
-        jnp.maximum(state.buffer.size, 1)
-    )
+    prior_mean = _buffer_mean(state.buffer)
     dp = train_difficulty_predictor(cfg, state.predictor, state.buffer, xi, goal_states, d_tilde, k_dp)
     predictor, buffer, dp_loss = dp.predictor, dp.buffer, dp.loss
     dp_metrics = predictor_checks(cfg, dp, state.buffer, d_hat_goal, d_tilde)
 
-    goal_search, gs_metrics = state.goal_search, {}
-    if goal_search is not None:
-        gs = train_goal_search(cfg, goal_search, predictor, envs, xi, k_gs)
-        goal_search = gs.state
-        gs_metrics = dict(
-            search_reward=gs.stats.reward / (u.search_updates * cfg.episode_steps * cfg.num_envs),
-            search_loss=gs.infos.total.mean(),
-            search_entropy=gs.infos.entropy.mean(),
-        )
+    goal_search, gs_metrics = _goal_search_step(cfg, state.goal_search, predictor, envs, xi, k_gs)
 
-    episodes = jnp.maximum(stats.episodes, 1)
-    in_range = curriculum.valid_candidates(u, d_tilde)  # (B,) goals with LB <= d_tilde <= UB
-    start_goals = jax.vmap(goal_mappings.get(cfg.goal_mapping))(xi.grid, xi.pos)  # f(s0)
     metrics = dict(
-        **learner_lib.loss_metrics(life.infos),
-        episode_return=stats.reward / episodes,
-        success_rate=stats.successes / episodes,
-        episodes_per_env=stats.episodes / cfg.num_envs,
-        difficulty_mean=d_tilde.mean(),
-        frac_goals_in_bounds=in_range.mean(),
-        **curriculum.nontrivial_goal_stats(goals, start_goals, d_tilde, in_range),
+        **_lifetime_metrics(cfg, life, xi, goals, d_tilde),
         frac_envs_with_valid_candidate=curriculum.valid_candidates(u, d_hat).any(axis=1).mean(),
         candidate_difficulty_mean=d_hat.mean(),
         dp_loss=dp_loss,
