@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PRESET ?= cpu
 export PYTHONHASHSEED := 0
 
-.PHONY: venv test lint reproduce figures notebooks lab inspect bench lock clean-venv
+.PHONY: venv test lint reproduce figures notebooks lab inspect bench lock clean-venv tensorboard
 
 venv: $(VENV)/.installed
 
@@ -48,6 +48,12 @@ notebooks: venv
 
 lab: notebooks
 	$(VENV)/bin/jupyter lab
+
+# Watch training runs: every run under runs/ writes TensorBoard event files beside its metrics.parquet
+# (<run>/tensorboard/); serve them on http://localhost:$(TB_PORT)
+TB_PORT ?= 6006
+tensorboard: venv
+	$(VENV)/bin/tensorboard --logdir runs --host 127.0.0.1 --port $(TB_PORT)
 
 # Watch an agent: inspect_run on a run directory (RUN=runs/cpu/<run>, or RUN=random), its record and animation
 # under runs/inspect/. STEP=-1 is the newest intact checkpoint.

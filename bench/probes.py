@@ -15,7 +15,7 @@ from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
 from ulee_core.envs import EnvBatch
-from ulee_core.episodes import run_lifetimes
+from ulee_core.episodes import Lifetimes, run_lifetimes
 from ulee_core.methods import ulee
 
 
@@ -62,15 +62,8 @@ def self_goal_success(
     cfg: the run's TrainConfig (episode length, goal mapping); envs: (B,); goals: (B, goal_dim).
     Returns success (B, episodes) bool."""
     n = int(goals.shape[0])
+    env = learner_lib.env_of(cfg, "self_goal")
     ep = run_lifetimes(
-        policy,
-        variables,
-        learner_lib.env_of(cfg, "self_goal"),
-        envs.rulesets,
-        key,
-        n,
-        episodes,
-        reset_keys=envs.reset_keys,
-        goals=goals,
+        policy, variables, Lifetimes(env, envs.rulesets, n, episodes, reset_keys=envs.reset_keys, goals=goals), key
     )
     return ep.success

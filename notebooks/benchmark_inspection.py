@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pandas as pd
 
-from ulee_core import benchmarks, inspection, inspection_views
+from ulee_core import benchmarks, inspection, inspection_views, rulesets
 from ulee_core import envs as envs_lib
 
 # %% [markdown]
@@ -46,7 +46,7 @@ print(
 )
 
 # %%
-rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # the environments of Fig. 1's row
+shown = envs_lib.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # the environments of Fig. 1's row
 
 # %% [markdown]
 # Goals and rules are xminigrid encodings: the first entry is the goal/rule type id, the rest its arguments
@@ -55,19 +55,19 @@ rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.key(seed), num_show)  # 
 # %%
 rows = []
 for i in range(num_show):
-    goal = np.asarray(rulesets.goal[i]).tolist()
-    rules = [r.tolist() for r in np.asarray(rulesets.rules[i]) if np.any(r)]
+    goal = np.asarray(shown.goal[i]).tolist()
+    rules = [r.tolist() for r in np.asarray(shown.rules[i]) if np.any(r)]
     rows.append(
         dict(
             env=i,
             goal=goal,
             num_rules=len(rules),
             rules=rules,
-            init_tiles=int(np.any(np.asarray(rulesets.init_tiles[i]) != 0, axis=-1).sum()),
+            init_tiles=int(np.any(np.asarray(shown.init_tiles[i]) != 0, axis=-1).sum()),
         )
     )
 pd.DataFrame(rows)
 
 # %%
-summary = benchmarks.summary(benchmarks.load_arrays(spec.benchmark, num=num_rulesets))
+summary = rulesets.summary(rulesets.load_arrays(spec.benchmark, num=num_rulesets))
 summary

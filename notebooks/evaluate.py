@@ -18,12 +18,11 @@ progress = True
 devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
 
 # %%
+from ulee_core import sharding
+
+sharding.start_cpu_devices(devices)  # before any JAX backend starts (xminigrid starts them at import)
+
 import jax
-
-if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
-    jax.config.update("jax_num_cpu_devices", devices)
-import time
-
 import matplotlib.pyplot as plt
 
 from ulee_core import evaluate, results
@@ -36,17 +35,14 @@ for step in steps or [None]:  # checkpoint batches (None: the latest)
     else:
         who = evaluate.from_checkpoint(checkpoint, step)
     print(who.ident)
-    for protocol in protocols:
-        path = evaluate.results_path(results_dir, who, protocol, benchmark)
-        if path.exists():  # evaluated already (e.g. a run continued to a larger budget): kept as it is
-            print(f"{path} exists; not evaluated again")
-            frames[protocol] = results.read(path)
-            continue
+    for protocol in protocols:  # a results file that exists (e.g. a run continued further) is kept as it is
         runs, episodes = sizes[protocol]
-        t0 = time.perf_counter()
-        df = evaluate.evaluate(
+        meta = dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes, devices=n_devices)
+        path = evaluate.evaluate_and_save(
             protocol,
             who,
+            results_dir,
+            meta,
             benchmark=benchmark,
             runs=runs,
             episodes=episodes,
@@ -55,17 +51,8 @@ for step in steps or [None]:  # checkpoint batches (None: the latest)
             num_rulesets=num_rulesets or None,
             devices=devices or None,
         )
-        written.append(
-            evaluate.save(
-                df,
-                results_dir,
-                who,
-                protocol,
-                time.perf_counter() - t0,
-                dict(checkpoint=checkpoint, step=step, runs=runs, episodes=episodes, devices=n_devices),
-            )
-        )
-        frames[protocol] = df
+        written += [path] if path is not None else []
+        frames[protocol] = results.read(evaluate.results_path(results_dir, who, protocol, benchmark))
 written
 
 # %%

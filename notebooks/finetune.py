@@ -26,16 +26,14 @@ devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 
 progress_log = ""  # set by the pipeline: a file for one line per training chunk, streamed to its terminal
 
 # %%
+from ulee_core import sharding
+
+sharding.start_cpu_devices(devices)  # before any JAX backend starts (xminigrid starts them at import)
+
 import jax
-
-if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
-    jax.config.update("jax_num_cpu_devices", devices)
-import time
-from pathlib import Path
-
 import matplotlib.pyplot as plt
 
-from ulee_core import config, driver, evaluate, results
+from ulee_core import config, driver, evaluate, registry, results
 from ulee_core import progress as progress_lib
 from ulee_core import runs as run_dirs
 
@@ -51,8 +49,9 @@ if init_step >= 0:
 if kind == "fixed":
     sets["fixed_tasks"] = eval_runs
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-tag = (Path(init_from).name + (f"-b{init_step}" if init_step >= 0 else "")) if init_from else "scratch"
-run_dir = Path(runs_dir) / preset / f"{kind}-{method}-{tag}-{benchmark}-seed{seed}"
+run_dir = registry.run_path(
+    runs_dir, preset, registry.finetune_dir_name(kind, method, init_from, init_step, benchmark, seed)
+)
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 
 # %%
@@ -62,18 +61,12 @@ kept = run_dirs.checkpoint_steps(run_dir)
 missing = sorted(set(eval_steps) - set(kept))
 if missing:
     raise ValueError(f"eval_steps {missing} are not kept checkpoints of {run_dir} (kept: {kept})")
-for step in eval_steps or kept:
+for step in eval_steps or kept:  # a checkpoint evaluated already (a run continued further) is kept as it is
     who = evaluate.from_checkpoint(run_dir, step)
-    path = evaluate.results_path(results_dir, who, protocol)
-    if path.exists():  # evaluated already (a run continued to a larger budget): kept as it is
-        print(f"{path} exists; not evaluated again")
-        continue
-    t0 = time.perf_counter()
-    df = evaluate.evaluate(
-        protocol, who, runs=eval_runs, episodes=eval_episodes, progress=progress, devices=devices or None
-    )
     meta = dict(run_dir=str(run_dir), step=step, devices=devices or jax.device_count())
-    written.append(evaluate.save(df, results_dir, who, protocol, time.perf_counter() - t0, meta))
+    sizes = dict(runs=eval_runs, episodes=eval_episodes, progress=progress, devices=devices or None)
+    written.append(evaluate.evaluate_and_save(protocol, who, results_dir, meta, **sizes))
+written = [p for p in written if p is not None]
 written
 
 # %%

@@ -12,6 +12,7 @@ benchmark = ""  # evaluation benchmark ("": the run's own; required for the rand
 env_index = -1  # which of the exploration protocol's mu_eval environments to watch (-1: the first with a success)
 success_search = 16  # env_index -1: environments 0, 1, ... tried in order for a lifetime that reaches its goal
 episodes = 3  # episodes of the lifetime to record
+more_lifetimes = 3  # further environments (the next indices after the watched one) shown as a table and strips
 seed = 0  # (random policy) the training seed whose environments are used
 preset = "cpu"  # (random policy) the preset whose episode horizon and benchmark size are used
 tile_size = 16  # pixels per grid cell in the animation
@@ -22,6 +23,7 @@ calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the cali
 
 # %%
 import matplotlib.pyplot as plt
+import pandas as pd
 from IPython.display import Image, display
 
 from ulee_core import evaluate, inspection
@@ -68,19 +70,48 @@ inspection_views.episode_strip(record)
 plt.show()
 
 # %% [markdown]
+# ## More lifetimes
+# One lifetime is an anecdote: the next environments of the protocol (indices after the watched one), each with
+# its goal, its episodes' returns and where each episode ended.
+
+# %%
+others = [
+    inspection.record_lifetime(who, benchmark or None, env_index=env_index + 1 + i, episodes=episodes)
+    for i in range(more_lifetimes)
+]
+for i, rec in enumerate(others):
+    inspection_views.episode_strip(rec)
+    plt.gcf().suptitle(f"environment {env_index + 1 + i}: {inspection.describe_goal(rec.goal)}", fontsize=9)
+    plt.show()
+pd.DataFrame(
+    [
+        dict(
+            environment=env_index + i,
+            goal=inspection.describe_goal(rec.goal),
+            steps=rec.num_steps,
+            episode_returns=rec.episode_returns().round(3).tolist(),
+            goal_reached=bool(rec.reached().any()),
+        )
+        for i, rec in enumerate([record, *others])
+    ]
+)
+
+# %% [markdown]
 # ## Where it goes
 # Steps per cell in the first and the last recorded episode (does it explore first and exploit later?), and for
-# DIAYN one map per skill.
+# DIAYN one map per skill. Cyan frames mark the objects the goal names, where they lie at s0.
 
 # %%
 counts = inspection.episode_visitation(record)
-inspection_views.heatmaps(counts[[0, -1]], record.grid[0], ["first episode", "last episode"], suptitle=record.label)
+goal_at = inspection.goal_cells(record.goal, record.grid[0])  # framed: the objects the goal names, at s0
+titles = ["first episode", "last episode"]
+inspection_views.heatmaps(counts[[0, -1]], record.grid[0], titles, suptitle=record.label, marks=goal_at)
 plt.show()
-if who.num_skills:
-    per_skill = inspection.skill_visitation(record, who.num_skills)
-    used = [s for s in range(who.num_skills) if per_skill[s].any()]
+if who.skills is not None:
+    per_skill = inspection.skill_visitation(record, who.skills.num_skills)
+    used = [s for s in range(who.skills.num_skills) if per_skill[s].any()]
     inspection_views.heatmaps(
-        per_skill[used], record.grid[0], [f"skill {s}" for s in used], suptitle="DIAYN: steps per skill"
+        per_skill[used], record.grid[0], [f"skill {s}" for s in used], "DIAYN: steps per skill", marks=goal_at
     )
     plt.show()
 

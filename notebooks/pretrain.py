@@ -22,11 +22,9 @@ devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 
 progress_log = ""  # set by the pipeline: a file for one line per training chunk, streamed to its terminal
 
 # %%
-import jax
+from ulee_core import sharding
 
-if devices > 1:  # before any JAX backend starts (xminigrid starts them at import)
-    jax.config.update("jax_num_cpu_devices", devices)
-from pathlib import Path
+sharding.start_cpu_devices(devices)  # before any JAX backend starts (xminigrid starts them at import)
 
 import matplotlib.pyplot as plt
 
@@ -41,7 +39,7 @@ if total_steps:
 if registry.method(method).pretraining:  # the goal mapping of self-imposed goals / skills
     sets["goal_mapping"] = goal_mapping
 cfg = config.preset(method, preset, benchmark=benchmark, seed=seed, **sets)
-run_dir = Path(runs_dir) / preset / registry.run_dir_name(method, cfg.variant, goal_mapping, benchmark, seed)
+run_dir = registry.run_path(runs_dir, preset, registry.run_dir_name(method, cfg.variant, goal_mapping, benchmark, seed))
 print(run_dir, cfg.num_batches, "batches of", f"{cfg.steps_per_batch:,}", "steps")
 metrics = driver.train(cfg, run_dir, progress=progress, keep_every=keep_every, devices=devices or None)
 # the per-batch metrics as training results (run directories stay out of git; figures cite these)

@@ -48,7 +48,7 @@ _COSTLIEST_FIRST = (
     "test_agent_core.py",
     "test_evaluate.py",
     "test_envs.py",
-    "test_benchmarks.py",
+    "test_rulesets.py",
 )
 
 

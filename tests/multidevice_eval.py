@@ -29,8 +29,8 @@ def main(out: str, jobs: list[str]) -> None:
         who = evaluate.from_checkpoint(run)
         for protocol in protocols.split(","):
             extra = dict(minigrid_envs=["Empty-8x8"]) if protocol == "minigrid" else {}
-            if who.num_skills and protocol == "adaptation":  # DIAYN's both phases: every skill twice, then the best
-                extra["episodes"] = 2 * who.num_skills + 2
+            if who.skills and protocol == "adaptation":  # DIAYN's both phases: every skill twice, then the best
+                extra["episodes"] = 2 * who.skills.num_skills + 2
             for devices in (1, 2):
                 df = evaluate.evaluate(protocol, who, devices=devices, **dict(SIZES, **extra))
                 df.to_parquet(out / f"{Path(run).name}-{protocol}-{devices}.parquet")

@@ -144,7 +144,7 @@ def test_finetune_runs_and_diayn_best_skill(runs, pretrained):
     assert run_dirs.load_config(fd).init_from == str(runs / "diayn")
     assert len(pd.read_parquet(fd / "metrics.parquet")) == 2
     who = evaluate.from_checkpoint(fd)
-    assert who.ident["method"] == "diayn" and who.fixed_skills.shape == (4,)
+    assert who.ident["method"] == "diayn" and who.skills.per_task.shape == (4,)
     # the fine-tuned skill is the argmax of the selection episodes (recomputed here from the same rollouts)
     cfg = run_dirs.load_config(fd)
     train_b, eval_b = run_dirs.load_splits(cfg)
@@ -153,20 +153,11 @@ def test_finetune_runs_and_diayn_best_skill(runs, pretrained):
     src = ppo.create_train_state(learner_lib.policy_of(cfg), run_dirs.pretrained_variables(cfg), cfg.ppo)
     S, k = 10, cfg.diayn.skill_episodes
     sched = np.repeat(np.arange(S), k)[None].repeat(4, 0)
-    ep = episodes_lib.run_lifetimes(
-        learner_lib.policy_of(cfg),
-        src.variables,
-        learner_lib.env_of(cfg),
-        carry.rulesets,
-        k_aux,
-        4,
-        S * k,
-        skills=sched,
-        initial=carry.env,
-    )
+    what = episodes_lib.Lifetimes(learner_lib.env_of(cfg), carry.rulesets, 4, S * k, skills=sched, initial=carry.env)
+    ep = episodes_lib.run_lifetimes(learner_lib.policy_of(cfg), src.variables, what, k_aux)
     per_skill = ep.returns.reshape(4, S, k).mean(-1)
     expect = np.array([int(np.flatnonzero(row == row.max())[0]) for row in per_skill])
-    np.testing.assert_array_equal(who.fixed_skills, expect)
+    np.testing.assert_array_equal(who.skills.per_task, expect)
     fm = pretrained.run("finetune_meta")
     assert len(pd.read_parquet(fm / "metrics.parquet")) == 2 and evaluate.from_checkpoint(fm).ident["method"] == "ulee"
 

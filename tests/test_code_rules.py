@@ -57,3 +57,47 @@ def test_the_pipeline_module_only_runs_a_plan():
     assert len((ROOT / "ulee_core" / "pipeline.py").read_text().splitlines()) <= 450
     defined = {n.name for n in ast.parse((ROOT / "ulee_core" / "pipeline.py").read_text()).body if hasattr(n, "name")}
     assert not defined & {"estimate_hours", "shares", "groups", "listing", "claim", "Schedule"}
+
+
+# The shared machinery every method goes through: none of it may branch on a method or an encoder name; what
+# differs by method comes from the method's module (registry interface: prepare, skill_schedule, ...).
+GENERIC = ("driver.py", "runs.py", "evaluate.py", "episodes.py", "learner.py", "rollout.py")
+SPECIAL_ATTRS = ("encoder", "num_skills", "fixed_skills")
+
+
+def _method_special_cases(tree: ast.AST, names: set[str]) -> list[str]:
+    """Comparisons with a method or encoder name, and reads of a policy's encoder or skill count."""
+    found = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Compare):
+            found += [f"line {n.lineno}: {c.value!r}" for c in (n.left, *n.comparators) if _is_name(c, names)]
+        if isinstance(n, ast.Attribute) and n.attr in SPECIAL_ATTRS:
+            found.append(f"line {n.lineno}: .{n.attr}")
+    return found
+
+
+def _is_name(node: ast.AST, names: set[str]) -> bool:
+    return isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value in names
+
+
+def _dispatch_names() -> set[str]:
+    from ulee_core import registry
+
+    return set(registry.METHODS) | set(registry.ENCODERS)
+
+
+def test_the_special_case_scan_finds_the_old_diayn_branch_by_hand():
+    old = 'if cfg.fixed_task_run and cfg.network.encoder == "skill":\n    fixed = state.carry.agent.skill\n'
+    assert _method_special_cases(ast.parse(old), _dispatch_names()) == ["line 1: 'skill'", "line 1: .encoder"]
+    assert _method_special_cases(ast.parse('if cfg.method != "diayn": pass'), _dispatch_names()) == ["line 1: 'diayn'"]
+    assert _method_special_cases(ast.parse('if who.skills is None: x = "skill"'), _dispatch_names()) == []
+
+
+def test_the_shared_machinery_and_a_lifetimes_inspection_name_no_method():
+    found = {
+        f: _method_special_cases(ast.parse((ROOT / "ulee_core" / f).read_text()), _dispatch_names()) for f in GENERIC
+    }
+    inspection = ast.parse((ROOT / "ulee_core" / "inspection.py").read_text())
+    record = next(n for n in ast.walk(inspection) if isinstance(n, ast.FunctionDef) and n.name == "record_lifetime")
+    found["inspection.py:record_lifetime"] = _method_special_cases(record, _dispatch_names())
+    assert {f: hits for f, hits in found.items() if hits} == {}

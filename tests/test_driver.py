@@ -86,6 +86,30 @@ def test_a_finished_run_continued_to_a_larger_budget_equals_one_trained_to_it(tm
     assert run_dirs.load_config(extended) == cfg
     with pytest.raises(ValueError, match=r"different config \(fields \['total_steps'\]\)"):
         driver.train(config.preset("rl2", "tiny", seed=3, total_steps=4 * 64), extended, progress=False)  # shorter: no
+    # TensorBoard: the two sessions' event files hold every batch once, as metrics.parquet has it
+    metrics = pd.read_parquet(extended / "metrics.parquet")
+    events = _scalars(extended / "tensorboard")
+    logged = {c for c in metrics.columns if c not in ("batch", "train_steps", "env_steps")}
+    assert set(events) == logged
+    files = sorted(f.name.rsplit(".", 1)[-1] for f in (extended / "tensorboard").glob("events.*"))
+    assert files == ["from-batch1", "from-batch3"]  # one per training session; none for the finished one
+    for tag in ("episodes/return", "ppo/entropy", "host/chunk_seconds"):
+        steps, values = zip(*events[tag])
+        assert list(steps) == metrics.train_steps.tolist()  # batches 1, 2 (first session) and 3 (second), once
+        np.testing.assert_allclose(values, metrics[tag].to_numpy(), rtol=1e-6)  # float32 in the events
+
+
+def _scalars(folder) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of a folder's event files, read with TensorBoard's own file loader, files in name order."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.util import tensor_util
+
+    out: dict[str, list[tuple[int, float]]] = {}
+    for f in sorted(folder.glob("events.*")):
+        for event in EventFileLoader(str(f)).Load():  # the loader hands scalars over as tensors
+            for v in event.summary.value:
+                out.setdefault(v.tag, []).append((event.step, float(tensor_util.make_ndarray(v.tensor))))
+    return out
 
 
 def test_different_config_in_same_dir_is_refused(tmp_path):

@@ -131,9 +131,8 @@ def empty8x8_random_walk_expectation(max_steps=256):
 
 def test_random_policy_on_empty_8x8_matches_exact_markov_chain():
     exp_ret, p_succ = empty8x8_random_walk_expectation()
-    ep = episodes_lib.run_lifetimes(
-        None, None, evaluate.minigrid_env("Empty-8x8", "default"), None, jax.random.key(0), num_envs=512, episodes=4
-    )
+    what = episodes_lib.Lifetimes(evaluate.minigrid_env("Empty-8x8", "default"), None, num_envs=512, episodes=4)
+    ep = episodes_lib.run_lifetimes(None, None, what, jax.random.key(0))
     n = ep.returns.size  # 2,048 episodes: the 4-standard-error bounds below are ~0.01 wide
     assert ep.returns.shape == (512, 4)
     se_ret = ep.returns.std() / np.sqrt(n)
@@ -266,9 +265,8 @@ def test_episode_runner_compiles_once_per_configuration(small_benchmark):
 
     def evaluate_once(cfg, key):  # a frozen random policy under given goals, from each environment's s0
         env = learner_lib.env_of(cfg, "self_goal")
-        return episodes_lib.run_lifetimes(
-            None, None, env, batch.rulesets, key, 3, 2, reset_keys=batch.reset_keys, goals=goals
-        )
+        what = episodes_lib.Lifetimes(env, batch.rulesets, 3, 2, reset_keys=batch.reset_keys, goals=goals)
+        return episodes_lib.run_lifetimes(None, None, what, key)
 
     evaluate_once(cfg, jax.random.key(2))
     size = episodes_lib.compiled_programs()
@@ -344,3 +342,46 @@ def test_reordering_the_protocols_or_adding_one_in_front_keeps_every_protocols_e
     with pytest.raises(ValueError, match="salt 0 is 'exploration'"):
         twice = protocols.PROTOCOLS["exploration"]
         protocols.check_salts({"exploration": twice, "copy": twice})
+
+
+def test_a_toy_protocol_added_as_one_row_is_planned_evaluated_validated_and_listed(monkeypatch, tmp_path):
+    """One ProtocolSpec row, nothing else: the tiny plan evaluates it on every final checkpoint and on the random
+    policy at its tiny size, --list counts its episodes, and evaluate runs it into a valid, saved results file."""
+    from ulee_core import estimates, plans, protocols
+
+    before = plans.tasks_for(plans.PLANS["tiny"])
+    toy = protocols.ProtocolSpec(5, 64, 2, "mu_eval", salt=99, sizes={"tiny": (4, 3)})
+    monkeypatch.setitem(protocols.PROTOCOLS, "toy", toy)
+    plan = plans.PLANS["tiny"]
+    tasks = plans.tasks_for(plan)
+    evals = [t for t in tasks if t.notebook == "evaluate" and "lead" not in t.name]
+    assert len(evals) == 5  # four pre-training runs' final checkpoints and the random policy
+    assert all(t.params["protocols"][-1] == "toy" and t.params["sizes"]["toy"] == [4, 3] for t in evals)
+    assert all(any(o.protocol == "toy" for o in t.outputs) for t in evals)
+    random_task = next(t for t in evals if t.params["checkpoint"] == "random")
+    assert next(o for o in random_task.outputs if o.protocol == "toy").key.benchmark == "4rooms-small"
+    # listed: the random policy's evaluation grows by the toy's 4 x 3 episodes of the tiny 16-step horizon
+    old = next(t for t in before if t.name == random_task.name)
+    rate = estimates.RATES["tiny"]["eval:random"]
+    grown = estimates.estimate_hours(random_task, plan) - estimates.estimate_hours(old, plan)
+    assert grown == pytest.approx(4 * 3 * 16 / rate / 3600)
+    assert random_task.name in "\n".join(estimates.listing(plan, tasks))
+    # evaluated, validated and saved under its own name
+    who = evaluate.random_policy(0, "tiny")
+    df = evaluate.evaluate("toy", who, "4rooms-small", *toy.size("tiny"), progress=False, log=lambda *_: None)
+    assert df.shape[0] == 4 * 3 and set(df.protocol) == {"toy"}
+    results.validate(df)
+    path = evaluate.save(df, tmp_path, who, "toy", 0.0)
+    back = results.read(path)
+    assert path.parent.name == "toy" and len(back) == 4 * 3 and set(back.protocol) == {"toy"}  # its own folder
+
+
+def test_evaluate_and_save_writes_where_results_path_says_and_keeps_an_existing_file(tmp_path):
+    who = evaluate.random_policy(0, "tiny")
+    kw = dict(benchmark="4rooms-small", runs=4, episodes=3, progress=False)
+    path = evaluate.evaluate_and_save("exploration", who, tmp_path, dict(note="first"), log=lambda *_: None, **kw)
+    assert path == evaluate.results_path(tmp_path, who, "exploration", "4rooms-small") and path.exists()
+    assert len(results.read(path)) == 4 * 3
+    before, said = path.read_bytes(), []
+    assert evaluate.evaluate_and_save("exploration", who, tmp_path, dict(note="second"), log=said.append, **kw) is None
+    assert path.read_bytes() == before and said == [f"{path} exists; not evaluated again"]

@@ -20,7 +20,7 @@ from ulee_core import ppo
 from ulee_core import rollout as rollout
 from ulee_core import runs as run_dirs
 from ulee_core.config import TINY_NET
-from ulee_core.methods import rnd
+from ulee_core.methods import diayn, rnd
 
 # ---- 1. DIAYN's best-skill phase continues the lifetime from the same s0 ---------------------------------------
 
@@ -42,7 +42,7 @@ def _diayn_evaluated(episode_steps=16):
         rollout.Policy(net, "episodic"),
         networks.init_params(net, jax.random.key(0)),
         ident,
-        num_skills=3,
+        skills=diayn.ExploreThenBest(3),
         episode_steps=episode_steps,
         num_rulesets=4000,
     )
@@ -69,7 +69,8 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
     env = evaluate.minigrid_env("EmptyRandom-8x8", "authors")
     key = jax.random.key(5)
     ep = evaluate.run_episodes(who, env, None, key, 6, 10, record_starts=True)
-    one = episodes_lib.run_lifetimes(None, None, env, None, jax.random.split(key)[0], 6, 10, record_starts=True)
+    what = episodes_lib.Lifetimes(env, None, 6, 10, record_starts=True)
+    one = episodes_lib.run_lifetimes(None, None, what, jax.random.split(key)[0])
     np.testing.assert_array_equal(ep.starts.pos, one.starts.pos)
     np.testing.assert_array_equal(ep.starts.direction, one.starts.direction)
 
@@ -79,12 +80,10 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
 
 def test_minigrid_default_resamples_s0_every_episode_and_fixed_keeps_it():
     kw = dict(num_envs=16, episodes=4, record_starts=True)
-    default = episodes_lib.run_lifetimes(
-        None, None, evaluate.minigrid_env("EmptyRandom-8x8", "default"), None, jax.random.key(0), **kw
-    )
-    fixed = episodes_lib.run_lifetimes(
-        None, None, evaluate.minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, jax.random.key(0), **kw
-    )
+    what = episodes_lib.Lifetimes(evaluate.minigrid_env("EmptyRandom-8x8", "default"), None, **kw)
+    default = episodes_lib.run_lifetimes(None, None, what, jax.random.key(0))
+    what = episodes_lib.Lifetimes(evaluate.minigrid_env("EmptyRandom-8x8", "default", "fixed"), None, **kw)
+    fixed = episodes_lib.run_lifetimes(None, None, what, jax.random.key(0))
     same = lambda ep: np.all(ep.starts.pos[:, 1:] == ep.starts.pos[:, :1], axis=-1)  # (16, 3)
     assert same(fixed).all()
     assert same(default).mean() < 0.2  # 36 interior cells: a repeat has probability 1/36

@@ -1,5 +1,6 @@
 """Inspecting a run (ulee_core.inspection, inspection_views, notebooks/inspect_run.py) on the tiny preset."""
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
@@ -64,6 +65,24 @@ def test_goal_sentences_read_xminigrid_encodings():
     assert inspection.describe_goal(np.array([1, 7, 5, 0, 0])) == "hold yellow key"
     assert inspection.describe_goal(np.array([3, 5, 1, 0, 0])) == "go next to red pyramid"
     assert inspection.describe_goal(np.array([99, 0, 0])) == "goal [99, 0, 0]"
+
+
+def test_the_goals_objects_are_found_on_the_grid_and_framed_on_every_heat_map():
+    grid = np.zeros((5, 6, 2), np.uint8)
+    grid[..., 0] = 1  # floor
+    grid[1, 2] = (3, 1)  # red ball
+    grid[3, 4] = (11, 3)  # blue hexagon
+    grid[4, 0] = (3, 2)  # green ball: same tile, another colour
+    grid[0, 5] = (11, 3)  # a second blue hexagon
+    np.testing.assert_array_equal(inspection.goal_cells(np.array([3, 3, 1, 0, 0]), grid), [[1, 2]])
+    both = inspection.goal_cells(np.array([4, 11, 3, 3, 1]), grid)  # put blue hexagon next to red ball
+    np.testing.assert_array_equal(both, [[0, 5], [1, 2], [3, 4]])
+    assert inspection.goal_cells(np.array([1, 7, 5, 0, 0]), grid).shape == (0, 2)  # no yellow key here
+    assert inspection.goal_cells(np.array([0, 0, 0, 0, 0]), grid).shape == (0, 2)  # no goal
+    fig = inspection_views.heatmaps(np.ones((2, 5, 6)), grid, ["a", "b"], marks=both)
+    frames = [[(p.get_x(), p.get_y()) for p in ax.patches] for ax in fig.axes[:2]]
+    assert frames == [[(5, 0), (2, 1), (4, 3)]] * 2  # (col, row) corners, in each panel
+    plt.close(fig)
 
 
 def test_calibration_bins_match_a_plain_loop():
@@ -149,7 +168,7 @@ def test_calibrating_a_run_writes_each_checkpoint_once_as_calibration_results(pr
 
 def test_a_diayn_lifetime_runs_every_skill_and_counts_steps_per_skill(pretrained):
     who = evaluate.from_checkpoint(pretrained.run("diayn"))
-    S = who.num_skills
+    S = who.skills.num_skills
     rec = inspection.record_lifetime(who, episodes=S)
     first = rec.skill[rec.first_steps()]
     assert sorted(first.tolist()) == list(range(S))  # each skill once in the first S episodes
@@ -177,14 +196,18 @@ def test_the_inspect_run_notebook_shows_a_ulee_run(pretrained, tmp_path):
 
     built = pipeline.build_notebook("inspect_run", tmp_path)
     out = tmp_path / "out.ipynb"
-    params = dict(run_dir=str(pretrained.run("ulee")), episodes=2, calibration_rounds=1, curriculum_envs=1)
+    params = dict(
+        run_dir=str(pretrained.run("ulee")), episodes=2, calibration_rounds=1, curriculum_envs=1, more_lifetimes=1
+    )
     pm.execute_notebook(
         built, out, parameters=params, kernel_name=pipeline.KERNEL, cwd=str(tmp_path), progress_bar=False
     )
     nb = nbformat.read(out, as_version=4)
     shown = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "display_data"]
     assert any("image/gif" in o["data"] for o in shown)  # the animation, inline
-    assert sum("image/png" in o["data"] for o in shown) >= 4  # strip, heat maps, curriculum, calibration
+    assert sum("image/png" in o["data"] for o in shown) >= 5  # 2 strips, heat maps, curriculum, calibration
+    tables = [o["data"].get("text/plain", "") for c in nb.cells for o in c.get("outputs", []) if "data" in o]
+    assert any("episode_returns" in t and "goal_reached" in t for t in tables)  # the lifetimes' table
     assert (tmp_path / "inspect_lifetime.gif").exists()
 
 

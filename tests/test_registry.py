@@ -3,6 +3,7 @@ and one module with the implementation interface. Configured, trained, resumed, 
 planned and listed without a line of the package naming it."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,3 +141,20 @@ def test_the_random_policy_is_named_by_the_registry_only():
             if isinstance(node, ast.Constant) and node.value == "random":
                 found.append(f"{path.relative_to(root)}:{node.lineno}")
     assert found == []
+
+
+def test_run_directories_are_named_in_one_place_as_the_committed_runs_are():
+    # the names of the cpu runs behind the committed results and the shipped checkpoints (hand-written here)
+    assert registry.run_path("runs", "cpu", "x") == Path("runs") / "cpu" / "x"
+    pre = registry.run_dir_name("ulee", "adversarial+bounded", "f_counts", "4rooms-trivial", 2)
+    assert pre == "ulee-adversarial-bounded-f_counts-4rooms-trivial-seed2"
+    assert registry.run_dir_name("diayn", "", "f_grid", "4rooms-small", 0) == "diayn-base-f_grid-4rooms-small-seed0"
+    scratch = registry.finetune_dir_name("fixed", "ppo", "", -1, "4rooms-trivial", 1)
+    assert scratch == "fixed-ppo-scratch-4rooms-trivial-seed1"
+    src = "runs/cpu/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0"
+    assert registry.finetune_dir_name("meta", "rl2", src, 96, "4rooms-trivial", 0) == (
+        "meta-rl2-ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0-b96-4rooms-trivial-seed0"
+    )
+    assert registry.finetune_dir_name("fixed", "finetune_meta", src, -1, "4rooms-trivial", 0).startswith(
+        "fixed-finetune_meta-ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0-4rooms"
+    )

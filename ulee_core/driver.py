@@ -11,6 +11,7 @@ Run directory layout (`out`, see ulee_core.runs):
                       files with the flat names of older runs are read under the namespaced ones
     checkpoints/      orbax checkpoints of the method's state (the last two batches, plus every keep_every-th),
                       each with its digest in checkpoint-digests/; a corrupt or unverified one is set aside and skipped
+    tensorboard/      TensorBoard event files of the same metrics, for watching (ulee_core.event_files)
     done.json         written when the budget is spent
 """
 
@@ -33,7 +34,7 @@ import orbax.checkpoint as ocp
 import pandas as pd
 
 from ulee_core import config as config
-from ulee_core import io, registry, sharding, training_results
+from ulee_core import event_files, io, registry, sharding, training_results
 from ulee_core import learner as learner_lib
 from ulee_core import progress as progress_lib
 from ulee_core import runs as run_dirs
@@ -161,13 +162,15 @@ def train(
     keep_every: int = 0,
     devices: int | None = None,
     after_chunk=None,
+    tensorboard: bool = True,
 ) -> pd.DataFrame:
     """Train to the end of the budget, resuming from `out` if it holds a checkpoint. Returns the metrics.
     keep_every > 0 also keeps the checkpoint of every keep_every-th batch (evaluation points).
     devices: how many devices (of every process, after jax.distributed.initialize) split the environment axis;
     None: all. A checkpoint written on N devices resumes on any M that divides the batch.
     after_chunk(batches_done): called after each chunk's metrics and checkpoint are on disk (an observer: the
-    fault tests kill the process there)."""
+    fault tests kill the process there). tensorboard: also write the metrics as TensorBoard event files in
+    <out>/tensorboard (ulee_core.event_files)."""
     n_dev = jax.device_count() if devices is None else int(devices)
     check_divisible(cfg, n_dev)
     primary = jax.process_index() == 0  # the only process that writes files other than checkpoint shards
@@ -178,27 +181,45 @@ def train(
         raise ValueError(f"--out {out}: is a file, not a run directory")
     # one run per directory: a second process on it refuses at once, naming the holder (the primary holds it)
     with run_dirs.hold_run_dir(out) if primary else contextlib.nullcontext():
-        return _train(cfg, out, progress, log, keep_every, devices, after_chunk, n_dev, primary)
+        events = event_files.EventLog(out) if primary and tensorboard else None
+        try:
+            return _train(cfg, out, _Session(progress, log, keep_every, after_chunk, events, n_dev, primary))
+        finally:
+            if events is not None:
+                events.close()
 
 
-def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_dev: int, primary: bool):
+@dataclasses.dataclass(frozen=True)
+class _Session:
+    """How this process trains a run: what it shows and keeps, and who observes each chunk."""
+
+    progress: bool
+    log: object
+    keep_every: int
+    after_chunk: object  # after_chunk(batches_done) or None
+    events: event_files.EventLog | None
+    n_dev: int
+    primary: bool
+
+
+def _train(cfg, out: Path, s: _Session):
     metrics_path = out / "metrics.parquet"
-    if _open_run_dir(cfg, out, primary, log):
-        log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
+    if _open_run_dir(cfg, out, s.primary, s.log):
+        s.log(f"run in {out} already finished ({cfg.num_batches} batches); nothing to do")
         return read_metrics(metrics_path)
 
     train_bench, eval_bench = run_dirs.load_splits(cfg)
     abstract = run_dirs.abstract_state(cfg, train_bench, eval_bench)
     # one device in one process: the plain program (no mesh, no sharding constraints)
-    layout = Layout(sharding.env_mesh(n_dev), abstract) if n_dev > 1 or jax.process_count() > 1 else None
+    layout = Layout(sharding.env_mesh(s.n_dev), abstract) if s.n_dev > 1 or jax.process_count() > 1 else None
     if layout is not None:
         train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
-    mngr, state, rows = _start(cfg, out, layout, abstract, train_bench, eval_bench, keep_every, primary, log)
+    mngr, state, rows = _start(cfg, out, layout, abstract, train_bench, eval_bench, s.keep_every, s.primary, s.log)
 
     chunk_fn = compiled_chunk(cfg, layout)
     done = int(sharding.fetch(state.batch))
-    bar = _bar(cfg.num_batches, done, progress)
-    meta = _metrics_metadata(cfg, n_dev)
+    bar = _bar(cfg.num_batches, done, s.progress)
+    meta = _metrics_metadata(cfg, s.n_dev)
     wall0, steps0 = time.perf_counter(), done
     timed = [0, 0.0]  # batches and seconds of this process's chunks after its first (which compiles)
     while done < cfg.num_batches:
@@ -208,13 +229,15 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
         dt = time.perf_counter() - t0
         _check_finite(m, done, cfg, out)
         state = new_state
-        rows += _chunk_rows(cfg, done, m, host={"host/chunk_seconds": dt, "host/devices": n_dev})
+        rows += _chunk_rows(cfg, done, m, host={"host/chunk_seconds": dt, "host/devices": s.n_dev})
         done += cfg.batches_per_chunk
-        if primary:
+        if s.primary:
             io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
-        save_checkpoint(mngr, out, done, state, primary)
-        if after_chunk is not None:
-            after_chunk(done)
+        save_checkpoint(mngr, out, done, state, s.primary)
+        if s.events is not None:  # after the checkpoint: a resumed run never writes a chunk's points twice
+            s.events.add(rows[-cfg.batches_per_chunk :])
+        if s.after_chunk is not None:
+            s.after_chunk(done)
         # the first chunk of a process includes compiling: its steps/s would read as the run's speed
         first = done - steps0 == cfg.batches_per_chunk
         sps = None if first else cfg.batches_per_chunk * cfg.steps_per_batch / dt
@@ -223,12 +246,12 @@ def _train(cfg, out: Path, progress, log, keep_every, devices, after_chunk, n_de
         if bar is not None:
             bar.update(cfg.batches_per_chunk)
             bar.set_postfix(sps="compiling" if sps is None else f"{sps:,.0f}", ret=f"{rows[-1]['episodes/return']:.3f}")
-        if primary:
+        if s.primary:
             _progress_line(cfg, done, sps, progress_lib.eta_seconds(done, cfg.num_batches, *timed), rows[-1])
     if bar is not None:
         bar.close()
-    if primary:
-        _write_done(cfg, out, done, time.perf_counter() - wall0, done - steps0, n_dev)
+    if s.primary:
+        _write_done(cfg, out, done, time.perf_counter() - wall0, done - steps0, s.n_dev)
     return pd.DataFrame(rows)
 
 

@@ -30,7 +30,7 @@ from xminigrid.core.observation import transparent_field_of_view
 from xminigrid.core.rules import check_rule
 from xminigrid.types import StepType, TimeStep
 
-from ulee_core import benchmarks, goal_mappings
+from ulee_core import goal_mappings, rulesets
 from ulee_core.benchmarks import EPISODE_MAX_STEPS, MINIGRID_ENVS, benchmark_spec
 
 # xminigrid imports environment modules lazily inside `make`. Their module-level jnp constants would become
@@ -57,10 +57,10 @@ S0_MODES = ("fixed", "per_episode")
 
 
 def load_benchmark(
-    name: str, num: int = benchmarks.DEFAULT_NUM, seed: int = benchmarks.DEFAULT_SEED, dedup: bool = False, verbose=True
+    name: str, num: int = rulesets.DEFAULT_NUM, seed: int = rulesets.DEFAULT_SEED, dedup: bool = False, verbose=True
 ):
-    """An `xminigrid.benchmarks.Benchmark` for `name` (jax arrays), generated offline by ulee_core.benchmarks."""
-    a = benchmarks.load_arrays(name, num=num, seed=seed, dedup=dedup, verbose=verbose)
+    """An `xminigrid.benchmarks.Benchmark` for `name` (jax arrays), generated offline by ulee_core.rulesets."""
+    a = rulesets.load_arrays(name, num=num, seed=seed, dedup=dedup, verbose=verbose)
     return Benchmark(**{k: jnp.asarray(v) for k, v in a.items()})
 
 

@@ -1,6 +1,7 @@
 """The episode runner: fresh lifetimes of E sequential episodes for any policy (or the random policy), through
-the one rollout mechanism (rollout.collect), plus DIAYN's skill schedules. Every evaluation protocol and every
-host-side preparation step (DIAYN's skill choice before fine-tuning) runs episodes through `run_lifetimes`.
+the one rollout mechanism (rollout.collect), plus the skill schedules of skill-conditioned policies. Every
+evaluation protocol and every host-side preparation step (DIAYN's skill choice before fine-tuning) runs
+episodes through `run_lifetimes`.
 
 Rollouts are vmapped over environments, in chunks of `env_chunk` environments and `step_chunk` steps (one
 jitted function per (policy, environment, sizes), shared by every chunk and call), until every environment has
@@ -12,8 +13,11 @@ collective is needed). Random draws do not depend on the split, so N devices run
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
+from collections.abc import Callable
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
@@ -138,46 +142,92 @@ def _reset_fn(env: envs_lib.LifetimeEnv, batched_rulesets: bool, episode: int = 
     return jax.jit(jax.vmap(lambda rs, k: env.reset(rs, k, episode), in_axes=(0 if batched_rulesets else None, 0)))
 
 
-def run_lifetimes(
-    policy: rollout.Policy | None,
-    variables,
-    env: envs_lib.LifetimeEnv,
-    rulesets,
-    key: jax.Array,
-    num_envs: int,
-    episodes: int,
-    skills: np.ndarray | None = None,
-    env_chunk: int = 2048,
-    step_chunk: int = 256,
-    progress: bool = False,
-    desc: str = "evaluating",
-    reset_keys=None,
-    initial: envs_lib.EnvState | None = None,
-    goals=None,
-    first_episode: int = 0,
-    record_starts: bool = False,
-    mesh: jax.sharding.Mesh | None = None,
-) -> EpisodeLog:
-    """num_envs fresh lifetimes of `episodes` episodes each; policy=None acts uniformly at random.
+@dataclasses.dataclass(frozen=True)
+class Lifetimes:
+    """What `run_lifetimes` runs: `num_envs` lifetimes of `episodes` episodes each in `env`."""
 
-    rulesets: batched (num_envs, ...) xminigrid RuleSet, or None for a MiniGrid environment (one layout).
-    skills: (num_envs, episodes) skill of each episode (DIAYN). s0 comes from `reset_keys` (num_envs,) when
-    given (the fixed tasks' own keys), else from `key`; `initial` (batched EnvState) starts from given states
-    instead. first_episode: the lifetime's episode the run starts at (a later phase of a lifetime; only
-    per-episode s0 environments start elsewhere than s0). goals: (num_envs, goal_dim) for a self_goal
-    environment (ULEE's intrinsic-success probe). mesh: split each chunk's environments over its devices.
-    Returns an EpisodeLog of numpy arrays (returns/success/lengths (num_envs, episodes)); with record_starts
-    its `starts` hold each episode's initial state."""
+    env: envs_lib.LifetimeEnv
+    """The lifetime environment (its reward mode, horizon and s0 rule)."""
+    rulesets: object
+    """Batched (num_envs, ...) xminigrid RuleSet, or None for a MiniGrid environment (one layout)."""
+    num_envs: int
+    """Lifetimes run side by side."""
+    episodes: int
+    """Episodes of each lifetime."""
+    skills: np.ndarray | None = None
+    """(num_envs, episodes) the skill of each episode (a skill-conditioned policy); None: no skills."""
+    reset_keys: jax.Array | None = None
+    """(num_envs,) s0 keys (the fixed tasks' own, or shared by two phases of one lifetime); None: from the key."""
+    initial: envs_lib.EnvState | None = None
+    """Batched (num_envs, ...) states to start from instead of s0."""
+    goals: jax.Array | None = None
+    """(num_envs, goal_dim) goals of a self_goal environment (ULEE's intrinsic-success probe)."""
+    first_episode: int = 0
+    """The lifetime's episode the run starts at (a later phase; only per-episode s0 environments start
+    elsewhere than s0)."""
+    record_starts: bool = False
+    """Also record each episode's initial state (`EpisodeLog.starts`)."""
+
+    def __post_init__(self):
+        for name in ("num_envs", "episodes"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"Lifetimes.{name}={getattr(self, name)!r}; allowed values: an int >= 1")
+        if self.first_episode < 0:
+            raise ValueError(f"Lifetimes.first_episode={self.first_episode!r}; allowed values: >= 0")
+        if self.skills is not None and tuple(np.shape(self.skills)) != (self.num_envs, self.episodes):
+            raise ValueError(
+                f"Lifetimes.skills has shape {tuple(np.shape(self.skills))}; allowed: (num_envs, episodes) = "
+                f"{(self.num_envs, self.episodes)}"
+            )
+        for name in ("reset_keys", "goals"):
+            value = getattr(self, name)
+            if value is not None and int(value.shape[0]) != self.num_envs:
+                raise ValueError(f"Lifetimes.{name} has {value.shape[0]} rows; allowed: num_envs={self.num_envs}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Chunking:
+    """How `run_lifetimes` runs them: chunk sizes, devices and the progress bar (the episodes do not depend on
+    any of these)."""
+
+    env_chunk: int = 2048
+    """Environments per jitted chunk (memory)."""
+    step_chunk: int = 256
+    """Steps per jitted call (a chunk stops early once its episodes are done)."""
+    mesh: jax.sharding.Mesh | None = None
+    """Split each chunk's environments over the mesh's devices."""
+    progress: bool = False
+    """A progress bar over episodes."""
+    desc: str = "evaluating"
+    """The progress bar's label."""
+
+    def __post_init__(self):
+        for name in ("env_chunk", "step_chunk"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"Chunking.{name}={getattr(self, name)!r}; allowed values: an int >= 1")
+
+
+def run_lifetimes(
+    policy: rollout.Policy | None, variables, what: Lifetimes, key: jax.Array, how: Chunking | None = None
+) -> EpisodeLog:
+    """`what.num_envs` fresh lifetimes of `what.episodes` episodes each; policy=None acts uniformly at random.
+    s0 comes from `what.reset_keys` when given, else from `key`; `what.initial` starts from given states
+    instead. Returns an EpisodeLog of numpy arrays (returns/success/lengths (num_envs, episodes)); with
+    record_starts its `starts` hold each episode's initial state. how: default Chunking()."""
+    how = how if how is not None else Chunking()
+    env, rulesets, num_envs, episodes = what.env, what.rulesets, what.num_envs, what.episodes
+    skills, initial, goals, record_starts = what.skills, what.initial, what.goals, what.record_starts
+    env_chunk, step_chunk, mesh = how.env_chunk, how.step_chunk, how.mesh
     shards = _check_chunks(num_envs, env_chunk, mesh)
     split = (lambda tree: tree) if shards == 1 else functools.partial(_split_envs, mesh)
     if shards > 1 and variables is not None:  # a checkpoint's variables sit on one device: copy them to every one
         variables = sharding.put(variables, jax.tree.map(lambda _: sharding.replicated(mesh), variables))
     max_steps = episodes * env.max_steps  # every episode ends by max_steps
-    reset = _reset_fn(env, rulesets is not None, first_episode)  # fresh, per-episode or later-phase s0
+    reset = _reset_fn(env, rulesets is not None, what.first_episode)  # fresh, per-episode or later-phase s0
     grid_shape = (int(env.params.height), int(env.params.width)) if record_starts else None
-    bar = _bar(num_envs * episodes, progress, desc)
+    bar = _bar(num_envs * episodes, how.progress, how.desc)
     keys = jax.random.split(key, num_envs + 1)  # one s0 key per environment (or the tasks' own), one for acting
-    keys = keys if reset_keys is None else jnp.concatenate([reset_keys, keys[-1:]])
+    keys = keys if what.reset_keys is None else jnp.concatenate([what.reset_keys, keys[-1:]])
     logs = []
     for start in range(0, num_envs, env_chunk):
         n = min(env_chunk, num_envs - start)
@@ -267,7 +317,49 @@ def random_agent(n: int) -> rollout.AgentState:
     return rollout.init_agent(NetworkConfig(hidden=4, num_heads=1, memory_len=1, num_layers=1), n)
 
 
-# ---- DIAYN skill schedules --------------------------------------------------------------------------------------
+# ---- skill schedules: how a skill-conditioned policy is evaluated -------------------------------------------------
+
+PhaseRun = Callable[..., EpisodeLog]
+"""run(key, episodes, skills=None, first_episode=0) -> EpisodeLog: one phase of the lifetimes being evaluated, the
+policy, environments and s0 keys fixed by the caller (evaluate.run_episodes); skills: (runs, episodes)."""
+
+
+class SkillSchedule(Protocol):
+    """Which skill a skill-conditioned policy uses in each evaluation episode: the method's `skill_schedule`
+    hook returns one (ulee_core.registry's interface); policies without skills have none."""
+
+    num_skills: int
+    """Skills the policy is conditioned on."""
+
+    def lifetimes(self, run: PhaseRun, key: jax.Array, skill_key: jax.Array, runs: int, episodes: int) -> EpisodeLog:
+        """The protocol's `runs` lifetimes of `episodes` episodes, run in phases through `run`; key: the acting
+        key of the first phase, skill_key: the schedule's own draws."""
+        ...
+
+    def one_lifetime(self, skill_key: jax.Array, env_index: int, episodes: int) -> np.ndarray:
+        """(1, episodes) the skills of one inspected lifetime in the protocol's env_index-th environment."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedSkills:
+    """Each fixed task keeps one skill for every episode: a policy fine-tuned from a skill-conditioned one
+    (its skill per task chosen before fine-tuning)."""
+
+    num_skills: int
+    """Skills the policy is conditioned on."""
+    per_task: np.ndarray
+    """(tasks,) int: the skill of each fixed task."""
+
+    def lifetimes(self, run: PhaseRun, key: jax.Array, skill_key: jax.Array, runs: int, episodes: int) -> EpisodeLog:
+        if len(self.per_task) != runs:
+            raise ValueError(
+                f"the checkpoint fine-tuned {len(self.per_task)} tasks; evaluate it with --runs {len(self.per_task)}"
+            )
+        return run(key, episodes, skills=np.repeat(self.per_task[:, None], episodes, 1))
+
+    def one_lifetime(self, skill_key: jax.Array, env_index: int, episodes: int) -> np.ndarray:
+        return np.full((1, episodes), int(self.per_task[env_index]), np.int32)
 
 
 def exploration_skills(key: jax.Array, num_envs: int, num_skills: int, episodes_per_skill: int = 2) -> np.ndarray:

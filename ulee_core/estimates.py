@@ -5,6 +5,7 @@ device-hours, dependency groups and the shares of `--shard I/N`, and the `--list
 from __future__ import annotations
 
 from ulee_core.plans import Plan, Task, batch_steps, default_budget, preset_facts
+from ulee_core.protocols import protocol_spec
 from ulee_core.registry import RANDOM
 
 # Measured rates behind `--list`'s estimates: steps per second of one 2-core CPU host (docs/performance.md, one
@@ -45,7 +46,8 @@ def estimate_hours(task: Task, plan: Plan) -> float:
         steps = 0
         for proto in p["protocols"]:
             runs, eps = plan.sizes[proto]
-            per_episode = (2560 // 4) * (len(plan.minigrid_envs) or 14) if proto == "minigrid" else horizon
+            minigrid = protocol_spec(proto).source == "minigrid"
+            per_episode = (2560 // 4) * (len(plan.minigrid_envs) or 14) if minigrid else horizon
             steps += runs * eps * per_episode
         points = 1 if p["checkpoint"] == RANDOM.name else max(1, len(p.get("steps") or ()))  # checkpoints evaluated
         return points * steps / rates["eval:random" if p["checkpoint"] == RANDOM.name else "eval"] / 3600

@@ -6,10 +6,11 @@ memory starting empty; actions are sampled. On the XLand benchmarks s0 is fixed 
 MiniGrid uses XLand-MiniGrid's default configuration, a fresh s0 at every episode (`minigrid_s0`, recorded in
 the results metadata). The result is a per-(environment, episode) table in the results schema.
 
-DIAYN (skill-conditioned policies): exploration runs 2 episodes per skill, the skills in a random order with
-each used once before any repeat; adaptation runs those 20 episodes, then 10 with the best skill (highest mean
-return in its episodes, ties to the lowest id). Both phases are one lifetime: the best-skill phase starts from
-the same s0 (XLand) or continues the same per-episode s0 sequence (MiniGrid).
+A skill-conditioned policy runs its lifetimes as its method's `skill_schedule` hook says (registry interface),
+nothing here names a method: a pre-trained DIAYN policy explores 2 episodes per skill, the skills in a random
+order with each used once before any repeat, and on adaptation runs 10 more with the best skill (highest mean
+return in its episodes, ties to the lowest id), in the same lifetime (`methods.diayn.ExploreThenBest`); a
+fine-tuned one keeps each task's skill (`episodes.FixedSkills`).
 
 Evaluation environments come from a key derived from the training seed and the protocol, so for one seed every
 method sees the same environments (paired comparisons) and different seeds see independent ones; the curve
@@ -36,21 +37,13 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 import pandas as pd
 
 from ulee_core import benchmarks, cli, config, io, registry, results, rollout, sharding, training_results
 from ulee_core import envs as envs_lib
 from ulee_core import learner as learner_lib
 from ulee_core import runs as run_dirs
-from ulee_core.episodes import (
-    EpisodeLog,
-    best_skill,
-    clear_compiled,
-    concat_episodes,
-    exploration_skills,
-    run_lifetimes,
-)
+from ulee_core.episodes import Chunking, EpisodeLog, Lifetimes, SkillSchedule, clear_compiled, run_lifetimes
 from ulee_core.protocols import PROTOCOLS, protocol_spec
 from ulee_core.registry import RANDOM
 
@@ -79,10 +72,9 @@ class Evaluated:
     variables: object
     ident: dict
     """Its results columns: a results.RunKey's, with preset, train_steps and init_steps (`key` reads it back)."""
-    num_skills: int = 0
-    """> 0 for DIAYN: skill-conditioned evaluation."""
-    fixed_skills: np.ndarray | None = None
-    """(tasks,) the skill a fine-tuned DIAYN policy uses on each fixed task."""
+    skills: SkillSchedule | None = None
+    """How a skill-conditioned policy picks each episode's skill (its method's `skill_schedule` hook); None:
+    no skills."""
     episode_steps: int = 256
     """XLand episode horizon of the run (256 in the paper; tiny runs use 16)."""
     num_rulesets: int = 1_000_000
@@ -120,15 +112,12 @@ def from_checkpoint(run_dir, step: int | None = None) -> Evaluated:
     run = run_dirs.load_state(run_dir, step=step)
     cfg, state, batch = run.config, run.state, run.step
     ident = dict(run_ident(run_dir, cfg), train_steps=batch * cfg.steps_per_batch)
-    fixed = None
-    if cfg.fixed_task_run and cfg.network.encoder == "skill":  # a fine-tuned DIAYN policy keeps its skill per task
-        fixed = np.asarray(state.carry.agent.skill)
+    hook = getattr(registry.implementation(cfg.method), "skill_schedule", None)
     return Evaluated(
         rollout.Policy(cfg.network, cfg.memory_mode),
         state.policy.variables,
         ident,
-        num_skills=cfg.network.num_skills if cfg.network.encoder == "skill" else 0,
-        fixed_skills=fixed,
+        skills=hook(cfg, state) if hook is not None else None,
         episode_steps=cfg.episode_steps,
         num_rulesets=cfg.num_rulesets,
         split_seed=cfg.resolved_split_seed,
@@ -289,11 +278,8 @@ def evaluate(
             t.key,
             runs,
             episodes,
-            env_chunk=env_chunk,
-            progress=progress,
-            desc=t.desc,
+            how=Chunking(env_chunk=env_chunk, mesh=mesh, progress=progress, desc=t.desc),
             reset_keys=t.reset_keys,
-            mesh=mesh,
         )
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=t.eval_benchmark))
         mean = results.last_k_mean(ep.returns, k).mean()
@@ -312,62 +298,26 @@ def run_episodes(
     key,
     runs: int,
     episodes: int,
-    *,
-    env_chunk: int = 2048,
-    progress: bool = False,
-    desc: str = "",
+    how: Chunking | None = None,
     reset_keys=None,
     record_starts: bool = False,
-    mesh=None,
 ) -> EpisodeLog:
     """`episodes` episodes of `who` in each of `runs` environments (rulesets (runs, ...), or None on MiniGrid):
-    one lifetime each, with the skills a DIAYN policy is evaluated with (a fine-tuned one keeps each task's;
-    a pre-trained one runs its two phases, `diayn_phases`). reset_keys: (runs,), drawn from key if None."""
+    one lifetime each, a skill-conditioned policy's in the phases of its skill schedule (`who.skills`).
+    reset_keys: (runs,), drawn from key if None."""
     k_roll, k_skill = jax.random.split(key)
-    if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so both DIAYN phases share them
+    if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so that all phases share them
         reset_keys = jax.random.split(k_roll, runs + 1)[:runs]
-    kw = dict(
-        env_chunk=env_chunk, progress=progress, desc=desc, reset_keys=reset_keys, record_starts=record_starts, mesh=mesh
-    )
-    if who.fixed_skills is not None:  # a fine-tuned DIAYN policy keeps each task's selected skill
-        if len(who.fixed_skills) != runs:
-            raise ValueError(
-                f"the checkpoint fine-tuned {len(who.fixed_skills)} tasks; evaluate it with --runs "
-                f"{len(who.fixed_skills)}"
-            )
-        skills = np.repeat(who.fixed_skills[:, None], episodes, 1)
-        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, skills=skills, **kw)
-    if not who.num_skills:
-        return run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, episodes, **kw)
-    return diayn_phases(who, env, rulesets, k_roll, k_skill, runs, episodes, **kw)
 
+    def run(phase_key, n: int, skills=None, first_episode: int = 0) -> EpisodeLog:
+        what = Lifetimes(
+            env, rulesets, runs, n, skills, reset_keys, first_episode=first_episode, record_starts=record_starts
+        )
+        return run_lifetimes(who.policy, who.variables, what, phase_key, how)
 
-def diayn_phases(who: Evaluated, env, rulesets, k_roll, k_skill, runs: int, episodes: int, **kw) -> EpisodeLog:
-    """A pre-trained DIAYN policy's evaluation: 2 episodes per skill in a random order, then (if more episodes
-    are asked) the best of those skills per environment for the rest of the same lifetime. kw: run_lifetimes'
-    (reset_keys required: both phases share them)."""
-    S = who.num_skills
-    explore = min(episodes, 2 * S)
-    sched = exploration_skills(k_skill, runs, S)[:, :explore]
-    first = run_lifetimes(who.policy, who.variables, env, rulesets, k_roll, runs, explore, skills=sched, **kw)
-    if episodes == explore:
-        return first
-    best = best_skill(sched, first.returns, S)
-    # the best-skill phase continues the same lifetime: the same reset keys, from episode `explore` on (the same
-    # s0 with fixed s0; the continuing per-episode sequence otherwise); memory is per-episode for DIAYN anyway
-    rest = run_lifetimes(
-        who.policy,
-        who.variables,
-        env,
-        rulesets,
-        jax.random.fold_in(k_roll, 1),
-        runs,
-        episodes - explore,
-        skills=np.repeat(best[:, None], episodes - explore, 1),
-        first_episode=explore,
-        **kw,
-    )
-    return concat_episodes(first, rest)
+    if who.skills is None:
+        return run(k_roll, episodes)
+    return who.skills.lifetimes(run, k_roll, k_skill, runs, episodes)
 
 
 def pretraining_curve(
@@ -391,14 +341,10 @@ def pretraining_curve(
     written = []
     for step in run_dirs.checkpoint_steps(run_dir):
         who = from_checkpoint(run_dir, step)
-        if results_path(results_dir, who, "pretrain").exists():
-            log(f"batch {step}: {results_path(results_dir, who, 'pretrain')} exists; not evaluated again")
-            continue
-        t0 = time.perf_counter()
-        df = evaluate("pretrain", who, runs=runs, episodes=episodes, progress=progress, log=log, devices=devices)
         meta = dict(run_dir=str(run_dir), step=step, devices=devices or jax.device_count())
-        written.append(save(df, results_dir, who, "pretrain", time.perf_counter() - t0, meta))
-    return written
+        sizes = dict(runs=runs, episodes=episodes, progress=progress, devices=devices)
+        written.append(evaluate_and_save("pretrain", who, results_dir, meta, log=log, **sizes))
+    return [p for p in written if p is not None]
 
 
 def clear_caches() -> None:
@@ -444,6 +390,19 @@ def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, co
         episodes=int(sub.episode.max()),
         s0=df.attrs.get("s0", "fixed"),
     )
+
+
+def evaluate_and_save(protocol: str, who: Evaluated, results_dir, meta: dict, log=print, **kw) -> Path | None:
+    """`evaluate(protocol, who, **kw)` saved under results_dir with `meta` as its config, unless that results
+    file exists already (a run continued to a larger budget keeps the points it has): the path written, or
+    None when it was kept. The one "skip, evaluate, save" step of every notebook and of pretraining_curve."""
+    path = results_path(results_dir, who, protocol, kw.get("benchmark"))
+    if path.exists():
+        log(f"{path} exists; not evaluated again")
+        return None
+    t0 = time.perf_counter()
+    df = evaluate(protocol, who, log=log, **kw)
+    return save(df, results_dir, who, protocol, time.perf_counter() - t0, meta)
 
 
 # ---- command line --------------------------------------------------------------------------------------------------

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from pathlib import Path
 
@@ -131,11 +130,8 @@ def record_lifetime(
     ruleset = jax.tree.map(lambda x: x[env_index], rulesets)
     key = jax.random.key(who.ident["seed"]) if key is None else key
     k_run, k_skill = jax.random.split(jax.random.fold_in(key, env_index))
-    if who.fixed_skills is not None:
-        schedule = np.full((1, episodes), int(who.fixed_skills[env_index]), np.int32)
-    elif who.num_skills:
-        passes = math.ceil(episodes / who.num_skills)
-        schedule = episodes_lib.exploration_skills(k_skill, 1, who.num_skills, passes)[:, :episodes]
+    if who.skills is not None:  # the method's schedule (DIAYN: every skill in turn; fine-tuned: the task's)
+        schedule = who.skills.one_lifetime(k_skill, env_index, episodes)
     else:
         schedule = np.zeros((1, episodes), np.int32)
     tr = _lifetime_fn(who.policy, env, episodes * env.max_steps)(
@@ -233,6 +229,17 @@ def describe_goal(goal: np.ndarray) -> str:
         for i in range(args)
     ]
     return text.format(*tiles)
+
+
+def goal_cells(goal: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """(K, 2) the (row, col) cells of `grid` (H, W, 2: tile, colour; s0 for a lifetime) that hold an object its
+    goal names (one or two (tile, colour) pairs of the encoding), in row-major order; (0, 2) when none does."""
+    goal = [int(v) for v in np.asarray(goal)]
+    _, args = _GOALS.get(goal[0], ("", 0))
+    hit = np.zeros(grid.shape[:2], bool)
+    for i in range(args):
+        hit |= (grid[..., 0] == goal[1 + 2 * i]) & (grid[..., 1] == goal[2 + 2 * i])
+    return np.argwhere(hit)
 
 
 # ---- the benchmarks themselves (paper Fig. 1) ---------------------------------------------------------------------

@@ -130,8 +130,11 @@ def episode_strip(record: LifetimeRecord, tile_size: int = 12, max_panels: int =
     return fig
 
 
-def heatmaps(counts: np.ndarray, background: np.ndarray, titles: list[str], suptitle: str = "") -> plt.Figure:
-    """Visitation counts (G, H, W) over the grid `background` (H, W, 2) at s0, one panel per group, log colour."""
+def heatmaps(
+    counts: np.ndarray, background: np.ndarray, titles: list[str], suptitle: str = "", marks: np.ndarray | None = None
+) -> plt.Figure:
+    """Visitation counts (G, H, W) over the grid `background` (H, W, 2) at s0, one panel per group, log colour.
+    marks: (K, 2) cells framed in every panel (the goal's objects, `inspection.goal_cells`)."""
     G, H, W = counts.shape
     fig, axes = plt.subplots(1, G, figsize=(2.6 * G, 2.8), squeeze=False)
     base = grid_image(background, tile_size=8)
@@ -140,8 +143,13 @@ def heatmaps(counts: np.ndarray, background: np.ndarray, titles: list[str], supt
         ax.imshow(base, extent=(0, W, H, 0))
         shown = np.ma.masked_equal(c, 0)
         im = ax.imshow(shown, extent=(0, W, H, 0), cmap="YlOrRd", alpha=0.85, norm=mcolors.LogNorm(1, vmax))
+        for r, col in [] if marks is None else marks:  # a cyan frame: not in the counts' colour map
+            ax.add_patch(plt.Rectangle((col, r), 1, 1, fill=False, edgecolor="#00e5ff", linewidth=1.6))
         ax.set_title(f"{title}\n{int((c > 0).sum())} cells, {int(c.sum())} steps", fontsize=8)
         ax.axis("off")
+    if marks is not None and len(marks):
+        axes[0][0].plot([], [], "s", mfc="none", mec="#00e5ff", label="goal objects at s0")
+        axes[0][0].legend(loc="upper left", bbox_to_anchor=(0, -0.02), fontsize=7, frameon=False)
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="steps on the cell")
     if suptitle:
         fig.suptitle(suptitle, fontsize=9)

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from pathlib import Path
 
 from ulee_core import benchmarks, config, registry
+from ulee_core.protocols import PROTOCOLS, final_protocols, protocol_spec
 from ulee_core.registry import RANDOM
 from ulee_core.results import Output, RunKey
 
@@ -105,7 +105,6 @@ class Plan:
     pretrain_steps: int  # per pre-training run (0: the preset's budget)
     finetune_steps: int  # per fine-tuning run
     fixed_tasks: int  # Fig. 4 task-set size
-    sizes: dict  # protocol -> [runs, episodes]
     pretraining: tuple[Pretraining, ...]
     minigrid_benchmark: str  # whose pre-training runs (and the random policy) the MiniGrid table evaluates
     minigrid_envs: tuple[str, ...] = ()  # () = all 14
@@ -122,6 +121,11 @@ class Plan:
     environments_figure: bool = True  # Fig. 1: the paper benchmarks' environments at s0 (no training behind it)
     calibration_steps: tuple[int, ...] = ()  # checkpoints of each main ULEE run whose d_hat is calibrated
     calibration_rounds: int = 8  # calibration goals per checkpoint: rounds x the preset's environments per batch
+
+    @property
+    def sizes(self) -> dict[str, list[int]]:
+        """protocol -> [runs, episodes] in this plan (read from the protocols' rows, never restated)."""
+        return {name: list(spec.size(self.preset)) for name, spec in PROTOCOLS.items()}
 
     @property
     def finetune_batches(self) -> int:
@@ -228,14 +232,6 @@ PLANS = {
         4 * 64 * 2,
         4 * 64,
         4,
-        {
-            "exploration": [8, 20],
-            "adaptation": [8, 30],
-            "minigrid": [4, 3],
-            "pretrain": [4, 25],  # the size of tests/test_baselines.py's curve: one compiled program for both
-            "finetune": [4, 30],
-            "meta_finetune": [8, 25],
-        },
         (Pretraining("ulee"), Pretraining("ulee", "f_grid"), Pretraining("diayn"), Pretraining("diayn", "f_grid")),
         "4rooms-small",
         ("Empty-8x8", "DoorKey-5x5"),
@@ -252,14 +248,6 @@ PLANS = {
         64 * 5120 * 32,
         64 * 5120 * 8,
         64,
-        {
-            "exploration": [1024, 20],
-            "adaptation": [1024, 30],
-            "minigrid": [16, 30],
-            "pretrain": [256, 25],
-            "finetune": [64, 30],
-            "meta_finetune": [64, 25],
-        },
         (
             Pretraining("ulee", extend_to=(96,)),
             Pretraining("ulee", ablation="adversarial+uniform"),
@@ -286,14 +274,6 @@ PLANS = {
         0,
         1_000_000_000,
         2048,
-        {
-            "exploration": [16_384, 20],
-            "adaptation": [16_384, 30],
-            "minigrid": [2048, 30],
-            "pretrain": [1024, 25],
-            "finetune": [2048, 30],
-            "meta_finetune": [1024, 25],
-        },
         (
             Pretraining("ulee"),
             *(Pretraining("ulee", ablation=a) for a in ULEE_ABLATIONS),
@@ -316,7 +296,7 @@ def run_dir_of(plan: Plan, runs_dir: str, method: str, mapping: str, seed: int, 
     """The pre-training notebook's run directory (registry.run_dir_name; ULEE's variant, main by default)."""
     abl = ablation or config.main_variant(method)
     bench = benchmark or plan.benchmarks[0]
-    return str(Path(runs_dir) / plan.preset / registry.run_dir_name(method, abl, mapping, bench, seed))
+    return str(registry.run_path(runs_dir, plan.preset, registry.run_dir_name(method, abl, mapping, bench, seed)))
 
 
 def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
@@ -405,8 +385,7 @@ class _Where:
 
     @property
     def protocols(self) -> list[str]:
-        xland = ["exploration", "adaptation"]
-        return xland + (["minigrid"] if self.bench == self.plan.minigrid_benchmark else [])
+        return final_protocols(with_minigrid=self.bench == self.plan.minigrid_benchmark)
 
     @property
     def ev(self) -> dict:  # every evaluation notebook's
@@ -446,7 +425,9 @@ class _Where:
 
 
 def _random_task(w: _Where) -> Task:
-    rand_key = lambda pr: RunKey(RANDOM.name, benchmark=w.bench if pr != "minigrid" else "", seed=w.seed)
+    # MiniGrid results name no training benchmark (the random policy never trained on one)
+    bench = lambda pr: "" if protocol_spec(pr).source == "minigrid" else w.bench
+    rand_key = lambda pr: RunKey(RANDOM.name, benchmark=bench(pr), seed=w.seed)
     outs = tuple(Output(pr, rand_key(pr)) for pr in w.protocols)
     params = dict(w.ev, checkpoint=RANDOM.name, protocols=w.protocols)
     return Task(f"evaluate-random{w.b}-{w.s}", "evaluate", params, (), outs)

@@ -37,6 +37,13 @@ class ProtocolSpec:
     initialised: bool = False
     """Its runs may start from a pre-trained checkpoint (fine-tuning): results name them by that checkpoint's
     method and carry its training steps (init_steps)."""
+    sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)
+    """preset -> (runs, episodes) in that preset's plan, for the presets smaller than the paper's (the paper
+    preset, and any preset not named, uses `runs` and `episodes`)."""
+
+    def size(self, preset: str) -> tuple[int, int]:
+        """(runs, episodes) of the protocol in `preset`'s plan."""
+        return tuple(self.sizes.get(preset, (self.runs, self.episodes)))
 
     @property
     def along_training(self) -> bool:
@@ -50,19 +57,38 @@ class ProtocolSpec:
         for name in ("episodes", "runs", "last_k"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ProtocolSpec.{name} must be >= 1, got {getattr(self, name)!r}")
+        for preset, size in self.sizes.items():
+            if len(size) != 2 or min(int(v) for v in size) < 1:
+                raise ValueError(f"ProtocolSpec.sizes[{preset!r}]={size!r}; allowed values: (runs >= 1, episodes >= 1)")
 
 
 SOURCES = ("mu_eval", "fixed", "minigrid")
 
 # salts: the rows' positions when the committed results were evaluated (the key was salted by position then)
+# sizes: tiny is the notebook tests' and the pipeline smoke run's; cpu the CPU-scale evidence's (docs/cpu-scale.md)
 PROTOCOLS: dict[str, ProtocolSpec] = {
-    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval", salt=0),
-    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval", salt=1),
-    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval", salt=2, curve=True),
-    "finetune": ProtocolSpec(30, 2_048, 10, "fixed", salt=3, initialised=True),
-    "meta_finetune": ProtocolSpec(25, 1_024, 5, "mu_eval", salt=4, curve=True, initialised=True),
-    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid", salt=5),
+    "exploration": ProtocolSpec(20, 16_384, 20, "mu_eval", salt=0, sizes={"tiny": (8, 20), "cpu": (1024, 20)}),
+    "adaptation": ProtocolSpec(30, 16_384, 10, "mu_eval", salt=1, sizes={"tiny": (8, 30), "cpu": (1024, 30)}),
+    # tiny: the size of tests/test_baselines.py's curve, one compiled program for both
+    "pretrain": ProtocolSpec(25, 1_024, 5, "mu_eval", salt=2, curve=True, sizes={"tiny": (4, 25), "cpu": (256, 25)}),
+    "finetune": ProtocolSpec(
+        30, 2_048, 10, "fixed", salt=3, initialised=True, sizes={"tiny": (4, 30), "cpu": (64, 30)}
+    ),
+    "meta_finetune": ProtocolSpec(
+        25, 1_024, 5, "mu_eval", salt=4, curve=True, initialised=True, sizes={"tiny": (8, 25), "cpu": (64, 25)}
+    ),
+    "minigrid": ProtocolSpec(30, 2_048, 10, "minigrid", salt=5, sizes={"tiny": (4, 3), "cpu": (16, 30)}),
 }
+
+
+def final_protocols(with_minigrid: bool) -> list[str]:
+    """The protocols run on a trained run's final checkpoint (and on the random policy), in table order: every
+    protocol not evaluated along training; MiniGrid's only where asked (the table's benchmark)."""
+    return [
+        name
+        for name, spec in PROTOCOLS.items()
+        if not spec.along_training and (with_minigrid or spec.source != "minigrid")
+    ]
 
 
 def check_salts(table: dict[str, ProtocolSpec]) -> None:

@@ -14,6 +14,9 @@ Implementation interface (the record's `module`, usually one of `ulee_core.metho
         jittable, one batch; the driver scans cfg.batches_per_chunk of them into one program
     prepare(cfg, state, eval_bench, key, mesh=None) -> state
         optional host-side step before training (DIAYN fine-tuning's skill choice); on a fresh run only
+    skill_schedule(cfg, state) -> episodes.SkillSchedule | None
+        optional: how a skill-conditioned policy picks each evaluation episode's skill (DIAYN: every skill
+        twice, then the best; fine-tuned: each task's own); absent or None: the policy has no skills
 The module is imported on first use (`implementation`), so this table stays importable without JAX. A
 method's own options (a TrainConfig field named by `options`) validate themselves against the run, name its
 variant and add the environment steps a batch spends outside its lifetimes (ulee_core.config.MethodOptions).
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from pathlib import Path
 
 MEMORY_MODES = ("lifetime", "episodic")
 ENCODERS = ("meta", "standard", "skill")
@@ -200,6 +204,18 @@ def implementation(name: str):
 
 def pretraining_methods() -> tuple[str, ...]:
     return tuple(n for n, m in METHODS.items() if m.pretraining)
+
+
+def run_path(runs_dir, preset: str, name: str) -> Path:
+    """Where a run directory lives: <runs_dir>/<preset>/<name> (the plans and every training notebook)."""
+    return Path(runs_dir) / preset / name
+
+
+def finetune_dir_name(kind: str, method: str, init_from: str, init_step: int, benchmark: str, seed: int) -> str:
+    """The directory name of a fine-tuning run, kind "fixed" (Fig. 4) or "meta" (Fig. 5): named after the run
+    it starts from (and that run's batch, init_step >= 0) or "scratch"."""
+    tag = (Path(init_from).name + (f"-b{init_step}" if init_step >= 0 else "")) if init_from else "scratch"
+    return f"{kind}-{method}-{tag}-{benchmark}-seed{seed}"
 
 
 def run_dir_name(method: str, ablation: str, goal_mapping: str, benchmark: str, seed: int) -> str:

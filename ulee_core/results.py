@@ -21,7 +21,7 @@ from ulee_core import cli, io, protocols, registry
 from ulee_core.config import PRESETS
 from ulee_core.registry import RANDOM
 
-PROTOCOLS = tuple(protocols.PROTOCOLS)
+PROTOCOLS = protocols.PROTOCOLS  # the table itself: a protocol added as a row is allowed at once
 
 # column -> (pandas dtype, meaning)
 COLUMNS: dict[str, tuple[str, str]] = {
@@ -37,7 +37,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
         "training steps of the pre-trained checkpoint a fine-tuning run started from (0: trained from scratch; "
         "-1: not recorded, files written before the column existed)",
     ),
-    "protocol": ("object", f"evaluation protocol, one of {PROTOCOLS}"),
+    "protocol": ("object", f"evaluation protocol, one of {tuple(PROTOCOLS)}"),
     "eval_benchmark": ("object", "benchmark or MiniGrid environment the evaluation ran on"),
     "env_index": ("int64", "index of the evaluation environment (lifetime) within the file"),
     "episode": ("int64", "episode number within the lifetime, 1-based"),
@@ -85,15 +85,16 @@ class SchemaError(ValueError):
     """A results frame or file does not follow docs/results-schema.md."""
 
 
-# the protocols of runs that may start from a pre-trained checkpoint (ProtocolSpec.initialised)
-INITIALISED = tuple(name for name, spec in protocols.PROTOCOLS.items() if spec.initialised)
+def initialised() -> list[str]:
+    """The protocols of runs that may start from a pre-trained checkpoint (ProtocolSpec.initialised)."""
+    return [name for name, spec in PROTOCOLS.items() if spec.initialised]
 
 
 def _legacy_init_steps(df: pd.DataFrame) -> pd.DataFrame:
     """A frame written before `init_steps` existed: 0 where the run cannot have been initialised (every
     protocol but fine-tuning, and the methods fine-tuned from scratch), -1 (not recorded) elsewhere."""
     df = df.copy()
-    from_pretrained = df.protocol.isin(INITIALISED) & df.method.isin(registry.pretraining_methods())
+    from_pretrained = df.protocol.isin(initialised()) & df.method.isin(registry.pretraining_methods())
     df["init_steps"] = np.where(from_pretrained, -1, 0).astype(np.int64)
     return df
 
@@ -239,7 +240,9 @@ def preset_root(root, preset: str) -> Path:
     return Path(root) / preset
 
 
-KEYED_FOLDERS = (*PROTOCOLS, "training", "calibration")  # the folders of <root>/<preset>/ whose files keep digests
+def keyed_folders() -> tuple[str, ...]:
+    """The folders of <root>/<preset>/ whose files keep digests: one per protocol, training and calibration."""
+    return (*PROTOCOLS, "training", "calibration")
 
 
 def record_digests(root, preset: str, log=print) -> list[Path]:
@@ -249,7 +252,7 @@ def record_digests(root, preset: str, log=print) -> list[Path]:
     readers = {"training": pd.read_parquet, "calibration": pd.read_parquet}  # their own schemas check later
     done = []
     for f in sorted(preset_root(root, preset).glob("*/*.parquet")):
-        if f.parent.name not in KEYED_FOLDERS or f.name in io._digests(f.parent):
+        if f.parent.name not in keyed_folders() or f.name in io._digests(f.parent):
             continue
         io.record_digest(f)  # provisionally, so that the reader's own check passes on these bytes
         try:

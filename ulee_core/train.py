@@ -61,6 +61,8 @@ def start_runtime(devices: int | None, coordinator=None, num_processes=None, pro
     devices --devices needs (harmless where an accelerator is the default backend)."""
     import jax
 
+    from ulee_core import sharding
+
     procs = 1
     if coordinator or auto:
         if coordinator and (num_processes is None or process_id is None):
@@ -69,10 +71,10 @@ def start_runtime(devices: int | None, coordinator=None, num_processes=None, pro
             )
         procs = num_processes or 1
         if devices and devices > procs:
-            jax.config.update("jax_num_cpu_devices", -(-devices // procs))
+            sharding.start_cpu_devices(-(-devices // procs))  # this process's share
         jax.distributed.initialize(coordinator, num_processes, process_id)
-    elif devices and devices > 1:
-        jax.config.update("jax_num_cpu_devices", devices)
+    else:
+        sharding.start_cpu_devices(devices)
 
 
 def main(argv=None) -> int:

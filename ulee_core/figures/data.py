@@ -81,7 +81,7 @@ def select_rows(
             m &= panel.isin(sr.benchmarks).to_numpy()
         keep |= m
     df = df[keep]
-    if protocol in results.INITIALISED and len(df):
+    if protocol in results.initialised() and len(df):
         # a fine-tuning curve starts from one pre-training checkpoint: the longest recorded one (-1: not recorded)
         run = ["method", "ablation", "goal_mapping", "benchmark", "seed"]
         df = df[df.init_steps == df.groupby(run).init_steps.transform("max")]

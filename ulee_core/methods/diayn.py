@@ -10,13 +10,18 @@ the MLP; f_grid uses a CNN over the full state (agent-position plane + tile/colo
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
+from ulee_core import episodes as episodes_lib
 from ulee_core import goal_mappings, networks, optim, ppo, rollout
 from ulee_core import learner as learner_lib
 from ulee_core.config import TrainConfig
@@ -171,3 +176,44 @@ def make_batch_fn(cfg: TrainConfig):
     )
     one_batch = extrinsic_ppo.make_batch_fn(cfg, hooks)
     return one_batch
+
+
+# ---- evaluation (registry hook `skill_schedule`) ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreThenBest:
+    """A pre-trained DIAYN policy's evaluation (paper, "DIAYN skills"): 2 episodes per skill, the skills in a
+    random order with each used once before any repeats, then (if the protocol asks for more episodes) the best
+    of those skills per environment for the rest of the same lifetime."""
+
+    num_skills: int
+    """Skills the policy is conditioned on."""
+
+    def lifetimes(self, run, key: jax.Array, skill_key: jax.Array, runs: int, episodes: int):
+        S = self.num_skills
+        explore = min(episodes, 2 * S)
+        sched = episodes_lib.exploration_skills(skill_key, runs, S)[:, :explore]
+        first = run(key, explore, skills=sched)
+        if episodes == explore:
+            return first
+        best = episodes_lib.best_skill(sched, first.returns, S)
+        # the best-skill phase continues the same lifetime: the same s0 keys (run's), from episode `explore` on
+        # (the same s0 with fixed s0; the continuing per-episode sequence otherwise); memory is per-episode anyway
+        rest = run(
+            jax.random.fold_in(key, 1),
+            episodes - explore,
+            skills=np.repeat(best[:, None], episodes - explore, 1),
+            first_episode=explore,
+        )
+        return episodes_lib.concat_episodes(first, rest)
+
+    def one_lifetime(self, skill_key: jax.Array, env_index: int, episodes: int) -> np.ndarray:
+        # an inspected lifetime runs every skill in turn, in a random order (as the exploration protocol)
+        passes = math.ceil(episodes / self.num_skills)
+        return episodes_lib.exploration_skills(skill_key, 1, self.num_skills, passes)[:, :episodes]
+
+
+def skill_schedule(cfg: TrainConfig, state: DIAYNState) -> ExploreThenBest:
+    """The registry's evaluation hook: how a pre-trained DIAYN checkpoint is evaluated."""
+    return ExploreThenBest(cfg.network.num_skills)

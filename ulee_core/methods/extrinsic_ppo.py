@@ -71,19 +71,21 @@ def select_skills(cfg: TrainConfig, ts: AgentTrainState, carry: LifetimeCarry, k
     S, k = cfg.network.num_skills, cfg.diayn.skill_episodes
     B = cfg.batch_envs
     sched = np.repeat(np.arange(S), k)[None].repeat(B, 0)  # each skill k times in a row
+    what = episodes_lib.Lifetimes(learner_lib.env_of(cfg), carry.rulesets, B, S * k, skills=sched, initial=carry.env)
     ep = episodes_lib.run_lifetimes(
-        learner_lib.policy_of(cfg),
-        ts.variables,
-        learner_lib.env_of(cfg),
-        carry.rulesets,
-        key,
-        B,
-        S * k,
-        skills=sched,
-        initial=carry.env,
-        mesh=mesh,
+        learner_lib.policy_of(cfg), ts.variables, what, key, episodes_lib.Chunking(mesh=mesh)
     )
     return jnp.asarray(episodes_lib.best_skill(sched, ep.returns, S), jnp.int32)
+
+
+def skill_schedule(cfg: TrainConfig, state: TrainerState) -> episodes_lib.FixedSkills | None:
+    """The registry's evaluation hook: a policy fine-tuned from a skill-conditioned one (finetune_diayn) keeps
+    the skill `prepare` chose for each fixed task; the other policies here have no skills."""
+    if cfg.network.encoder != "skill":
+        return None
+    if not cfg.fixed_task_run:
+        raise ValueError(f"method {cfg.method!r}: a skill-conditioned policy here fine-tunes on fixed tasks")
+    return episodes_lib.FixedSkills(cfg.network.num_skills, np.asarray(state.carry.agent.skill))
 
 
 class BatchKeys(struct.PyTreeNode):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ulee_core import benchmarks as benchmarks
+from ulee_core import benchmarks, rulesets
 from ulee_core import envs as envs_lib
 
 # Hash prefixes of upstream-script outputs (seed 42, the generate_benchmarks.sh flags), from the XLand-MiniGrid
@@ -18,25 +18,25 @@ UPSTREAM = [
 
 @pytest.mark.parametrize("name,num,dedup,prefix", UPSTREAM)
 def test_matches_upstream_hash(name, num, dedup, prefix):
-    assert benchmarks.array_hash(benchmarks.generate(name, num=num, seed=42, dedup=dedup))[:16] == prefix
+    assert rulesets.array_hash(rulesets.generate(name, num=num, seed=42, dedup=dedup))[:16] == prefix
 
 
 def test_hash_definition_is_sensitive():
-    a = benchmarks.generate("small-1m", num=50)
+    a = rulesets.generate("small-1m", num=50)
     b = {k: v.copy() for k, v in a.items()}
     b["init_tiles"][3, 0, 1] ^= 1
-    assert benchmarks.array_hash(a) != benchmarks.array_hash(b)
+    assert rulesets.array_hash(a) != rulesets.array_hash(b)
 
 
 def test_deterministic_and_seed_dependent():
-    a, b = benchmarks.generate("small-1m", num=500, seed=7), benchmarks.generate("small-1m", num=500, seed=7)
-    c = benchmarks.generate("small-1m", num=500, seed=8)
+    a, b = rulesets.generate("small-1m", num=500, seed=7), rulesets.generate("small-1m", num=500, seed=7)
+    c = rulesets.generate("small-1m", num=500, seed=8)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert not np.array_equal(a["goals"], c["goals"])
 
 
 def test_shapes_and_dtypes():
-    t, s = benchmarks.generate("trivial-1m", num=2000), benchmarks.generate("small-1m", num=2000)
+    t, s = rulesets.generate("trivial-1m", num=2000), rulesets.generate("small-1m", num=2000)
     assert {k: (v.shape, v.dtype) for k, v in t.items()} == {
         "goals": ((2000, 5), np.int32),
         "rules": ((2000, 1, 7), np.uint8),
@@ -47,7 +47,7 @@ def test_shapes_and_dtypes():
 
 
 def test_ids_are_valid():
-    s = benchmarks.generate("small-1m", num=3000)
+    s = rulesets.generate("small-1m", num=3000)
     sampled_goals = {1, 3, 4, 7, 8, 9, 10, 11, 12, 13, 14}
     assert set(np.unique(s["goals"][:, 0])) <= sampled_goals
     assert set(np.unique(s["rules"][:, :, 0])) <= set(range(12))
@@ -55,7 +55,7 @@ def test_ids_are_valid():
     assert np.array_equal((s["rules"][:, :, 0] != 0).sum(1), s["num_rules"][:, 0])
     tiles = s["init_tiles"].reshape(-1, 2)
     real = tiles[(tiles != 0).any(1)]
-    objects = set(benchmarks.NEAR_TILES_LHS) | {(1, 7)}
+    objects = set(rulesets.NEAR_TILES_LHS) | {(1, 7)}
     assert {tuple(map(int, t)) for t in real} <= objects
     # padding is trailing: once a (0,0) slot appears, the rest of the row is padding
     pad = (s["init_tiles"] == 0).all(-1)
@@ -64,10 +64,10 @@ def test_ids_are_valid():
 
 def test_distribution_matches_spec():
     n = 20_000
-    t, s = benchmarks.generate("trivial-1m", num=n), benchmarks.generate("small-1m", num=n)
+    t, s = rulesets.generate("trivial-1m", num=n), rulesets.generate("small-1m", num=n)
     # goal classes are drawn uniformly among 11 (before any de-dup effect)
     for arr in (t, s):
-        shares = np.array([np.mean(arr["goals"][:, 0] == g) for g in benchmarks.GOAL_IDS])
+        shares = np.array([np.mean(arr["goals"][:, 0] == g) for g in rulesets.GOAL_IDS])
         assert np.all(np.abs(shares - 1 / 11) < 0.01)
     # trivial: no rules, every ruleset has the goal objects plus exactly 3 distractors
     assert np.all(t["num_rules"] == 0) and np.all(t["rules"] == 0)
@@ -86,49 +86,49 @@ def test_distribution_matches_spec():
 
 
 def test_paper_data_keeps_duplicates_and_dedup_removes_them():
-    t = benchmarks.generate("trivial-1m", num=30_000)  # more rows than the 21,410 distinct encodings
-    assert benchmarks.summary(t)["distinct_goal_rules"] <= 21_410
-    d = benchmarks.generate("small-1m", num=3000, dedup=True)
-    assert benchmarks.summary(d)["distinct_goal_rules"] == 3000
+    t = rulesets.generate("trivial-1m", num=30_000)  # more rows than the 21,410 distinct encodings
+    assert rulesets.summary(t)["distinct_goal_rules"] <= 21_410
+    d = rulesets.generate("small-1m", num=3000, dedup=True)
+    assert rulesets.summary(d)["distinct_goal_rules"] == 3000
 
 
 def test_dedup_exhaustion_raises():
-    with pytest.raises(benchmarks.SpaceExhaustedError, match="21,410"):
-        benchmarks.generate("trivial-1m", num=21_411, dedup=True)
+    with pytest.raises(rulesets.SpaceExhaustedError, match="21,410"):
+        rulesets.generate("trivial-1m", num=21_411, dedup=True)
 
 
 def test_bad_inputs_name_the_field():
     with pytest.raises(ValueError, match="allowed values"):
-        benchmarks.generate("medium-1m")
+        rulesets.generate("medium-1m")
     with pytest.raises(ValueError, match="prune_prob"):
-        benchmarks.GeneratorConfig(prune_prob=2.0)
+        rulesets.GeneratorConfig(prune_prob=2.0)
 
 
 def test_file_round_trip_through_xminigrid(tmp_path):
     from xminigrid.benchmarks import load_benchmark_from_path
 
-    a = benchmarks.generate("small-1m", num=300)
-    path = benchmarks.save(a, tmp_path / "small.pkl.bz2")
+    a = rulesets.generate("small-1m", num=300)
+    path = rulesets.save(a, tmp_path / "small.pkl.bz2")
     bm = load_benchmark_from_path(str(path))
     assert bm.num_rulesets() == 300
-    assert benchmarks.array_hash({k: np.asarray(getattr(bm, k)) for k in a}) == benchmarks.array_hash(a)
+    assert rulesets.array_hash({k: np.asarray(getattr(bm, k)) for k in a}) == rulesets.array_hash(a)
     assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_cli_generate(tmp_path):
     out = tmp_path / "t.pkl.bz2"
-    assert benchmarks.main(["generate", "trivial-1m", "--num", "3000", "--out", str(out)]) == 0
-    assert benchmarks.array_hash(benchmarks._read(out))[:16] == "8266d6d6532871ad"
-    assert benchmarks.main(["generate", "trivial-1m", "--num", "30000", "--dedup", "--out", str(out)]) == 2
+    assert rulesets.main(["generate", "trivial-1m", "--num", "3000", "--out", str(out)]) == 0
+    assert rulesets.array_hash(rulesets._read(out))[:16] == "8266d6d6532871ad"
+    assert rulesets.main(["generate", "trivial-1m", "--num", "30000", "--dedup", "--out", str(out)]) == 2
 
 
 def test_official_file_is_preferred(tmp_path, monkeypatch, capsys):
-    a = benchmarks.generate("trivial-1m", num=100, seed=3)
+    a = rulesets.generate("trivial-1m", num=100, seed=3)
     monkeypatch.setenv("XLAND_MINIGRID_DATA", str(tmp_path))
-    benchmarks.save(a, tmp_path / "trivial_1m_v2")
-    got = benchmarks.load_arrays("trivial-1m")
+    rulesets.save(a, tmp_path / "trivial_1m_v2")
+    got = rulesets.load_arrays("trivial-1m")
     assert "official" in capsys.readouterr().err
-    assert benchmarks.array_hash(got) == benchmarks.array_hash(a)
+    assert rulesets.array_hash(got) == rulesets.array_hash(a)
 
 
 def test_split_is_seeded_90_10(small_benchmark):
@@ -147,21 +147,27 @@ def test_split_is_seeded_90_10(small_benchmark):
 @pytest.mark.parametrize("damage", ["truncated", "flipped", "no digest"])
 def test_a_damaged_benchmark_cache_is_named_set_aside_and_generated_again(tmp_path, monkeypatch, capsys, damage):
     monkeypatch.setenv("ULEE_DATA_DIR", str(tmp_path))
-    first = benchmarks.load_arrays("trivial-1m", num=300, verbose=False)
-    path = benchmarks.cache_path("trivial-1m", num=300)
+    first = rulesets.load_arrays("trivial-1m", num=300, verbose=False)
+    path = rulesets.cache_path("trivial-1m", num=300)
     good = path.read_bytes()
     if damage == "truncated":
         path.write_bytes(good[: len(good) // 2])
     elif damage == "flipped":
         path.write_bytes(good[:100] + bytes([good[100] ^ 1]) + good[101:])
     else:
-        benchmarks.digest_path(path).unlink()
-    again = benchmarks.load_arrays("trivial-1m", num=300, verbose=False)
+        rulesets.digest_path(path).unlink()
+    again = rulesets.load_arrays("trivial-1m", num=300, verbose=False)
     said = capsys.readouterr().err
     assert str(path) in said and "generating it again" in said
     for k in first:
         np.testing.assert_array_equal(first[k], again[k])  # deterministic: nothing lost
     assert path.read_bytes() == good  # the same file again, now with its digest
     assert len(list(tmp_path.glob("*.corrupt-*"))) == 1  # the bad one kept aside for inspection
-    benchmarks.load_arrays("trivial-1m", num=300, verbose=False)  # an intact cache reads quietly
+    rulesets.load_arrays("trivial-1m", num=300, verbose=False)  # an intact cache reads quietly
     assert "generating" not in capsys.readouterr().err
+
+
+def test_every_paper_benchmark_names_a_generated_distribution():
+    # BenchmarkSpec.benchmark is a plain string in the bottom layer; a typo there would only fail at load time
+    assert {spec.benchmark for spec in benchmarks.BENCHMARKS.values()} <= set(rulesets.PRESETS)
+    assert set(rulesets.OFFICIAL_FILENAMES) == set(rulesets.PRESETS)
