@@ -1,0 +1,96 @@
+"""`make tensorboard` as a person uses it: TensorBoard serves a training run's event files, lists its scalars
+and serves each one's points, equal to the run's metrics.parquet (the record the files are written from).
+
+    python bench/tensorboard_check.py [--run runs/cpu/<run>]      # default: trains a tiny RL2 run first
+
+Starts TensorBoard (the project's venv) on a free local port over the run's parent folder and asks its HTTP API
+what its scalars page draws from: the runs, the tags of each, the points of each tag. Prints one PASS/FAIL line
+per check and exits 1 if any failed. It does not open a browser: on a machine with Debian's `chromium`,
+bench/lab_check.py's way of driving one would also check the drawn page (not done here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TAGS = ("episodes/return", "ppo/entropy", "host/chunk_seconds")  # checked point by point
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(port: int, path: str, **query):
+    url = f"http://127.0.0.1:{port}{path}" + (f"?{urllib.parse.urlencode(query)}" if query else "")
+    with urllib.request.urlopen(url, timeout=30) as r:
+        return json.loads(r.read())
+
+
+def _tiny_run(where: Path) -> Path:
+    from ulee_core import config, driver
+
+    run = where / "rl2-tiny"
+    driver.train(config.preset("rl2", "tiny", seed=0), run, progress=False, log=lambda *_: None)
+    return run
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", default=None, help="a run directory with tensorboard/ (default: a tiny RL2 run)")
+    ap.add_argument("--wait", type=float, default=120.0, help="seconds to wait for TensorBoard to load the run")
+    args = ap.parse_args(argv)
+    scratch = Path(tempfile.mkdtemp(prefix="tensorboard-check-"))
+    run = Path(args.run) if args.run else _tiny_run(scratch)
+    metrics = pd.read_parquet(run / "metrics.parquet")
+    port = _free_port()
+    cmd = [str(Path(sys.executable).parent / "tensorboard"), "--logdir", str(run.parent), "--host", "127.0.0.1"]
+    server = subprocess.Popen([*cmd, "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    name = f"{run.name}/tensorboard"  # TensorBoard names a run by its folder under --logdir
+    results = []
+    try:
+        tags, t0 = {}, time.time()
+        while time.time() - t0 < args.wait and not set(TAGS) <= set(tags.get(name, {})):
+            time.sleep(2)
+            try:
+                tags = _get(port, "/data/plugin/scalars/tags")
+            except OSError:
+                continue  # not up yet
+        logged = {c for c in metrics.columns if c not in ("batch", "train_steps", "env_steps")}
+        results.append(("the run is listed", name in tags, f"runs {sorted(tags)}"))
+        results.append(("every metric is a scalar tag", logged <= set(tags.get(name, {})), f"{len(logged)} metrics"))
+        for tag in TAGS:
+            points = _get(port, "/data/plugin/scalars/scalars", run=name, tag=tag) if name in tags else []
+            steps = [int(p[1]) for p in points]
+            same = steps == metrics.train_steps.tolist() and np.allclose(
+                [p[2] for p in points], metrics[tag].to_numpy(), rtol=1e-6
+            )
+            results.append((f"{tag}: the points are metrics.parquet's", same, f"{len(points)} points"))
+    finally:
+        server.terminate()
+        server.wait()
+        shutil.rmtree(scratch, ignore_errors=True)
+    for what, ok, detail in results:
+        print(f"{'PASS' if ok else 'FAIL'} {what} ({detail})")
+    return 0 if all(ok for _, ok, _ in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
