@@ -69,6 +69,9 @@ class Method:
     run, naming its variant, adding a batch's extra environment steps); "" = none."""
     headline: tuple[str, ...] = ("episodes/return", "ppo/entropy")
     """Metrics (namespaced names) on each progress line of a training run under the pipeline."""
+    metrics: tuple[tuple[str, str], ...] = ()
+    """The method's own metrics, (namespaced name, meaning) each, emitted under those names by its batch; the
+    shared ones (ppo/..., episodes/..., host/...) and the built-in methods' are training_results.METRICS."""
 
     def __post_init__(self):
         if self.encoder not in ENCODERS:
@@ -77,6 +80,9 @@ class Method:
             raise ValueError(f"Method.memory={self.memory!r}; allowed values: {list(MEMORY_MODES)}")
         if self.requires_init and not self.init_from:
             raise ValueError(f"Method {self.name!r} requires init_from but allows no source method")
+        for name, _ in self.metrics:
+            if name.count("/") != 1 or not all(name.split("/")):
+                raise ValueError(f"Method {self.name!r}: metric {name!r}; allowed: a name '<group>/<metric>'")
 
     @property
     def skill_policy(self) -> bool:

@@ -109,14 +109,22 @@ COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
+def known_metrics() -> dict[str, str]:
+    """Every namespaced metric name and its meaning: the table's, and each registered method's own
+    (registry.Method.metrics: a method added from its own module brings its metrics with it)."""
+    own = {name: meaning for m in registry.METHODS.values() for name, meaning in m.metrics}
+    return {**{name: meaning for name, (_, meaning) in METRICS.items()}, **own}
+
+
 def namespaced(name: str) -> str:
     """The namespaced name of a metric given either form; an unknown name is an error naming the table."""
-    if name in METRICS:
+    if name in METRICS or name in known_metrics():
         return name
     if name in _FLAT:
         return _FLAT[name]
     raise results.SchemaError(
-        f"unknown training metric {name!r}: add it to ulee_core.training_results.METRICS (known: {sorted(METRICS)})"
+        f"unknown training metric {name!r}: add it to ulee_core.training_results.METRICS, or to the method's record "
+        f"(registry.Method.metrics) (known: {sorted(known_metrics())})"
     )
 
 
@@ -161,7 +169,7 @@ def validate(df: pd.DataFrame, where: str = "training results") -> pd.DataFrame:
         ("preset", results.PRESETS),
         ("method", registry.RESULT_METHODS),
         ("trainer", registry.METHODS),
-        ("metric", tuple(METRICS)),
+        ("metric", known_metrics()),
     )
     for col, allowed in known:
         bad = sorted(set(df[col].unique()) - set(allowed))
