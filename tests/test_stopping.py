@@ -84,6 +84,42 @@ def test_alive_knows_a_running_process_from_a_finished_one():
     assert not schedule._alive(0) and not schedule._alive(-1)  # never a process group or "every process"
 
 
+def test_alive_only_asks_and_counts_pid_1_and_another_users_process_as_alive(monkeypatch):
+    child = subprocess.Popen(["sleep", "60"])
+    try:
+        assert schedule._alive(child.pid)
+        time.sleep(0.2)
+        assert child.poll() is None  # signal 0 only asks: the process was not signalled
+    finally:
+        child.kill()
+        child.wait()
+    assert schedule._alive(1)  # init: the lowest real pid
+    monkeypatch.setattr(schedule.os, "kill", lambda pid, sig: (_ for _ in ()).throw(PermissionError()))
+    assert schedule._alive(12345)  # exists, but belongs to another user: not ours to declare dead
+
+
+def test_claims_in_a_new_nested_folder_a_pidless_claim_here_and_the_staleness_boundary(tmp_path, monkeypatch):
+    assert schedule.claim(tmp_path / "a" / "b", "t")  # both folders created
+    here = socket.gethostname()
+    (tmp_path / "nopid.claim").write_text(json.dumps(dict(host=here)))  # no pid: no live worker here holds it
+    assert schedule.claim(tmp_path, "nopid")
+    now = 1_700_000_000.0
+    (tmp_path / "edge.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
+    os.utime(tmp_path / "edge.claim", (now - 100.0, now - 100.0))
+    monkeypatch.setattr(schedule.time, "time", lambda: now)
+    assert not schedule.claim(tmp_path, "edge", stale_after=100.0)  # exactly stale_after old: still held
+    assert schedule.claim(tmp_path, "edge", stale_after=99.5)
+
+
+def test_a_claim_that_comes_back_after_each_take_over_is_never_ours(tmp_path, monkeypatch):
+    # another worker re-claims the task between our take-over and our own claim, every time: we give up
+    (tmp_path / "race.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
+    old = time.time() - 600
+    os.utime(tmp_path / "race.claim", (old, old))
+    monkeypatch.setattr(schedule.Path, "unlink", lambda self, missing_ok=False: None)  # it is back at once
+    assert not schedule.claim(tmp_path, "race", stale_after=30.0)
+
+
 def test_kill_children_stops_every_child_the_stubborn_one_by_sigkill(tmp_path):
     polite, stubborn = _child(tmp_path / "polite"), _child(tmp_path / "stubborn", "stubborn")
     pipeline.kill_children(grace=1.0)
