@@ -85,6 +85,23 @@ def test_the_goals_objects_are_found_on_the_grid_and_framed_on_every_heat_map():
     plt.close(fig)
 
 
+def test_the_counts_change_of_a_candidate_goal_is_read_off_the_two_grids():
+    s0 = np.zeros((4, 4, 2), np.uint8)
+    s0[..., 0] = 1  # floor
+    s0[0, 0] = (2, 6)  # a grey wall: not an object
+    s0[1, 1] = (3, 1)  # red ball
+    s0[2, 2] = (3, 1)  # another red ball
+    s0[3, 3] = (7, 3)  # blue key
+    assert inspection.counts_change(s0, s0) == "none"
+    moved = s0.copy()
+    moved[3, 3], moved[0, 3] = (1, 0), (7, 3)  # the key put down elsewhere: the counts are s0's
+    assert inspection.counts_change(s0, moved) == "none"
+    picked = s0.copy()
+    picked[1, 1] = picked[2, 2] = (1, 0)  # both balls picked up (floor where they were)
+    picked[0, 1] = (12, 2)  # a green star made by a rule
+    assert inspection.counts_change(s0, picked) == "-2 red ball, +green star"
+
+
 def test_calibration_bins_match_a_plain_loop():
     rng = np.random.default_rng(0)
     d_hat = np.r_[rng.uniform(0, 1, 200), 0.0, 1.0, 0.3]  # the edges: 0 in the first bin, 1 in the last

@@ -231,6 +231,26 @@ def describe_goal(goal: np.ndarray) -> str:
     return text.format(*tiles)
 
 
+def counts_change(s0_grid: np.ndarray, grid: np.ndarray) -> str:
+    """What f_counts sees change from s0 to a candidate goal state (grids (H, W, 2)): the objects whose count
+    went down (picked up) or up (put down, or made by a rule), e.g. "-red ball, +green key"; "none" when the
+    counts are s0's (a goal f_counts cannot tell from the start). Floor, walls and empty cells are left out."""
+
+    def count(g):
+        objects = g[..., 0] > 2  # 0 empty, 1 floor, 2 wall
+        pairs, n = np.unique(g[objects].reshape(-1, 2), axis=0, return_counts=True)
+        return {tuple(int(v) for v in p): int(k) for p, k in zip(pairs, n)}
+
+    before, after = count(s0_grid), count(grid)
+    name = lambda p: f"{_COLOURS[p[1]] if p[1] < len(_COLOURS) else '?'} {_TILES.get(p[0], 'tile')}"
+    parts = []
+    for p in sorted(set(before) | set(after)):
+        d = after.get(p, 0) - before.get(p, 0)
+        if d:
+            parts.append(("+" if d > 0 else "-") + (f"{abs(d)} " if abs(d) > 1 else "") + name(p))
+    return ", ".join(parts) or "none"
+
+
 def goal_cells(goal: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """(K, 2) the (row, col) cells of `grid` (H, W, 2: tile, colour; s0 for a lifetime) that hold an object its
     goal names (one or two (tile, colour) pairs of the encoding), in row-major order; (0, 2) when none does."""

@@ -18,7 +18,14 @@ from xminigrid.rendering.rgb_render import render
 
 from ulee_core import envs as envs_lib
 from ulee_core import io
-from ulee_core.inspection import BenchmarkSample, Calibration, CurriculumSample, LifetimeRecord, describe_goal
+from ulee_core.inspection import (
+    BenchmarkSample,
+    Calibration,
+    CurriculumSample,
+    LifetimeRecord,
+    counts_change,
+    describe_goal,
+)
 
 ACTIONS = ("forward", "right", "left", "pick up", "put down", "toggle")  # xminigrid's action ids
 _REACHED = (40, 170, 60)  # frame border on a step that reaches the goal
@@ -176,7 +183,8 @@ def curriculum_figure(sample: CurriculumSample, env: int = 0, tile_size: int = 8
             spine.set_edgecolor(cmap(norm(d[c])))
             spine.set_linewidth(4 if c == sample.chosen[env] else 2.5)
         star = " \u2605 drawn" if c == sample.chosen[env] else ""
-        ax.set_title(f"#{c} d\u0302={d[c]:.2f}{star}", fontsize=7)
+        change = counts_change(sample.s0_grid[env], sample.grid[env, c])  # f_counts(s_g) against f_counts(s0)
+        ax.set_title(f"#{c} d\u0302={d[c]:.2f}{star}\ncounts: {change}", fontsize=6)
         ax.set_xticks([])
         ax.set_yticks([])
     ax = fig.add_subplot(grid_spec[rows, :])
