@@ -13,6 +13,11 @@ num_show = 4  # environments to render per benchmark
 seed = 0  # which environments are shown
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("benchmark_inspection", globals())  # the injected values, each of its kind
+
+# %%
 import jax
 import numpy as np
 import pandas as pd

@@ -13,6 +13,11 @@ rounds = 1  # goals per checkpoint: rounds x the run's environments per batch
 results_dir = "results"
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("calibration", globals())  # the injected values, each of its kind
+
+# %%
 from pathlib import Path
 
 import matplotlib.pyplot as plt

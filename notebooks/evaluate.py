@@ -18,6 +18,11 @@ progress = True
 devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 makes N virtual CPU devices)
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("evaluate", globals())  # the injected values, each of its kind
+
+# %%
 from ulee_core import sharding
 
 sharding.start_cpu_devices(devices)  # before any JAX backend starts (xminigrid starts them at import)

@@ -9,6 +9,11 @@ preset = "cpu"  # tiny | cpu | paper: the figures of one preset, from its result
 figures_dir = ""  # "": figures/<preset>
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("figures", globals())  # the injected values, each of its kind
+
+# %%
 from IPython.display import Image, Markdown, display
 
 from ulee_core import figures

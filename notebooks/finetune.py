@@ -26,6 +26,11 @@ devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 
 progress_log = ""  # set by the pipeline: a file for one line per training chunk, streamed to its terminal
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("finetune", globals())  # the injected values, each of its kind
+
+# %%
 from ulee_core import sharding
 
 sharding.start_cpu_devices(devices)  # before any JAX backend starts (xminigrid starts them at import)

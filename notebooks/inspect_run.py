@@ -22,6 +22,11 @@ curriculum_envs = 2  # ULEE: fresh environments whose candidate goals are drawn
 calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the calibration
 
 # %%
+from ulee_core import notebook_params
+
+notebook_params.read_back("inspect_run", globals())  # the injected values, each of its kind
+
+# %%
 import matplotlib.pyplot as plt
 import pandas as pd
 from IPython.display import Image, display

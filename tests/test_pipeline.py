@@ -744,7 +744,7 @@ def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypat
     assert set(tasks) == {"evaluate", "pretrain", "finetune", "calibration", "figures"}
     for notebook, task in tasks.items():
         marker = pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path, devices=2)
-        expect = 2 if notebook in pipeline.DEVICE_NOTEBOOKS else None
+        expect = 2 if notebook in ("pretrain", "finetune", "evaluate") else None
         assert seen[tmp_path / f"{notebook}.ipynb"].get("devices") == expect == marker["params"].get("devices")
 
 

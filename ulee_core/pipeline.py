@@ -31,7 +31,7 @@ import threading
 import time
 from pathlib import Path
 
-from ulee_core import cli, estimates, io, schedule
+from ulee_core import cli, estimates, io, notebook_params, schedule
 from ulee_core import progress as progress_lib
 from ulee_core import results as results
 from ulee_core.plans import PLANS, Plan, Task, minibatch_envs, tasks_for
@@ -107,9 +107,12 @@ def stop_on_signals():
             signal.signal(sig, handler)
 
 
-DEVICE_NOTEBOOKS = ("pretrain", "finetune", "evaluate")  # the notebooks that take `devices`
+def takes(notebook: str, name: str) -> bool:
+    """The notebook has that parameter (`devices`, `progress_log`), read off its parameters cell."""
+    return name in notebook_params.parameters(notebook)
+
+
 LOGS = "logs"  # <records>/logs/<task>.log: the progress lines of each task's training (git-ignored)
-TRAINING_NOTEBOOKS = ("pretrain", "finetune")  # the notebooks that take `progress_log`
 
 
 def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0) -> dict:
@@ -123,14 +126,15 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     # beside the markers, its machine paths made relative, whether it succeeded or not
     running = records / ".running" / f"{task.name}.ipynb"
     running.parent.mkdir(parents=True, exist_ok=True)
-    params = dict(task.params, devices=devices) if devices and task.notebook in DEVICE_NOTEBOOKS else task.params
+    params = dict(task.params, devices=devices) if devices and takes(task.notebook, "devices") else task.params
     # papermill shows nothing until a notebook ends: a training notebook's kernel appends one line per chunk to
     # the task's log (its parameter progress_log), streamed here to the terminal as it grows
     log_file = records / LOGS / f"{task.name}.log"
     log_file.parent.mkdir(parents=True, exist_ok=True)
     given = dict(params)
-    if task.notebook in TRAINING_NOTEBOOKS:
+    if takes(task.notebook, "progress_log"):
         given["progress_log"] = os.path.relpath(log_file.resolve(), Path(cwd).resolve())
+    notebook_params.check(task.notebook, given)  # papermill would inject a misspelled name and run on
     t0 = time.perf_counter()
     try:
         with progress_lib.Follow(log_file, lambda line: print(f"  {line}", file=sys.stderr)):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from ulee_core import benchmarks, config, registry
+from ulee_core import benchmarks, config, notebook_params, registry
 from ulee_core.protocols import PROTOCOLS, final_protocols, protocol_spec
 from ulee_core.registry import RANDOM
 from ulee_core.results import Output, RunKey
@@ -357,6 +357,8 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
         tasks.append(environments_task(plan))
     figures = dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}")
     tasks.append(Task("figures", "figures", figures, tuple(t.name for t in tasks)))
+    for t in tasks:  # every name a parameter of its notebook, every value of its kind
+        notebook_params.check(t.notebook, t.params)
     return tasks
 
 

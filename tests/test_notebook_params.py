@@ -1,0 +1,83 @@
+"""The plan -> notebook boundary (ulee_core.notebook_params): parameters read off a notebook's own cell, and the
+check that turns papermill's silent acceptance of a misspelled name or a wrong kind of value into an error."""
+
+from pathlib import Path
+
+import pytest
+
+from ulee_core import notebook_params, pipeline, plans
+from ulee_core.plans import Task
+
+SOURCE = """# %% [markdown]
+# # A notebook
+
+# %% tags=["parameters"]
+run_dir = "random"  # a run directory
+steps = []
+rate = 0.5  # a float
+progress = True
+
+# %%
+print(run_dir)
+"""
+
+
+def test_the_parameters_are_the_literal_assignments_of_the_parameters_cell():
+    got = notebook_params.parse(SOURCE)
+    assert list(got) == ["run_dir", "steps", "rate", "progress"]
+    assert [(p.default, p.kind, p.comment) for p in got.values()] == [
+        ("random", str, "a run directory"),
+        ([], list, ""),
+        (0.5, float, "a float"),
+        (True, bool, ""),
+    ]
+    with pytest.raises(ValueError, match="line 3 of the parameters cell is not `name = literal`"):
+        notebook_params.parse(SOURCE.replace("steps = []", "steps = []\nprint(steps)"))
+    with pytest.raises(ValueError, match="line 2 of the parameters cell: steps is not a literal"):
+        notebook_params.parse(SOURCE.replace("steps = []", "steps = list(range(3))"))
+    with pytest.raises(ValueError, match="no parameters cell"):
+        notebook_params.parse("# %%\nx = 1\n")
+
+
+def test_a_misspelled_name_or_a_wrong_kind_is_an_error_naming_the_field():
+    ok = dict(checkpoint="runs/x", steps=[8], num_rulesets=4000, progress=False)
+    assert notebook_params.check("evaluate", ok) is ok
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['checkpiont'\]; allowed: \['checkpoint', "):
+        notebook_params.check("evaluate", dict(checkpiont="runs/x"))
+    with pytest.raises(ValueError, match=r"steps='8' is a str; allowed: a list \(default \[\]: checkpoint batches"):
+        notebook_params.check("evaluate", dict(steps="8"))
+    with pytest.raises(ValueError, match="num_rulesets=True is a bool; allowed: a int"):
+        notebook_params.check("evaluate", dict(num_rulesets=True))  # a bool is not a count
+    with pytest.raises(ValueError, match="notebook='evalute'; allowed values: "):
+        notebook_params.check("evalute", {})
+
+
+def test_an_int_passes_for_a_float_and_nothing_else_does():
+    p = notebook_params.Parameter("rate", 0.5, float)
+    assert p.accepts(1) and p.accepts(0.25) and not p.accepts(True) and not p.accepts("1")
+
+
+def test_every_plan_task_passes_and_the_notebook_checks_what_was_injected():
+    for plan in plans.PLANS.values():
+        for t in plans.tasks_for(plan):  # tasks_for checks each: this would raise
+            assert set(t.params) <= set(notebook_params.parameters(t.notebook))
+    defaults = {n: p.default for n, p in notebook_params.parameters("pretrain").items()}
+    notebook_params.read_back("pretrain", defaults)
+    with pytest.raises(ValueError, match="seed='0' is a str"):
+        notebook_params.read_back("pretrain", dict(defaults, seed="0"))
+
+
+def test_every_notebook_reads_its_parameters_back_under_its_own_name():
+    for path in sorted(Path(notebook_params.NOTEBOOKS).glob("*.py")):
+        assert f'notebook_params.read_back("{path.stem}", globals())' in path.read_text(), path.name
+
+
+def test_the_pipeline_refuses_a_misspelled_parameter_before_papermill_runs(tmp_path, monkeypatch):
+    import papermill
+
+    ran = []
+    monkeypatch.setattr(papermill, "execute_notebook", lambda *a, **k: ran.append(a))
+    task = Task("evaluate-typo", "evaluate", dict(checkpoint="random", sizez={}))
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['sizez'\]"):
+        pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path)
+    assert ran == []
