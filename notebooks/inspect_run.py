@@ -54,6 +54,15 @@ print("goal:", inspection.describe_goal(record.goal))
 print("episode returns:", record.episode_returns().round(3).tolist())
 
 # %% [markdown]
+# ## What the tiles are
+# Every kind of tile of the pictures below, named. A key drawn small (the curriculum's candidates, the episode
+# strip) reads as "!".
+
+# %%
+inspection_views.tile_legend()
+plt.show()
+
+# %% [markdown]
 # ## The lifetime, one frame per step
 # Left: the grid (the agent's field of view lightened); right: what the agent sees. A green frame marks a step
 # that reaches the goal.

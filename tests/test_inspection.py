@@ -102,6 +102,17 @@ def test_the_counts_change_of_a_candidate_goal_is_read_off_the_two_grids():
     assert inspection.counts_change(s0, picked) == "-2 red ball, +green star"
 
 
+def test_the_tile_legend_names_every_kind_of_tile_and_draws_each_as_the_grid_pictures_do():
+    fig = inspection_views.tile_legend(tile_size=8)
+    names = [ax.get_title() for ax in fig.axes]
+    assert names[:3] == ["floor", "wall", "ball"] and "key" in names and len(set(names)) == len(names) == 12
+    for ax, (_, tile) in zip(fig.axes, inspection_views.LEGEND_TILES):
+        drawn = ax.get_images()[0].get_array()
+        np.testing.assert_array_equal(drawn, inspection_views.grid_image(np.array([[tile]], np.uint8), tile_size=8))
+    assert len({ax.get_images()[0].get_array().tobytes() for ax in fig.axes}) == 12  # no two tiles look alike
+    plt.close(fig)
+
+
 def test_calibration_bins_match_a_plain_loop():
     rng = np.random.default_rng(0)
     d_hat = np.r_[rng.uniform(0, 1, 200), 0.0, 1.0, 0.3]  # the edges: 0 in the first bin, 1 in the last

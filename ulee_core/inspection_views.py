@@ -60,6 +60,35 @@ def environments_figure(samples: list[BenchmarkSample], tile_size: int = 16, tit
     return fig
 
 
+# the tiles a grid picture shows, in xminigrid's ids (tile, colour): what each looks like, named
+LEGEND_TILES = (
+    ("floor", (1, 0)),
+    ("wall", (2, 6)),
+    ("ball", (3, 3)),
+    ("square", (4, 3)),
+    ("pyramid", (5, 3)),
+    ("hexagon", (11, 3)),
+    ("star", (12, 3)),
+    ("key", (7, 3)),
+    ("goal tile", (6, 2)),
+    ("locked door", (8, 5)),
+    ("closed door", (9, 5)),
+    ("open door", (10, 5)),
+)
+
+
+def tile_legend(tile_size: int = 24) -> plt.Figure:
+    """Every kind of tile once, named (objects in blue; a rule's colours vary): a key drawn small is the tile
+    that reads as "!" in the grid pictures."""
+    fig, axes = plt.subplots(1, len(LEGEND_TILES), figsize=(0.9 * len(LEGEND_TILES), 1.3))
+    for ax, (name, tile) in zip(axes, LEGEND_TILES):
+        ax.imshow(grid_image(np.array([[tile]], np.uint8), tile_size=tile_size))
+        ax.set_title(name, fontsize=7)
+        ax.axis("off")
+    fig.suptitle('the tiles of the grid pictures (a key, drawn small, reads as "!")', fontsize=8)
+    return fig
+
+
 def save_figure(fig: plt.Figure, path) -> Path:
     """Write a figure as PNG atomically (no half-written file is left behind)."""
     path = Path(path)
