@@ -16,7 +16,8 @@ more_lifetimes = 3  # further environments (the next indices after the watched o
 seed = 0  # (random policy) the training seed whose environments are used
 preset = "cpu"  # (random policy) the preset whose episode horizon and benchmark size are used
 tile_size = 16  # pixels per grid cell in the animation
-fps = 12  # animation frames per second (one frame per environment step)
+fps = 12  # animation frames per second
+max_frames = 240  # at most this many steps in the animation (evenly spread; each episode's ends and goal steps kept)
 animation = "inspect_lifetime.gif"  # where the animation is written (.gif or .mp4)
 curriculum_envs = 2  # ULEE: fresh environments whose candidate goals are drawn
 calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the calibration
@@ -68,9 +69,10 @@ plt.show()
 # that reaches the goal.
 
 # %%
-frames = inspection_views.frame_images(record, tile_size=tile_size)
+steps = inspection_views.frame_steps(record, max_frames)  # every step up to max_frames, then spread out
+frames = inspection_views.frame_images(record, tile_size=tile_size, steps=steps)
 path = inspection_views.write_animation(frames, animation, fps=fps)
-print(f"{len(frames)} frames -> {path}")
+print(f"{len(frames)} frames of {record.num_steps} steps -> {path} ({path.stat().st_size / 1e6:.1f} MB)")
 if path.suffix == ".gif":
     display(Image(data=path.read_bytes(), format="gif"))
 

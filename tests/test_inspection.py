@@ -41,6 +41,16 @@ def test_a_lifetime_record_has_its_episodes_and_one_frame_per_step(random_record
     with pytest.raises(ValueError, match="allowed suffixes"):
         inspection_views.write_animation(frames, tmp_path / "lifetime.avi")
     assert not list(tmp_path.glob(".*.tmp"))
+    # a shorter animation: evenly spread steps, each episode's ends kept, each frame as in the full one
+    steps = inspection_views.frame_steps(rec, max_frames=5)
+    assert set(rec.first_steps()) | set(rec.last_steps()) <= set(steps.tolist()) and len(steps) < rec.num_steps
+    assert {0, rec.num_steps - 1} <= set(steps.tolist()) and list(steps) == sorted(set(steps.tolist()))
+    few = inspection_views.frame_images(rec, tile_size=8, steps=steps)
+    assert len(few) == len(steps) and all(np.array_equal(f, frames[t]) for f, t in zip(few, steps))
+    np.testing.assert_array_equal(inspection_views.frame_steps(rec, None), np.arange(rec.num_steps))
+    np.testing.assert_array_equal(inspection_views.frame_steps(rec, rec.num_steps), np.arange(rec.num_steps))
+    with pytest.raises(ValueError, match="max_frames=0"):
+        inspection_views.frame_steps(rec, 0)
 
 
 def test_visitation_counts_match_a_plain_loop(random_record):

@@ -96,42 +96,63 @@ def save_figure(fig: plt.Figure, path) -> Path:
     return path
 
 
-def frame_images(record: LifetimeRecord, tile_size: int = 16) -> list[np.ndarray]:
-    """One picture per step of the lifetime: the grid with the agent, the agent's own view beside it, and a
-    caption (episode, step, return so far, the action, the mu_eval goal); a green border where the step
-    reaches the goal. Returns T arrays of one shape (h, w, 3) uint8."""
+def frame_steps(record: LifetimeRecord, max_frames: int | None = None) -> np.ndarray:
+    """The steps an animation shows: every step, or at most max_frames of them spread evenly, always with each
+    episode's first and last step and every step that reaches the goal (a GIF of a 256-step episode stays
+    small and still shows how each episode ends)."""
+    T = record.num_steps
+    if max_frames is None or T <= max_frames:
+        return np.arange(T)
+    if max_frames < 1:
+        raise ValueError(f"max_frames={max_frames}; allowed values: >= 1 (or None: every step)")
+    keep = set(np.linspace(0, T - 1, max_frames).round().astype(int).tolist())
+    keep |= set(record.first_steps().tolist()) | set(record.last_steps().tolist())
+    keep |= set(np.flatnonzero(record.reward > 0).tolist())
+    return np.array(sorted(keep))
+
+
+def frame_images(record: LifetimeRecord, tile_size: int = 16, steps: np.ndarray | None = None) -> list[np.ndarray]:
+    """One picture per step of the lifetime (or of `steps`, `frame_steps`): the grid with the agent, the
+    agent's own view beside it, and a caption (episode, step, return so far, the action, the mu_eval goal); a
+    green border where the step reaches the goal. Returns arrays of one shape (h, w, 3) uint8."""
+    shown = set(range(record.num_steps) if steps is None else np.asarray(steps).tolist())
     goal = describe_goal(record.goal)
     returns = np.zeros(record.num_episodes)
     step_in_episode = 0
     font = ImageFont.load_default(size=11)
     frames = []
-    for t in range(record.num_steps):
+    for t in range(record.num_steps):  # every step counts towards the captions, the shown ones are drawn
         ep = int(record.episode[t])
-        world = grid_image(record.grid[t], record.pos[t], record.direction[t], tile_size)
-        V = record.view.shape[1]  # the agent sits at the view's bottom centre, facing up
-        view = grid_image(record.view[t], (V - 1, V // 2), 0, tile_size, view=False)
-        h = world.shape[0]
-        view = np.asarray(Image.fromarray(view).resize((h * view.shape[1] // view.shape[0], h), Image.NEAREST))
-        band = 3 * 12 + 6
-        canvas = Image.new("RGB", (world.shape[1] + view.shape[1] + 12, h + band + 8), "white")
-        canvas.paste(Image.fromarray(world), (4, 4))
-        canvas.paste(Image.fromarray(view), (world.shape[1] + 8, 4))
         returns[ep] += record.reward[t]
-        draw = ImageDraw.Draw(canvas)
-        lines = (
-            f"episode {ep + 1}/{record.num_episodes}  step {step_in_episode + 1}  return {returns[ep]:.2f}",
-            f"action: {ACTIONS[int(record.action[t])]}"
-            + (f"  skill {int(record.skill[t])}" if record.skill.any() else ""),
-            f"goal: {goal}",
-        )
-        for i, line in enumerate(lines):
-            draw.text((4, h + 8 + 12 * i), line, fill=(0, 0, 0), font=font)
-        if record.reward[t] > 0:
-            draw.rectangle([0, 0, canvas.width - 1, canvas.height - 1], outline=_REACHED, width=4)
-            draw.text((world.shape[1] + 8, h - 12), "goal reached", fill=_REACHED, font=font)
-        frames.append(np.asarray(canvas))
+        if t in shown:
+            caption = (
+                f"episode {ep + 1}/{record.num_episodes}  step {step_in_episode + 1}  return {returns[ep]:.2f}",
+                f"action: {ACTIONS[int(record.action[t])]}"
+                + (f"  skill {int(record.skill[t])}" if record.skill.any() else ""),
+                f"goal: {goal}",
+            )
+            frames.append(_frame(record, t, tile_size, caption, font))
         step_in_episode = 0 if record.done[t] else step_in_episode + 1
     return frames
+
+
+def _frame(record: LifetimeRecord, t: int, tile_size: int, caption: tuple[str, ...], font) -> np.ndarray:
+    world = grid_image(record.grid[t], record.pos[t], record.direction[t], tile_size)
+    V = record.view.shape[1]  # the agent sits at the view's bottom centre, facing up
+    view = grid_image(record.view[t], (V - 1, V // 2), 0, tile_size, view=False)
+    h = world.shape[0]
+    view = np.asarray(Image.fromarray(view).resize((h * view.shape[1] // view.shape[0], h), Image.NEAREST))
+    band = 3 * 12 + 6
+    canvas = Image.new("RGB", (world.shape[1] + view.shape[1] + 12, h + band + 8), "white")
+    canvas.paste(Image.fromarray(world), (4, 4))
+    canvas.paste(Image.fromarray(view), (world.shape[1] + 8, 4))
+    draw = ImageDraw.Draw(canvas)
+    for i, line in enumerate(caption):
+        draw.text((4, h + 8 + 12 * i), line, fill=(0, 0, 0), font=font)
+    if record.reward[t] > 0:
+        draw.rectangle([0, 0, canvas.width - 1, canvas.height - 1], outline=_REACHED, width=4)
+        draw.text((world.shape[1] + 8, h - 12), "goal reached", fill=_REACHED, font=font)
+    return np.asarray(canvas)
 
 
 def write_animation(frames: list[np.ndarray], path, fps: int = 10) -> Path:
