@@ -134,21 +134,7 @@ def calibrate_one(name: str, batch: int, runs_dir: Path, out: Path) -> None:
     ck = inspection.load_checkpoint(run, batch)
     cal = inspection.calibration(ck, rounds=CALIBRATION_ROUNDS)
     cfg = ck.config
-    df = calibration_results.frame(
-        cal.d_hat,
-        cal.d_tilde,
-        batch=int(ck.step),
-        train_steps=int(ck.step) * cfg.steps_per_batch,
-        lower_bound=cfg.ulee.lower_bound,
-        upper_bound=cfg.ulee.upper_bound,
-        preset=cfg.preset,
-        method="ulee",
-        ablation=cfg.ulee.ablation,
-        schedule=cfg.ulee.predictor_schedule,
-        benchmark=cfg.benchmark,
-        goal_mapping=cfg.goal_mapping,
-        seed=cfg.seed,
-    )
+    df = inspection.calibration_frame(ck, cal)  # the rows calibrate_run writes for the same checkpoint
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("ulee", "seed", "benchmark", "preset")}
     path = out / f"{name}_calibration.parquet"
     calibration_results.write(df, out, code_version=io.code_version(), config=config, run_dir=str(run), path=path)
