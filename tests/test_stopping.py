@@ -85,7 +85,10 @@ def test_alive_knows_a_running_process_from_a_finished_one():
 
 
 def test_alive_only_asks_and_counts_pid_1_and_another_users_process_as_alive(monkeypatch):
-    child = subprocess.Popen(["sleep", "60"])
+    # the child takes every signal's default action, SIGHUP too (a run under nohup would ignore it otherwise)
+    code = "import signal as s, time; s.signal(s.SIGHUP, s.SIG_DFL); print('ready', flush=True); time.sleep(60)"
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "ready"
     try:
         assert schedule._alive(child.pid)
         time.sleep(0.2)
