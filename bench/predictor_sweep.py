@@ -103,8 +103,9 @@ def export_training(name: str, run: Path, out: Path) -> Path:
     if path.exists():
         # a run folder lost with its machine was trained again for its checkpoints: keep the committed file and
         # say how far the rerun's metrics are from it (0 when the CPU run is deterministic)
-        old = training_results.read(path).set_index(["metric", "batch"]).value
-        new = df.set_index(["metric", "batch"]).value.reindex(old.index)
+        learned = lambda frame: frame[~frame.metric.str.startswith("host/")]  # wall clock and devices: not learning
+        old = learned(training_results.read(path)).set_index(["metric", "batch"]).value
+        new = learned(df).set_index(["metric", "batch"]).value.reindex(old.index)
         print(f"{name}: rerun vs {path.name}: max |diff| {float((new - old).abs().max()):.3g}", flush=True)
         return path
     meta = dict(code_version=io.code_version(), schedule=cfg.ulee.predictor_schedule, run_dir=str(run), sweep=name)
