@@ -63,8 +63,11 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         (f"{U} -k '{CURRICULUM_TESTS}'", "tests/test_episodes.py -k own_episodes"),
     ),
     "inspection": (
-        ("calibration_table", "visitation", "calibration_key", "calibration_frame"),
-        ("tests/test_inspection.py -k 'calibration_bins or visitation_counts or calibrating_a_run'",),
+        ("calibration_table", "visitation", "calibration_key", "calibration_frame", "goal_cells", "counts_change"),
+        (
+            "tests/test_inspection.py -k 'calibration_bins or visitation_counts or calibrating_a_run or goals_objects"
+            " or counts_change'",
+        ),
     ),
     "training_results": (
         ("namespaced", "frame"),
