@@ -261,3 +261,36 @@ def test_a_small_presets_figure_draws_only_its_benchmarks_and_names_the_rest(tmp
         results.write(g, tmp_path / results.key_of(g), code_version="test", config={}, wall_seconds=0.0)
     fig4 = figures.render("fig4_finetuning", tmp_path / "tiny")
     assert all("every value is 0 at this budget" in [t.get_text() for t in ax.texts] for ax in fig4.axes)
+
+
+def test_a_former_predictor_schedules_runs_are_drawn_beside_the_new_ones_under_their_own_label():
+    """Step 18: the cpu results of the former Difficulty Predictor schedule ("<variant>+dp-<schedule>") are
+    selected by their variant's series and labelled apart (the variant's colour, the schedule in brackets);
+    another variant that merely starts alike (ULEE (SED)) stays out; Fig. 4's names keep the schedule."""
+    old = "adversarial+bounded+dp-buffer10-epochs4-mb8"
+    base = synthetic.results_table(seeds=(0,))
+    ulee = base[base.method == "ulee"]
+    df = pd.concat(
+        [base, ulee.assign(ablation=old), ulee.assign(ablation="adversarial+uniform+dp-buffer10-epochs4-mb8"),
+         ulee.assign(ablation="adversarial+bounded+sed")],
+        ignore_index=True,
+    )  # fmt: skip
+    d = figures.select(df, "fig_lead_vs_pretraining")  # draws ULEE itself: the SED and uniform rows stay out
+    assert sorted(set(d.label)) == ["Random", "ULEE", "ULEE [dp buffer10-epochs4-mb8]"]
+    d = figures.select(df, "fig2_exploration")
+    assert sorted(set(zip(d.label, d.ablation))) == [
+        ("Random", ""),
+        ("ULEE", "adversarial+bounded"),
+        ("ULEE (adversarial+bounded+sed)", "adversarial+bounded+sed"),
+        ("ULEE (adversarial+uniform) [dp buffer10-epochs4-mb8]", "adversarial+uniform+dp-buffer10-epochs4-mb8"),
+        ("ULEE [dp buffer10-epochs4-mb8]", old),
+    ]
+    colour = dict(zip(d.label, d.colour))
+    assert colour["ULEE [dp buffer10-epochs4-mb8]"] == colour["ULEE"]
+    assert colour["ULEE (adversarial+uniform) [dp buffer10-epochs4-mb8]"] == figures.data.colour(
+        "ULEE (adversarial+uniform)"
+    )
+    assert colour["ULEE (adversarial+uniform) [dp buffer10-epochs4-mb8]"] != colour["ULEE"]
+    tuned = df[df.method == "ulee"].assign(protocol="finetune", init_steps=100)
+    labels = set(figures.select(tuned, "fig4_finetuning").label)
+    assert labels == {"PPO fine-tuned from ULEE", "PPO fine-tuned from ULEE [dp buffer10-epochs4-mb8]"}

@@ -84,11 +84,17 @@ def test_a_ulee_run_of_another_predictor_schedule_says_it_in_its_variant():
 
     cpu = config.preset("ulee", "cpu")
     assert cpu.variant == "adversarial+bounded" == config.MAIN_ULEE  # the preset's own schedule: the plain name
-    assert cpu.ulee.predictor_schedule == config.preset_schedule("cpu") == "buffer10-epochs4-mb8"
-    other = config.preset("ulee", "cpu", **{"ulee.predictor_epochs": 1, "ulee.predictor_holdout": 5})
-    assert other.variant == "adversarial+bounded+dp-buffer10-epochs1-mb8-holdout5"
+    # step 18's pick, S5 (docs/deviations.md 25): buffer 10 batches, 2 epochs, minibatch 16, every 5th env held out
+    assert cpu.ulee.predictor_schedule == config.preset_schedule("cpu") == "buffer10-epochs2-mb16-holdout5"
+    assert config.preset_schedule("paper") == "buffer5-epochs2-mb256"  # the paper's, no held-out slice
+    other = config.preset("ulee", "cpu", **{"ulee.predictor_epochs": 1})
+    assert other.variant == "adversarial+bounded+dp-buffer10-epochs1-mb16-holdout5"
     uniform = config.preset("ulee", "cpu", **{"ulee.sampling": "uniform", "ulee.buffer_batches": 5})
-    assert uniform.variant == "adversarial+uniform+dp-buffer5-epochs4-mb8"
+    assert uniform.variant == "adversarial+uniform+dp-buffer5-epochs2-mb16-holdout5"
+    old = config.preset("ulee", "cpu", **config.parse_schedule(config.OLD_CPU_SCHEDULE))  # steps 13-17's runs
+    assert old.variant == "adversarial+bounded+dp-buffer10-epochs4-mb8" and old.ulee.predictor_holdout == 0
+    assert config.split_schedule(old.variant) == ("adversarial+bounded", "buffer10-epochs4-mb8")
+    assert config.split_schedule("adversarial+bounded+sed") == ("adversarial+bounded+sed", "")
     for cfg in (other, uniform):  # the name selects the run again: variant -> overrides -> the same config
         again = config.preset("ulee", "cpu", **config.variant_overrides("ulee", cfg.variant))
         assert again == cfg and again.variant == cfg.variant
@@ -122,7 +128,7 @@ def test_a_plan_names_a_predictor_schedule_variant_only_when_it_is_not_the_prese
     assert t.params["overrides"]["ulee.buffer_batches"] == 5 and t.params["overrides"]["ulee.predictor_holdout"] == 0
     assert t.outputs[0].key.ablation == "adversarial+bounded+dp-buffer5-epochs2-mb8"  # its own results key
     with pytest.raises(ValueError, match="names the preset's own predictor schedule"):
-        own = plans.Pretraining("ulee", ablation="adversarial+bounded+dp-buffer10-epochs4-mb8")
+        own = plans.Pretraining("ulee", ablation="adversarial+bounded+dp-buffer10-epochs2-mb16-holdout5")
         dataclasses.replace(cpu, pretraining=(*cpu.pretraining, own))
 
 

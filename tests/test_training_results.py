@@ -232,3 +232,65 @@ def test_relabelling_a_variant_moves_its_files_with_every_value_kept(tmp_path):
     assert relabel.relabel_ablation(root, "cpu", "ulee", old, new, log=lambda *_: None) == []  # done: a no-op
     with pytest.raises(ValueError, match="another variant name"):
         relabel.relabel_ablation(root, "cpu", "ulee", new, new)
+
+
+def test_a_schedule_change_renames_every_variant_trained_with_it_and_retires_the_tasks_behind_them(tmp_path):
+    """Step 18's flip: every plain-named ULEE variant of the cpu results (trained with the former schedule)
+    becomes <variant>+dp-<schedule>; the pipeline's markers of the tasks that trained or read a ULEE run
+    retire (so they run again), every other task's stay; the preset's own schedule is refused."""
+    import json
+
+    from ulee_core import config, relabel
+    from ulee_core import results as results
+
+    root, former = tmp_path / "results", "buffer10-epochs4-mb8"
+    ep = dict(returns=np.full((2, 3), 0.5), success=np.ones((2, 3), bool), lengths=np.full((2, 3), 16))
+    key = dict(benchmark="4rooms-trivial", goal_mapping="f_counts", seed=0, preset="cpu", train_steps=100)
+    frames = [
+        results.frame(ep, method=m, ablation=a, protocol="exploration", eval_benchmark="4rooms-trivial", **key)
+        for m, a in (
+            ("ulee", "adversarial+bounded"),
+            ("ulee", "adversarial+uniform"),
+            ("diayn", ""),
+            ("ulee", "adversarial+bounded+dp-buffer5-epochs2-mb8"),
+        )  # fmt: skip (another, named: kept)
+    ]
+    for df in frames:
+        results.write(df, root / results.key_of(df), code_version="abc", config={}, wall_seconds=1.0)
+    records = root / "records" / "cpu"
+    records.mkdir(parents=True)
+    run = lambda m, v: f"runs/cpu/{m}-{v}-f_counts-4rooms-trivial-seed0"
+    tasks = {  # task -> (notebook, params)
+        "pretrain-ulee-f_counts-seed0": ("pretrain", dict(method="ulee", overrides={})),
+        "pretrain-diayn-f_counts-seed0": ("pretrain", dict(method="diayn", overrides={})),
+        "evaluate-ulee-f_counts-seed0": ("evaluate", dict(checkpoint=run("ulee", "adversarial-bounded"))),
+        "evaluate-diayn-f_counts-seed0": ("evaluate", dict(checkpoint=run("diayn", "base"))),
+        "calibrate-ulee-f_counts-seed0": ("calibration", dict(run_dir=run("ulee", "adversarial-bounded"))),
+        "finetune-finetune_meta-b96-ft8-seed0": ("finetune", dict(init_from=run("ulee", "adversarial-bounded"))),
+        "finetune-finetune_diayn-b96-ft8-seed0": ("finetune", dict(init_from=run("diayn", "base"))),
+        "finetune-ppo-ft8-seed0": ("finetune", dict(init_from="", method="ppo")),
+        "evaluate-random-seed0": ("evaluate", dict(checkpoint="random")),
+    }
+    for name, (nb, params) in tasks.items():
+        (records / f"{name}.done.json").write_text(json.dumps(dict(task=name, notebook=nb, params=params)))
+        (records / f"{name}.ipynb").write_text("{}")
+    with pytest.raises(ValueError, match="own schedule"):  # the preset trains with it: plain names are right
+        relabel.relabel_schedule(root, "cpu", "ulee", config.preset_schedule("cpu"), log=lambda *_: None)
+    assert relabel.variants_of(root, "cpu", "ulee") == ["adversarial+bounded", "adversarial+uniform"]
+    done = relabel.relabel_schedule(root, "cpu", "ulee", former, log=lambda *_: None)
+    assert sorted(set(results.load(root / "cpu").ablation)) == [
+        "",
+        "adversarial+bounded+dp-buffer10-epochs4-mb8",
+        "adversarial+bounded+dp-buffer5-epochs2-mb8",
+        "adversarial+uniform+dp-buffer10-epochs4-mb8",
+    ]
+    ulee_tasks = {n for n in tasks if "ulee" in n or "finetune_meta" in n}
+    assert set(done["retired"]) == ulee_tasks == {
+        "pretrain-ulee-f_counts-seed0", "evaluate-ulee-f_counts-seed0", "calibrate-ulee-f_counts-seed0",
+        "finetune-finetune_meta-b96-ft8-seed0",
+    }  # fmt: skip
+    assert {f.name.removesuffix(".done.json") for f in records.glob("*.done.json")} == set(tasks) - ulee_tasks
+    kept = records / "retired" / former
+    assert {f.name for f in kept.iterdir()} == {f"{n}{x}" for n in ulee_tasks for x in (".done.json", ".ipynb")}
+    again = relabel.relabel_schedule(root, "cpu", "ulee", former, log=lambda *_: None)
+    assert again == {"moved": [], "retired": []}  # done: a no-op

@@ -425,6 +425,18 @@ def parse_schedule(name: str) -> dict:
     }
 
 
+def split_schedule(variant: str) -> tuple[str, str]:
+    """A variant name -> (its variant without the schedule, its Difficulty Predictor schedule or ""):
+    "adversarial+uniform+dp-buffer10-epochs4-mb8" -> ("adversarial+uniform", "buffer10-epochs4-mb8")."""
+    base, sep, schedule = variant.partition("+dp-")
+    return (base, schedule) if sep else (variant, "")
+
+
+# the cpu preset's schedule before step 18 (steps 13-17 trained every committed cpu ULEE result with it); those
+# results are the variants "<ablation>+dp-buffer10-epochs4-mb8" (ulee_core.relabel, docs/deviations.md 25)
+OLD_CPU_SCHEDULE = "buffer10-epochs4-mb8"
+
+
 @functools.cache
 def preset_schedule(name: str) -> str:
     """The Difficulty Predictor schedule a preset trains with (its ULEE runs are named without it)."""
@@ -651,10 +663,15 @@ def _preset_fields(spec: registry.Method, name: str) -> dict:
             fixed_tasks=64,
             network=net,
             ppo=PPOConfig(ent_coef=ent, num_minibatches=4),
-            # a cpu run has ~30x fewer batches than the paper's 477, and the predictor needs ~2,000 Adam
-            # steps on a few hundred goals to tell unchanged from changed grids (measured): 320 steps per
-            # batch (4 epochs x 640 rows / 8) instead of the paper's 80 (docs/deviations.md #25)
-            ulee=ULEEConfig(predictor_minibatch=8, predictor_epochs=4, buffer_batches=10, predictor_chunk=256),
+            # step 18's pick (S5, docs/deviations.md 25): of five schedules swept on seed 0 at 32 batches, the
+            # one whose predictor beats a constant on a held-out slice of B_g by the most (0.58x its error),
+            # grades the band (in-band slope 0.63) and does not memorise (held-out / train 1.23): buffer 10
+            # batches, 2 epochs, minibatch 16 = 80 Adam steps per batch, every 5th environment held out.
+            # Step 13's schedule (buffer 10, 4 epochs, minibatch 8, no slice) is the variant
+            # "...+dp-buffer10-epochs4-mb8" (OLD_CPU_SCHEDULE)
+            ulee=ULEEConfig(
+                predictor_minibatch=16, predictor_epochs=2, buffer_batches=10, predictor_chunk=256, predictor_holdout=5
+            ),
         )
     else:
         base.update(

@@ -85,11 +85,13 @@ def draw_footer(df: pd.DataFrame) -> str:
 
 
 def dynamics_data(rec, root) -> pd.DataFrame:
-    """ULEE's training results of the compared variants (f_counts), labelled."""
+    """ULEE's training results of the compared variants (f_counts; their runs of a former predictor schedule
+    too), labelled."""
     root = Path(root)
     wanted = [m for m, _, _ in data.DYNAMICS_PANELS] + [m for m, _, _ in data.PREDICTOR_PANEL]
     df = training_results.load(root.parent, root.name, method="ulee", metric=wanted)
-    df = df[df.ablation.isin(data.DYNAMICS_VARIANTS) & (df.goal_mapping == "f_counts")]
+    compared = np.logical_or.reduce([data.same_variant(df.ablation, v) for v in data.DYNAMICS_VARIANTS])
+    df = df[compared & (df.goal_mapping == "f_counts").to_numpy()]  # each under every predictor schedule run
     return data.labelled(df).assign(source_root=root.name)
 
 

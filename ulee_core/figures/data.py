@@ -38,27 +38,54 @@ class Series:
 # ---- labels ------------------------------------------------------------------------------------------------------
 
 
+SCHEDULE_MARK = " [dp "  # a label's Difficulty Predictor schedule, when it is not its preset's: "ULEE [dp ...]"
+
+
 def label(method: str, goal_mapping: str, ablation: str = "") -> str:
+    """The method's label, its goal mapping when f_grid, its variant when not the main one, and its Difficulty
+    Predictor schedule when not its preset's: "ULEE (adversarial+uniform) [dp buffer10-epochs4-mb8]"."""
+    variant, schedule = config.split_schedule(ablation)
     name = registry.RESULT_METHODS[method].label
     if goal_mapping == "f_grid":
         name += " (f_grid)"
-    if ablation and ablation != MAIN:
-        name += f" ({ablation})"
-    return name
+    if variant and variant != MAIN:
+        name += f" ({variant})"
+    return name + (f"{SCHEDULE_MARK}{schedule}]" if schedule else "")
+
+
+def _without_schedule(lab: str) -> tuple[str, str]:
+    base, sep, rest = lab.partition(SCHEDULE_MARK)
+    return base, (sep + rest if sep else "")
 
 
 def colour(lab: str) -> str:
     """The fixed colour of a label: its variant's (registry.VARIANT_COLOURS), else its method's registry
-    record's, read from the live table (a method registered later has its colour too)."""
+    record's, read from the live table (a method registered later has its colour too). A run of another
+    Difficulty Predictor schedule has its variant's colour (draw.dashes gives it its own line style)."""
+    lab = _without_schedule(lab)[0]
     colours = {**{m.label: m.colour for m in registry.RESULT_METHODS.values()}, **registry.VARIANT_COLOURS}
     return colours.get(lab, colours.get(lab.split(" (")[0], "#333333"))
 
 
 def labelled(df: pd.DataFrame, names: dict | None = None) -> pd.DataFrame:
     """df with a `label` column (label()), renamed through `names` where a figure says what its lines are
-    (Fig. 4: "PPO fine-tuned from ULEE"), and its `colour` (the label's before renaming)."""
+    (Fig. 4: "PPO fine-tuned from ULEE", also for its runs of another predictor schedule), and its `colour`
+    (the label's before renaming)."""
     labels = [label(m, g, a) for m, g, a in zip(df.method, df.goal_mapping, df.ablation)]
-    return df.assign(label=[(names or {}).get(x, x) for x in labels], colour=[colour(x) for x in labels])
+
+    def renamed(x: str) -> str:
+        base, schedule = _without_schedule(x)
+        return (names or {}).get(base, base) + schedule
+
+    return df.assign(label=[renamed(x) for x in labels], colour=[colour(x) for x in labels])
+
+
+def same_variant(ablation: pd.Series, variant: str) -> np.ndarray:
+    """Rows of `variant` (a series' results key): its own, and those of the same variant under another
+    Difficulty Predictor schedule ("<variant>+dp-<schedule>": a former default kept beside the new one, so that
+    every figure shows both)."""
+    base = ablation.map(lambda a: config.split_schedule(a)[0])
+    return ((ablation == variant) | ((base == variant) & (base != ablation))).to_numpy()
 
 
 # ---- selection ---------------------------------------------------------------------------------------------------
@@ -75,7 +102,7 @@ def select_rows(
     keep = np.zeros(len(df), bool)
     panel = df.eval_benchmark if protocol != "minigrid" else df.benchmark
     for sr in series:
-        m = (df.method == sr.key.method).to_numpy() & (df.ablation == sr.key.ablation).to_numpy()
+        m = (df.method == sr.key.method).to_numpy() & same_variant(df.ablation, sr.key.ablation)
         m &= (df.goal_mapping == sr.key.goal_mapping).to_numpy()
         if sr.benchmarks:
             m &= panel.isin(sr.benchmarks).to_numpy()
