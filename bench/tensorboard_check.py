@@ -1,7 +1,8 @@
 """`make tensorboard` as a person uses it: TensorBoard serves a training run's event files, lists its scalars
-and serves each one's points, equal to the run's metrics.parquet (the record the files are written from).
+and serves each one's points, equal to the run's metrics.parquet (the record the files are written from), and
+a ULEE run's goal-difficulty histograms (one per batch, as many values as the batch has goals).
 
-    python bench/tensorboard_check.py [--run runs/cpu/<run>]      # default: trains a tiny RL2 run first
+    python bench/tensorboard_check.py [--run runs/cpu/<run>]      # default: trains a tiny ULEE run first
 
 Starts TensorBoard (the project's venv) on a free local port over the run's parent folder and asks its HTTP API
 what its scalars page draws from: the runs, the tags of each, the points of each tag. Prints one PASS/FAIL line
@@ -30,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TAGS = ("episodes/return", "ppo/entropy", "host/chunk_seconds")  # checked point by point
+HISTOGRAMS = ("curriculum/goal_difficulty", "curriculum/candidate_predicted_difficulty")  # a ULEE run's
 
 
 def _free_port() -> int:
@@ -47,14 +49,14 @@ def _get(port: int, path: str, **query):
 def _tiny_run(where: Path) -> Path:
     from ulee_core import config, driver
 
-    run = where / "rl2-tiny"
-    driver.train(config.preset("rl2", "tiny", seed=0), run, progress=False, log=lambda *_: None)
+    run = where / "ulee-tiny"
+    driver.train(config.preset("ulee", "tiny", seed=0), run, progress=False, log=lambda *_: None)
     return run
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--run", default=None, help="a run directory with tensorboard/ (default: a tiny RL2 run)")
+    ap.add_argument("--run", default=None, help="a run directory with tensorboard/ (default: a tiny ULEE run)")
     ap.add_argument("--wait", type=float, default=120.0, help="seconds to wait for TensorBoard to load the run")
     args = ap.parse_args(argv)
     scratch = Path(tempfile.mkdtemp(prefix="tensorboard-check-"))
@@ -83,6 +85,24 @@ def main(argv=None) -> int:
                 [p[2] for p in points], metrics[tag].to_numpy(), rtol=1e-6
             )
             results.append((f"{tag}: the points are metrics.parquet's", same, f"{len(points)} points"))
+        config = json.loads((run / "config.json").read_text())
+        if config["method"] == "ulee":
+            listed = _get(port, "/data/plugin/histograms/tags").get(name, {}) if name in tags else {}
+            results.append(
+                ("the goal-difficulty histograms are listed", set(HISTOGRAMS) <= set(listed), f"{sorted(listed)}")
+            )
+            for tag in HISTOGRAMS:
+                if tag not in listed:
+                    continue
+                # [wall_time, step, [[left, right, count], ...]] per batch
+                points = _get(port, "/data/plugin/histograms/histograms", run=name, tag=tag)
+                steps = [int(p[1]) for p in points]
+                counts = {int(round(sum(b[2] for b in p[2]))) for p in points}
+                per_batch = config["num_envs"] if tag == HISTOGRAMS[0] else None
+                ok = steps == metrics.train_steps.tolist() and (per_batch is None or counts == {per_batch})
+                results.append(
+                    (f"{tag}: one histogram per batch", ok, f"{len(points)} batches, values {sorted(counts)}")
+                )
     finally:
         server.terminate()
         server.wait()

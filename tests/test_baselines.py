@@ -260,3 +260,34 @@ def test_rnd_on_f_grid_uses_the_appendix_settings():
     mine = config.preset("rnd", "paper", goal_mapping="f_grid", **{"rnd.output_dim": 32})
     assert (mine.rnd.output_dim, mine.rnd.predictor_lr) == (32, 1e-5)
     assert config.preset("diayn", "paper", goal_mapping="f_grid").rnd == config.RNDConfig()  # only RND's own runs
+
+
+def test_a_ulee_run_draws_its_goal_difficulty_as_tensorboard_histograms(runs):
+    """Step 21 §3: each batch's realised difficulty of its goals (one per environment) and d_hat of every
+    candidate are histograms in the run's event files (registry's ULEE record), at the batch's training steps;
+    their means are metrics.parquet's difficulty_mean and candidate_difficulty_mean of the same batch."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto import event_pb2
+
+    cfg = config.preset("ulee", "tiny", **TINY)
+    driver.train(cfg, runs / "ulee", progress=False, log=lambda *_: None)
+    metrics = pd.read_parquet(runs / "ulee" / "metrics.parquet")
+    hist: dict = {}
+    for f in sorted((runs / "ulee" / "tensorboard").glob("events.*")):
+        for raw in RawEventFileLoader(str(f)).Load():  # as written (the plain loader turns histograms to tensors)
+            event = event_pb2.Event.FromString(raw)
+            for v in event.summary.value:
+                if v.HasField("histo"):
+                    hist.setdefault(v.tag, {})[event.step] = v.histo
+    assert set(hist) == {"curriculum/goal_difficulty", "curriculum/candidate_predicted_difficulty"}
+    for tag, mean, one_each in (
+        ("curriculum/goal_difficulty", "curriculum/difficulty_mean", 1),
+        ("curriculum/candidate_predicted_difficulty", "curriculum/candidate_difficulty_mean", None),
+    ):
+        assert sorted(hist[tag]) == metrics.train_steps.tolist()  # every batch, once
+        for step, want in zip(metrics.train_steps, metrics[mean]):
+            h = hist[tag][step]
+            # one goal per environment; several candidates per environment
+            assert h.num == cfg.num_envs if one_each else (h.num % cfg.num_envs == 0 and h.num > cfg.num_envs)
+            assert h.sum / h.num == pytest.approx(want, abs=1e-5) and 0 <= h.min <= h.max <= 1
+            assert list(h.bucket_limit)[-1] <= 1.0 + 1e-9 and sum(h.bucket) == h.num

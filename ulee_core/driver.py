@@ -227,6 +227,7 @@ def _train(cfg, out: Path, s: _Session):
         new_state, m = chunk_fn(state, train_bench)
         m = sharding.fetch(m)
         dt = time.perf_counter() - t0
+        m, dists = _split_distributions(cfg, m)  # a non-finite distribution shows in its mean's metric
         _check_finite(m, done, cfg, out)
         state = new_state
         rows += _chunk_rows(cfg, done, m, host={"host/chunk_seconds": dt, "host/devices": s.n_dev})
@@ -235,7 +236,7 @@ def _train(cfg, out: Path, s: _Session):
             io.write_parquet(pd.DataFrame(rows), metrics_path, metadata=meta)
         save_checkpoint(mngr, out, done, state, s.primary)
         if s.events is not None:  # after the checkpoint: a resumed run never writes a chunk's points twice
-            s.events.add(rows[-cfg.batches_per_chunk :])
+            s.events.add(rows[-cfg.batches_per_chunk :], _chunk_distributions(cfg, done - cfg.batches_per_chunk, dists))
         if s.after_chunk is not None:
             s.after_chunk(done)
         # the first chunk of a process includes compiling: its steps/s would read as the run's speed
@@ -349,6 +350,23 @@ def _check_finite(m: dict, done: int, cfg: TrainConfig, out: Path) -> None:
             f"({ {k: float(np.asarray(v).ravel()[0]) for k, v in m.items()} }); the last checkpoint "
             f"(batch {done}, checked against its digest when it is restored) is kept in {out / 'checkpoints'}"
         )
+
+
+def _split_distributions(cfg: TrainConfig, m: dict) -> tuple[dict, dict]:
+    """(scalar metrics, distributions): the method's per-environment values (registry.Method.distributions)
+    apart from its per-batch scalars."""
+    names = {name for name, _ in registry.method(cfg.method).distributions}
+    return {k: v for k, v in m.items() if k not in names}, {k: v for k, v in m.items() if k in names}
+
+
+def _chunk_distributions(cfg: TrainConfig, done: int, dists: dict) -> list[dict]:
+    """Per batch of a chunk that started after batch `done`: its train_steps and each distribution's values
+    (leading batch axis, flattened)."""
+    steps = lambda i: (done + i + 1) * cfg.steps_per_batch
+    return [
+        {"train_steps": steps(i), **{k: np.asarray(v[i]).ravel() for k, v in dists.items()}}
+        for i in range(cfg.batches_per_chunk)
+    ]
 
 
 def _chunk_rows(cfg: TrainConfig, done: int, m: dict, host: dict) -> list[dict]:

@@ -72,6 +72,9 @@ class Method:
     metrics: tuple[tuple[str, str], ...] = ()
     """The method's own metrics, (namespaced name, meaning) each, emitted under those names by its batch; the
     shared ones (ppo/..., episodes/..., host/...) and the built-in methods' are training_results.METRICS."""
+    distributions: tuple[tuple[str, str], ...] = ()
+    """Values per environment (or per candidate) its batch emits under these namespaced names, (name, meaning)
+    each: drawn as TensorBoard histograms at each batch (ulee_core.event_files), never kept in metrics.parquet."""
 
     def __post_init__(self):
         if self.encoder not in ENCODERS:
@@ -80,7 +83,7 @@ class Method:
             raise ValueError(f"Method.memory={self.memory!r}; allowed values: {list(MEMORY_MODES)}")
         if self.requires_init and not self.init_from:
             raise ValueError(f"Method {self.name!r} requires init_from but allows no source method")
-        for name, _ in self.metrics:
+        for name, _ in self.metrics + self.distributions:
             if name.count("/") != 1 or not all(name.split("/")):
                 raise ValueError(f"Method {self.name!r}: metric {name!r}; allowed: a name '<group>/<metric>'")
 
@@ -119,6 +122,10 @@ METHODS: dict[str, Method] = {
             pretraining=True,
             options="ulee",
             headline=("episodes/return", "goal_search/reward", "predictor/loss", "predictor/slice_heldout_mse"),
+            distributions=(
+                ("curriculum/goal_difficulty", "realised difficulty d_tilde of the batch's goals, one per environment"),
+                ("curriculum/candidate_predicted_difficulty", "d_hat of every goal-search candidate of the batch"),
+            ),
         ),
         Method(
             "diayn",

@@ -404,6 +404,9 @@ def ulee_batch(cfg: TrainConfig, state: ULEEState, train_bench):
         **gs_metrics,
         **lp_metrics,
     )
+    # the goal-difficulty distributions (registry's ULEE record: TensorBoard histograms, not metrics.parquet)
+    metrics["curriculum/goal_difficulty"] = d_tilde  # (B,)
+    metrics["curriculum/candidate_predicted_difficulty"] = d_hat  # (B, K)
     new = ULEEState(
         policy=policy,
         goal_search=goal_search,
