@@ -2,12 +2,14 @@
 and serves each one's points, equal to the run's metrics.parquet (the record the files are written from), and
 a ULEE run's goal-difficulty histograms (one per batch, as many values as the batch has goals).
 
-    python bench/tensorboard_check.py [--run runs/cpu/<run>]      # default: trains a tiny ULEE run first
+    python bench/tensorboard_check.py [--run runs/cpu/<run>] [--browser]   # default: a tiny ULEE run first
 
 Starts TensorBoard (the project's venv) on a free local port over the run's parent folder and asks its HTTP API
-what its scalars page draws from: the runs, the tags of each, the points of each tag. Prints one PASS/FAIL line
-per check and exits 1 if any failed. It does not open a browser: on a machine with Debian's `chromium`,
-bench/lab_check.py's way of driving one would also check the drawn page (not done here).
+what its scalars page draws from: the runs, the tags of each, the points of each tag. With --browser (needs
+Debian's `chromium`; not in CI) it also opens the page as a person does, in headless Chromium driven as
+bench/lab_check.py drives it: the scalars dashboard lists the run's tags and draws their charts, the
+histograms dashboard draws the goal difficulty (screenshots to --out). Prints one PASS/FAIL line per check and
+exits 1 if any failed.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 TAGS = ("episodes/return", "ppo/entropy", "host/chunk_seconds")  # checked point by point
 HISTOGRAMS = ("curriculum/goal_difficulty", "curriculum/candidate_predicted_difficulty")  # a ULEE run's
@@ -54,10 +57,53 @@ def _tiny_run(where: Path) -> Path:
     return run
 
 
+def _in_browser(port: int, out: Path, tags: set[str]) -> list[tuple[str, bool, str]]:
+    """TensorBoard's time-series dashboard as drawn by headless Chromium: a group per tag prefix with a card per
+    tag (scalars and histograms), charts drawn, the goal-difficulty histogram's card among the first."""
+    from lab_check import Browser  # bench/: the lab check's DevTools driver
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not chromium:
+        return [("a browser to open TensorBoard in", False, "no chromium on PATH (Debian: apt-get install chromium)")]
+    out.mkdir(parents=True, exist_ok=True)
+    profile = Path(tempfile.mkdtemp(prefix="tensorboard-check-chromium-"))
+    groups: dict[str, int] = {}
+    for tag in tags:
+        groups[tag.split("/")[0]] = groups.get(tag.split("/")[0], 0) + 1
+    # each group's heading reads "<group> <n> cards" (TensorBoard 2.21); compared without white space, which
+    # the page's text puts in and between its elements as it likes ("curriculum9 cards", "curriculum\n/...")
+    want = sorted(f"{g}{n}cards" for g, n in groups.items())
+    found = []
+    b = Browser(chromium, profile, width=1400, height=1000)
+    try:
+        b.goto(f"http://127.0.0.1:{port}/?darkMode=false#timeseries")
+        text = "(document.body ? document.body.innerText : '').replace(/\\s+/g, '')"
+        listed = b.wait_for(
+            f"(() => {{ const t = {text}; return {json.dumps(want)}.every(x => t.includes(x)); }})()", 120
+        )
+        said = b.js(f"{text}.match(/[a-z_]+\\d+cards/g)") or []
+        found.append(("the page lists every tag, a card each, by group", bool(listed), f"want {want}; page {said}"))
+        drawn = b.wait_for(
+            "(() => { const n = document.querySelectorAll('canvas, svg path.line, line-chart, .line-chart').length;"
+            " return n > 0 ? n : null; })()",
+            60,
+        )
+        found.append(("it draws their charts", bool(drawn), f"{drawn or 0} chart elements"))
+        hist = b.wait_for(f"(() => {{ const t = {text}; return t.includes('{HISTOGRAMS[1]}'); }})()", 60)
+        b.screenshot(out / "tensorboard_timeseries.png")
+        found.append(("the goal-difficulty histogram's card is drawn", bool(hist), HISTOGRAMS[1]))
+    finally:
+        b.close()
+        shutil.rmtree(profile, ignore_errors=True)
+    return found
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", default=None, help="a run directory with tensorboard/ (default: a tiny ULEE run)")
     ap.add_argument("--wait", type=float, default=120.0, help="seconds to wait for TensorBoard to load the run")
+    ap.add_argument("--browser", action="store_true", help="also open the dashboards in headless Chromium")
+    ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "tensorboard_check"), help="screenshots")
     args = ap.parse_args(argv)
     scratch = Path(tempfile.mkdtemp(prefix="tensorboard-check-"))
     run = Path(args.run) if args.run else _tiny_run(scratch)
@@ -86,8 +132,10 @@ def main(argv=None) -> int:
             )
             results.append((f"{tag}: the points are metrics.parquet's", same, f"{len(points)} points"))
         config = json.loads((run / "config.json").read_text())
+        listed_histograms: dict = {}
         if config["method"] == "ulee":
             listed = _get(port, "/data/plugin/histograms/tags").get(name, {}) if name in tags else {}
+            listed_histograms = listed
             results.append(
                 ("the goal-difficulty histograms are listed", set(HISTOGRAMS) <= set(listed), f"{sorted(listed)}")
             )
@@ -103,6 +151,8 @@ def main(argv=None) -> int:
                 results.append(
                     (f"{tag}: one histogram per batch", ok, f"{len(points)} batches, values {sorted(counts)}")
                 )
+        if args.browser:
+            results += _in_browser(port, Path(args.out), set(tags.get(name, {})) | set(listed_histograms))
     finally:
         server.terminate()
         server.wait()
