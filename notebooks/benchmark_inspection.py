@@ -15,7 +15,7 @@ seed = 0  # which environments are shown
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("benchmark_inspection", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("benchmark_inspection", globals())  # the injected values as its typed record
 
 # %%
 import jax

@@ -15,7 +15,7 @@ results_dir = "results"
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("calibration", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("calibration", globals())  # the injected values as its typed record
 
 # %%
 from pathlib import Path

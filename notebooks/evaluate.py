@@ -20,7 +20,7 @@ devices = 0  # devices that split the environments (0: all; on a CPU host N > 1 
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("evaluate", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("evaluate", globals())  # the injected values as its typed record
 
 # %%
 from ulee_core import sharding

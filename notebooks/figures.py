@@ -11,7 +11,7 @@ figures_dir = ""  # "": figures/<preset>
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("figures", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("figures", globals())  # the injected values as its typed record
 
 # %%
 from IPython.display import Image, Markdown, display

@@ -28,7 +28,7 @@ progress_log = ""  # set by the pipeline: a file for one line per training chunk
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("finetune", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("finetune", globals())  # the injected values as its typed record
 
 # %%
 from ulee_core import sharding

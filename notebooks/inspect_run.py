@@ -25,7 +25,7 @@ calibration_rounds = 4  # ULEE: batches of the run's num_envs goals for the cali
 # %%
 from ulee_core import notebook_params
 
-notebook_params.read_back("inspect_run", globals())  # the injected values, each of its kind
+task_params = notebook_params.read_back("inspect_run", globals())  # the injected values as its typed record
 
 # %%
 import matplotlib.pyplot as plt

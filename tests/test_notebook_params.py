@@ -1,11 +1,12 @@
 """The plan -> notebook boundary (ulee_core.notebook_params): parameters read off a notebook's own cell, and the
 check that turns papermill's silent acceptance of a misspelled name or a wrong kind of value into an error."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
 
-from ulee_core import notebook_params, pipeline, plans
+from ulee_core import notebook_params, plans
 from ulee_core.plans import Task
 
 SOURCE = """# %% [markdown]
@@ -69,15 +70,34 @@ def test_every_plan_task_passes_and_the_notebook_checks_what_was_injected():
 
 def test_every_notebook_reads_its_parameters_back_under_its_own_name():
     for path in sorted(Path(notebook_params.NOTEBOOKS).glob("*.py")):
-        assert f'notebook_params.read_back("{path.stem}", globals())' in path.read_text(), path.name
+        assert f'task_params = notebook_params.read_back("{path.stem}", globals())' in path.read_text(), path.name
 
 
-def test_the_pipeline_refuses_a_misspelled_parameter_before_papermill_runs(tmp_path, monkeypatch):
+def test_a_misspelled_parameter_is_refused_when_its_task_is_built_before_papermill_runs(tmp_path, monkeypatch):
     import papermill
 
     ran = []
     monkeypatch.setattr(papermill, "execute_notebook", lambda *a, **k: ran.append(a))
-    task = Task("evaluate-typo", "evaluate", dict(checkpoint="random", sizez={}))
-    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['sizez'\]"):
-        pipeline.execute(task, tmp_path / "records", tmp_path, tmp_path)
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['sizez'\]"):  # no such task can be built
+        Task("evaluate-typo", "evaluate", dict(checkpoint="random", sizez={}))
     assert ran == []
+
+
+def test_a_tasks_parameters_are_a_typed_immutable_record_of_its_notebook():
+    t = Task("evaluate-x", "evaluate", dict(checkpoint="random", steps=[8]))
+    assert isinstance(t.params, notebook_params.TaskParams) and t.params.notebook == "evaluate"
+    assert t.params.checkpoint == "random" and t.params["steps"] == [8] and dict(t.params) == {
+        "checkpoint": "random", "steps": [8]}  # fmt: skip
+    with pytest.raises(AttributeError, match="evaluate notebook: no parameter 'chekpoint'; allowed: "):
+        t.params.chekpoint  # noqa: B018
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        t.params.checkpoint = "runs/x"
+    assert t.params.replace(steps=[8, 16]).steps == [8, 16] and t.params.steps == [8]
+    with pytest.raises(ValueError, match="steps=8 is a int; allowed: a list"):
+        t.params.replace(steps=8)
+    again = dataclasses.replace(t, params={**t.params, "steps": [32]})  # a dict given back is typed again
+    assert isinstance(again.params, notebook_params.TaskParams) and again.params.steps == [32]
+    # inside the notebook: every parameter, injected or default, as the same record
+    defaults = {n: p.default for n, p in notebook_params.parameters("evaluate").items()}
+    back = notebook_params.read_back("evaluate", dict(defaults, checkpoint="runs/y"))
+    assert back.checkpoint == "runs/y" and set(back) == set(defaults)

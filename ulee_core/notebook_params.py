@@ -7,6 +7,7 @@ is an error naming the field and what is allowed instead."""
 from __future__ import annotations
 
 import ast
+import collections.abc
 import dataclasses
 import functools
 from pathlib import Path
@@ -82,6 +83,54 @@ def check(notebook: str, params: dict) -> dict:
     return params
 
 
-def read_back(notebook: str, namespace: dict) -> None:
-    """Inside a notebook, after papermill injected its values: every parameter still of its kind."""
-    check(notebook, {name: namespace[name] for name in parameters(notebook)})
+class TaskParams(collections.abc.Mapping):
+    """One task's parameters for its notebook, typed and immutable: built only from names the notebook's
+    parameters cell has and values of their kinds (else a ValueError naming the field), read as attributes
+    (`p.seed`) or as a mapping (what papermill injects: `dict(p)`); the values a task gives, nothing filled in.
+    A plan's Task holds one, and the notebook reads the injected values back into one (read_back)."""
+
+    __slots__ = ("notebook", "_values")
+
+    def __init__(self, notebook: str, values: collections.abc.Mapping = (), **more):
+        given = {**dict(values), **more}
+        check(notebook, given)
+        object.__setattr__(self, "notebook", notebook)
+        object.__setattr__(self, "_values", given)
+
+    def __getitem__(self, name: str):
+        return self._values[name]
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __getattr__(self, name: str):
+        try:
+            return self._values[name]
+        except KeyError:
+            allowed = list(parameters(object.__getattribute__(self, "notebook")))
+            raise AttributeError(f"{self.notebook} notebook: no parameter {name!r}; allowed: {allowed}") from None
+
+    def __setattr__(self, name, value):
+        raise dataclasses.FrozenInstanceError(f"TaskParams are immutable: use .replace({name}=...)")
+
+    def __eq__(self, other) -> bool:
+        return dict(self) == dict(other) if isinstance(other, collections.abc.Mapping) else NotImplemented
+
+    def __hash__(self):
+        return None  # values may be lists or dicts
+
+    def __repr__(self) -> str:
+        return f"TaskParams({self.notebook!r}, {self._values!r})"
+
+    def replace(self, **changes) -> TaskParams:
+        """A copy with these values changed (checked as the original was)."""
+        return TaskParams(self.notebook, {**self._values, **changes})
+
+
+def read_back(notebook: str, namespace: dict) -> TaskParams:
+    """Inside a notebook, after papermill injected its values: every parameter still of its kind, returned as
+    the notebook's typed record (every parameter, injected or default)."""
+    return TaskParams(notebook, {name: namespace[name] for name in parameters(notebook)})

@@ -126,7 +126,7 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     # beside the markers, its machine paths made relative, whether it succeeded or not
     running = records / ".running" / f"{task.name}.ipynb"
     running.parent.mkdir(parents=True, exist_ok=True)
-    params = dict(task.params, devices=devices) if devices and takes(task.notebook, "devices") else task.params
+    params = dict(task.params, devices=devices) if devices and takes(task.notebook, "devices") else dict(task.params)
     # papermill shows nothing until a notebook ends: a training notebook's kernel appends one line per chunk to
     # the task's log (its parameter progress_log), streamed here to the terminal as it grows
     log_file = records / LOGS / f"{task.name}.log"

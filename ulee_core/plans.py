@@ -23,12 +23,17 @@ class Task:
     """Unique id (file names of the record and marker)."""
     notebook: str
     """Notebook stem in notebooks/."""
-    params: dict
-    """papermill parameters (literals only)."""
+    params: notebook_params.TaskParams
+    """Its notebook's parameters, typed (a dict given here is checked against the notebook's parameters cell
+    and kept as a TaskParams: a misspelled name or a wrong kind fails when the plan is built)."""
     after: tuple[str, ...] = ()
     """Tasks that must finish first (their checkpoints are inputs)."""
     outputs: tuple = ()
     """The results series it writes (Output), which the figures' needs are checked against."""
+
+    def __post_init__(self):
+        if not isinstance(self.params, notebook_params.TaskParams) or self.params.notebook != self.notebook:
+            object.__setattr__(self, "params", notebook_params.TaskParams(self.notebook, self.params))
 
 
 MAIN_ULEE = config.MAIN_ULEE
@@ -356,9 +361,7 @@ def tasks_for(plan: Plan, runs_dir="runs", results_dir="results") -> list[Task]:
     if plan.environments_figure:
         tasks.append(environments_task(plan))
     figures = dict(results_dir=results_dir, preset=plan.preset, figures_dir=f"figures/{plan.preset}")
-    tasks.append(Task("figures", "figures", figures, tuple(t.name for t in tasks)))
-    for t in tasks:  # every name a parameter of its notebook, every value of its kind
-        notebook_params.check(t.notebook, t.params)
+    tasks.append(Task("figures", "figures", figures, tuple(t.name for t in tasks)))  # each Task checks its params
     return tasks
 
 
