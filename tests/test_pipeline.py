@@ -832,3 +832,32 @@ def test_fig3a_bands_span_the_lowest_to_the_highest_seed(fixture_results):
         np.testing.assert_allclose([ys.min(), ys.max()], [low[j], high[j]], atol=1e-9)
     line = [ln for ln in ax.lines if matplotlib.colors.to_rgba(ln.get_color()) == colour and len(ln.get_xdata())]
     np.testing.assert_allclose(line[0].get_ydata(), mean)
+
+
+def test_the_notebook_kernels_run_without_xlas_cpp_log_unless_asked(tmp_path, monkeypatch):
+    """Step 21 §4: the pipeline's kernels inherit TF_CPP_MIN_LOG_LEVEL=3 (a value the user set stays), and on the
+    pinned jaxlib that level drops XLA's C++ ERROR lines (the "Very slow compile?" alarm is one): a compile
+    that logs one (an unwritable --xla_dump_to) prints it at level 0 and nothing at the pipeline's level."""
+    seen = []
+    monkeypatch.delenv("TF_CPP_MIN_LOG_LEVEL", raising=False)
+    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+    monkeypatch.setattr(
+        pipeline,
+        "execute",
+        lambda task, *a, **k: seen.append(os.environ.get("TF_CPP_MIN_LOG_LEVEL")) or dict(task=task.name, seconds=0.0),
+    )
+    pipeline.run("tiny", only=["evaluate-random-seed0"], cwd=tmp_path, log=lambda *_: None)
+    assert seen and set(seen) == {"3"}
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    pipeline.run("tiny", only=["evaluate-random-seed0"], cwd=tmp_path, log=lambda *_: None)
+    assert seen[-1] == "0"
+    code = "import jax; (jax.numpy.ones(3) + 1).block_until_ready()"
+
+    def xla_errors(level: str) -> int:
+        env = dict(
+            os.environ, TF_CPP_MIN_LOG_LEVEL=level, XLA_FLAGS="--xla_dump_to=/proc/no-such-dir", JAX_PLATFORMS="cpu"
+        )
+        err = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stderr
+        return sum(line.startswith("E") and "dump.cc" in line for line in err.splitlines())
+
+    assert xla_errors("0") > 0 and xla_errors(pipeline.KERNEL_ENVIRONMENT["TF_CPP_MIN_LOG_LEVEL"]) == 0

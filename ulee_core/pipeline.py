@@ -38,6 +38,15 @@ from ulee_core.plans import PLANS, Plan, Task, minibatch_envs, tasks_for
 from ulee_core.registry import RANDOM
 
 ROOT = Path(__file__).resolve().parent.parent
+KERNEL_ENVIRONMENT = {
+    # one compile cache across notebooks
+    "JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "ulee-repro" / "jax"),
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2",
+    # XLA's C++ log below FATAL: its "Very slow compile?" alarm (an ERROR line on every long CPU compile, e.g.
+    # 28 min for a cpu ULEE chunk beside other work) filled the records and the terminal; Python errors are
+    # unaffected. `TF_CPP_MIN_LOG_LEVEL=0 make reproduce` shows the log again.
+    "TF_CPP_MIN_LOG_LEVEL": "3",
+}
 NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "python3"
 
@@ -235,11 +244,7 @@ def run(
     built = Path(cwd) / results_dir / "records" / ".notebooks"
     for stem in sorted({t.notebook for t in pending}):
         build_notebook(stem, built)
-    env_defaults = {
-        "JAX_COMPILATION_CACHE_DIR": str(Path.home() / ".cache" / "ulee-repro" / "jax"),
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2",
-    }
-    for k, v in env_defaults.items():  # kernels inherit the environment: one compile cache across notebooks
+    for k, v in KERNEL_ENVIRONMENT.items():  # kernels inherit the environment (a value set by the user stays)
         os.environ.setdefault(k, v)
     t_all = time.perf_counter()
     work = schedule.Schedule(pending, [t.name for t in every], records, force, shard is not None, log)
