@@ -698,6 +698,7 @@ def test_the_cpu_plan_continues_ulee_and_diayn_to_96_batches_with_a_lead_curve()
         assert {k: v for k, v in longer.params.items() if k != "total_steps"} == {
             k: v for k, v in base.params.items() if k != "total_steps"
         }  # the same run (directory, config), continued
+        assert longer.after == (base.name,)  # after it, never beside it (one run directory, one lock)
         assert tasks[f"evaluate-{run}-seed1"].params["steps"] == [32]  # the 32-batch results stay at 32
         ev = tasks[f"evaluate-{run}-b96-seed1"]
         assert ev.params["steps"] == [96] and ev.after == (longer.name,)

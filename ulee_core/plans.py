@@ -314,11 +314,14 @@ def _readers_follow_their_run(tasks: list[Task]) -> list[Task]:
         if len(t.after) == 1:
             readers.setdefault(t.after[0], []).append(t)
     placed = {r.name for rs in readers.values() for r in rs}
-    out = []
-    for t in tasks:
-        if t.name not in placed:
-            out += [t, *readers.get(t.name, [])]
-    return out
+
+    def with_readers(t: Task) -> list[Task]:
+        # a continued run's stage is a reader too, after the readers of the stage before it (a stopped sweep
+        # leaves each stage evaluated), and its own readers follow it
+        after_it = sorted(readers.get(t.name, []), key=lambda r: r.notebook == "pretrain")
+        return [t, *(x for r in after_it for x in with_readers(r))]
+
+    return [x for t in tasks if t.name not in placed for x in with_readers(t)]
 
 
 def _stage_task(pretrain_task: str, batches: int, plan_batches: int) -> str:
@@ -461,9 +464,14 @@ def _pretraining_tasks(w: _Where) -> tuple[list[Task], dict]:
         tasks.append(Task(name, "pretrain", params, outputs=(out,)))
         rd = run_dir_of(plan, w.runs_dir, p.method, p.mapping, w.seed, w.bench, p.variant)
         pre[(p.method, p.variant, p.mapping)] = (name, rd)
-        for batches in p.extend_to:  # the same run continued: a task of its own, right after it
+        before = name
+        for batches in p.extend_to:  # the same run continued: a task of its own, after the stage before it
             longer = dict(params, total_steps=batches * batch_steps(plan.preset))
-            tasks.append(Task(f"pretrain-{p.name}{w.b}-b{batches}-{w.s}", "pretrain", longer, outputs=(out,)))
+            stage = f"pretrain-{p.name}{w.b}-b{batches}-{w.s}"
+            # after it, never beside it: both train one run directory (the second would be refused its lock),
+            # and a run continued to more batches cannot be trained back to fewer
+            tasks.append(Task(stage, "pretrain", longer, after=(before,), outputs=(out,)))
+            before = stage
     return tasks, pre
 
 
