@@ -103,7 +103,11 @@ def main(argv=None) -> int:
     ap.add_argument("--run", default=None, help="a run directory with tensorboard/ (default: a tiny ULEE run)")
     ap.add_argument("--wait", type=float, default=120.0, help="seconds to wait for TensorBoard to load the run")
     ap.add_argument("--browser", action="store_true", help="also open the dashboards in headless Chromium")
-    ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "tensorboard_check"), help="screenshots")
+    ap.add_argument(
+        "--out",
+        default="runs/tensorboard_check",
+        help="screenshots (results/bench/tensorboard_check/: the committed ones)",
+    )
     args = ap.parse_args(argv)
     scratch = Path(tempfile.mkdtemp(prefix="tensorboard-check-"))
     run = Path(args.run) if args.run else _tiny_run(scratch)
