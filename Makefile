@@ -55,9 +55,10 @@ TB_PORT ?= 6006
 tensorboard: venv
 	$(VENV)/bin/tensorboard --logdir runs --host 127.0.0.1 --port $(TB_PORT)
 
-# Watch an agent: inspect_run on a run directory (RUN=runs/cpu/<run>, or RUN=random), its record and animation
+# Watch an agent: inspect_run on the shipped cpu ULEE checkpoint (seed 0, 96 batches; or RUN=runs/cpu/<run>,
+# RUN=results/cpu/checkpoints/<run>, RUN=random), its record and animation
 # under runs/inspect/. STEP=-1 is the newest intact checkpoint.
-RUN ?= random
+RUN ?= results/cpu/checkpoints/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0
 STEP ?= -1
 inspect: venv
 	mkdir -p runs/inspect

@@ -6,7 +6,8 @@
 # `ulee_core.inspection_views` (drawing); this notebook only calls and shows them.
 
 # %% tags=["parameters"]
-run_dir = "random"  # a training run directory (runs/<preset>/<run>), or "random"
+# run_dir: a run directory, a shipped checkpoint (the default: the cpu preset's ULEE, seed 0, 96 batches) or "random"
+run_dir = "results/cpu/checkpoints/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0"
 step = -1  # checkpoint batch to inspect (-1: the newest intact one)
 benchmark = ""  # evaluation benchmark ("": the run's own; required for the random policy)
 env_index = -1  # which of the exploration protocol's mu_eval environments to watch (-1: the first with a success)
@@ -35,6 +36,10 @@ from IPython.display import Image, display
 from ulee_core import evaluate, inspection
 from ulee_core import inspection_views as inspection_views
 
+# run_dir: a training run directory (runs/<preset>/<run>), a shipped checkpoint (results/<preset>/checkpoints/<run>;
+# the default is the cpu preset's ULEE, seed 0, at 96 batches, in the box) or "random"; a relative path is also
+# looked up from the repository root (JupyterLab starts this kernel in notebooks/)
+run_dir = inspection.resolve_run_dir(run_dir)
 if run_dir == "random":
     who = evaluate.random_policy(seed, preset)
     checkpoint = None

@@ -23,8 +23,24 @@ from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
 from ulee_core import runs as run_dirs
 from ulee_core.methods import ulee
+from ulee_core.registry import RANDOM
 
 # ---- which checkpoint ------------------------------------------------------------------------------------------
+
+
+def resolve_run_dir(run_dir: str) -> str:
+    """A run directory (or shipped checkpoint) as given if it exists, else the same relative path from the
+    repository root if that exists (a notebook's kernel may start elsewhere); the random policy's name stays. A
+    path found in neither place is an error naming both."""
+    if run_dir == RANDOM.name or Path(run_dir).exists():
+        return run_dir
+    here = Path(__file__).resolve().parent.parent / run_dir
+    if not Path(run_dir).is_absolute() and here.exists():
+        return str(here)
+    raise FileNotFoundError(
+        f"run_dir={run_dir!r}: no such run directory here or under {here.parent}; give a run directory, a shipped "
+        f"checkpoint (results/<preset>/checkpoints/<run>) or {RANDOM.name!r}"
+    )
 
 
 def load_checkpoint(run_dir, step: int | None = None) -> run_dirs.Checkpoint:
