@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from ulee_core import notebook_params, plans
+from ulee_core import notebook_params, pipeline, plans
 from ulee_core.plans import Task
 
 SOURCE = """# %% [markdown]
@@ -101,3 +101,20 @@ def test_a_tasks_parameters_are_a_typed_immutable_record_of_its_notebook():
     defaults = {n: p.default for n, p in notebook_params.parameters("evaluate").items()}
     back = notebook_params.read_back("evaluate", dict(defaults, checkpoint="runs/y"))
     assert back.checkpoint == "runs/y" and set(back) == set(defaults)
+
+
+def test_a_notebook_kernel_importing_the_library_says_no_iprogress_warning(tmp_path):
+    """xminigrid imports tqdm.auto, which in a Jupyter kernel without ipywidgets warns "IProgress not found"
+    (every inspect_run record had it): ulee_core.envs imports it without that warning, and progress.bar gives
+    the text bar without it. Run in a real kernel, as the notebooks run."""
+    import nbformat
+    import papermill as pm
+
+    code = "from ulee_core import envs, progress\nb = progress.bar(total=3)\nb.update(3)\nb.close()\n"
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)])
+    nb.metadata["kernelspec"] = {"name": pipeline.KERNEL, "display_name": "Python 3", "language": "python"}
+    src, out = tmp_path / "bar.ipynb", tmp_path / "bar.out.ipynb"
+    nbformat.write(nb, src)
+    pm.execute_notebook(src, out, kernel_name=pipeline.KERNEL, progress_bar=False, cwd=str(tmp_path))
+    text = "".join(o.get("text", "") for c in nbformat.read(out, as_version=4).cells for o in c.get("outputs", []))
+    assert "3/3" in text and "IProgress" not in text

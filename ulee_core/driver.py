@@ -466,6 +466,4 @@ def _bar(total, initial, enabled):
     # under the pipeline its progress log is the display: a bar would only add lines to the notebook record
     if not enabled or progress_lib.log_path() is not None:
         return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, initial=initial, unit="batch", desc="training", file=sys.stderr)
+    return progress_lib.bar(total=total, initial=initial, unit="batch", desc="training", file=sys.stderr)

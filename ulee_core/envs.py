@@ -19,10 +19,16 @@ from __future__ import annotations
 
 import functools
 import importlib
+import warnings
 
 import jax
 import jax.numpy as jnp
-import xminigrid
+
+with warnings.catch_warnings():
+    # xminigrid imports tqdm.auto (for its dataset downloads, which this project never makes): in a notebook
+    # kernel without ipywidgets that warns "IProgress not found" in every record
+    warnings.filterwarnings("ignore", message="IProgress not found")
+    import xminigrid
 from flax import struct
 from xminigrid.benchmarks import Benchmark
 from xminigrid.core.actions import take_action

@@ -25,6 +25,7 @@ import numpy as np
 from flax import struct
 
 from ulee_core import envs as envs_lib
+from ulee_core import progress as progress_lib
 from ulee_core import rollout, sharding
 from ulee_core.config import NetworkConfig
 
@@ -383,6 +384,4 @@ def best_skill(skills: np.ndarray, returns: np.ndarray, num_skills: int) -> np.n
 def _bar(total, enabled, desc):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, unit="episode", desc=desc, file=sys.stderr)
+    return progress_lib.bar(total=total, unit="episode", desc=desc, file=sys.stderr)

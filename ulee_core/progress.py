@@ -15,6 +15,17 @@ LOG_ENV = "ULEE_PROGRESS_LOG"  # the file a kernel appends its progress lines to
 TASK_ENV = "ULEE_TASK"  # the task name the lines start with
 
 
+def bar(**kwargs):
+    """A tqdm progress bar: the notebook widget where ipywidgets is installed, else the plain text bar (tqdm.auto
+    without ipywidgets warns "IProgress not found" in every notebook, then falls back to the same text bar)."""
+    try:
+        import ipywidgets  # noqa: F401
+        from tqdm.auto import tqdm
+    except ImportError:
+        from tqdm.std import tqdm
+    return tqdm(**kwargs)
+
+
 def use_log(path, task: str | None = None) -> None:
     """Make this process (a notebook's kernel) write its progress lines to `path` (the pipeline's parameter
     progress_log), each starting with `task` (default: the file's stem, the task name). "" = none."""

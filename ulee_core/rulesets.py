@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ulee_core import cli, io
+from ulee_core import progress as progress_lib
 
 # Tile and colour ids of xminigrid.core.constants (kept literal so that generation needs no jax import).
 EMPTY, FLOOR, WALL, BALL, SQUARE, PYRAMID, GOAL, KEY = 0, 1, 2, 3, 4, 5, 6, 7
@@ -414,9 +415,7 @@ def _generation_config(name: str, num: int, seed: int, dedup: bool) -> dict:
 def _progress(total: int, enabled: bool):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, unit="ruleset", unit_scale=True, desc="generating", file=sys.stderr)
+    return progress_lib.bar(total=total, unit="ruleset", unit_scale=True, desc="generating", file=sys.stderr)
 
 
 def summary(arrays: dict) -> dict:

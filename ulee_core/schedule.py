@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from ulee_core import progress as progress_lib
 from ulee_core.plans import Task
 
 STALE_CLAIM_SECONDS = 3600.0  # a claim its worker has not refreshed for this long is taken over (a dead host)
@@ -92,10 +93,8 @@ class Schedule:
         return True
 
     def run(self, jobs: int, execute_task, claim_poll: float, stale_claim: float, label: str) -> list[dict]:
-        from tqdm.auto import tqdm
-
         markers: list[dict] = []
-        self.bar = tqdm(total=len(self.pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
+        self.bar = progress_lib.bar(total=len(self.pending), unit="task", desc=f"reproduce ({label})", file=sys.stderr)
         pool = cf.ThreadPoolExecutor(max_workers=jobs)
         running: dict = {}
         try:
