@@ -118,3 +118,28 @@ def test_the_reliability_diagram_draws_the_pooled_bins_of_every_checkpoint(tmp_p
         .reset_index(drop=True)[["goals"]],
         calibration_results.reliability(np.concatenate([goals[s, 8][0] for s in (0, 1)]), np.zeros(128), 10)[["goals"]],
     )
+
+
+def test_the_band_is_closed_and_two_distinct_predictions_give_a_slope_by_hand():
+    """d_hat exactly at LB and at UB is in band (both inclusive); two distinct in-band d_hat are enough for a
+    least-squares slope, one is not (NaN)."""
+    st = calibration_results.stats([0.1, 0.9, 0.95], [0.0, 0.4, 1.0], 0.1, 0.9)
+    assert st["in_band_goals"] == 2
+    assert st["in_band_slope"] == pytest.approx((0.4 - 0.0) / (0.9 - 0.1))  # the line through the two points
+    assert st["in_band_mse"] == pytest.approx((0.1**2 + 0.5**2) / 2)
+    assert np.isnan(calibration_results.stats([0.5, 0.5], [0.0, 1.0], 0.1, 0.9)["in_band_slope"])
+
+
+def test_validation_orders_the_columns_and_refuses_any_missing_extra_or_out_of_range_column():
+    good = _frame([0.2, 0.5], [0.0, 1.0])
+    shuffled = good[list(reversed(good.columns))]
+    assert list(calibration_results.validate(shuffled).columns) == list(calibration_results.COLUMNS)
+    with pytest.raises(SchemaError, match=r"missing column\(s\) \['d_hat'\], unknown column\(s\) \[\]"):
+        calibration_results.validate(good.drop(columns="d_hat"))
+    with pytest.raises(SchemaError, match=r"missing column\(s\) \[\], unknown column\(s\) \['note'\]"):
+        calibration_results.validate(good.assign(note="x"))
+    with pytest.raises(SchemaError, match="column 'd_tilde' must lie in"):  # one bad value among good ones
+        calibration_results.validate(good.assign(d_tilde=[0.5, 1.5]))
+    two_seeds = pd.concat([good, _frame([0.3], [0.0], seed=1)])
+    with pytest.raises(SchemaError, match=r"one calibration file holds one seed, found \['0', '1'\]"):
+        calibration_results.key_of(two_seeds)
