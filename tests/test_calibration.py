@@ -143,3 +143,18 @@ def test_validation_orders_the_columns_and_refuses_any_missing_extra_or_out_of_r
     two_seeds = pd.concat([good, _frame([0.3], [0.0], seed=1)])
     with pytest.raises(SchemaError, match=r"one calibration file holds one seed, found \['0', '1'\]"):
         calibration_results.key_of(two_seeds)
+
+
+def test_the_summary_is_stats_per_run_and_checkpoint_by_hand():
+    """One row per (run, checkpoint), checkpoints ascending, each the stats of its own goals with the file's
+    bounds (a checkpoint of a single goal included); the reliability diagram's default is 10 bins."""
+    late = _frame([0.05, 0.5, 0.7], [0.0, 0.2, 1.0], batch=32)
+    early = _frame([0.3], [0.0], batch=8)
+    s = calibration_results.summary(pd.concat([late, early]))
+    assert s.batch.tolist() == [8, 32] and set(s.seed) == {0} and set(s.schedule) == {KEY["schedule"]}
+    row = s.iloc[1]
+    assert row.goals == 3 and row.in_band_goals == 2  # 0.5, 0.7 in [0.1, 0.9]; 0.05 below
+    assert row.constant_mse == pytest.approx(np.var([0.0, 0.2, 1.0]))  # the realised d~'s variance, not d^'s
+    assert row.in_band_slope == pytest.approx((1.0 - 0.2) / (0.7 - 0.5))
+    assert s.iloc[0].goals == 1 and s.iloc[0].mse == pytest.approx(0.09)
+    assert len(calibration_results.reliability([0.5], [0.5])) == 10
