@@ -158,3 +158,12 @@ def test_the_summary_is_stats_per_run_and_checkpoint_by_hand():
     assert row.in_band_slope == pytest.approx((1.0 - 0.2) / (0.7 - 0.5))
     assert s.iloc[0].goals == 1 and s.iloc[0].mse == pytest.approx(0.09)
     assert len(calibration_results.reliability([0.5], [0.5])) == 10
+
+
+def test_the_reliability_bins_edges_by_hand_and_their_count_refused_below_one():
+    one = calibration_results.reliability([0.2, 0.9], [0.0, 1.0], bins=1)  # one bin: every goal
+    assert one.goals.tolist() == [2] and one.realised.tolist() == [0.5]
+    four = calibration_results.reliability([0.2], [0.0], bins=4)
+    assert four.lo.tolist() == [0.0, 0.25, 0.5, 0.75] and four.hi.tolist() == [0.25, 0.5, 0.75, 1.0]
+    with pytest.raises(ValueError, match="bins=0; allowed values: >= 1"):
+        calibration_results.reliability([0.2], [0.0], bins=0)
