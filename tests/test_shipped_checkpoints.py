@@ -1,7 +1,7 @@
 """The trained agents in the box (step 21 §1): results/cpu/checkpoints/ holds the parameters of the cpu runs
 behind the committed results (runs.ship: no optimiser state), and evaluating one reproduces its committed
-results rows bit for bit: here the pre-training curve's point at the checkpoint's batch (the `pretrain`
-protocol, which the run's own task evaluated from its full checkpoint through the same evaluate()). A whole
+results rows bit for bit: the exploration protocol's file of its 96-batch evaluation task and the pre-training
+curve's point at that batch (both evaluated from the run's full checkpoint through the same evaluate()). A whole
 protocol is hundreds of lifetimes of 25 episodes (minutes on 2 cores); the first EPISODES episodes of every
 lifetime are the same computation up to there (a lifetime's steps do not depend on how many episodes are
 recorded), so they stand for the file."""
@@ -42,17 +42,19 @@ def test_the_shipped_checkpoints_are_whole_within_budget_and_say_what_they_leave
     assert total <= BUDGET_MB * 2**20, f"{total / 2**20:.1f} MB shipped"
 
 
-def test_the_shipped_ulee_checkpoint_reproduces_its_committed_results_rows_bit_for_bit():
+@pytest.mark.parametrize("protocol, lifetimes", [("exploration", 1024), ("pretrain", 256)])
+def test_the_shipped_ulee_checkpoint_reproduces_its_committed_results_rows_bit_for_bit(protocol, lifetimes):
+    """exploration: the 96-batch evaluation task's file (Fig. 2); pretrain: the curve's point at batch 96."""
     who = evaluate.from_checkpoint(SHIPPED / ULEE)
-    committed_file = evaluate.results_path(ROOT / "results", who, "pretrain")
+    committed_file = evaluate.results_path(ROOT / "results", who, protocol)
     committed = results.read(committed_file)  # its digest and key checked
     assert set(committed.train_steps) == {who.ident["train_steps"]} == {96 * 64 * 5120}
     runs = committed.env_index.nunique()
-    got = evaluate.evaluate("pretrain", who, runs=runs, episodes=EPISODES, progress=False, log=lambda *_: None)
+    got = evaluate.evaluate(protocol, who, runs=runs, episodes=EPISODES, progress=False, log=lambda *_: None)
     cols = ["env_index", "episode", "return", "success", "length"]
     want = committed[committed.episode <= EPISODES][cols].sort_values(["env_index", "episode"])
     have = got[cols].sort_values(["env_index", "episode"])
-    assert runs == 256 and len(have) == runs * EPISODES
+    assert runs == lifetimes and len(have) == runs * EPISODES
     pd.testing.assert_frame_equal(have.reset_index(drop=True), want.reset_index(drop=True))
     assert np.asarray(have.success).any()  # the comparison covers reached goals, not only failures
     assert {k: got[k].iloc[0] for k in ("method", "ablation", "seed", "preset")} == {
