@@ -12,6 +12,8 @@ PPO minibatches), and XLA's partitioner splits every computation that follows th
 
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
@@ -19,10 +21,24 @@ from jax.sharding import NamedSharding, PartitionSpec
 ENV_AXIS = "envs"
 
 
+# XLA:CPU ends the process when one device's thread has waited 40 s for the others at a collective
+# (rendezvous.cc: "Termination timeout ... Exiting to ensure a consistent program state"): on a loaded 2-core
+# host a device's thread can be starved that long (2026-12-22: three cpu pre-training runs on 2 virtual devices
+# died that way within minutes, beside a test run). A day instead; a value the user set in XLA_FLAGS stays.
+PATIENT_COLLECTIVES = {
+    "--xla_cpu_collective_call_terminate_timeout_seconds": "86400",
+    "--xla_cpu_collective_call_warn_stuck_timeout_seconds": "600",
+}
+
+
 def start_cpu_devices(devices: int | None) -> None:
     """Before JAX's backends start (xminigrid starts them at import): provide `devices` virtual CPU devices
-    where the host is a CPU (harmless where an accelerator is the default backend). None or 1: nothing."""
+    where the host is a CPU (harmless where an accelerator is the default backend), whose collectives wait for
+    a starved device instead of ending the process (PATIENT_COLLECTIVES). None or 1: nothing."""
     if devices and devices > 1:
+        flags = os.environ.get("XLA_FLAGS", "")
+        missing = [f"{k}={v}" for k, v in PATIENT_COLLECTIVES.items() if k not in flags]
+        os.environ["XLA_FLAGS"] = " ".join([flags, *missing]).strip()
         jax.config.update("jax_num_cpu_devices", int(devices))
 
 
