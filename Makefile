@@ -32,11 +32,13 @@ lint: venv
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/lint-imports
 
-# Main job: every run of the preset as papermill notebooks (skipping finished ones), then every figure.
-# JOBS=2 runs independent notebooks in parallel; FORCE=1 reruns finished tasks.
+# Main job: every run of the preset as papermill notebooks (skipping finished ones), then every figure, scheduled
+# by Snakemake (workflow/Snakefile; ulee_core.pipeline maps these options onto its own). JOBS=2 runs independent
+# notebooks side by side; FORCE=1 reruns finished tasks; SNAKEMAKE="--profile profiles/slurm" submits every task
+# to a SLURM cluster instead (docs/reference.md), SNAKEMAKE=--dry-run lists what would run.
 JOBS ?= 1
 reproduce: venv
-	$(PY) -m ulee_core.pipeline --preset $(PRESET) --jobs $(JOBS) $(if $(FORCE),--force,)
+	$(PY) -m ulee_core.pipeline --preset $(PRESET) --jobs $(JOBS) $(if $(FORCE),--force,) $(if $(SNAKEMAKE),-- $(SNAKEMAKE),)
 
 # Re-render figures/$(PRESET)/ from results/$(PRESET)/ alone.
 figures: venv

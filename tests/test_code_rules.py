@@ -53,10 +53,20 @@ def test_no_function_of_ulee_core_is_over_60_lines():
     assert long == []
 
 
-def test_the_pipeline_module_only_runs_a_plan():
+def test_the_pipeline_module_only_runs_a_plan_and_snakemake_schedules_it():
     assert len((ROOT / "ulee_core" / "pipeline.py").read_text().splitlines()) <= 450
     defined = {n.name for n in ast.parse((ROOT / "ulee_core" / "pipeline.py").read_text()).body if hasattr(n, "name")}
-    assert not defined & {"estimate_hours", "shares", "groups", "listing", "claim", "Schedule"}
+    assert not defined & {"estimate_hours", "listing", "critical_path", "jobs"}
+    # step 22 §3: no home-made scheduler left anywhere (shares, claims, heartbeats, take-overs)
+    everywhere = {
+        n.name
+        for p in (ROOT / "ulee_core").rglob("*.py")
+        for n in ast.walk(ast.parse(p.read_text()))
+        if isinstance(n, ast.FunctionDef | ast.ClassDef)
+    }
+    assert not everywhere & {"claim", "Schedule", "shares", "groups", "parse_shard", "heartbeat"}
+    assert not (ROOT / "ulee_core" / "schedule.py").exists()
+    assert "O_EXCL" not in (ROOT / "ulee_core" / "pipeline.py").read_text()
 
 
 # The shared machinery every method goes through: none of it may branch on a method or an encoder name; what

@@ -1,7 +1,9 @@
 """Faults, with real files and real processes: corrupt checkpoints are named and skipped, a lost history is
-refused, racing pipeline workers run each task once, failed writes leave nothing and say one line, and every
+refused, two pipelines on one working directory are refused by Snakemake's lock and ours, a killed pipeline
+continues where it stopped, failed writes leave nothing and say one line, and every
 command line turns expected failures into `error: <what>: <why>` with exit status 2."""
 
+import contextlib
 import json
 import os
 import re
@@ -285,89 +287,101 @@ def test_the_pipelines_device_rule_is_the_configs():
         assert np.gcd.reduce(sorted(per_minibatch)) == envs, (preset, per_minibatch)
 
 
-# ---- racing pipeline workers (real processes) ----------------------------------------------------------------
+# ---- pipelines on Snakemake, as real processes ----------------------------------------------------------------
 
-WORKER = textwrap.dedent(
+FAKE = str(Path(__file__).parent / "fake_notebooks.py") + ":record"
+PIPELINE = textwrap.dedent(
     """
-    import json, os, sys, time
+    import sys
     from pathlib import Path
-    from ulee_core import io, pipeline
+    from ulee_core import cli, pipeline
 
-    cwd, who, only, seconds = Path(sys.argv[1]), sys.argv[2], sys.argv[3].split(","), json.loads(sys.argv[4])
-
-    def execute(task, records, built, cwd_, devices=0):  # a notebook that takes a while
-        with open(cwd / "ran.log", "a") as f:
-            f.write(f"{who} {task.name}\\n")
-        wait = seconds.get(task.name, 0.1)
-        if isinstance(wait, str):  # "after:<worker>": until that worker runs a task (it has listed its plan)
-            while not any(l.startswith(wait[6:] + " ") for l in (cwd / "ran.log").read_text().splitlines()):
-                time.sleep(0.05)  # no deadline: a busy machine only makes it slower
-            wait = 0.2
-        time.sleep(wait)
-        marker = dict(task=task.name, seconds=0.0)
-        io.write_json(marker, records / f"{task.name}.done.json")
-        return marker
-
-    pipeline.execute = execute
-    pipeline.build_notebook = lambda stem, out: None
-    pipeline.run("tiny", cwd=cwd, only=only, log=lambda *a: print(*a, flush=True), claim_poll=0.2)
+    cwd, only, action = Path(sys.argv[1]), [t for t in sys.argv[2].split(",") if t], sys.argv[3]
+    log = lambda *a: print(*a, flush=True)
+    sys.exit(cli.run(lambda argv: pipeline.run("tiny", cwd=cwd, only=only or None, log=log, action=action) and 0))
     """
 )
 
 
-def _worker(cwd: Path, who: str, only: list[str], seconds: dict) -> subprocess.Popen:
+def _pipeline(cwd: Path, only=(), action: str = FAKE) -> subprocess.Popen:
+    """A pipeline in a process (and session: a terminal's job) of its own."""
+    cmd = [sys.executable, "-u", "-c", PIPELINE, str(cwd), ",".join(only), action]
     return subprocess.Popen(
-        [sys.executable, "-u", "-c", WORKER, str(cwd), who, ",".join(only), json.dumps(seconds)],  # unbuffered log
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )  # fmt: skip
 
 
-def _ran(cwd: Path) -> list[tuple[str, str]]:
-    return [tuple(line.split()) for line in (cwd / "ran.log").read_text().splitlines()]
+def _ran(cwd: Path) -> list[str]:
+    calls = cwd / "calls.jsonl"
+    return [json.loads(line)["task"] for line in calls.read_text().splitlines()] if calls.exists() else []
 
 
 def _wait_for(cond, proc: subprocess.Popen):
     """Until cond() holds, however slow the machine: fails only if `proc` ended without making it true."""
     while not cond():
-        assert proc.poll() is None or cond(), proc.communicate()[0]
+        assert proc.poll() is None or cond(), proc.communicate()
         time.sleep(0.05)
 
 
-def test_a_task_runs_once_however_the_workers_are_started(tmp_path):
-    t, u = "pretrain-ulee-f_counts-seed0", "evaluate-random-seed0"  # u comes first in the plan
-    # A runs t until B has listed its plan (B is running u), so B lists t while A runs it whatever the load;
-    # B reaches t after A has finished it
-    a = _worker(tmp_path, "A", [t], {t: "after:B"})
-    _wait_for(lambda: (tmp_path / "ran.log").exists(), a)
-    b = _worker(tmp_path, "B", [u, t], {u: 4.0})
-    out_a, out_b = a.communicate()[0], b.communicate()[0]
-    assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
-    assert sorted(_ran(tmp_path)) == [("A", t), ("B", u)], _ran(tmp_path)
-    assert f"{t}: done by another worker" in out_b
+def _kill_all(proc: subprocess.Popen) -> None:
+    """SIGKILL to a process and every process under it (a lost machine), its own-session kernels included."""
+    import psutil
+
+    for p in [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(recursive=True)]:
+        with contextlib.suppress(psutil.Error):
+            p.kill()
+    proc.communicate()
 
 
-def test_a_dead_workers_task_is_taken_over_before_the_other_worker_exits(tmp_path):
-    t, after = "pretrain-ulee-f_counts-seed0", "evaluate-ulee-f_counts-seed0"
-    a = _worker(tmp_path, "A", [t], {t: 60.0})
-    _wait_for(lambda: (tmp_path / "ran.log").exists(), a)
-    b = _worker(tmp_path, "B", [t, after], {})  # t is A's: B waits for it
-    seen = []
-    for line in b.stdout:  # B's log until it has found A's claim (on a loaded machine B may start late)
-        seen.append(line)
-        if "claimed by another worker" in line:
-            break
-    assert b.poll() is None and a.poll() is None, "".join(seen)
-    a.send_signal(signal.SIGKILL)  # A dies mid-task, its claim left behind
-    a.wait()
-    out_b = "".join(seen) + b.communicate()[0]
-    assert b.returncode == 0, out_b
-    assert _ran(tmp_path) == [("A", t), ("B", t), ("B", after)], _ran(tmp_path)
-    assert "claimed by another worker" in out_b
+def _snakemake_locked(cwd: Path) -> bool:
+    return any((cwd / ".snakemake" / "locks").glob("*"))
+
+
+def test_a_second_pipeline_or_snakemake_on_one_working_directory_is_refused_and_the_first_runs_on(tmp_path):
+    held = "pretrain-ulee-f_counts-seed0"
+    (tmp_path / "hold").write_text(held)
+    first = _pipeline(tmp_path, [held, "evaluate-ulee-f_counts-seed0"])
+    _wait_for(lambda: (tmp_path / "holding").exists(), first)
+    # our lock: a second pipeline says so at once
+    with pytest.raises(cli.UserError, match="another `python -m ulee_core.pipeline` is running in"):
+        from ulee_core import pipeline
+
+        pipeline.run("tiny", cwd=tmp_path, only=["evaluate-random-seed0"], action=FAKE, log=lambda *_: None)
+    # Snakemake's: a plain snakemake on the same directory is refused by it
+    plain = subprocess.run(
+        [sys.executable, "-m", "snakemake", "-s", str(ROOT / "workflow" / "Snakefile"), "-d", str(tmp_path)]
+        + ["--cores", "2", "--config", "preset=tiny", f"action={FAKE}"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    assert plain.returncode != 0 and "LockException" in plain.stdout + plain.stderr, plain.stderr[-2000:]
+    (tmp_path / "release").write_text("")
+    out, err = first.communicate()
+    assert first.returncode == 0, err[-3000:]
+    assert _ran(tmp_path) == [held, "evaluate-ulee-f_counts-seed0"]  # each once, nothing from the refused ones
+    assert not _snakemake_locked(tmp_path) and not (tmp_path / ".snakemake" / "ulee-pipeline.owner").exists()
+
+
+def test_a_killed_pipeline_leaves_its_lock_and_a_rerun_clears_it_and_runs_only_what_is_left(tmp_path):
+    """SIGKILL to every process of a pipeline (a lost machine): Snakemake's lock stays behind with our owner
+    file; the next pipeline releases it (nobody holds our flock) and runs the unfinished task again, and only
+    what is left."""
+    held = "evaluate-ulee-f_counts-seed0"
+    (tmp_path / "hold").write_text(held)
+    first = _pipeline(tmp_path, [held])
+    _wait_for(lambda: (tmp_path / "holding").exists(), first)
+    _kill_all(first)
+    assert _snakemake_locked(tmp_path) and (tmp_path / ".snakemake" / "ulee-pipeline.owner").exists()
     records = tmp_path / "results" / "records" / "tiny"
-    assert (records / f"{t}.done.json").exists() and not list(records.glob("*.claim"))
+    assert not (records / f"{held}.done.json").exists()
+    (tmp_path / "hold").unlink()
+    again = _pipeline(tmp_path, [held])
+    out, err = again.communicate()
+    assert again.returncode == 0, err[-3000:]
+    assert _ran(tmp_path) == ["pretrain-ulee-f_counts-seed0", held]  # the held task once it was let run
+    assert (records / f"{held}.done.json").exists() and not _snakemake_locked(tmp_path)
 
 
 def test_cli_describes_an_os_error_by_its_file():
@@ -539,9 +553,11 @@ INTERRUPTED_PIPELINE = textwrap.dedent(
 )
 
 
-def test_ctrl_c_stops_the_running_notebook_and_the_pipeline_and_a_rerun_resumes(tmp_path):
+def test_ctrl_c_or_sigkill_stop_the_running_notebook_and_the_pipeline_and_a_rerun_resumes(tmp_path):
     """SIGINT to the process group once let the task finish, mark it done and start the next: jupyter starts
-    each kernel in a session of its own, so the terminal's Ctrl-C never reached it."""
+    each kernel in a session of its own, so the terminal's Ctrl-C never reached it. Then a rerun killed by
+    SIGKILL (nothing of it can clean up: Snakemake's lock and incomplete marks stay), and the run after it
+    resumes the training from the checkpoint the first one left."""
     import psutil
 
     task = "finetune-ppo-ft1-seed0"
@@ -563,7 +579,13 @@ def test_ctrl_c_stops_the_running_notebook_and_the_pipeline_and_a_rerun_resumes(
     assert not any(k.is_running() and k.status() != psutil.STATUS_ZOMBIE for k in kernels)  # no kernel left behind
     records = tmp_path / "results" / "records" / "tiny"
     assert not (records / f"{task}.done.json").exists()  # the unfinished task has no marker
-    assert not list(records.glob("*.claim"))
+    assert not any((tmp_path / ".snakemake" / "locks").glob("*"))  # Snakemake's lock released on the way out
+    # the rerun killed outright (SIGKILL to every process, the kernel included) once its kernel runs
+    killed = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    kernel = lambda: any("ipykernel" in " ".join(p.cmdline()) for p in psutil.Process(killed.pid).children(True))
+    _wait_for(kernel, killed)
+    _kill_all(killed)
+    assert not (records / f"{task}.done.json").exists() and any((tmp_path / ".snakemake" / "locks").glob("*"))
     rerun = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     assert (records / f"{task}.done.json").exists()

@@ -9,7 +9,6 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 from io import StringIO
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 import pytest
 
 from ulee_core import calibration_results as calibration_results
-from ulee_core import cli, config, estimates, figures, io, pipeline, plans, registry, schedule
+from ulee_core import cli, config, estimates, figures, pipeline, plans, registry
 from ulee_core import results as results
 from ulee_core import training_results as training_results
 
@@ -186,49 +185,67 @@ def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):
 # ---- the batch driver ------------------------------------------------------------------------------------------
 
 
-def _leave_run_dir(task, cwd):
-    """What a finished pre-training leaves besides its marker: the run directory its dependents read."""
-    for t in plans.tasks_for(plans.PLANS["tiny"]):
-        path = t.params.get("checkpoint") or t.params.get("init_from")
-        if task.name in t.after and path:
-            (Path(cwd) / path).mkdir(parents=True, exist_ok=True)
-            (Path(cwd) / path / "done.json").write_text("{}")
+FAKE = str(Path(__file__).parent / "fake_notebooks.py") + ":record"  # a job action: notes its call, marks the task
 
 
-def test_pipeline_skips_done_tasks_and_resumes(tmp_path, monkeypatch):
-    calls, crashed = [], []
+def _fake_run(cwd: Path, preset: str = "tiny", **kw) -> list[dict]:
+    """The plan run by Snakemake in cwd with the fake notebook; what it called this time, in order."""
+    calls = Path(cwd) / "calls.jsonl"
+    before = len(calls.read_text().splitlines()) if calls.exists() else 0
+    kw.setdefault("log", lambda *_: None)
+    try:
+        pipeline.run(preset, cwd=cwd, action=FAKE, **kw)
+    finally:
+        got = [json.loads(line) for line in calls.read_text().splitlines()[before:]] if calls.exists() else []
+    return got
 
-    def fake_execute(task, records, built, cwd, devices=0):
-        calls.append(task.name)
-        if task.name == "finetune-ppo-ft1-seed0" and not crashed:
-            crashed.append(task.name)
-            raise RuntimeError("simulated crash")
-        _leave_run_dir(task, cwd)
-        marker = dict(task=task.name, seconds=0.0)
-        (records / f"{task.name}.done.json").write_text(json.dumps(marker))
-        return marker
 
-    monkeypatch.setattr(pipeline, "execute", fake_execute)
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
-    (tmp_path / "results" / "records" / "tiny").mkdir(parents=True)
+def _names(calls: list[dict]) -> list[str]:
+    return [c["task"] for c in calls]
+
+
+def _in_dependency_order(names: list[str], preset: str = "tiny") -> bool:
+    after = {t.name: t.after for t in plans.tasks_for(plans.PLANS[preset])}
+    return all(names.index(d) < names.index(n) for n in names for d in after[n] if d in names)
+
+
+def test_pipeline_skips_done_tasks_and_resumes(tmp_path):
+    (tmp_path / "crash_once").write_text("finetune-ppo-ft1-seed0")
     names = [t.name for t in plans.tasks_for(plans.PLANS["tiny"])]
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
-    first = list(calls)
-    assert "figures" not in first  # the figures wait for every run
-    calls.clear()
-    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
-    assert "finetune-ppo-ft1-seed0" in calls and "figures" in calls
-    done_before = set(first) - {"finetune-ppo-ft1-seed0"}
-    assert not done_before & set(calls)  # finished tasks are skipped
-    assert set(first) | set(calls) == set(names)
-    calls.clear()
-    pipeline.run("tiny", cwd=tmp_path, log=lambda *_: None)
-    assert calls == []
-    pipeline.run("tiny", cwd=tmp_path, force=True, only=["figures"], log=lambda *_: None)
-    assert calls == ["figures"]
+    with pytest.raises(cli.UserError, match="failed: finetune-ppo-ft1-seed0 .*simulated crash"):
+        _fake_run(tmp_path)
+    first = _names([json.loads(x) for x in (tmp_path / "calls.jsonl").read_text().splitlines()])
+    assert "figures" not in first and first[-1] == "finetune-ppo-ft1-seed0"  # Snakemake stops at a failure
+    assert _in_dependency_order(first)
+    again = _names(_fake_run(tmp_path))
+    assert "finetune-ppo-ft1-seed0" in again and again[-1] == "figures" and _in_dependency_order(again)
+    assert not (set(first) - {"finetune-ppo-ft1-seed0"}) & set(again)  # finished tasks are skipped
+    assert set(first) | set(again) == set(names) and len(again) == len(set(again))  # each once
+    assert _fake_run(tmp_path) == []  # all done: nothing, the figures included
+    assert _names(_fake_run(tmp_path, force=True, only=["figures"])) == ["figures"]
     with pytest.raises(ValueError, match="unknown preset"):
         pipeline.run("huge", cwd=tmp_path)
+    with pytest.raises(ValueError, match=r"unknown task\(s\) \['nope'\]; allowed values"):
+        pipeline.run("tiny", cwd=tmp_path, only=["nope"])
+
+
+def test_the_options_map_onto_snakemakes_own(tmp_path):
+    """--only: targets (the markers); --force: --forcerun of them (--forceall without --only), and the
+    lost-run rule counts them as still to run; --dry-run: --dry-run; --jobs N: N jobs of the preset's threads;
+    after --: Snakemake's options, unchanged."""
+    cmd = pipeline.snakemake_command("cpu", jobs=3, cwd=tmp_path, extra=["--executor", "slurm"])
+    cores = cmd[cmd.index("--cores") + 1]
+    assert cmd[1:3] == ["-m", "snakemake"] and cores == str(3 * plans.RESOURCES["cpu"]["threads"])
+    assert cmd[-2:] == ["--executor", "slurm"] and "--dry-run" not in cmd and "--forceall" not in cmd
+    assert "devices=2" in cmd and "preset=cpu" in cmd  # the plan's own device choice, checked here
+    only = ["evaluate-random-seed0", "figures"]
+    cmd = pipeline.snakemake_command("cpu", force=True, only=only, dry_run=True, cwd=tmp_path)
+    markers = [f"results/records/cpu/{t}.done.json" for t in only]
+    assert cmd[3:5] == markers and cmd[cmd.index("--forcerun") + 1 : cmd.index("--forcerun") + 3] == markers
+    assert "--dry-run" in cmd and f"rerun={','.join(only)}" in cmd
+    assert "--forceall" in pipeline.snakemake_command("cpu", force=True, cwd=tmp_path)
+    with pytest.raises(ValueError, match="jobs=0: allowed values"):
+        pipeline.snakemake_command("cpu", jobs=0)
 
 
 def test_dependencies_point_at_pretraining_runs():
@@ -322,6 +339,12 @@ def tiny_sweep(tmp_path_factory):
             shutil.copy2(pipeline.ROOT / rel, cwd / rel)
             copied[rel] = hashlib.sha256((cwd / rel).read_bytes()).hexdigest()
     (cwd / "copied.json").write_text(json.dumps(copied))
+    # the other tasks count as done (stand-in markers), so that Snakemake runs these targets and nothing else
+    records = cwd / "results" / "records" / "tiny"
+    records.mkdir(parents=True, exist_ok=True)
+    for t in plans.tasks_for(plans.PLANS["tiny"]):
+        if t.name not in NOTEBOOK_TASKS + ["figures"]:
+            (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name, stand_in=True)))
     terminal = StringIO()
     with contextlib.redirect_stderr(terminal):  # what the pipeline streams while a notebook runs
         pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
@@ -426,17 +449,6 @@ def test_records_carry_no_machine_paths_even_with_an_environment_elsewhere(tmp_p
     )
 
 
-def _fake_worker(calls: list):
-    def fake_execute(task, records, built, cwd, devices=0):
-        calls.append((task.name, devices))
-        _leave_run_dir(task, cwd)
-        marker = dict(task=task.name, seconds=0.0)
-        (records / f"{task.name}.done.json").write_text(json.dumps(marker))
-        return marker
-
-    return fake_execute
-
-
 def test_paper_plan_writes_every_series_the_figures_and_table_draw():
     """The needs come from the figures' own records (figures.needs); the plan's tasks declare what they write."""
     plan = plans.PLANS["paper"]
@@ -485,88 +497,34 @@ def test_the_figures_draw_the_papers_lines():
         assert all(drawn[lab] == () for lab in everywhere if fig != "minigrid_table"), fig
 
 
-def test_shares_are_whole_dependency_groups_covering_the_plan():
-    plan = plans.PLANS["paper"]
-    tasks = plans.tasks_for(plan)
-    for n in (1, 3, 4, 7):
-        where = estimates.shares(tasks, plan, n)
-        assert where == estimates.shares(plans.tasks_for(plan), plan, n)  # deterministic
-        assert set(where) == {t.name for t in tasks if t.notebook != "figures"}
-        assert set(where.values()) <= set(range(n))
-        for t in tasks:  # no share waits for another
-            assert all(where[d] == where[t.name] for d in t.after if t.notebook != "figures")
-        loads = [sum(estimates.estimate_hours(t, plan) for t in tasks if where.get(t.name) == i) for i in range(n)]
-        biggest = max(sum(estimates.estimate_hours(t, plan) for t in g) for g in estimates.groups(tasks))
-        assert max(loads) - min(loads) <= biggest + 1e-9  # greedy (LPT) balance bound
-    with pytest.raises(ValueError, match="I must lie in 0..3"):
-        estimates.parse_shard("4/4")
-    with pytest.raises(ValueError, match="expected I/N"):
-        estimates.parse_shard("two")
-
-
-def test_two_shares_run_every_task_once_and_the_last_draws_the_figures(tmp_path, monkeypatch):
-    calls: list = []
-    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
-    said: list = []
-    pipeline.run("tiny", cwd=tmp_path, shard=(0, 2), devices=2, log=said.append)
-    first = [name for name, _ in calls]
-    assert "figures" not in first and any("figures: not run here" in s for s in said)
-    pipeline.run("tiny", cwd=tmp_path, shard=(1, 2), log=said.append)
-    names = [name for name, _ in calls]
-    every = [t.name for t in plans.tasks_for(plans.PLANS["tiny"])]
-    assert sorted(names) == sorted(every) and names[-1] == "figures"  # each task once
-    assert all(d == 2 for name, d in calls if name in first)  # --devices reaches the share's tasks
-    assert not list((tmp_path / "results" / "records" / "tiny").glob("*.claim"))  # claims released
-
-
-def test_a_claimed_task_is_not_run_twice(tmp_path, monkeypatch):
-    records = tmp_path / "records"
-    assert schedule.claim(records, "a") and not schedule.claim(records, "a")
-    assert (records / "a.claim").stat().st_mode & 0o777 == io.FILE_MODE  # the umask's mode, as every file (not 0755)
-    # a claim by a dead process of this host is taken over; a live one is respected
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    import socket
-
-    (records / "b.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=int(dead.stdout))))
-    assert schedule.claim(records, "b")
-    (records / "c.claim").write_text(json.dumps(dict(host=socket.gethostname(), pid=os.getpid())))
-    assert not schedule.claim(records, "c")
-    # racing workers: exactly one wins
-    import concurrent.futures as cf
-
-    with cf.ThreadPoolExecutor(8) as pool:
-        wins = list(pool.map(lambda _: schedule.claim(records, "d"), range(16)))
-    assert sum(wins) == 1
-    # a stale claim (its host stopped refreshing it) is taken over
-    (records / "e.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
-    assert not schedule.claim(records, "e") and schedule.claim(records, "e", stale_after=-1.0)
-    # a task claimed by a live worker elsewhere is waited for, not run: once its marker appears, its
-    # dependents run here and the figures last
-    calls: list = []
-    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
-    tiny = tmp_path / "results" / "records" / "tiny"
-    tiny.mkdir(parents=True)
-    held = "pretrain-ulee-f_counts-seed0"
-    (tiny / f"{held}.claim").write_text(json.dumps(dict(host="elsewhere", pid=1)))
-    import threading
-
-    def the_other_worker_finishes():
-        while "pretrain-diayn-f_counts-seed0" not in {name for name, _ in calls}:
-            time.sleep(0.05)
-        (tiny / f"{held}.done.json").write_text(json.dumps(dict(task=held)))
-        (tiny / f"{held}.claim").unlink()
-
-    other = threading.Thread(target=the_other_worker_finishes)
-    other.start()
-    said: list = []
-    pipeline.run("tiny", cwd=tmp_path, log=said.append, claim_poll=0.05)
-    other.join()
-    ran = [name for name, _ in calls]
-    assert held not in ran and any(f"{held}: done by another worker" in s for s in said)
-    assert "evaluate-ulee-f_counts-seed0" in ran and "meta-rl2-ulee-ft1-seed0" in ran and ran[-1] == "figures"
-    assert ran.index("pretrain-diayn-f_counts-seed0") < ran.index("evaluate-ulee-f_counts-seed0")
+def test_the_critical_path_and_the_makespan_match_a_hand_computed_plan(monkeypatch):
+    """Five tasks whose hours are set by hand: a (3 h) -> b (1 h) -> d (2 h); c (4 h); e (1 h) after c and b.
+    Critical path a, b, d = 6 h. On 2 devices list scheduling (longest chain behind first) runs a | c, then
+    b at 3, d at 4 and e at 4 (c ends at 4): done at 6. On 1: the total, 11 h. On 9: the critical path."""
+    hours = dict(a=3.0, b=1.0, c=4.0, d=2.0, e=1.0)
+    after = dict(a=(), b=("a",), c=(), d=("b",), e=("c", "b"))
+    params = dict(results_dir="results", preset="tiny", figures_dir="f")
+    tasks = [plans.Task(n, "figures", params, after[n]) for n in hours]
+    plan = plans.PLANS["tiny"]
+    real = estimates.estimate_hours
+    with monkeypatch.context() as m:
+        m.setattr(estimates, "estimate_hours", lambda t, p: hours[t.name])
+        assert estimates.critical_path(tasks, plan) == (6.0, ["a", "b", "d"])
+        assert estimates.makespan(tasks, plan, 1) == 11.0
+        assert estimates.makespan(tasks, plan, 2) == 6.0
+        assert estimates.makespan(tasks, plan, 9) == 6.0
+        with pytest.raises(ValueError, match="lists later or not at all"):
+            estimates.critical_path(tasks[::-1], plan)
+        with pytest.raises(ValueError, match="devices=0"):
+            estimates.makespan(tasks, plan, 0)
+    # the paper plan: never below its critical path, nor below the total over the devices
+    paper = plans.PLANS["paper"]
+    every = plans.tasks_for(paper)
+    total = sum(real(t, paper) for t in every)
+    for n in (1, 4, 16, 64):
+        span = estimates.makespan(every, paper, n)
+        assert span >= max(estimates.critical_path(every, paper)[0], total / n) - 1e-9
+    assert estimates.makespan(every, paper, 1) == pytest.approx(total)
 
 
 def test_list_prints_every_task_with_dependencies_and_hours(capsys):
@@ -578,6 +536,10 @@ def test_list_prints_every_task_with_dependencies_and_hours(capsys):
     # ULEE's 5e9 pre-training steps at 4,000 steps/s are ~347 h before evaluation
     line = next(l for l in out.splitlines() if "pretrain-ulee-f_counts-4rooms-small-seed0 " in l)
     assert 347 <= float(line.split()[1]) < 400
+    plan, tasks = plans.PLANS["paper"], plans.tasks_for(plans.PLANS["paper"])
+    hours, chain = estimates.critical_path(tasks, plan)
+    assert f"critical path {hours:.1f} h ({len(chain)} tasks): {' -> '.join(chain)}" in out
+    assert f"16: {estimates.makespan(tasks, plan, 16):.1f} h" in out
 
 
 def test_report_exploration_table_and_paired_ratio(fixture_results):
@@ -628,35 +590,33 @@ def test_report_adaptation_and_pretraining_tables_match_a_plain_loop(fixture_res
         report.pretraining_table(fixture_results, "6rooms-small")
 
 
-def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evaluation(tmp_path, monkeypatch):
-    """A fresh clone has the committed markers but no run directories (checkpoints stay out of git)."""
-    calls: list = []
-    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
+def test_a_marked_run_whose_directory_is_gone_is_trained_again_before_its_evaluation(tmp_path, capsys):
+    """A fresh clone has the committed markers but no run directories (checkpoints stay out of git): the
+    pre-training a task still to run reads gets the checkpoint it reads as an output, so Snakemake itself runs
+    it again first, and says why."""
     records = tmp_path / "results" / "records" / "tiny"
     records.mkdir(parents=True)
     waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-ft1-seed0"}
     for t in plans.tasks_for(plans.PLANS["tiny"]):
         if t.name not in waiting:
             (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name)))
-    said: list = []
-    pipeline.run("tiny", cwd=tmp_path, log=said.append)
+    ran = _names(_fake_run(tmp_path))
     # the figures (marked done) are drawn again last: new results came in
-    assert [name for name, _ in calls] == ["pretrain-ulee-f_counts-seed0", *sorted(waiting), "figures"]
-    assert any("runs/tiny/ulee" in s and "is gone" in s for s in said), said
-    calls.clear()  # with the run directory there (the retraining left it), nothing is trained again
-    ulee_dir = tmp_path / plans.run_dir_of(plans.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
-    assert (ulee_dir / "done.json").exists()
+    assert ran[0] == "pretrain-ulee-f_counts-seed0" and sorted(ran[1:3]) == sorted(waiting) and ran[3:] == ["figures"]
+    ulee_dir = plans.run_dir_of(plans.PLANS["tiny"], "runs", "ulee", "f_counts", 0)
+    said = capsys.readouterr().err
+    assert re.search(rf"reason: Missing output files: {ulee_dir}/checkpoint-digests/2.sha256", said), said[-3000:]
+    # with the run directory there (the retraining left it), nothing is trained again
     (records / "evaluate-ulee-f_counts-seed0.done.json").unlink()
-    pipeline.run("tiny", cwd=tmp_path, log=said.append)
-    assert [name for name, _ in calls] == ["evaluate-ulee-f_counts-seed0", "figures"]
+    assert _names(_fake_run(tmp_path)) == ["evaluate-ulee-f_counts-seed0", "figures"]
+    # and a run directory nobody still to run reads is not trained again when it is gone
+    shutil.rmtree(tmp_path / ulee_dir)
+    assert _fake_run(tmp_path) == []
 
 
-def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained_again(tmp_path, monkeypatch):
+def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained_again(tmp_path, capsys):
     """The fresh clone of the test above, with ULEE's checkpoint shipped under results/tiny/checkpoints/: its
     evaluation and the fine-tuning from it read the shipped checkpoint; nothing is trained."""
-    calls: list = []
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
     records = tmp_path / "results" / "records" / "tiny"
     records.mkdir(parents=True)
     waiting = {"evaluate-ulee-f_counts-seed0", "finetune-finetune_meta-ft1-seed0"}
@@ -669,20 +629,14 @@ def test_a_gone_run_whose_checkpoint_is_shipped_is_read_from_the_box_not_trained
     shipped = tmp_path / "results" / "tiny" / results.SHIPPED_DIR / run
     shipped.mkdir(parents=True)
     (shipped / results.SHIPPED_RECORD).write_text(json.dumps(dict(batch=batch)))
-    said: list = []
-    seen, fake = {}, _fake_worker(calls)
-
-    def execute(task, *args, **kw):
-        seen[task.name] = task.params
-        return fake(task, *args, **kw)
-
-    monkeypatch.setattr(pipeline, "execute", execute)
-    pipeline.run("tiny", cwd=tmp_path, log=said.append)
-    assert [name for name, _ in calls] == [*sorted(waiting), "figures"]  # no pretrain task: nothing retrained
+    calls = _fake_run(tmp_path)
+    assert sorted(_names(calls)[:2]) == sorted(waiting) and _names(calls)[2:] == ["figures"]  # nothing retrained
+    seen = {c["task"]: c["params"] for c in calls}
     where = f"results/tiny/{results.SHIPPED_DIR}/{run}"
     assert seen["evaluate-ulee-f_counts-seed0"]["checkpoint"] == where
     assert seen["finetune-finetune_meta-ft1-seed0"]["init_from"] == where
-    assert sum("reads the shipped checkpoint" in s for s in said) == 2, said
+    said = capsys.readouterr().err
+    assert said.count("reads the shipped checkpoint") == 2, said[-3000:]
     # a shipped checkpoint of another batch than the one a task reads is no substitute
     assert results.shipped_checkpoint(tmp_path / "results", "tiny", run, [batch + 1]) is None
     assert results.shipped_checkpoint(tmp_path / "results", "tiny", run, [-1]) == shipped
@@ -749,16 +703,16 @@ def test_devices_reach_the_training_and_evaluation_notebooks(tmp_path, monkeypat
         assert seen[tmp_path / f"{notebook}.ipynb"].get("devices") == expect == marker["params"].get("devices")
 
 
-def test_the_cpu_plan_splits_over_2_devices_unless_told(tmp_path, monkeypatch):
+def test_the_cpu_plan_splits_over_2_devices_unless_told(tmp_path):
     """The cpu plan's measured choice (2 virtual CPU devices) reaches every task without --devices; --devices 1
     overrides it; tiny keeps all devices (0)."""
-    calls: list = []
-    monkeypatch.setattr(pipeline, "execute", _fake_worker(calls))
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
     assert plans.PLANS["cpu"].devices == 2 and plans.PLANS["tiny"].devices == 0
-    pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed0"], log=lambda *_: None)
-    pipeline.run("cpu", cwd=tmp_path, only=["evaluate-random-seed1"], devices=1, log=lambda *_: None)
-    assert calls == [("evaluate-random-seed0", 2), ("evaluate-random-seed1", 1)]
+    first = _fake_run(tmp_path, "cpu", only=["evaluate-random-seed0"])
+    second = _fake_run(tmp_path, "cpu", only=["evaluate-random-seed1"], devices=1)
+    got = [(c["task"], c["devices"]) for c in first + second]
+    assert got == [("evaluate-random-seed0", 2), ("evaluate-random-seed1", 1)]
+    with pytest.raises(ValueError, match="--devices 3: the cpu preset's PPO minibatches"):
+        _fake_run(tmp_path, "cpu", only=["evaluate-random-seed2"], devices=3)
 
 
 def test_records_relativize_whole_path_components_only(tmp_path):
@@ -839,19 +793,10 @@ def test_the_notebook_kernels_run_without_xlas_cpp_log_unless_asked(tmp_path, mo
     """Step 21 §4: the pipeline's kernels inherit TF_CPP_MIN_LOG_LEVEL=3 (a value the user set stays), and on the
     pinned jaxlib that level drops XLA's C++ ERROR lines (the "Very slow compile?" alarm is one): a compile
     that logs one (an unwritable --xla_dump_to) prints it at level 0 and nothing at the pipeline's level."""
-    seen = []
     monkeypatch.delenv("TF_CPP_MIN_LOG_LEVEL", raising=False)
-    monkeypatch.setattr(pipeline, "build_notebook", lambda stem, out: None)
-    monkeypatch.setattr(
-        pipeline,
-        "execute",
-        lambda task, *a, **k: seen.append(os.environ.get("TF_CPP_MIN_LOG_LEVEL")) or dict(task=task.name, seconds=0.0),
-    )
-    pipeline.run("tiny", only=["evaluate-random-seed0"], cwd=tmp_path, log=lambda *_: None)
-    assert seen and set(seen) == {"3"}
+    assert [c["tf"] for c in _fake_run(tmp_path, only=["evaluate-random-seed0"])] == ["3"]
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
-    pipeline.run("tiny", only=["evaluate-random-seed0"], cwd=tmp_path, log=lambda *_: None)
-    assert seen[-1] == "0"
+    assert [c["tf"] for c in _fake_run(tmp_path, only=["evaluate-random-seed0"], force=True)] == ["0"]
     code = "import jax; (jax.numpy.ones(3) + 1).block_until_ready()"
 
     def xla_errors(level: str) -> int:

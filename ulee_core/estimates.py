@@ -1,6 +1,6 @@
-"""How long the plan's tasks take and how they split over machines: measured rates, each task's estimated
-device-hours, dependency groups and the shares of `--shard I/N`, and the `--list` table. A guide for planning
-(docs/performance.md), never a measurement."""
+"""How long the plan's tasks take: measured rates, each task's estimated device-hours (Snakemake's `runtime`
+of its job), the plan's critical path and its makespan on N devices, and the `--list` table. A guide for
+planning (docs/performance.md), never a measurement."""
 
 from __future__ import annotations
 
@@ -67,62 +67,65 @@ def estimate_hours(task: Task, plan: Plan) -> float:
     return (train / rate + evals / rates["eval"]) / 3600
 
 
-def groups(tasks: list[Task]) -> list[list[Task]]:
-    """The plan's tasks (without the final figures task) as connected dependency groups, in plan order."""
-    names = {t.name: t for t in tasks if t.notebook != "figures"}
-    parent = {n: n for n in names}
+def critical_path(tasks: list[Task], plan: Plan) -> tuple[float, list[str]]:
+    """The longest chain of dependent tasks by estimated hours: (its hours, its tasks in order). The plan lists a
+    task after everything it runs after (plans.tasks_for), so one pass in plan order finds it."""
+    best: dict[str, tuple[float, list[str]]] = {}
+    for t in tasks:
+        missing = [d for d in t.after if d not in best]
+        if missing:
+            raise ValueError(f"task {t.name!r} runs after {missing}, which the plan lists later or not at all")
+        before = max((best[d] for d in t.after), key=lambda x: x[0], default=(0.0, []))
+        best[t.name] = (before[0] + estimate_hours(t, plan), [*before[1], t.name])
+    return max(best.values(), key=lambda x: x[0], default=(0.0, []))
 
-    def find(n):
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
 
-    for t in names.values():
+def makespan(tasks: list[Task], plan: Plan, devices: int) -> float:
+    """Hours the plan takes on `devices` machines of the estimates' kind, one task each at a time: a list-
+    scheduling simulation over the estimates (a free machine takes the ready task with the longest chain of
+    work still behind it). Never below the critical path, nor below the total / devices."""
+    if devices < 1:
+        raise ValueError(f"devices={devices}: allowed values are integers >= 1")
+    hours = {t.name: estimate_hours(t, plan) for t in tasks}
+    readers: dict[str, list[str]] = {t.name: [] for t in tasks}
+    for t in tasks:
         for d in t.after:
-            if d in names:
-                parent[find(d)] = find(t.name)
-    out: dict[str, list[Task]] = {}
-    for t in names.values():
-        out.setdefault(find(t.name), []).append(t)
-    return list(out.values())
+            readers[d].append(t.name)
+    tail: dict[str, float] = {}
+    for t in reversed(tasks):  # the longest chain from each task to the plan's end, itself included
+        tail[t.name] = hours[t.name] + max((tail[r] for r in readers[t.name]), default=0.0)
+    waiting = {t.name: len(t.after) for t in tasks}
+    ready = [t.name for t in tasks if not t.after]
+    running: list[tuple[float, str]] = []  # (finish time, task)
+    now, free = 0.0, devices
+    while ready or running:
+        ready.sort(key=lambda n: -tail[n])
+        while free and ready:
+            name = ready.pop(0)
+            running.append((now + hours[name], name))
+            free -= 1
+        running.sort()
+        now, name = running.pop(0)
+        free += 1
+        for r in readers[name]:
+            waiting[r] -= 1
+            if not waiting[r]:
+                ready.append(r)
+    return now
 
 
-def shares(tasks: list[Task], plan: Plan, n: int) -> dict[str, int]:
-    """Task name -> share index in 0..n-1: whole dependency groups, largest estimated first, each to the least
-    loaded share (ties: the lowest index). Deterministic; the figures task belongs to every share."""
-    load = [0.0] * n
-    where: dict[str, int] = {}
-    sized = [(sum(estimate_hours(t, plan) for t in g), g) for g in groups(tasks)]
-    for hours, g in sorted(sized, key=lambda x: (-x[0], x[1][0].name)):
-        i = min(range(n), key=lambda k: (load[k], k))
-        load[i] += hours
-        for t in g:
-            where[t.name] = i
-    return where
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """ "I/N" with 0 <= I < N (a SLURM array passes $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT)."""
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard={text!r}: expected I/N with integers 0 <= I < N, e.g. 0/4") from None
-    if not 0 <= i < n:
-        raise ValueError(f"--shard={text!r}: I must lie in 0..{n - 1} for N={n}")
-    return i, n
-
-
-def listing(plan: Plan, tasks: list[Task], n_shards: int = 1) -> list[str]:
-    where = shares(tasks, plan, n_shards)
+def listing(plan: Plan, tasks: list[Task], devices=(1, 2, 4, 8, 16, 32)) -> list[str]:
+    """--list: every task with its estimate and dependencies, the total, the critical path and the makespan the
+    plan allows on each number of devices."""
     lines = [f"{plan.preset}: {len(tasks)} tasks; estimated device-hours from {RATES_BASIS}"]
-    total = 0.0
     width = max(len(t.name) for t in tasks)
     for t in tasks:
-        h = estimate_hours(t, plan)
-        total += h
-        share = f"share {where[t.name]}/{n_shards}" if t.name in where else "last"
         after = ", ".join(t.after) if t.notebook != "figures" else "every other task"
-        lines.append(f"  {t.name:<{width}} {h:9.2f} h  {share:<11} after: {after or '-'}")
+        lines.append(f"  {t.name:<{width}} {estimate_hours(t, plan):9.2f} h  after: {after or '-'}")
+    total = sum(estimate_hours(t, plan) for t in tasks)
+    hours, chain = critical_path(tasks, plan)
     lines.append(f"  total {total:.1f} device-hours")
+    lines.append(f"  critical path {hours:.1f} h ({len(chain)} tasks): {' -> '.join(chain)}")
+    spans = ", ".join(f"{n}: {makespan(tasks, plan, n):.1f} h" for n in devices)
+    lines.append(f"  makespan on N devices (list scheduling over the estimates) {spans}")
     return lines

@@ -1,41 +1,40 @@
-"""Batch reproduction: every run a preset names, executed as papermill notebooks, then the figures.
+"""Batch reproduction: every run a preset names, executed as papermill notebooks, then the figures, scheduled
+by Snakemake (workflow/Snakefile, one job per plan task: ulee_core.workflow).
 
     python -m ulee_core.pipeline --preset cpu [--jobs 1] [--force] [--only TASK ...] [--dry-run]
-                                 [--devices N] [--shard I/N] [--list]
+                                 [--devices N] [--list] [-- SNAKEMAKE OPTIONS ...]
 
-Each task executes one notebook of notebooks/ (built from its jupytext py:percent source) with papermill; the
-executed notebook is kept as the run's record under <results>/records/<preset>/<task>.ipynb (papermill records
-the parameters in its metadata), and a marker <task>.done.json is written when it succeeds. Tasks with a
-marker are skipped unless --force, so an interrupted reproduction continues where it stopped (a training run
-itself also resumes from its last checkpoint). Independent tasks run in parallel with --jobs N.
-
-Many machines: `--shard I/N` runs the I-th of N deterministic shares of the plan (shares are whole dependency
-groups, so no share waits for another; balanced by estimated device-hours), with runs/ and results/ on a shared
-file system. A task is claimed atomically (an exclusive-create claim file beside its marker) before it runs, and
-skipped if its marker appeared meanwhile, so workers started in any order run each task once; a task another
-worker holds is waited for, and taken over if that worker dies (a dead pid on this host, or a claim whose
-heartbeat has stopped for an hour). The figures task runs in the share that finds every other marker present;
-otherwise run `--only figures` once the shares are done. `--list` prints every task with its dependencies,
-share and estimated device-hours.
+Each task executes one notebook of notebooks/ (built from its jupytext py:percent source) with papermill
+(`execute`); the executed notebook is kept as the run's record under <results>/records/<preset>/<task>.ipynb
+(papermill records the parameters in its metadata), and a marker <task>.done.json, the job's output, is written
+when it succeeds. Snakemake runs what has no marker (every committed task counts as done), in dependency order,
+`--jobs` at once; an interrupted reproduction (Ctrl-C, SIGKILL, a lost machine) continues where it stopped: the
+unfinished task has no marker, Snakemake's incomplete-output and lock state is cleared, and its training run
+resumes from its last checkpoint. The options map onto Snakemake's: --only -> targets (the tasks' markers),
+--force -> --forcerun / --forceall, --dry-run -> --dry-run, --jobs N -> --cores N x the preset's threads per job;
+anything after `--` goes to Snakemake unchanged (a cluster: `-- --profile profiles/slurm`, docs/reference.md).
+`--list` prints every task with its dependencies and estimated device-hours, the critical path and the
+makespan on N devices.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
-import dataclasses
+import json
 import os
 import re
 import signal
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
-from ulee_core import cli, estimates, io, notebook_params, schedule
+from ulee_core import cli, estimates, io, notebook_params
 from ulee_core import progress as progress_lib
 from ulee_core import results as results
-from ulee_core.plans import PLANS, Plan, Task, minibatch_envs, tasks_for
-from ulee_core.registry import RANDOM
+from ulee_core.plans import PLANS, RESOURCES, Task, minibatch_envs, rule_name, tasks_for
 
 ROOT = Path(__file__).resolve().parent.parent
 KERNEL_ENVIRONMENT = {
@@ -176,33 +175,57 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
     return marker
 
 
-def _with_lost_runs(pending: list[Task], every: list[Task], cwd: Path, log) -> list[Task]:
-    """Add back the finished tasks whose run directory a pending task reads but which is gone: markers and
-    results live in git, run directories (checkpoints) do not, so a fresh clone that evaluates a committed
-    pre-training run has to train it again first, unless the checkpoint it reads is shipped
-    (results/<preset>/checkpoints/<run>, runs.ship): then the task reads that instead."""
-    by_name = {t.name: t for t in every}
-    again = {}
-    pending = list(pending)  # tasks that read a shipped checkpoint are replaced in this copy
-    for i, t in enumerate(pending):
-        key = "checkpoint" if t.params.get("checkpoint") else "init_from"
-        path = t.params.get(key)
-        if not path or path == RANDOM.name or (cwd / path / "done.json").exists():
-            continue
-        steps = t.params.get("steps") or [t.params.get("init_step", -1)]
-        preset = t.params.get("preset") or Path(path).parent.name
-        root = cwd / t.params.get("results_dir", "results")
-        shipped = results.shipped_checkpoint(root, preset, Path(path).name, steps)
-        if shipped is not None:  # the checkpoint it reads is in the box: no retraining
-            pending[i] = dataclasses.replace(t, params={**t.params, key: str(shipped.relative_to(cwd))})
-            log(f"  {t.name}: {path} is gone; it reads the shipped checkpoint {pending[i].params[key]}")
-            continue
-        for dep in t.after:
-            if dep not in again and all(p.name != dep for p in pending):
-                again[dep] = by_name[dep]
-                log(f"  {dep}: marked done, but {path} (which {t.name} reads) is gone: running it again")
-    order = {t.name: i for i, t in enumerate(every)}
-    return sorted([*pending, *again.values()], key=lambda t: order[t.name])
+SNAKEFILE = ROOT / "workflow" / "Snakefile"
+# Snakemake's own options, always: a job killed mid-run (its outputs marked incomplete) runs again, and only a
+# missing or (for the figures) older file triggers a job, never a changed rule or its code, which would rerun
+# hours of finished training after an edit of the Snakefile
+SNAKEMAKE_ALWAYS = ("--rerun-incomplete", "--rerun-triggers", "mtime", "--printshellcmds")
+OWNER = "ulee-pipeline.owner"  # .snakemake/<OWNER>: the pid of the pipeline whose Snakemake holds the lock
+
+
+def snakemake_command(
+    preset: str,
+    jobs: int = 1,
+    force: bool = False,
+    only=None,
+    dry_run: bool = False,
+    results_dir: str = "results",
+    runs_dir: str = "runs",
+    cwd: Path = ROOT,
+    devices: int | None = None,
+    action: str = "",
+    extra=(),
+) -> list[str]:
+    """The Snakemake command line that runs the preset's plan as the pipeline's options ask: --only's tasks as
+    targets (their markers), --force as --forcerun (or --forceall), --dry-run as -n, --jobs N as N jobs of the
+    preset's threads each; `extra`: further Snakemake options (--executor slurm, --profile ...)."""
+    if preset not in PLANS:
+        raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
+    if jobs < 1:
+        raise ValueError(f"jobs={jobs}: allowed values are integers >= 1")
+    chosen = checked_devices(preset, devices)
+    every = tasks_for(PLANS[preset], runs_dir, results_dir)
+    tasks = selected(every, only)
+    marker = lambda t: f"{results_dir}/records/{preset}/{t.name}.done.json"
+    # the targets first: Snakemake's --config and --forcerun take every word after them
+    targets = [marker(t) for t in tasks] if only else []
+    cmd = [sys.executable, "-m", "snakemake", *targets, "-s", str(SNAKEFILE), "-d", str(Path(cwd).resolve())]
+    cmd += ["--cores", str(jobs * RESOURCES[preset]["threads"]), *SNAKEMAKE_ALWAYS]
+    if action.partition(":")[0].endswith(".py"):  # a file: by its absolute path (Snakemake's jobs run in cwd)
+        action = str(Path(action.partition(":")[0]).resolve()) + ":" + action.partition(":")[2]
+    config = dict(preset=preset, results=results_dir, runs=runs_dir, devices=chosen, action=action)
+    if force:
+        config["rerun"] = ",".join(t.name for t in tasks)
+    cmd += ["--config", *(f"{k}={v}" for k, v in config.items())]
+    if force:
+        cmd += ["--forceall"] if not only else ["--forcerun", *(marker(t) for t in tasks)]
+    if dry_run:
+        cmd += ["--dry-run"]
+    extra = list(extra)
+    for i in range(1, len(extra)):  # a profile named from here (Snakemake runs in cwd, which may be elsewhere)
+        if extra[i - 1] in ("--profile", "--workflow-profile") and Path(extra[i]).exists():
+            extra[i] = str(Path(extra[i]).resolve())
+    return cmd + extra
 
 
 def run(
@@ -216,70 +239,112 @@ def run(
     cwd: Path = ROOT,
     log=print,
     devices: int | None = None,
-    shard: tuple[int, int] | None = None,
-    claim_poll: float = 30.0,
-    stale_claim: float = schedule.STALE_CLAIM_SECONDS,
+    action: str = "",
+    extra=(),
 ) -> list[dict]:
-    """Execute the preset's plan (or its share `shard` = (I, N)); returns the markers of the tasks run now.
-    Any number of workers may run one plan at once, started in any order: a task is claimed before it runs and
-    skipped if its marker appeared meanwhile; a task another worker holds is waited for (checked every
-    claim_poll seconds) and taken over if that worker dies (its claim, refreshed while it runs, goes stale)."""
-    if preset not in PLANS:
-        raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
-    devices = _checked_devices(preset, devices)
-    plan = PLANS[preset]
-    every = tasks_for(plan, runs_dir, results_dir)
-    tasks = _selected(every, plan, only, shard)
+    """Run the preset's plan (or --only's tasks and what they need) through Snakemake in cwd, its output
+    streamed to stderr; returns the markers of the tasks that finished now. One pipeline at a time per
+    working directory; Snakemake's lock, left by a pipeline that was killed, is released first."""
+    cmd = snakemake_command(preset, jobs, force, only, dry_run, results_dir, runs_dir, cwd, devices, action, extra)
+    every = tasks_for(PLANS[preset], runs_dir, results_dir)
+    tasks = selected(every, only)
     records = Path(cwd) / results_dir / "records" / preset
     moved = results.migrate_flat_layout(Path(cwd) / results_dir, log=lambda *_: None)
     if moved:  # results of the layout before presets had their own roots: moved (bytes unchanged) to their keys
         log(f"moved {len(moved)} results files to <results>/<preset>/ (docs/results-schema.md)")
-    pending = _pending(tasks, every, records, force, Path(cwd), log)
-    label = f"{preset}" + (f" share {shard[0]}/{shard[1]}" if shard else "")
-    log(f"{label}: {len(tasks)} tasks, {len(tasks) - len(pending)} already done, {len(pending)} to run")
-    if dry_run:
-        for t in pending:
-            log(f"  would run {t.name} ({t.notebook}.ipynb)")
-        return []
-    built = Path(cwd) / results_dir / "records" / ".notebooks"
-    for stem in sorted({t.notebook for t in pending}):
-        build_notebook(stem, built)
+    done = sum((records / f"{t.name}.done.json").exists() for t in tasks)
+    again = " (all again: --force)" if force else ""
+    log(f"{preset}: {len(tasks)} tasks, {done} already done, {len(tasks) - done} to run{again}")
+    env = dict(os.environ)
     for k, v in KERNEL_ENVIRONMENT.items():  # kernels inherit the environment (a value set by the user stays)
-        os.environ.setdefault(k, v)
-    t_all = time.perf_counter()
-    work = schedule.Schedule(pending, [t.name for t in every], records, force, shard is not None, log)
-    with stop_on_signals():
-        markers = work.run(
-            jobs, lambda t: execute(t, records, built, Path(cwd), devices), claim_poll, stale_claim, label
-        )
-    total = time.perf_counter() - t_all
-    _write_summary(records, preset, markers, total, shard)
-    log(f"{label}: ran {len(markers)} tasks in {total / 60:.1f} min")
+        env.setdefault(k, v)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])  # for the Snakefile
+    t0 = time.time()
+    with contextlib.nullcontext() if dry_run else _one_pipeline(Path(cwd), cmd, env), stop_on_signals():
+        rc, lines = _stream(cmd, env, Path(cwd))
+    if rc != 0:
+        raise cli.UserError(_failure(lines, rc, records, {rule_name(t.name): t.name for t in every}))
+    if dry_run:
+        return []
+    new = [m for m in sorted(records.glob("*.done.json")) if m.stat().st_mtime >= t0 - 1]
+    markers = [json.loads(m.read_text()) for m in new]
+    total = time.time() - t0
+    summary = dict(
+        preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m.get("seconds") for m in markers}
+    )
+    io.write_json(summary, records / "last_run.json")
+    log(f"{preset}: ran {len(markers)} tasks in {total / 60:.1f} min")
     return markers
 
 
-def _pending(tasks: list[Task], every: list[Task], records: Path, force: bool, cwd: Path, log) -> list[Task]:
-    """The tasks to run now: those without a marker (all with force), the figures again whenever anything else
-    runs, and the finished tasks whose lost run directory a pending task reads."""
-    is_done = lambda name: (records / f"{name}.done.json").exists()
-    pending = [t for t in tasks if force or not is_done(t.name)]
-    if any(t.notebook != "figures" for t in pending):  # new results: the figures are drawn again last
-        pending += [t for t in tasks if t.notebook == "figures" and t not in pending]
-    return _with_lost_runs(pending, every, cwd, log)
+def _stream(cmd: list[str], env: dict, cwd: Path) -> tuple[int, list[str]]:
+    """Run Snakemake, its lines (and its jobs': the notebooks' progress lines) written to stderr as they come;
+    (exit status, its last lines)."""
+    kept: collections.deque = collections.deque(maxlen=400)
+    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:
+            kept.append(line.rstrip("\n"))
+            print(line, end="", file=sys.stderr, flush=True)
+    finally:
+        rc = proc.wait()
+    return rc, list(kept)
 
 
-def _write_summary(records: Path, preset: str, markers: list[dict], total: float, shard) -> None:
-    summary = dict(
-        preset=preset, tasks=len(markers), seconds=total, per_task={m["task"]: m["seconds"] for m in markers}
-    )
-    if shard:
-        summary["shard"] = f"{shard[0]}/{shard[1]}"
-    io.write_json(summary, records / (f"last_run.share{shard[0]}of{shard[1]}.json" if shard else "last_run.json"))
+def _failure(lines: list[str], rc: int, records: Path, names: dict) -> str:
+    """Snakemake's failure as one sentence: which tasks failed and why (their records say more), or the lock."""
+    text = "\n".join(lines)
+    if "LockException" in text or "cannot be locked" in text:
+        return (
+            f"another Snakemake holds {records.parents[2]} (.snakemake/locks); if none runs there, release it with "
+            "`.venv/bin/snakemake -s workflow/Snakefile --unlock`"
+        )
+    failed = [names.get(r, r) for r in dict.fromkeys(re.findall(r"^Error in rule (\w+):", text, re.M))]
+    why = []
+    for i, line in enumerate(lines):
+        if line.strip().startswith("RuleException"):
+            why += [x.strip() for x in lines[i + 1 : i + 3] if x.strip()]
+    said = "; ".join(dict.fromkeys(why)) or next((x for x in reversed(lines) if x.strip()), "no output")
+    where = f" (records: {records})" if failed else ""
+    return f"snakemake stopped (exit {rc}), failed: {', '.join(failed) or 'before any job'}{where}: {said}"
 
 
-def _checked_devices(preset: str, devices: int | None) -> int:
+@contextlib.contextmanager
+def _one_pipeline(cwd: Path, cmd: list[str], env: dict):
+    """This process alone runs a pipeline in cwd (an flock, which the kernel releases however we end).
+    Snakemake's own lock, left by a pipeline that was killed (its owner file is still there), is released
+    first, and one this pipeline's Snakemake leaves when stopped, on the way out."""
+    import fcntl
+
+    state = cwd / ".snakemake"
+    state.mkdir(parents=True, exist_ok=True)
+    handle = open(state / "ulee-pipeline.lock", "a+")  # noqa: SIM115  (held until the block ends)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise cli.UserError(
+            f"another `python -m ulee_core.pipeline` is running in {cwd}; wait for it to end, or stop it"
+        ) from None
+    owner, locks = state / OWNER, state / "locks"
+    unlock = [*cmd[:3], *cmd[cmd.index("-s") : cmd.index("--cores")], "--unlock"]
+    try:
+        if owner.exists() and any(locks.glob("*")):  # its pipeline was killed: the lock is nobody's now
+            subprocess.run(unlock, cwd=cwd, env=env, capture_output=True, check=False)
+        io.write_text(owner, f"{os.getpid()}\n")
+        yield
+    finally:
+        if any(locks.glob("*")):  # stopped mid-run: Snakemake had no time to let go
+            subprocess.run(unlock, cwd=cwd, env=env, capture_output=True, check=False)
+        owner.unlink(missing_ok=True)
+        handle.close()
+
+
+def checked_devices(preset: str, devices: int | None) -> int:
     """--devices for the notebooks: the plan's own choice when None (measured per preset); 0 = all; otherwise
     a count the preset's PPO minibatches split evenly over."""
+    if preset not in PLANS:
+        raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
     if devices is None:
         devices = PLANS[preset].devices
     if devices < 0:
@@ -293,28 +358,24 @@ def _checked_devices(preset: str, devices: int | None) -> int:
     return devices
 
 
-def _selected(every: list[Task], plan: Plan, only, shard) -> list[Task]:
-    """The tasks `--only` names (refusing unknown names) of this worker's share."""
-    tasks = every
-    if only:
-        names = [t.name for t in every]
-        unknown = sorted(set(only) - set(names))
-        if unknown:
-            raise ValueError(f"unknown task(s) {unknown}; allowed values: {names}")
-        tasks = [t for t in tasks if t.name in only]
-    if shard is not None:
-        where = estimates.shares(every, plan, shard[1])
-        tasks = [t for t in tasks if where.get(t.name, shard[0]) == shard[0]]
-    return tasks
+def selected(every: list[Task], only) -> list[Task]:
+    """The tasks `--only` names (refusing unknown names), or every task."""
+    if not only:
+        return every
+    names = [t.name for t in every]
+    unknown = sorted(set(only) - set(names))
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; allowed values: {names}")
+    return [t for t in every if t.name in only]
 
 
 def main(argv=None):
     ap = cli.ArgumentParser(prog="python -m ulee_core.pipeline", description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="cpu", choices=list(PLANS))
-    ap.add_argument("--jobs", type=int, default=1, help="independent notebooks run in parallel")
-    ap.add_argument("--force", action="store_true", help="rerun tasks that already finished")
-    ap.add_argument("--only", nargs="*", default=None, help="run only these tasks")
-    ap.add_argument("--dry-run", action="store_true", help="list the tasks that would run")
+    ap.add_argument("--jobs", type=int, default=1, help="notebooks run side by side (Snakemake: --cores N x threads)")
+    ap.add_argument("--force", action="store_true", help="rerun tasks that already finished (Snakemake: --forcerun)")
+    ap.add_argument("--only", nargs="*", default=None, help="run only these tasks, and what they need (targets)")
+    ap.add_argument("--dry-run", action="store_true", help="list the jobs that would run (Snakemake: --dry-run)")
     ap.add_argument("--results", default="results")
     ap.add_argument("--runs", default="runs")
     ap.add_argument(
@@ -323,18 +384,16 @@ def main(argv=None):
         default=None,
         help="devices each training or evaluation notebook uses (0: all; default: the plan's, 2 for cpu)",
     )
-    ap.add_argument("--shard", default=None, metavar="I/N", help="run the I-th of N shares of the plan (0-based)")
-    ap.add_argument("--list", action="store_true", help="print every task, its dependencies, share and device-hours")
+    ap.add_argument("--list", action="store_true", help="print every task, its dependencies and device-hours")
+    ap.add_argument(
+        "snakemake", nargs="*", default=[], help="after --: Snakemake's own options (--executor slurm, --profile ...)"
+    )
     args = ap.parse_args(argv)
     if args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
-    try:
-        shard = estimates.parse_shard(args.shard) if args.shard else None
-    except ValueError as e:
-        ap.error(str(e))
     if args.list:
         tasks = tasks_for(PLANS[args.preset], args.runs, args.results)
-        print("\n".join(estimates.listing(PLANS[args.preset], tasks, shard[1] if shard else 1)))
+        print("\n".join(estimates.listing(PLANS[args.preset], tasks)))
         return
     run(
         args.preset,
@@ -345,7 +404,7 @@ def main(argv=None):
         args.results,
         args.runs,
         devices=args.devices,
-        shard=shard,
+        extra=args.snakemake,
     )
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 
 from ulee_core import benchmarks, config, notebook_params, registry
 from ulee_core.protocols import PROTOCOLS, final_protocols, protocol_spec
@@ -82,6 +83,21 @@ def preset_facts(preset: str, method: str = "rl2") -> config.TrainConfig:
 @functools.cache
 def _preset(preset: str, method: str) -> config.TrainConfig:
     return config.preset(method, preset)
+
+
+# per preset: what one job of the plan asks of its machine (a cpu job uses the whole 2-core host; a paper job one
+# GPU and its host's share of CPUs and memory): Snakemake's threads / mem_mb / gpu resources (ulee_core.workflow)
+RESOURCES = {
+    "tiny": dict(threads=2, mem_mb=4_000, gpus=0),
+    "cpu": dict(threads=2, mem_mb=12_000, gpus=0),
+    "paper": dict(threads=8, mem_mb=64_000, gpus=1),
+}
+
+
+def rule_name(task: str) -> str:
+    """A task name as an identifier (its Snakemake rule): letters, digits and underscores
+    ("pretrain-ulee-f_counts-b96-seed0" -> "pretrain_ulee_f_counts_b96_seed0")."""
+    return "t_" + re.sub(r"\W", "_", task) if task[:1].isdigit() else re.sub(r"\W", "_", task)
 
 
 def batch_steps(preset: str) -> int:
