@@ -50,6 +50,14 @@ NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "python3"
 
 
+def with_kernel_environment(env: dict) -> dict:
+    """env with KERNEL_ENVIRONMENT's values where it has none (a value set by the user stays): the notebooks'
+    kernels inherit it."""
+    for k, v in KERNEL_ENVIRONMENT.items():
+        env.setdefault(k, v)
+    return env
+
+
 def build_notebook(stem: str, out_dir: Path) -> Path:
     """notebooks/<stem>.py (jupytext py:percent) -> an .ipynb with the project kernel, for papermill."""
     import jupytext
@@ -255,9 +263,7 @@ def run(
     done = sum((records / f"{t.name}.done.json").exists() for t in tasks)
     again = " (all again: --force)" if force else ""
     log(f"{preset}: {len(tasks)} tasks, {done} already done, {len(tasks) - done} to run{again}")
-    env = dict(os.environ)
-    for k, v in KERNEL_ENVIRONMENT.items():  # kernels inherit the environment (a value set by the user stays)
-        env.setdefault(k, v)
+    env = with_kernel_environment(dict(os.environ))
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])  # for the Snakefile
     t0 = time.time()
     with contextlib.nullcontext() if dry_run else _one_pipeline(Path(cwd), cmd, env), stop_on_signals():

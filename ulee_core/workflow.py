@@ -197,8 +197,7 @@ def run_task(preset: str, task: str, results_dir="results", runs_dir="runs", dev
         said = f"{task}: {chosen.params[key]} is gone; it reads the shipped checkpoint {shipped.params[key]}"
         print(said, file=sys.stderr, flush=True)
         chosen = shipped
-    for k, v in pipeline.KERNEL_ENVIRONMENT.items():
-        os.environ.setdefault(k, v)
+    pipeline.with_kernel_environment(os.environ)  # a plain `snakemake` run's kernels get it too
     n = pipeline.checked_devices(preset, None if devices < 0 else devices)
     run = load_action(action) if action else execute_task
     return run(chosen, cwd / results_dir / "records" / preset, cwd, n)
