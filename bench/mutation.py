@@ -103,11 +103,11 @@ TARGETS: dict[str, tuple[tuple[str, ...] | None, tuple[str, ...]]] = {
         ("tests/test_runs.py",),
     ),
     "pipeline": (
-        ("relativize_record", "kill_children", "stop_on_signals"),
-        ("tests/test_stopping.py", f"{P} -k relativize"),
+        ("relativize_record", "kill_children", "stop_on_signals", "snakemake_command", "checked_devices", "selected"),
+        ("tests/test_stopping.py", f"{P} -k 'relativize or options_map'"),
     ),
-    "schedule": (("claim", "_alive"), ("tests/test_stopping.py", f"{P} -k claimed_task")),
-    "estimates": (("groups", "shares", "parse_shard"), (f"{P} -k shares_are",)),
+    # step 22: the makespan simulation and the critical path (shares and claims went with the old scheduler)
+    "estimates": (("critical_path", "makespan"), (f"{P} -k 'critical_path or list_prints'",)),
     "evaluate": (
         ("eval_key", "evaluation_environments", "protocol_environments", "_mu_eval", "results_path", "run_ident"),
         (

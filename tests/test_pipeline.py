@@ -347,7 +347,10 @@ def tiny_sweep(tmp_path_factory):
             (records / f"{t.name}.done.json").write_text(json.dumps(dict(task=t.name, stand_in=True)))
     terminal = StringIO()
     with contextlib.redirect_stderr(terminal):  # what the pipeline streams while a notebook runs
-        pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS + ["figures"], log=lambda *_: None)
+        # the figures in a second run: as a target beside the others, they would make Snakemake rerun every
+        # stand-in downstream of a task that runs ("input files updated by another job")
+        pipeline.run("tiny", cwd=cwd, only=NOTEBOOK_TASKS, log=lambda *_: None)
+        pipeline.run("tiny", cwd=cwd, only=["figures"], log=lambda *_: None)
     (cwd / "terminal.txt").write_text(terminal.getvalue())
     return cwd
 
