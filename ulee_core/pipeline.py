@@ -253,6 +253,7 @@ def run(
     """Run the preset's plan (or --only's tasks and what they need) through Snakemake in cwd, its output
     streamed to stderr; returns the markers of the tasks that finished now. One pipeline at a time per
     working directory; Snakemake's lock, left by a pipeline that was killed, is released first."""
+    dry_run = dry_run or bool({"-n", "--dry-run", "--dryrun"} & set(extra))  # Snakemake's own flag after --
     cmd = snakemake_command(preset, jobs, force, only, dry_run, results_dir, runs_dir, cwd, devices, action, extra)
     every = tasks_for(PLANS[preset], runs_dir, results_dir)
     tasks = selected(every, only)
