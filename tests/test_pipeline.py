@@ -518,6 +518,16 @@ def test_the_critical_path_and_the_makespan_match_a_hand_computed_plan(monkeypat
         assert estimates.makespan(tasks, plan, 9) == 6.0
         with pytest.raises(ValueError, match="lists later or not at all"):
             estimates.critical_path(tasks[::-1], plan)
+        assert estimates.critical_path([], plan) == (0.0, [])
+        # the longer of two chains, not the one whose names sort last: z (1 h), a (5 h), m (1 h) after both
+        hours.update(z=1.0, a=5.0, m=1.0)
+        zam = [plans.Task(n, "figures", params, deps) for n, deps in (("z", ()), ("a", ()), ("m", ("z", "a")))]
+        assert estimates.critical_path(zam, plan) == (6.0, ["a", "m"])
+        # the ready task with the most work behind it first: p (1 h) -> q (5 h), r (2 h), s (2 h) on 2 devices.
+        # p and r at 0, q at 1 (ends 6), s at 2 (ends 4): 6 h; shortest chain first would start r, s: 8 h
+        hours.update(p=1.0, q=5.0, r=2.0, s=2.0)
+        pqrs = [plans.Task(n, "figures", params, deps) for n, deps in (("p", ()), ("q", ("p",)), ("r", ()), ("s", ()))]
+        assert estimates.makespan(pqrs, plan, 2) == 6.0
         with pytest.raises(ValueError, match="devices=0"):
             estimates.makespan(tasks, plan, 0)
     # the paper plan: never below its critical path, nor below the total over the devices
