@@ -62,11 +62,15 @@ tensorboard: venv
 # under runs/inspect/. STEP=-1 is the newest intact checkpoint.
 RUN ?= results/cpu/checkpoints/ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0
 STEP ?= -1
+# papermill's API, not its CLI: the kernel's start-up warning ("running over TCP without encryption") stays out
+export INSPECT = import sys, papermill as pm; from ulee_core import pipeline; \
+  pm.execute_notebook(sys.argv[1], sys.argv[2], cwd=".", extra_arguments=pipeline.KERNEL_ARGUMENTS, \
+  parameters=dict(run_dir=sys.argv[3], step=int(sys.argv[4]), animation=sys.argv[5]))
 inspect: venv
 	mkdir -p runs/inspect
 	$(VENV)/bin/jupytext --to notebook --set-kernel python3 --output runs/inspect/inspect_run.ipynb notebooks/inspect_run.py
-	$(VENV)/bin/papermill --cwd . runs/inspect/inspect_run.ipynb runs/inspect/inspect_run.out.ipynb \
-	  -p run_dir $(RUN) -p step $(STEP) -p animation runs/inspect/lifetime.gif
+	$(PY) -c "$$INSPECT" runs/inspect/inspect_run.ipynb runs/inspect/inspect_run.out.ipynb $(RUN) $(STEP) \
+	  runs/inspect/lifetime.gif
 
 bench: venv
 	$(PY) bench/generate_benchmarks.py

@@ -46,6 +46,9 @@ KERNEL_ENVIRONMENT = {
     # unaffected. `TF_CPP_MIN_LOG_LEVEL=0 make reproduce` shows the log again.
     "TF_CPP_MIN_LOG_LEVEL": "3",
 }
+# the kernel's own start-up warnings ("running over TCP without encryption": a kernel on this machine only), said
+# once per notebook, buried the progress lines (also `make inspect`'s)
+KERNEL_ARGUMENTS = ["--IPKernelApp.log_level=ERROR"]
 NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "python3"
 
@@ -162,9 +165,7 @@ def execute(task: Task, records: Path, built: Path, cwd: Path, devices: int = 0)
                 cwd=str(cwd),
                 progress_bar=False,
                 log_output=False,
-                # the kernel's own start-up warnings ("running over TCP without encryption": a kernel on this
-                # machine only) said once per notebook buried the progress lines
-                extra_arguments=["--IPKernelApp.log_level=ERROR"],
+                extra_arguments=KERNEL_ARGUMENTS,
             )
     finally:
         if running.exists():
