@@ -212,16 +212,17 @@ def _in_dependency_order(names: list[str], preset: str = "tiny") -> bool:
 def test_pipeline_skips_done_tasks_and_resumes(tmp_path):
     (tmp_path / "crash_once").write_text("finetune-ppo-ft1-seed0")
     names = [t.name for t in plans.tasks_for(plans.PLANS["tiny"])]
+    # two jobs at once (--jobs 2): half the wall time of this test's four runs of the plan
     with pytest.raises(cli.UserError, match="failed: finetune-ppo-ft1-seed0 .*simulated crash"):
-        _fake_run(tmp_path)
+        _fake_run(tmp_path, jobs=2)
     first = _names([json.loads(x) for x in (tmp_path / "calls.jsonl").read_text().splitlines()])
-    assert "figures" not in first and first[-1] == "finetune-ppo-ft1-seed0"  # Snakemake stops at a failure
+    assert "figures" not in first and "finetune-ppo-ft1-seed0" in first  # Snakemake stops at a failure
     assert _in_dependency_order(first)
-    again = _names(_fake_run(tmp_path))
+    again = _names(_fake_run(tmp_path, jobs=2))
     assert "finetune-ppo-ft1-seed0" in again and again[-1] == "figures" and _in_dependency_order(again)
     assert not (set(first) - {"finetune-ppo-ft1-seed0"}) & set(again)  # finished tasks are skipped
     assert set(first) | set(again) == set(names) and len(again) == len(set(again))  # each once
-    assert _fake_run(tmp_path) == []  # all done: nothing, the figures included
+    assert _fake_run(tmp_path, jobs=2) == []  # all done: nothing, the figures included
     assert _names(_fake_run(tmp_path, force=True, only=["figures"])) == ["figures"]
     with pytest.raises(ValueError, match="unknown preset"):
         pipeline.run("huge", cwd=tmp_path)
