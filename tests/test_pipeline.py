@@ -234,19 +234,22 @@ def test_the_options_map_onto_snakemakes_own(tmp_path):
     """--only: targets (the markers); --force: --forcerun of them (--forceall without --only), and the
     lost-run rule counts them as still to run; --dry-run: --dry-run; --jobs N: N jobs of the preset's threads;
     after --: Snakemake's options, unchanged."""
-    cmd = pipeline.snakemake_command("cpu", jobs=3, cwd=tmp_path, extra=["--executor", "slurm"])
+    cmd = pipeline.snakemake_command(pipeline.RunOptions("cpu", jobs=3, extra=("--executor", "slurm")), tmp_path)
     cores = cmd[cmd.index("--cores") + 1]
     assert cmd[1:3] == ["-m", "snakemake"] and cores == str(3 * plans.RESOURCES["cpu"]["threads"])
     assert cmd[-2:] == ["--executor", "slurm"] and "--dry-run" not in cmd and "--forceall" not in cmd
     assert "devices=2" in cmd and "preset=cpu" in cmd  # the plan's own device choice, checked here
     only = ["evaluate-random-seed0", "figures"]
-    cmd = pipeline.snakemake_command("cpu", force=True, only=only, dry_run=True, cwd=tmp_path)
+    cmd = pipeline.snakemake_command(pipeline.RunOptions("cpu", force=True, only=only, dry_run=True), tmp_path)
     markers = [f"results/records/cpu/{t}.done.json" for t in only]
     assert cmd[3:5] == markers and cmd[cmd.index("--forcerun") + 1 : cmd.index("--forcerun") + 3] == markers
     assert "--dry-run" in cmd and f"rerun={','.join(only)}" in cmd
-    assert "--forceall" in pipeline.snakemake_command("cpu", force=True, cwd=tmp_path)
+    assert "--forceall" in pipeline.snakemake_command(pipeline.RunOptions("cpu", force=True), tmp_path)
+    assert pipeline.RunOptions("cpu", extra=["-n"]).dry_run  # Snakemake's own flag after -- is a dry run too
     with pytest.raises(ValueError, match="jobs=0: allowed values"):
-        pipeline.snakemake_command("cpu", jobs=0)
+        pipeline.RunOptions("cpu", jobs=0)
+    with pytest.raises(ValueError, match="--devices 3: the cpu preset"):
+        pipeline.RunOptions("cpu", devices=3)
 
 
 def test_dependencies_point_at_pretraining_runs():

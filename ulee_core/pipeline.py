@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -192,71 +193,82 @@ SNAKEMAKE_ALWAYS = ("--rerun-incomplete", "--rerun-triggers", "mtime", "--prints
 OWNER = "ulee-pipeline.owner"  # .snakemake/<OWNER>: the pid of the pipeline whose Snakemake holds the lock
 
 
-def snakemake_command(
-    preset: str,
-    jobs: int = 1,
-    force: bool = False,
-    only=None,
-    dry_run: bool = False,
-    results_dir: str = "results",
-    runs_dir: str = "runs",
-    cwd: Path = ROOT,
-    devices: int | None = None,
-    action: str = "",
-    extra=(),
-) -> list[str]:
-    """The Snakemake command line that runs the preset's plan as the pipeline's options ask: --only's tasks as
-    targets (their markers), --force as --forcerun (or --forceall), --dry-run as -n, --jobs N as N jobs of the
-    preset's threads each; `extra`: further Snakemake options (--executor slurm, --profile ...)."""
-    if preset not in PLANS:
-        raise ValueError(f"unknown preset {preset!r}; allowed values: {list(PLANS)}")
-    if jobs < 1:
-        raise ValueError(f"jobs={jobs}: allowed values are integers >= 1")
-    chosen = checked_devices(preset, devices)
-    every = tasks_for(PLANS[preset], runs_dir, results_dir)
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """What a run of the plan is asked to do (the command line's options), checked when made."""
+
+    preset: str = "cpu"
+    """Whose plan: one of plans.PLANS."""
+    jobs: int = 1
+    """Notebooks run side by side (Snakemake: --cores jobs x the preset's threads per job); >= 1."""
+    force: bool = False
+    """Run finished tasks again (Snakemake: --forcerun of --only's tasks, --forceall without --only)."""
+    only: tuple[str, ...] = ()
+    """These tasks and what they need that has not run (Snakemake's targets); () = the whole plan."""
+    dry_run: bool = False
+    """List what would run (Snakemake: --dry-run); also when `extra` holds Snakemake's own -n / --dry-run."""
+    results_dir: str = "results"
+    """Results root, relative to the working directory."""
+    runs_dir: str = "runs"
+    """Run directories' root, relative to the working directory."""
+    devices: int | None = None
+    """Devices each training or evaluation notebook uses (0: all; None: the plan's own choice)."""
+    action: str = ""
+    """A job's action instead of the notebook: 'module:function' or 'file.py:function' (tests)."""
+    extra: tuple[str, ...] = ()
+    """Further Snakemake options, unchanged (--profile profiles/slurm, --executor ...)."""
+
+    def __post_init__(self):
+        if self.preset not in PLANS:
+            raise ValueError(f"unknown preset {self.preset!r}; allowed values: {list(PLANS)}")
+        if self.jobs < 1:
+            raise ValueError(f"jobs={self.jobs}: allowed values are integers >= 1")
+        object.__setattr__(self, "only", tuple(self.only or ()))
+        object.__setattr__(self, "extra", tuple(self.extra))
+        if {"-n", "--dry-run", "--dryrun"} & set(self.extra):  # Snakemake's own flag after --
+            object.__setattr__(self, "dry_run", True)
+        checked_devices(self.preset, self.devices)
+
+
+def snakemake_command(o: RunOptions, cwd: Path = ROOT) -> list[str]:
+    """The Snakemake command line that runs the preset's plan as the options ask: --only's tasks as targets
+    (their markers), --force as --forcerun (or --forceall), --dry-run as -n, --jobs N as N jobs of the preset's
+    threads each, then `extra` (--executor slurm, --profile ...)."""
+    preset, only, results_dir, action = o.preset, o.only, o.results_dir, o.action
+    every = tasks_for(PLANS[preset], o.runs_dir, results_dir)
     tasks = selected(every, only)
     marker = lambda t: f"{results_dir}/records/{preset}/{t.name}.done.json"
     # the targets first: Snakemake's --config and --forcerun take every word after them
     targets = [marker(t) for t in tasks] if only else []
     cmd = [sys.executable, "-m", "snakemake", *targets, "-s", str(SNAKEFILE), "-d", str(Path(cwd).resolve())]
-    cmd += ["--cores", str(jobs * RESOURCES[preset]["threads"]), *SNAKEMAKE_ALWAYS]
+    cmd += ["--cores", str(o.jobs * RESOURCES[preset]["threads"]), *SNAKEMAKE_ALWAYS]
     if action.partition(":")[0].endswith(".py"):  # a file: by its absolute path (Snakemake's jobs run in cwd)
         action = str(Path(action.partition(":")[0]).resolve()) + ":" + action.partition(":")[2]
-    config = dict(preset=preset, results=results_dir, runs=runs_dir, devices=chosen, action=action)
-    if force:
+    devices = checked_devices(preset, o.devices)
+    config = dict(preset=preset, results=results_dir, runs=o.runs_dir, devices=devices, action=action)
+    if o.force:
         config["rerun"] = ",".join(t.name for t in tasks)
     cmd += ["--config", *(f"{k}={v}" for k, v in config.items())]
-    if force:
+    if o.force:
         cmd += ["--forceall"] if not only else ["--forcerun", *(marker(t) for t in tasks)]
-    if dry_run:
+    if o.dry_run:
         cmd += ["--dry-run"]
-    extra = list(extra)
+    extra = list(o.extra)
     for i in range(1, len(extra)):  # a profile named from here (Snakemake runs in cwd, which may be elsewhere)
         if extra[i - 1] in ("--profile", "--workflow-profile") and Path(extra[i]).exists():
             extra[i] = str(Path(extra[i]).resolve())
     return cmd + extra
 
 
-def run(
-    preset: str = "cpu",
-    jobs: int = 1,
-    force: bool = False,
-    only=None,
-    dry_run: bool = False,
-    results_dir: str = "results",
-    runs_dir: str = "runs",
-    cwd: Path = ROOT,
-    log=print,
-    devices: int | None = None,
-    action: str = "",
-    extra=(),
-) -> list[dict]:
+def run(preset: str = "cpu", cwd: Path = ROOT, log=print, **options) -> list[dict]:
     """Run the preset's plan (or --only's tasks and what they need) through Snakemake in cwd, its output
-    streamed to stderr; returns the markers of the tasks that finished now. One pipeline at a time per
-    working directory; Snakemake's lock, left by a pipeline that was killed, is released first."""
-    dry_run = dry_run or bool({"-n", "--dry-run", "--dryrun"} & set(extra))  # Snakemake's own flag after --
-    cmd = snakemake_command(preset, jobs, force, only, dry_run, results_dir, runs_dir, cwd, devices, action, extra)
-    every = tasks_for(PLANS[preset], runs_dir, results_dir)
+    streamed to stderr; returns the markers of the tasks that finished now. `options`: RunOptions' fields. One
+    pipeline at a time per working directory; Snakemake's lock, left by a pipeline that was killed, is released
+    first."""
+    o = RunOptions(preset, **options)
+    cmd = snakemake_command(o, cwd)
+    only, results_dir, force, dry_run = o.only, o.results_dir, o.force, o.dry_run
+    every = tasks_for(PLANS[preset], o.runs_dir, results_dir)
     tasks = selected(every, only)
     records = Path(cwd) / results_dir / "records" / preset
     moved = results.migrate_flat_layout(Path(cwd) / results_dir, log=lambda *_: None)
@@ -405,12 +417,12 @@ def main(argv=None):
         return
     run(
         args.preset,
-        args.jobs,
-        args.force,
-        args.only,
-        args.dry_run,
-        args.results,
-        args.runs,
+        jobs=args.jobs,
+        force=args.force,
+        only=args.only,
+        dry_run=args.dry_run,
+        results_dir=args.results,
+        runs_dir=args.runs,
         devices=args.devices,
         extra=args.snakemake,
     )
