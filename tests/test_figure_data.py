@@ -291,6 +291,10 @@ def test_a_former_predictor_schedules_runs_are_drawn_beside_the_new_ones_under_t
         "ULEE (adversarial+uniform)"
     )
     assert colour["ULEE (adversarial+uniform) [dp buffer10-epochs4-mb8]"] != colour["ULEE"]
+    # same colour, so a line style of its own: the former schedule's line is not drawn like the new one's
+    styles = figures.draw.dashes(set(d.label))
+    ulee_styles = [styles[lab] for lab in sorted(set(d.label)) if lab.startswith("ULEE")]
+    assert styles["ULEE"] == "" and len({str(x) for x in ulee_styles}) == len(ulee_styles)
     tuned = df[df.method == "ulee"].assign(protocol="finetune", init_steps=100)
     labels = set(figures.select(tuned, "fig4_finetuning").label)
     assert labels == {"PPO fine-tuned from ULEE", "PPO fine-tuned from ULEE [dp buffer10-epochs4-mb8]"}

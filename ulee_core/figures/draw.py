@@ -47,12 +47,13 @@ def palette(labels) -> dict:
 
 
 def dashes(labels) -> dict:
-    """A line style per label so ablations of one method stay apart in greyscale."""
+    """A line style per label so ablations of one method, and its runs of a former predictor schedule
+    ("ULEE [dp …]", drawn in the same colour), stay apart."""
     styles = ["", (4, 2), (1, 1.5), (6, 2, 1, 2), (3, 1, 1, 1, 1, 1)]
     seen: dict[str, int] = {}
     out = {}
     for lab in sorted(labels):
-        base = lab.split(" (")[0]
+        base = lab.split(" (")[0].split(" [")[0]
         out[lab] = styles[seen.get(base, 0) % len(styles)]
         seen[base] = seen.get(base, 0) + 1
     return out
