@@ -49,7 +49,9 @@ def main():
     key = jax.random.key(1)
 
     def collect(ts, carry, k):
-        es, ag, tr = rollout.collect(policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k, args.steps)
+        es, ag, tr = rollout.collect(
+            rollout.Actor(policy, ts.variables), env, carry.rulesets, carry.env, carry.agent, k, args.steps
+        )
         return es, ag, tr
 
     t0 = time.perf_counter()

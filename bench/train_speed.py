@@ -158,9 +158,8 @@ def account(cfg, state, train_bench, eval_bench, batch_seconds: float):
     ch = min(cfg.ppo.chunk_len, cfg.steps_per_update)
 
     def collect(ts, carry, k):
-        return rollout.collect(
-            policy, ts.variables, env, carry.rulesets, carry.env, carry.agent, k, cfg.steps_per_update
-        )
+        actor = rollout.Actor(policy, ts.variables)
+        return rollout.collect(actor, env, carry.rulesets, carry.env, carry.agent, k, cfg.steps_per_update)
 
     def targets(ts, es, ag, tr):
         last_v = rollout.bootstrap_value(policy, ts.variables, es, ag)

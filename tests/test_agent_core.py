@@ -138,7 +138,7 @@ def test_training_recomputation_reproduces_rollout(small_benchmark, mode):
     var = networks.init_params(net, jax.random.key(1))
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(2), B))
     ag, window = rollout.init_agent(net, B), rollout.empty_window(net, B)
-    collect = jax.jit(lambda es, ag, k: rollout.collect(pol, var, env, rs, es, ag, k, T))
+    collect = jax.jit(lambda es, ag, k: rollout.collect(rollout.Actor(pol, var), env, rs, es, ag, k, T))
     worst, ends = 0.0, 0
     for w in range(3):
         es, ag, tr = collect(es, ag, jax.random.key(10 + w))

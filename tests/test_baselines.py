@@ -97,9 +97,8 @@ def test_fixed_task_set_shared_by_methods_and_from_mu_eval(small_benchmark):
     cfgs = [config.preset(m, "tiny", **TINY) for m in ("ppo", "rnd")]
     train_b, eval_b = run_dirs.load_splits(cfgs[0])
     states = [driver.initial_state(c, train_b, eval_b) for c in cfgs]
-    _, eval_rs, eval_keys = evaluate.evaluation_environments(
-        "finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000, episode_steps=16
-    )
+    fixed = evaluate.evaluation_environments("finetune", cfgs[0].benchmark, 0, 4, num_rulesets=4000, episode_steps=16)
+    eval_rs, eval_keys = fixed.rulesets, fixed.reset_keys
     for st in states:
         np.testing.assert_array_equal(st.carry.rulesets.init_tiles, eval_rs.init_tiles)
         np.testing.assert_array_equal(

@@ -88,9 +88,8 @@ def test_collect_follows_skill_schedule():
     sched = jnp.asarray([[0, 1, 2, 0, 1, 2, 0, 1]] * B)
     es = jax.vmap(env.reset, (None, 0))(None, jax.random.split(jax.random.key(0), B))
     ag = rollout.init_agent(net, B).replace(skill=sched[:, 0])
-    _, _, tr = rollout.collect(
-        pol, networks.init_params(net, jax.random.key(1)), env, None, es, ag, jax.random.key(2), T, skill_schedule=sched
-    )
+    actor = rollout.Actor(pol, networks.init_params(net, jax.random.key(1)))
+    _, _, tr = rollout.collect(actor, env, None, es, ag, jax.random.key(2), T, rollout.Extras(skill_schedule=sched))
     done = np.asarray(tr.done)
     before = np.cumsum(done, 0) - done
     np.testing.assert_array_equal(np.asarray(tr.inputs.skill), np.asarray(sched)[0][np.minimum(before, 7)])
@@ -240,10 +239,10 @@ def test_cli_minigrid_random_prints_one_line_per_env(tmp_path, capsys):
 
 
 def test_eval_environments_paired_across_methods_independent_across_seeds(small_benchmark):
-    env, a, keys = evaluate.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, b, _ = evaluate.evaluation_environments("adaptation", "4rooms-small", 0, 16, num_rulesets=4000)
-    _, c, _ = evaluate.evaluation_environments("adaptation", "4rooms-small", 1, 16, num_rulesets=4000)
-    assert keys is None  # fresh environments: s0 comes from the evaluation key
+    at = lambda seed: evaluate.evaluation_environments("adaptation", "4rooms-small", seed, 16, num_rulesets=4000)
+    first = at(0)
+    a, b, c = first.rulesets, at(0).rulesets, at(1).rulesets
+    assert first.reset_keys is None  # fresh environments: s0 comes from the evaluation key
     np.testing.assert_array_equal(a.goal, b.goal)
     assert not np.array_equal(a.goal, c.goal)
 
@@ -281,9 +280,9 @@ def test_the_minigrid_episodes_evaluate_runs_start_as_minigrid_s0_says(monkeypat
     seen = {}
     real = evaluate.run_episodes
 
-    def spy(who, env, *args, **kw):
-        seen["env"] = env
-        return real(who, env, *args, **kw)
+    def spy(who, where, *args, **kw):
+        seen["env"] = where.env
+        return real(who, where, *args, **kw)
 
     monkeypatch.setattr(evaluate, "run_episodes", spy)
     who = evaluate.random_policy(0, "tiny")
@@ -368,7 +367,8 @@ def test_a_toy_protocol_added_as_one_row_is_planned_evaluated_validated_and_list
     assert random_task.name in "\n".join(estimates.listing(plan, tasks))
     # evaluated, validated and saved under its own name
     who = evaluate.random_policy(0, "tiny")
-    df = evaluate.evaluate("toy", who, "4rooms-small", *toy.size("tiny"), progress=False, log=lambda *_: None)
+    sized = evaluate.EvalOptions("4rooms-small", *toy.size("tiny"), progress=False)
+    df = evaluate.evaluate("toy", who, sized, log=lambda *_: None)
     assert df.shape[0] == 4 * 3 and set(df.protocol) == {"toy"}
     results.validate(df)
     path = evaluate.save(df, tmp_path, who, "toy", 0.0)
@@ -385,3 +385,26 @@ def test_evaluate_and_save_writes_where_results_path_says_and_keeps_an_existing_
     before, said = path.read_bytes(), []
     assert evaluate.evaluate_and_save("exploration", who, tmp_path, dict(note="second"), log=said.append, **kw) is None
     assert path.read_bytes() == before and said == [f"{path} exists; not evaluated again"]
+
+
+def test_eval_options_refuse_bad_fields_by_name_and_overrides_replace_only_what_they_name():
+    """One record for every way an evaluation is sized: a bad value names its field and the allowed values, an
+    unknown field name is refused with the allowed ones, and `evaluate(..., runs=4)` replaces that field only."""
+    for field, bad in [("runs", 0), ("episodes", 4.7), ("env_chunk", True), ("devices", -1), ("num_rulesets", "9")]:
+        with pytest.raises(ValueError, match=rf"EvalOptions\.{field}=.*integer >= 1"):
+            evaluate.EvalOptions(**{field: bad})
+    with pytest.raises(ValueError, match=r"EvalOptions\.benchmark='4rooms-smal'; allowed values: \[.*'4rooms-small'"):
+        evaluate.EvalOptions(benchmark="4rooms-smal")
+    with pytest.raises(ValueError, match=r"EvalOptions\.minigrid_s0='fresh'; allowed values"):
+        evaluate.EvalOptions(minigrid_s0="fresh")
+    with pytest.raises(ValueError, match=r"EvalOptions\.minigrid_horizon='long'; allowed values"):
+        evaluate.EvalOptions(minigrid_horizon="long")
+    with pytest.raises(TypeError, match=r"unknown evaluation option\(s\) \['run'\]; allowed: \['benchmark', 'runs'"):
+        evaluate.EvalOptions.of(run=4)
+    base = evaluate.EvalOptions(benchmark="4rooms-small", runs=3, minigrid_envs=["Empty-8x8"])
+    assert base.minigrid_envs == ("Empty-8x8",)  # a command line's list, kept as a tuple (hashable, frozen)
+    got = evaluate.EvalOptions.of(base, episodes=2)
+    assert (got.benchmark, got.runs, got.episodes, got.minigrid_envs) == ("4rooms-small", 3, 2, ("Empty-8x8",))
+    assert evaluate.EvalOptions.of() == evaluate.EvalOptions() and evaluate.EvalOptions.of(base) is base
+    with pytest.raises(ValueError, match=r"EvalOptions\.runs=0"):  # an override is checked like a field
+        evaluate.EvalOptions.of(base, runs=0)

@@ -50,9 +50,10 @@ def _diayn_evaluated(episode_steps=16):
 
 def test_diayn_best_skill_episodes_start_from_the_lifetimes_s0(small_benchmark):
     who = _diayn_evaluated()
-    env, rulesets, _ = evaluate.protocol_environments("adaptation", who, 8)
+    where = evaluate.protocol_environments("adaptation", who, 8)
+    env, rulesets = where.env, where.rulesets
     # 3 skills x 2 episodes, then 4 episodes with the best skill
-    ep = evaluate.run_episodes(who, env, rulesets, jax.random.key(3), 8, 10, record_starts=True)
+    ep = evaluate.run_episodes(who, where, jax.random.key(3), 8, 10, record_starts=True)
     s0 = jax.vmap(env.reset)(rulesets, jax.random.split(jax.random.split(jax.random.key(3))[0], 9)[:8])
     grid0 = np.asarray(s0.timestep.state.grid)
     pos0, dir0 = np.asarray(s0.timestep.state.agent.position), np.asarray(s0.timestep.state.agent.direction)
@@ -68,7 +69,7 @@ def test_diayn_best_skill_phase_continues_the_minigrid_s0_sequence():
     who = _diayn_evaluated()
     env = evaluate.minigrid_env("EmptyRandom-8x8", "authors")
     key = jax.random.key(5)
-    ep = evaluate.run_episodes(who, env, None, key, 6, 10, record_starts=True)
+    ep = evaluate.run_episodes(who, evaluate.Environments(env, None), key, 6, 10, record_starts=True)
     what = episodes_lib.Lifetimes(env, None, 6, 10, record_starts=True)
     one = episodes_lib.run_lifetimes(None, None, what, jax.random.split(key)[0])
     np.testing.assert_array_equal(ep.starts.pos, one.starts.pos)
@@ -155,13 +156,14 @@ def test_rollout_after_an_update_matches_the_recomputation_under_new_parameters(
     carry = learner_lib.new_lifetimes(cfg.network, env, batch)
     # a reward so that the update moves the parameters: the step's action id, scaled
     reward_fn = lambda aux, tr, es: (aux, (tr.action.astype(jnp.float32) / 5.0)[..., None])
-    out = learner_lib.run_updates(
-        learner_lib.learner_of(cfg), ts, carry, jax.random.key(3), 1, env, reward_fn=reward_fn
-    )
+    hooks = learner_lib.RewardHooks(reward_fn=reward_fn)
+    out = learner_lib.run_updates(learner_lib.learner_of(cfg), ts, carry, jax.random.key(3), 1, env, hooks=hooks)
     ts1, carry1 = out.state, out.carry
     moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(ts.params), jax.tree.leaves(ts1.params)))
     assert moved > 1e-4
-    _, _, tr = rollout.collect(pol, ts1.variables, env, rs, carry1.env, carry1.agent, jax.random.key(4), 32)
+    _, _, tr = rollout.collect(
+        rollout.Actor(pol, ts1.variables), env, rs, carry1.env, carry1.agent, jax.random.key(4), 32
+    )
     lp, vals = recompute_logp_values(pol, ts1.variables, tr, carry1.window, cfg.ppo.chunk_len)
     np.testing.assert_allclose(np.asarray(tr.logp).T, lp, atol=1e-5)
     np.testing.assert_allclose(np.swapaxes(np.asarray(tr.value), 0, 1), vals, atol=1e-5)
@@ -178,7 +180,7 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
     es = jax.vmap(env.reset)(rs, jax.random.split(jax.random.key(3), B_))
     for steps in (10, 21):  # before and after the ring (16 past steps + the current one: 17 slots) wraps
         ag, window = rollout.init_agent(net, B_), rollout.empty_window(net, B_)
-        _, ag_a, tr = rollout.collect(pol, va, env, rs, es, ag, jax.random.key(4), steps)
+        _, ag_a, tr = rollout.collect(rollout.Actor(pol, va), env, rs, es, ag, jax.random.key(4), steps)
         window = rollout.next_window(window, tr.memory_out)
         refreshed = rollout.refresh_cache(pol, vb, ag_a, window).cache
         keys, values = pol.model.apply(vb, window, method=networks.ActorCritic.project_memory)
@@ -201,9 +203,11 @@ def test_refreshed_cache_equals_a_rollout_that_was_always_on_the_new_parameters(
 
 def test_curve_points_get_fresh_environments_and_a_point_is_reproducible(small_benchmark):
     who = evaluate.random_policy(0, "tiny")
-    at = lambda steps, protocol="pretrain": evaluate.protocol_environments(
-        protocol, dataclasses.replace(who, ident={**who.ident, "train_steps": steps}), 32, "4rooms-small"
-    )[1]
+    at = lambda steps, protocol="pretrain": (
+        evaluate.protocol_environments(
+            protocol, dataclasses.replace(who, ident={**who.ident, "train_steps": steps}), 32, "4rooms-small"
+        ).rulesets
+    )
     a, b, a2 = at(1024), at(2048), at(1024)
     np.testing.assert_array_equal(a.goal, a2.goal)
     assert not np.array_equal(a.goal, b.goal)
@@ -236,7 +240,7 @@ def test_evaluation_uses_the_runs_split_seed(small_benchmark):
     train_only = set(train_rows) - eval_rows  # duplicates in both halves tell nothing
     for who in (evaluate.random_policy(0, "tiny", split_seed=7), dataclasses.replace(_diayn_evaluated(), split_seed=7)):
         for protocol in ("adaptation", "pretrain", "finetune"):
-            rows = _rows(evaluate.protocol_environments(protocol, who, 64, "4rooms-small")[1])
+            rows = _rows(evaluate.protocol_environments(protocol, who, 64, "4rooms-small").rulesets)
             assert not set(rows) & train_only, protocol
 
 

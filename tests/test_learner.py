@@ -138,17 +138,8 @@ def test_run_updates_passes_its_hooks_the_carried_value_the_window_and_the_env_s
     def observe(aux, tr, es):  # folds each window's completed episodes into the carried value
         return aux + jnp.array([0.0, 1.0]) * tr.done.sum()
 
-    out = learner_lib.run_updates(
-        learner_lib.learner_of(cfg),
-        ts,
-        carry,
-        jax.random.key(2),
-        2,
-        env,
-        reward_fn=reward_fn,
-        observe=observe,
-        aux=jnp.zeros(2),
-    )
+    hooks = learner_lib.RewardHooks(reward_fn=reward_fn, observe=observe, aux=jnp.zeros(2))
+    out = learner_lib.run_updates(learner_lib.learner_of(cfg), ts, carry, jax.random.key(2), 2, env, hooks=hooks)
     np.testing.assert_allclose(np.asarray(out.aux), [2.0, 2 * 5 * n])  # 2 windows; 5 episodes per env each
     rewards = 2 * n * sum(0.1 * (t % 3 + 1) for t in range(32))  # twice the rewards without the action bonus
     assert float(out.stats.reward) >= rewards - 1e-4  # the stats count the hook's rewards (bonus >= 0)

@@ -152,19 +152,19 @@ def test_figures_that_fail_half_way_leave_every_old_file_untouched(fixture_resul
 
 
 def test_a_results_key_holds_preset_checkpoint_and_evaluation_benchmark():
-    key = dict(protocol="exploration", method="random", seed=0, train_steps=0)
-    tiny = results.file_name(preset="tiny", eval_benchmark="4rooms-small", **key)
-    cpu = results.file_name(preset="cpu", eval_benchmark="4rooms-trivial", **key)
-    other = results.file_name(preset="cpu", eval_benchmark="4rooms-small", **key)
+    rand = results.RunKey("random", seed=0)
+    tiny = results.file_name("exploration", rand, preset="tiny", train_steps=0, eval_benchmark="4rooms-small")
+    cpu = results.file_name("exploration", rand, preset="cpu", train_steps=0, eval_benchmark="4rooms-trivial")
+    other = results.file_name("exploration", rand, preset="cpu", train_steps=0, eval_benchmark="4rooms-small")
     assert tiny == "tiny/exploration/random_none_none_on-4rooms-small_seed0.parquet"
     assert len({tiny, cpu, other}) == 3  # the bug: all three were exploration/random_none_none_seed0.parquet
-    ulee = dict(protocol="exploration", preset="cpu", method="ulee", seed=1, benchmark="4rooms-trivial")
-    at32, at96 = (results.file_name(**ulee, ablation="adversarial+bounded", train_steps=n) for n in (32, 96))
+    ulee = results.RunKey("ulee", "adversarial+bounded", benchmark="4rooms-trivial", seed=1)
+    at32, at96 = (results.file_name("exploration", ulee, preset="cpu", train_steps=n) for n in (32, 96))
     assert at32 != at96 and at32.endswith("ulee-adversarial-bounded_4rooms-trivial_none_seed1_step32.parquet")
-    same = results.file_name(**ulee, eval_benchmark="4rooms-trivial", train_steps=32)
+    same = results.file_name("exploration", ulee, preset="cpu", eval_benchmark="4rooms-trivial", train_steps=32)
     assert "_on-" not in same  # evaluated where it trained: no suffix
     with pytest.raises(ValueError, match="preset='cpux'.*allowed values"):
-        results.file_name(protocol="exploration", preset="cpux", method="random", seed=0, train_steps=0)
+        results.file_name("exploration", rand, preset="cpux", train_steps=0)
 
 
 def test_the_flat_layout_migrates_to_keys_with_bytes_unchanged(tmp_path):

@@ -41,17 +41,9 @@ def test_candidates_35_per_env_and_include_s0(small_benchmark):
     # candidate 2 is the state after 30 random actions: replay them by hand
     env = learner_lib.env_of(cfg, "no_goal")
     start = learner_lib.new_lifetimes(cfg.network, env, envs)
+    extras = rollout.Extras(record_states=True, record_memory=False)
     _, _, tr = rollout.collect(
-        None,
-        None,
-        env,
-        envs.rulesets,
-        start.env,
-        start.agent,
-        jax.random.key(1),
-        512,
-        record_states=True,
-        record_memory=False,
+        rollout.Actor(), env, envs.rulesets, start.env, start.agent, jax.random.key(1), 512, extras
     )
     np.testing.assert_array_equal(cands.grid[:, 2], tr.grid[30])
     np.testing.assert_array_equal(cands.pos[:, 34], tr.agent_pos[510])
@@ -375,17 +367,9 @@ def test_goal_search_rewards_are_predictions_on_visited_states(small_benchmark):
     xi = ulee.initial_states(cfg, envs)
     env = learner_lib.env_of(cfg, "no_goal")
     start = learner_lib.new_lifetimes(cfg.network, env, envs)
+    extras = rollout.Extras(record_states=True, record_memory=False)
     _, _, tr = rollout.collect(
-        None,
-        None,
-        env,
-        envs.rulesets,
-        start.env,
-        start.agent,
-        jax.random.key(2),
-        16,
-        record_states=True,
-        record_memory=False,
+        rollout.Actor(), env, envs.rulesets, start.env, start.agent, jax.random.key(2), 16, extras
     )
     r = ulee.search_rewards(cfg, state.predictor, xi, tr)
     model = ulee.predictor_model(cfg)

@@ -214,7 +214,7 @@ def _train(cfg, out: Path, s: _Session):
     layout = Layout(sharding.env_mesh(s.n_dev), abstract) if s.n_dev > 1 or jax.process_count() > 1 else None
     if layout is not None:
         train_bench = sharding.put(train_bench, jax.tree.map(lambda _: layout.replicated, train_bench))
-    mngr, state, rows = _start(cfg, out, layout, abstract, train_bench, eval_bench, s.keep_every, s.primary, s.log)
+    mngr, state, rows = _start(cfg, out, layout, abstract, train_bench, eval_bench, s)
 
     chunk_fn = compiled_chunk(cfg, layout)
     done = int(sharding.fetch(state.batch))
@@ -309,10 +309,12 @@ def _open_run_dir(cfg: TrainConfig, out: Path, primary: bool, log) -> bool:
     return (out / "done.json").exists()
 
 
-def _start(cfg, out: Path, layout, abstract, train_bench, eval_bench, keep_every: int, primary: bool, log):
+def _start(cfg, out: Path, layout, abstract, train_bench, eval_bench, s: _Session):
     """(checkpoint manager, state on the devices, metrics rows so far): the newest checkpoint that passes its
     digest check and restores (a corrupt one is named and set aside), or a fresh state (initial_state, placed
-    like a restored one so that fresh and resumed runs share one compile)."""
+    like a restored one so that fresh and resumed runs share one compile). s: the session's checkpoint spacing,
+    whether this process writes files, its log."""
+    keep_every, primary, log = s.keep_every, s.primary, s.log
     if layout is None:
         target = run_dirs.on_one_device(abstract)
         place = lambda tree: jax.device_put(tree, jax.local_devices()[0])

@@ -119,19 +119,14 @@ def _advance_fn(
     """A jitted step_chunk of evaluation, one per (policy, env, sizes): shared by all env chunks and calls."""
 
     def advance(variables, rulesets, env_state, agent, log, key, schedule, goals):
-        env_state, agent, tr = rollout.collect(
-            policy,
-            variables,
-            env,
-            rulesets,
-            env_state,
-            agent,
-            key,
-            steps,
+        extras = rollout.Extras(
             goals=goals,
-            record_memory=False,
-            record_states=record_starts,
             skill_schedule=schedule if with_skills else None,
+            record_states=record_starts,
+            record_memory=False,
+        )
+        env_state, agent, tr = rollout.collect(
+            rollout.Actor(policy, variables), env, rulesets, env_state, agent, key, steps, extras
         )
         return env_state, agent, fold_episodes(log, tr.reward, tr.done, tr)
 

@@ -32,6 +32,7 @@ if __name__ == "__main__":
 
 import dataclasses
 import functools
+import numbers
 import os
 import time
 from pathlib import Path
@@ -148,6 +149,15 @@ def export_training(run_dir, results_dir) -> Path:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Environments:
+    """The environments a protocol runs `who` in, one lifetime each: the environment, its tasks, their s0 keys."""
+
+    env: envs_lib.LifetimeEnv
+    rulesets: object  # batched RuleSet (runs, ...); None on MiniGrid
+    reset_keys: object = None  # (runs,) each task's own s0 key (the fixed task sets); None: drawn from the key
+
+
 def evaluation_environments(
     protocol: str,
     benchmark: str,
@@ -158,8 +168,8 @@ def evaluation_environments(
     episode_steps: int = 256,
     train_steps: int = 0,
 ):
-    """(env, rulesets (runs, ...), reset keys (runs,) or None) of an XLand protocol: fresh mu_eval draws, or the
-    seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on). split_seed: the
+    """The Environments of an XLand protocol (rulesets (runs, ...), reset keys (runs,) or None): fresh mu_eval
+    draws, or the seed's fixed task set with its own reset keys (the s0 the fine-tuning runs train on). split_seed: the
     evaluated run's (None: seed + 100); train_steps: the checkpoint's (curve protocols draw a set per point)."""
     split = config.resolve_split_seed(seed, -1 if split_seed is None else split_seed)
     mu_eval = _mu_eval(benchmark, num_rulesets, split)
@@ -169,7 +179,7 @@ def evaluation_environments(
         rulesets, keys = tasks.rulesets, tasks.reset_keys
     else:
         rulesets = envs_lib.sample_rulesets(mu_eval, jax.random.fold_in(eval_key(seed, protocol, train_steps), 1), runs)
-    return _xland_env(benchmark, episode_steps), rulesets, keys
+    return Environments(_xland_env(benchmark, episode_steps), rulesets, keys)
 
 
 def protocol_environments(
@@ -179,7 +189,7 @@ def protocol_environments(
     benchmark: str | None = None,
     num_rulesets: int | None = None,
     episode_steps: int | None = None,
-):
+) -> Environments:
     """The XLand environments `evaluate` runs `who` on: evaluation_environments with the run's own seed, split
     seed, benchmark size, horizon and (curve protocols) checkpoint steps."""
     bench = benchmark or who.ident["benchmark"]
@@ -214,10 +224,8 @@ class _Target:
     """One environment family a protocol runs: a MiniGrid environment, or the benchmark's fixed tasks."""
 
     eval_benchmark: str
-    env: envs_lib.LifetimeEnv
-    rulesets: object  # batched RuleSet (runs, ...), None on MiniGrid
+    where: Environments
     key: jax.Array
-    reset_keys: object = None  # (runs,) each task's own s0 key, None for fresh s0
     desc: str = ""  # the progress bar's
     label: str = ""  # the log line's
 
@@ -226,92 +234,127 @@ def _minigrid_targets(key, names, horizon: str, s0: str):
     """Every MiniGrid environment in order, each built when its turn comes, with its own key."""
     for i, name in enumerate(list(names or benchmarks.MINIGRID_ENVS)):
         env = minigrid_env(name, horizon, s0)
-        yield _Target(name, env, None, jax.random.fold_in(key, i), desc=name, label=f"{name:22s}")
+        yield _Target(name, Environments(env, None), jax.random.fold_in(key, i), desc=name, label=f"{name:22s}")
 
 
-def _xland_targets(protocol: str, who, key, runs: int, benchmark, num_rulesets: int, episode_steps: int):
-    bench = benchmark or who.ident["benchmark"]
-    env, rulesets, reset_keys = protocol_environments(protocol, who, runs, bench, num_rulesets, episode_steps)
-    yield _Target(bench, env, rulesets, key, reset_keys, desc=protocol, label=f"{protocol} on {bench}:")
+def _xland_targets(protocol: str, who, key, o: EvalOptions, runs: int):
+    bench = o.benchmark or who.ident["benchmark"]
+    where = protocol_environments(protocol, who, runs, bench, o.num_rulesets, o.episode_steps)
+    yield _Target(bench, where, key, desc=protocol, label=f"{protocol} on {bench}:")
 
 
-def evaluate(
-    protocol: str,
-    who: Evaluated,
-    benchmark: str | None = None,
-    runs: int | None = None,
-    episodes: int | None = None,
-    env_chunk: int = 2048,
-    progress: bool = True,
-    num_rulesets: int | None = None,
-    minigrid_envs=None,
-    minigrid_horizon: str = "default",
-    episode_steps: int | None = None,
-    log=print,
-    minigrid_s0: str = "per_episode",
-    devices: int | None = None,
-):
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """How `evaluate` runs a protocol, beyond which protocol and whose policy: its sizes (None: the protocol's own,
+    ulee_core.protocols, or the evaluated run's), where (the XLand benchmark, the MiniGrid variant) and how
+    (chunks, devices, a progress bar). The one record that `evaluate`, `evaluate_and_save` and the command line
+    share; `evaluate(protocol, who, runs=4)` overrides one field."""
+
+    benchmark: str | None = None
+    """XLand benchmark evaluated on, one of benchmarks.BENCHMARKS (None: the evaluated run's own); MiniGrid
+    ignores it."""
+    runs: int | None = None
+    """Environments, one lifetime each, per benchmark or MiniGrid environment (None: the protocol's)."""
+    episodes: int | None = None
+    """Episodes per lifetime (None: the protocol's)."""
+    num_rulesets: int | None = None
+    """Size of the benchmark that mu_eval is split from (None: the evaluated run's)."""
+    episode_steps: int | None = None
+    """XLand episode horizon (None: the evaluated run's)."""
+    minigrid_envs: tuple[str, ...] | None = None
+    """MiniGrid environments to run, in order (None: all of benchmarks.MINIGRID_ENVS)."""
+    minigrid_horizon: str = "default"
+    """MiniGrid episode horizon, one of envs.MINIGRID_HORIZONS."""
+    minigrid_s0: str = "per_episode"
+    """MiniGrid start states, one of envs.S0_MODES: a fresh s0 every episode (XLand-MiniGrid's default, the
+    paper) or one per lifetime."""
+    env_chunk: int = 2048
+    """Environments per compiled chunk: a memory bound; the episodes do not depend on it."""
+    devices: int | None = None
+    """Devices the environments are split over (None: all this process sees; the same episodes on any count)."""
+    progress: bool = True
+    """A progress bar per environment family."""
+
+    def __post_init__(self):
+        for name in ("runs", "episodes", "num_rulesets", "episode_steps", "env_chunk", "devices"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1):
+                raise ValueError(f"EvalOptions.{name}={v!r}: must be an integer >= 1 (or None: the default)")
+        if self.benchmark is not None and self.benchmark not in benchmarks.BENCHMARKS:
+            allowed = sorted(benchmarks.BENCHMARKS)
+            raise ValueError(f"EvalOptions.benchmark={self.benchmark!r}; allowed values: {allowed}")
+        for name, allowed in (("minigrid_horizon", envs_lib.MINIGRID_HORIZONS), ("minigrid_s0", envs_lib.S0_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EvalOptions.{name}={getattr(self, name)!r}; allowed values: {list(allowed)}")
+        if self.minigrid_envs is not None:
+            object.__setattr__(self, "minigrid_envs", tuple(self.minigrid_envs))  # a list from a command line
+
+    @classmethod
+    def of(cls, options: EvalOptions | None = None, **fields) -> EvalOptions:
+        """options (default: every field's default) with `fields` replaced; an unknown field is an error naming
+        it and the allowed ones."""
+        allowed = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(fields) - set(allowed))
+        if unknown:
+            raise TypeError(f"unknown evaluation option(s) {unknown}; allowed: {allowed}")
+        options = cls() if options is None else options
+        return dataclasses.replace(options, **fields) if fields else options
+
+
+def evaluate(protocol: str, who: Evaluated, options: EvalOptions | None = None, log=print, **fields) -> pd.DataFrame:
     """Run a protocol; returns the results frame (schema of ulee_core.results), its s0 mode in
-    `df.attrs["s0"]` ("fixed" on XLand; minigrid_s0 on MiniGrid). num_rulesets and episode_steps default to
-    the evaluated run's own; mu_eval is the run's split. devices: split the environments over that many
-    devices (None: all this process sees; the same episodes on any count)."""
-    mesh = sharding.env_mesh(devices)
+    `df.attrs["s0"]` ("fixed" on XLand; options.minigrid_s0 on MiniGrid). `fields` replace options' fields
+    (EvalOptions.of). num_rulesets and episode_steps default to the evaluated run's own; mu_eval is the run's
+    split."""
+    o = EvalOptions.of(options, **fields)
+    mesh = sharding.env_mesh(o.devices)
     mesh = mesh if mesh.devices.size > 1 else None
-    num_rulesets = num_rulesets or who.num_rulesets
-    episode_steps = episode_steps or who.episode_steps
     spec = protocol_spec(protocol)
-    if minigrid_s0 not in envs_lib.S0_MODES:
-        raise ValueError(f"minigrid_s0={minigrid_s0!r}; allowed values: {list(envs_lib.S0_MODES)}")
-    runs = runs or spec.runs
-    episodes = episodes or spec.episodes
+    runs, episodes = o.runs or spec.runs, o.episodes or spec.episodes
     key = eval_key(who.ident["seed"], protocol, who.ident["train_steps"])
     if spec.source == "minigrid":
-        where = _minigrid_targets(key, minigrid_envs, minigrid_horizon, minigrid_s0)
+        where = _minigrid_targets(key, o.minigrid_envs, o.minigrid_horizon, o.minigrid_s0)
     else:
-        where = _xland_targets(protocol, who, key, runs, benchmark, num_rulesets, episode_steps)
+        where = _xland_targets(protocol, who, key, o, runs)
     frames, k = [], min(spec.last_k, episodes)
     for t in where:
-        ep = run_episodes(
-            who,
-            t.env,
-            t.rulesets,
-            t.key,
-            runs,
-            episodes,
-            how=Chunking(env_chunk=env_chunk, mesh=mesh, progress=progress, desc=t.desc),
-            reset_keys=t.reset_keys,
-        )
+        how = Chunking(env_chunk=o.env_chunk, mesh=mesh, progress=o.progress, desc=t.desc)
+        ep = run_episodes(who, t.where, t.key, runs, episodes, how=how)
         frames.append(results.frame(ep, **who.ident, protocol=protocol, eval_benchmark=t.eval_benchmark))
         mean = results.last_k_mean(ep.returns, k).mean()
         log(f"{t.label} mean return over the last {k} of {episodes} episodes: {mean:.4f}")
-    import pandas as pd
-
     df = pd.concat(frames, ignore_index=True)
-    df.attrs["s0"] = minigrid_s0 if spec.source == "minigrid" else "fixed"
+    df.attrs["s0"] = o.minigrid_s0 if spec.source == "minigrid" else "fixed"
     return df
 
 
 def run_episodes(
     who: Evaluated,
-    env,
-    rulesets,
+    where: Environments,
     key,
     runs: int,
     episodes: int,
     how: Chunking | None = None,
-    reset_keys=None,
     record_starts: bool = False,
 ) -> EpisodeLog:
-    """`episodes` episodes of `who` in each of `runs` environments (rulesets (runs, ...), or None on MiniGrid):
-    one lifetime each, a skill-conditioned policy's in the phases of its skill schedule (`who.skills`).
-    reset_keys: (runs,), drawn from key if None."""
+    """`episodes` episodes of `who` in each of `runs` environments of `where` (rulesets (runs, ...), or None on
+    MiniGrid): one lifetime each, a skill-conditioned policy's in the phases of its skill schedule
+    (`who.skills`). where.reset_keys: (runs,), drawn from key if None."""
     k_roll, k_skill = jax.random.split(key)
+    reset_keys = where.reset_keys
     if reset_keys is None:  # the keys run_lifetimes would draw from k_roll; named here so that all phases share them
         reset_keys = jax.random.split(k_roll, runs + 1)[:runs]
 
     def run(phase_key, n: int, skills=None, first_episode: int = 0) -> EpisodeLog:
         what = Lifetimes(
-            env, rulesets, runs, n, skills, reset_keys, first_episode=first_episode, record_starts=record_starts
+            where.env,
+            where.rulesets,
+            runs,
+            n,
+            skills,
+            reset_keys,
+            first_episode=first_episode,
+            record_starts=record_starts,
         )
         return run_lifetimes(who.policy, who.variables, what, phase_key, how)
 
@@ -364,12 +407,8 @@ def results_path(results_dir, who: Evaluated, protocol: str, benchmark: str | No
     xland = protocol_spec(protocol).source != "minigrid"
     return Path(results_dir) / results.file_name(
         protocol,
+        who.key,
         preset=i["preset"],
-        method=i["method"],
-        seed=i["seed"],
-        benchmark=i["benchmark"],
-        goal_mapping=i["goal_mapping"],
-        ablation=i["ablation"],
         eval_benchmark=(benchmark or i["benchmark"]) if xland else "",
         train_steps=i["train_steps"],
         init_steps=i.get("init_steps", 0),
@@ -392,16 +431,20 @@ def save(df, results_dir, who: Evaluated, protocol: str, wall_seconds: float, co
     )
 
 
-def evaluate_and_save(protocol: str, who: Evaluated, results_dir, meta: dict, log=print, **kw) -> Path | None:
-    """`evaluate(protocol, who, **kw)` saved under results_dir with `meta` as its config, unless that results
-    file exists already (a run continued to a larger budget keeps the points it has): the path written, or
-    None when it was kept. The one "skip, evaluate, save" step of every notebook and of pretraining_curve."""
-    path = results_path(results_dir, who, protocol, kw.get("benchmark"))
+def evaluate_and_save(
+    protocol: str, who: Evaluated, results_dir, meta: dict, log=print, options: EvalOptions | None = None, **fields
+) -> Path | None:
+    """`evaluate(protocol, who, options, **fields)` saved under results_dir with `meta` as its config, unless
+    that results file exists already (a run continued to a larger budget keeps the points it has): the path
+    written, or None when it was kept. The one "skip, evaluate, save" step of every notebook and of
+    pretraining_curve."""
+    o = EvalOptions.of(options, **fields)
+    path = results_path(results_dir, who, protocol, o.benchmark)
     if path.exists():
         log(f"{path} exists; not evaluated again")
         return None
     t0 = time.perf_counter()
-    df = evaluate(protocol, who, log=log, **kw)
+    df = evaluate(protocol, who, o, log=log)
     return save(df, results_dir, who, protocol, time.perf_counter() - t0, meta)
 
 
@@ -484,10 +527,7 @@ def main(argv=None):
         who = random_policy(args.seed, args.preset, args.split_seed)
     else:
         who = from_checkpoint(args.checkpoint, args.step)
-    t0 = time.perf_counter()
-    df = evaluate(
-        args.protocol,
-        who,
+    options = EvalOptions(
         benchmark=args.benchmark,
         runs=args.runs,
         episodes=args.episodes,
@@ -499,6 +539,8 @@ def main(argv=None):
         minigrid_s0=args.minigrid_s0,
         devices=args.devices,
     )
+    t0 = time.perf_counter()
+    df = evaluate(args.protocol, who, options)
     wall = time.perf_counter() - t0
     results.write(
         df,

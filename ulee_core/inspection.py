@@ -105,19 +105,8 @@ def _lifetime_fn(policy: rollout.Policy | None, env: envs_lib.LifetimeEnv, steps
         net = policy.net if policy is not None else None
         agent = rollout.init_agent(net, 1) if net is not None else episodes_lib.random_agent(1)
         agent = agent.replace(skill=schedule[:, 0])
-        _, _, tr = rollout.collect(
-            policy,
-            variables,
-            env,
-            rs,
-            state,
-            agent,
-            k_act,
-            steps,
-            record_states=True,
-            record_memory=False,
-            skill_schedule=schedule,
-        )
+        extras = rollout.Extras(skill_schedule=schedule, record_states=True, record_memory=False)
+        _, _, tr = rollout.collect(rollout.Actor(policy, variables), env, rs, state, agent, k_act, steps, extras)
         return tr
 
     return jax.jit(run)
@@ -142,8 +131,8 @@ def record_lifetime(
     bench = benchmark or who.ident["benchmark"]
     if bench not in benchmarks.BENCHMARKS:
         raise ValueError(f"benchmark={bench!r}; allowed values: {sorted(benchmarks.BENCHMARKS)}")
-    env, rulesets, _ = evaluate.protocol_environments(protocol, who, env_index + 1, bench)
-    ruleset = jax.tree.map(lambda x: x[env_index], rulesets)
+    where = evaluate.protocol_environments(protocol, who, env_index + 1, bench)
+    env, ruleset = where.env, jax.tree.map(lambda x: x[env_index], where.rulesets)
     key = jax.random.key(who.ident["seed"]) if key is None else key
     k_run, k_skill = jax.random.split(jax.random.fold_in(key, env_index))
     if who.skills is not None:  # the method's schedule (DIAYN: every skill in turn; fine-tuned: the task's)

@@ -130,6 +130,21 @@ def head_advantages(learner: Learner, rewards, tr, last_v):
     return sum(advs), jnp.stack(tgts, -1)
 
 
+@dataclasses.dataclass(frozen=True)
+class RewardHooks:
+    """A method's own rewards in run_updates, and the value they carry across updates (all None: PPO on the
+    environment's reward). Built inside the traced batch function (aux is a pytree of arrays)."""
+
+    reward_fn: object = None
+    """reward_fn(aux, Transition, env_state_after) -> (aux, rewards (T, B, C)): one reward per value head, replacing
+    the environment reward (goal search: predicted difficulty; DIAYN: discriminator; RND: extrinsic + bonus)."""
+    observe: object = None
+    """observe(aux, Transition, env_state_after) -> aux folds each window into the carried value after the
+    rewards are computed (ULEE's success ring, DIAYN's discriminator update, RND's predictor update)."""
+    aux: object = None
+    """The carried value's start (a pytree); Updates.aux holds its end."""
+
+
 def run_updates(
     learner: Learner,
     ts: AgentTrainState,
@@ -137,20 +152,16 @@ def run_updates(
     key,
     num_updates: int,
     env: envs_lib.LifetimeEnv,
-    goals=None,
-    reward_fn=None,
-    observe=None,
-    aux=None,
-    record_states: bool = False,
-    skill_schedule=None,
+    extras: rollout.Extras | None = None,
+    hooks: RewardHooks | None = None,
 ) -> Updates:
     """num_updates x (collect steps_per_update steps, then one PPO update). Shared by every trainer.
 
-    goals: (B, goal_dim) for self_goal environments; skill_schedule: (B, E) skill per episode (DIAYN).
-    reward_fn(aux, Transition, env_state_after) -> (aux, rewards (T, B, C)): one reward per value head, replacing
-    the environment reward (goal search: predicted difficulty; DIAYN: discriminator; RND: extrinsic + bonus).
-    observe(aux, Transition, env_state_after) -> aux folds each window into a carried value after the rewards
-    are computed (ULEE's success ring, DIAYN's discriminator update, RND's predictor update)."""
+    extras: the rollout's goals (B, goal_dim) for self_goal environments, skill schedule (B, E) (DIAYN) and
+    recorded states (None: none); hooks: the method's rewards and the value they carry (None: PPO's)."""
+    extras = rollout.Extras() if extras is None else extras
+    hooks = RewardHooks() if hooks is None else hooks
+    reward_fn, observe, aux = hooks.reward_fn, hooks.observe, hooks.aux
     policy = learner.policy
     cfg = learner.ppo
 
@@ -158,18 +169,9 @@ def run_updates(
         ts, carry, aux = c
         carry = carry.map_env(sharding.constrain)  # devices split the environment axis
         k_col, k_upd = jax.random.split(k)
+        actor = rollout.Actor(policy, ts.variables)
         es, ag, tr = rollout.collect(
-            policy,
-            ts.variables,
-            env,
-            carry.rulesets,
-            carry.env,
-            carry.agent,
-            k_col,
-            learner.steps_per_update,
-            goals=goals,
-            record_states=record_states,
-            skill_schedule=skill_schedule,
+            actor, env, carry.rulesets, carry.env, carry.agent, k_col, learner.steps_per_update, extras
         )
         if reward_fn is None:
             rewards = tr.reward[..., None]

@@ -160,19 +160,10 @@ def frame(episodes, **ident) -> pd.DataFrame:
 
 
 def file_name(
-    protocol: str,
-    *,
-    preset: str,
-    method: str,
-    seed: int,
-    train_steps: int,
-    benchmark: str = "",
-    goal_mapping: str = "",
-    ablation: str = "",
-    eval_benchmark: str = "",
-    init_steps: int = 0,
+    protocol: str, run: RunKey, *, preset: str, train_steps: int, eval_benchmark: str = "", init_steps: int = 0
 ) -> str:
-    """A results file's path under the results root: the whole key of the evaluation, so that no two
+    """A results file's path under the results root: the whole key of the evaluation (the protocol, the run, the
+    preset, the checkpoint's steps, the evaluation benchmark and the starting checkpoint's steps), so that no two
     evaluations (of different presets, checkpoints, initialisations or evaluation benchmarks) ever share a file.
 
         <preset>/<protocol>/<method>[-<ablation>]_<benchmark>_<mapping>[_on-<eval_benchmark>]_seed<seed>[_from<init_steps>][_step<steps>].parquet
@@ -184,10 +175,11 @@ def file_name(
     for field, value, allowed in (("preset", preset, PRESETS), ("protocol", protocol, PROTOCOLS)):
         if value not in allowed:
             raise ValueError(f"results key: {field}={value!r}; allowed values: {list(allowed)}")
-    parts = [method + (f"-{ablation}" if ablation else ""), benchmark or "none", goal_mapping or "none"]
+    method, benchmark = run.method, run.benchmark
+    parts = [method + (f"-{run.ablation}" if run.ablation else ""), benchmark or "none", run.goal_mapping or "none"]
     if eval_benchmark and eval_benchmark != benchmark and protocols.PROTOCOLS[protocol].source != "minigrid":
         parts.append(f"on-{eval_benchmark}")
-    parts.append(f"seed{seed}")
+    parts.append(f"seed{run.seed}")
     if init_steps > 0:
         parts.append(f"from{init_steps}")
     if method != RANDOM.name:
@@ -215,7 +207,8 @@ def key_of(df: pd.DataFrame, where: str = "results") -> str:
             raise SchemaError(f"{where}: one results file holds one {col}, found {sorted(map(str, values))}")
         one[col] = values[0].item() if hasattr(values[0], "item") else values[0]
     evals = df.eval_benchmark.unique()
-    return file_name(**one, eval_benchmark=str(evals[0]) if len(evals) == 1 else "")
+    run = RunKey(**{f.name: one.pop(f.name) for f in dataclasses.fields(RunKey)})
+    return file_name(one.pop("protocol"), run, **one, eval_benchmark=str(evals[0]) if len(evals) == 1 else "")
 
 
 SHIPPED_DIR = "checkpoints"  # results/<preset>/checkpoints/<run>: shipped checkpoints (runs.ship), one per run

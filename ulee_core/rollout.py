@@ -141,29 +141,50 @@ def forward(policy: Policy, variables, env_state, agent: AgentState, pos_table=N
     return StepOutput(logits=logits, values=values, memory=memory, cache=cache, seg_start=seg)
 
 
+class Actor(struct.PyTreeNode):
+    """Who acts in a rollout: a network and its variables, or (policy None) the uniform random policy."""
+
+    policy: Policy | None = struct.field(pytree_node=False, default=None)
+    """The acting network and its memory mode; None acts uniformly at random (no network, no variables)."""
+    variables: object = None
+    """Its parameters (flax variables)."""
+
+
+class Extras(struct.PyTreeNode):
+    """What a method adds to a rollout beyond who acts and where: inputs per environment, and what the
+    transitions keep. The defaults: nothing added, the per-layer memory inputs kept (training needs them)."""
+
+    goals: jax.Array | None = None
+    """(B, goal_dim) the self-imposed goals of self_goal environments (ULEE's Pre-trained Policy)."""
+    skill_schedule: jax.Array | None = None
+    """(B, E) int32 the skill of each episode (DIAYN); the agent's skill follows it at every episode start."""
+    record_states: bool = struct.field(pytree_node=False, default=False)
+    """Keep the pre-action full states (goal search, DIAYN's discriminator, inspection)."""
+    record_memory: bool = struct.field(pytree_node=False, default=True)
+    """Keep the per-layer inputs (B, L, E) per step that only training needs (False: evaluation; 1.6 GB for 512
+    steps x 2048 envs at paper size)."""
+
+
 def collect(
-    policy: Policy | None,
-    variables,
+    actor: Actor,
     env: envs_lib.LifetimeEnv,
     rulesets,
     env_state: envs_lib.EnvState,
     agent: AgentState,
     key: jax.Array,
     num_steps: int,
-    goals: jax.Array | None = None,
-    record_states: bool = False,
-    record_memory: bool = True,
-    skill_schedule: jax.Array | None = None,
+    extras: Extras | None = None,
 ):
     """Run B environments for num_steps steps.
 
-    policy/variables: the acting network; policy=None acts uniformly at random (no network).
-    rulesets: batched xminigrid RuleSet (or None for MiniGrid); goals: (B, goal_dim) for self_goal mode.
-    record_states: keep the pre-action full states (goal search, DIAYN); record_memory=False drops the per-layer
-    inputs (B, L, E) per step that only training needs (1.6 GB for 512 steps x 2048 envs at paper size).
-    skill_schedule: (B, E) int32, the skill of each episode (DIAYN evaluation); the agent's skill follows it.
+    rulesets: batched xminigrid RuleSet (B, ...), or None for MiniGrid. extras: goals, skills and what to keep
+    (None: Extras(), nothing added).
     Returns (env_state, agent, Transition with leading (num_steps, B)).
     """
+    extras = Extras() if extras is None else extras
+    policy, variables = actor.policy, actor.variables
+    goals, skill_schedule = extras.goals, extras.skill_schedule
+    record_states, record_memory = extras.record_states, extras.record_memory
     num_envs = agent.prev_action.shape[0]
     pos_table = None if policy is None else policy.model.apply(variables, method=ActorCritic.position_table)
     step_env = jax.vmap(env.step, in_axes=(0 if rulesets is not None else None, 0, 0, 0 if goals is not None else None))

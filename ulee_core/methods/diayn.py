@@ -156,7 +156,7 @@ def make_batch_fn(cfg: TrainConfig):
         sched = jax.random.randint(k_skill, (cfg.num_envs, episodes), 0, cfg.diayn.num_skills)
         carry = carry.replace(agent=carry.agent.replace(skill=sched[:, 0]))
         aux = DiscCarry(disc=state.discriminator, key=k_disc, loss=jnp.zeros(()))
-        return carry, aux, dict(record_states=True, skill_schedule=sched)
+        return carry, aux, rollout.Extras(skill_schedule=sched, record_states=True)
 
     def metrics(out):
         steps = cfg.updates_per_batch * cfg.steps_per_update * cfg.num_envs

@@ -22,7 +22,7 @@ from flax import struct
 from ulee_core import envs as envs_lib
 from ulee_core import episodes as episodes_lib
 from ulee_core import learner as learner_lib
-from ulee_core import networks, ppo
+from ulee_core import networks, ppo, rollout
 from ulee_core.config import TrainConfig
 from ulee_core.envs import EnvBatch
 from ulee_core.learner import LifetimeCarry
@@ -122,7 +122,7 @@ class Hooks:
     split: object = split_keys
     """key -> BatchKeys."""
     begin: object = None
-    """(state, carry, keys) -> (carry, aux, extra run_updates arguments); None: (carry, state.aux, {})."""
+    """(state, carry, keys) -> (carry, aux, the rollout's rollout.Extras); None: (carry, state.aux, Extras())."""
     metrics: object = None
     """(Updates) -> metrics; None: the PPO batch's (losses, return, success rate, episodes per env)."""
     end: object = None
@@ -163,18 +163,10 @@ def make_batch_fn(cfg: TrainConfig, hooks: Hooks = Hooks()):
                 reset_keys=jax.random.split(keys.resets, cfg.num_envs),
             )
             carry = learner_lib.new_lifetimes(cfg.network, env, batch)
-        carry, aux, kw = hooks.begin(state, carry, keys) if hooks.begin else (carry, state.aux, {})
+        carry, aux, extras = hooks.begin(state, carry, keys) if hooks.begin else (carry, state.aux, rollout.Extras())
+        rewards = learner_lib.RewardHooks(hooks.reward_fn, hooks.observe, aux)
         out = learner_lib.run_updates(
-            learner,
-            state.policy,
-            carry,
-            keys.updates,
-            cfg.updates_per_batch,
-            env,
-            reward_fn=hooks.reward_fn,
-            observe=hooks.observe,
-            aux=aux,
-            **kw,
+            learner, state.policy, carry, keys.updates, cfg.updates_per_batch, env, extras, rewards
         )
         metrics = (hooks.metrics or ppo_metrics)(out)
         return (hooks.end or ppo_end)(state, out, jax.random.key_data(keys.next)), metrics

@@ -144,19 +144,10 @@ def search_goals(cfg: TrainConfig, goal_search: AgentTrainState | None, envs: En
     env = learner_lib.env_of(cfg, "no_goal")
     learner = search_learner(cfg)
     start = learner_lib.new_lifetimes(learner.policy.net, env, envs)
-    policy, variables = (None, None) if goal_search is None else (learner.policy, goal_search.variables)
-    _, _, tr = rollout.collect(
-        policy,
-        variables,
-        env,
-        envs.rulesets,
-        start.env,
-        start.agent,
-        key,
-        cfg.ulee.search_episodes * cfg.episode_steps,
-        record_states=True,
-        record_memory=False,
-    )
+    actor = rollout.Actor() if goal_search is None else rollout.Actor(learner.policy, goal_search.variables)
+    steps = cfg.ulee.search_episodes * cfg.episode_steps
+    extras = rollout.Extras(record_states=True, record_memory=False)
+    _, _, tr = rollout.collect(actor, env, envs.rulesets, start.env, start.agent, key, steps, extras)
     return curriculum.subsample_candidates(tr.grid, tr.agent_pos, cfg.ulee.subsample)
 
 
@@ -194,8 +185,9 @@ def live_lifetimes(cfg: TrainConfig, policy: AgentTrainState, envs: EnvBatch, go
     carry = learner_lib.new_lifetimes(cfg.network, env, envs)
     ring = curriculum.empty_ring(cfg.num_envs, cfg.ulee.success_episodes)
     observe = lambda r, tr, _: curriculum.record_episodes(r, tr.done, tr.success)
+    hooks = learner_lib.RewardHooks(observe=observe, aux=ring)
     return learner_lib.run_updates(
-        learner, policy, carry, key, cfg.updates_per_batch, env, goals=goals, observe=observe, aux=ring
+        learner, policy, carry, key, cfg.updates_per_batch, env, rollout.Extras(goals), hooks
     )
 
 
@@ -207,18 +199,9 @@ def single_episode_difficulty(cfg: TrainConfig, policy: AgentTrainState, envs: E
     tile = lambda x: jnp.concatenate([x] * K, axis=0)  # (K * B, ...), copy j of env i at j * B + i
     rulesets, keys, g = jax.tree.map(tile, envs.rulesets), tile(envs.reset_keys), tile(goals)
     start = learner_lib.new_lifetimes(cfg.network, env, EnvBatch(rulesets=rulesets, reset_keys=keys))
-    _, _, tr = rollout.collect(
-        pretrained_learner(cfg).policy,
-        policy.variables,
-        env,
-        rulesets,
-        start.env,
-        start.agent,
-        key,
-        cfg.episode_steps,
-        goals=g,
-        record_memory=False,
-    )
+    actor = rollout.Actor(pretrained_learner(cfg).policy, policy.variables)
+    extras = rollout.Extras(goals=g, record_memory=False)
+    _, _, tr = rollout.collect(actor, env, rulesets, start.env, start.agent, key, cfg.episode_steps, extras)
     succ = curriculum.first_episode_success(tr.done, tr.success).reshape(K, B)
     return 1.0 - succ.mean(axis=0)
 
@@ -292,9 +275,8 @@ def train_goal_search(
     learner = search_learner(cfg)
     carry = learner_lib.new_lifetimes(learner.policy.net, env, envs)
     reward_fn = lambda aux, tr, _: (aux, search_rewards(cfg, predictor, xi, tr)[..., None])
-    return learner_lib.run_updates(
-        learner, goal_search, carry, key, cfg.ulee.search_updates, env, reward_fn=reward_fn, record_states=True
-    )
+    extras, hooks = rollout.Extras(record_states=True), learner_lib.RewardHooks(reward_fn=reward_fn)
+    return learner_lib.run_updates(learner, goal_search, carry, key, cfg.ulee.search_updates, env, extras, hooks)
 
 
 def learning_progress(cfg: TrainConfig, state: ULEEState, xi: FullState, candidates: FullState, d_hat: jax.Array):
