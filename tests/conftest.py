@@ -42,6 +42,7 @@ _COSTLIEST_FIRST = (
     "test_readme.py",
     "test_driver.py",
     "test_faults.py",
+    "test_workflow.py",
     "test_shipped_checkpoints.py",
     "test_figure_data.py",
     "test_learner.py",

@@ -1,5 +1,5 @@
 """One run over several devices and processes: the environment axis split over 2 virtual CPU devices (one
-process: ulee, diayn, ppo, rnd, ULEE's SED, learning-progress and f_grid variants, DIAYN with f_grid) and over 2
+process: ulee, diayn, ppo, rnd, ULEE's SED and learning-progress variants) and over 2
 processes of one CPU device each (jax.distributed on 127.0.0.1, gloo collectives: rl2, and the fine-tuning runs
 finetune_meta and finetune_diayn, which restore their source's checkpoint on each process) gives the one-device
 run's metrics and parameters; a 2-device checkpoint resumes on 1 device; a 2-process run survives a lost process;
@@ -31,8 +31,12 @@ from ulee_core import runs as run_dirs
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ("rl2", "ulee", "diayn", "ppo", "rnd")  # ppo, rnd: fixed-task runs, whose carried environments are split
-# and the variants with phases of their own: SED's extra episodes, learning-progress sampling, f_grid goals
-ONE_PROCESS = METHODS[1:] + tuple(VARIANTS)  # rl2 runs over 2 processes instead
+# and the variants with phases of their own: SED's extra episodes (a tiled environment axis), learning-progress
+# sampling (the predictor's history); the f_grid variants run ULEE's and DIAYN's code paths with other goal shapes
+# only, which the 1-device tests cover (test_ulee, test_training_results): two fewer 2-device compiles
+SPLIT_VARIANTS = ("ulee-sed", "ulee-learning_progress")
+assert set(SPLIT_VARIANTS) <= set(VARIANTS)
+ONE_PROCESS = METHODS[1:] + SPLIT_VARIANTS  # rl2 runs over 2 processes instead
 FINETUNING = ("finetune_meta", "finetune_diayn")  # over 2 processes too, each from a checkpoint of one process
 TOL = 1e-5  # sums over the split environment axis add in another order (measured: at most 4e-6)
 
@@ -109,7 +113,7 @@ def _max_param_diff(a, b) -> float:
     return max(jax.tree.leaves(diffs))
 
 
-@pytest.mark.parametrize("method", METHODS + tuple(VARIANTS) + FINETUNING)
+@pytest.mark.parametrize("method", METHODS + SPLIT_VARIANTS + FINETUNING)
 def test_two_devices_match_one(method, multidevice_runs, pretrained):
     two = multidevice_runs[0][method]
     one = pretrained.run(method)  # the same config on this process's one device

@@ -2,8 +2,8 @@
 behind the committed results (runs.ship: no optimiser state), and evaluating one reproduces its committed
 results rows bit for bit: the exploration protocol's file of its 96-batch evaluation task and the pre-training
 curve's point at that batch (both evaluated from the run's full checkpoint through the same evaluate()). A whole
-protocol is hundreds of lifetimes of 25 episodes (minutes on 2 cores); the first EPISODES episodes of every
-lifetime are the same computation up to there (a lifetime's steps do not depend on how many episodes are
+protocol is hundreds of lifetimes of 25 episodes (minutes on 2 cores); the first episodes of every lifetime
+are the same computation up to there (a lifetime's steps do not depend on how many episodes are
 recorded), so they stand for the file."""
 
 from pathlib import Path
@@ -18,7 +18,6 @@ from ulee_core import runs as run_dirs
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "results" / "cpu" / results.SHIPPED_DIR
 ULEE = "ulee-adversarial-bounded-f_counts-4rooms-trivial-seed0"  # registry.run_dir_name of the plan's run
-EPISODES = 2
 BUDGET_MB = 30  # the issue's size budget for every shipped checkpoint together
 
 
@@ -42,19 +41,21 @@ def test_the_shipped_checkpoints_are_whole_within_budget_and_say_what_they_leave
     assert total <= BUDGET_MB * 2**20, f"{total / 2**20:.1f} MB shipped"
 
 
-@pytest.mark.parametrize("protocol, lifetimes", [("exploration", 1024), ("pretrain", 256)])
-def test_the_shipped_ulee_checkpoint_reproduces_its_committed_results_rows_bit_for_bit(protocol, lifetimes):
+# exploration: all 1024 lifetimes, their first episode; pretrain: 256 lifetimes, two episodes (the memory across an
+# episode boundary); the suite's costliest single evaluation halved (1024 x 512 steps of the cpu network: ~110 s)
+@pytest.mark.parametrize("protocol, lifetimes, episodes", [("exploration", 1024, 1), ("pretrain", 256, 2)])
+def test_the_shipped_ulee_checkpoint_reproduces_its_committed_results_rows_bit_for_bit(protocol, lifetimes, episodes):
     """exploration: the 96-batch evaluation task's file (Fig. 2); pretrain: the curve's point at batch 96."""
     who = evaluate.from_checkpoint(SHIPPED / ULEE)
     committed_file = evaluate.results_path(ROOT / "results", who, protocol)
     committed = results.read(committed_file)  # its digest and key checked
     assert set(committed.train_steps) == {who.ident["train_steps"]} == {96 * 64 * 5120}
     runs = committed.env_index.nunique()
-    got = evaluate.evaluate(protocol, who, runs=runs, episodes=EPISODES, progress=False, log=lambda *_: None)
+    got = evaluate.evaluate(protocol, who, runs=runs, episodes=episodes, progress=False, log=lambda *_: None)
     cols = ["env_index", "episode", "return", "success", "length"]
-    want = committed[committed.episode <= EPISODES][cols].sort_values(["env_index", "episode"])
+    want = committed[committed.episode <= episodes][cols].sort_values(["env_index", "episode"])
     have = got[cols].sort_values(["env_index", "episode"])
-    assert runs == lifetimes and len(have) == runs * EPISODES
+    assert runs == lifetimes and len(have) == runs * episodes
     pd.testing.assert_frame_equal(have.reset_index(drop=True), want.reset_index(drop=True))
     assert np.asarray(have.success).any()  # the comparison covers reached goals, not only failures
     assert {k: got[k].iloc[0] for k in ("method", "ablation", "seed", "preset")} == {
