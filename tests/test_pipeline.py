@@ -751,6 +751,20 @@ def test_records_relativize_whole_path_components_only(tmp_path):
     }
 
 
+def test_records_relativize_an_environment_by_its_resolved_path_and_the_longest_prefix_first(tmp_path):
+    """The environment given through a symlink (as `sys.prefix` often is) still matches the resolved paths that
+    warnings print; an environment inside the repository under another name is `.venv`, not `envs/py311`
+    (its own, longer prefix is replaced before the repository's)."""
+    repo = tmp_path / "repo"
+    (repo / "envs" / "py311").mkdir(parents=True)
+    (tmp_path / "link").symlink_to(repo / "envs" / "py311")
+    record = tmp_path / "r.ipynb"
+    site = "lib/python3.11/site-packages/x.py"
+    record.write_text(f'{{"warning": "{repo}/envs/py311/{site}", "results": "{repo}/results"}}')
+    pipeline.relativize_record(record, repo, env=str(tmp_path / "link"))
+    assert json.loads(record.read_text()) == {"warning": f".venv/{site}", "results": "results"}
+
+
 # ---- what is drawn, against plain means over seeds ------------------------------------------------------------
 
 

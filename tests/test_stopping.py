@@ -43,6 +43,22 @@ def test_kill_children_stops_every_child_the_stubborn_one_by_sigkill(tmp_path):
     assert (tmp_path / "stubborn").read_text() == "term\n"  # asked, refused, and still ended: killed
 
 
+# a child that starts a grandchild in a session of its own (as jupyter starts a notebook's kernel) and prints its pid
+PARENT = """
+import subprocess, sys, time
+g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"], start_new_session=True)
+print(g.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_kill_children_stops_the_grandchildren_too_a_kernel_in_a_session_of_its_own(tmp_path):
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True)
+    grandchild = int(parent.stdout.readline())
+    pipeline.kill_children(grace=1.0)
+    assert _gone(parent.pid) and _gone(grandchild)
+
+
 STOPPER = textwrap.dedent(
     """
     import os, signal, subprocess, sys, time
