@@ -252,6 +252,31 @@ def test_the_options_map_onto_snakemakes_own(tmp_path):
         pipeline.RunOptions("cpu", devices=3)
 
 
+def test_the_options_map_folders_an_action_file_and_a_profile_onto_snakemakes_config(tmp_path, monkeypatch):
+    """--results / --runs reach the Snakefile's config under their own names; an action file and a profile
+    named from here become absolute (Snakemake's jobs run in the working directory, elsewhere); a profile that
+    does not exist here, and a path after another option, stay as given."""
+    monkeypatch.chdir(pipeline.ROOT)
+    extra = ("--profile", "profiles/slurm", "--workflow-profile", "no-such-profile", "--directory", "profiles/slurm")
+    o = pipeline.RunOptions(
+        "tiny", results_dir="res", runs_dir="rn", action="tests/fake_notebooks.py:record", extra=extra
+    )
+    cmd = pipeline.snakemake_command(o, tmp_path)
+    config = cmd[cmd.index("--config") + 1 : cmd.index("--config") + 6]
+    fake = pipeline.ROOT / "tests" / "fake_notebooks.py"
+    assert config == ["preset=tiny", "results=res", "runs=rn", "devices=0", f"action={fake}:record"]
+    assert cmd[-6:] == [
+        "--profile",
+        str(pipeline.ROOT / "profiles" / "slurm"),
+        "--workflow-profile",
+        "no-such-profile",
+        "--directory",
+        "profiles/slurm",
+    ]
+    module = pipeline.snakemake_command(pipeline.RunOptions("tiny", action="tests.fake_notebooks:record"), tmp_path)
+    assert "action=tests.fake_notebooks:record" in module  # a module, not a file: unchanged
+
+
 def test_dependencies_point_at_pretraining_runs():
     """Figs. 4 and 5 at CPU scale: every seed fine-tunes for 8 batches from the 96-batch ULEE and DIAYN
     checkpoints (after the task that trained them there), evaluated at batches 0, 1, 2, 4 and 8; tiny starts
