@@ -4,6 +4,7 @@ of the repository and run that module's targeted tests; a mutant the tests do no
     .venv/bin/python bench/mutation.py                      # every module of TARGETS (about an hour on 2 cores)
     .venv/bin/python bench/mutation.py --modules ppo results --jobs 2
     .venv/bin/python bench/mutation.py --list               # the mutants, without running anything
+    .venv/bin/python bench/mutation.py --modules pipeline --out R.json --recheck   # R.json's survivors, again
 
 Operators (one change per mutant, only inside the listed functions): arithmetic (+ -, * /, // /, **), comparison
 (< <=, > >=, == !=, in / not in), boolean (and / or, `not` dropped), sign (unary minus dropped), numbers (0 -> 1,
@@ -334,7 +335,8 @@ def _replace(tree, old, new):
 
 
 def scratch_copy(where: Path) -> Path:
-    """The tracked and untracked-not-ignored files of the repository (code, tests, notebooks) under `where`."""
+    """The tracked and untracked-not-ignored files of the repository (code, tests, notebooks, the Snakefile and
+    the profiles) under `where`."""
     files = subprocess.run(
         [
             "git",
@@ -345,6 +347,8 @@ def scratch_copy(where: Path) -> Path:
             "ulee_core",
             "tests",
             "notebooks",
+            "workflow",
+            "profiles",
             "pyproject.toml",
             "jupytext.toml",
         ],
@@ -413,6 +417,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "mutation.json"))
     ap.add_argument("--list", action="store_true", help="print the mutants and exit")
     ap.add_argument("--summary", nargs="*", metavar="REPORT", help="print the score table of these reports and exit")
+    ap.add_argument(
+        "--recheck",
+        action="store_true",
+        help="test again only the survivors of --out's report (after tests were added for them); the result goes "
+        "under the module's 'recheck' key, the first run's score stays",
+    )
     args = ap.parse_args(argv)
     if args.summary is not None:
         print(summary([json.loads(Path(f).read_text()) for f in args.summary or [args.out]]))
@@ -421,6 +431,12 @@ def main(argv=None) -> int:
     for module in args.modules:
         functions, tests = TARGETS[module]
         baseline, mutants = enumerate_mutants(module, functions)
+        if args.recheck:  # the same source enumerates the same mutants: each survivor by its index, checked
+            first = {s["index"]: s for s in report[module]["survivors"]}
+            mutants = [(m, src) for m, src in mutants if m.index in first]
+            for m, _ in mutants:
+                if (m.before, m.after) != (first[m.index]["before"], first[m.index]["after"]):
+                    raise SystemExit(f"{module} #{m.index}: the module changed since the report; run it whole")
         print(f"== {module}: {len(mutants)} mutants; tests: {' ; '.join(tests)}", flush=True)
         if args.list:
             for m, _ in mutants:
@@ -457,6 +473,17 @@ def main(argv=None) -> int:
             done = list(pool.map(one, mutants))
         shutil.rmtree(work, ignore_errors=True)
         killed = sum(m.status in ("killed", "timeout") for m in done)
+        if args.recheck:
+            report[module]["recheck"] = dict(
+                mutants=len(done),
+                killed=killed,
+                tests=list(tests),
+                when=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                survivors=[dataclasses.asdict(m) for m in done if m.status not in ("killed", "timeout")],
+            )
+            print(f"  {module} recheck: {killed}/{len(done)} of the survivors killed", flush=True)
+            Path(args.out).write_text(json.dumps(report, indent=1))
+            continue
         report[module] = dict(
             mutants=len(done),
             killed=killed,

@@ -277,6 +277,16 @@ def test_the_options_map_folders_an_action_file_and_a_profile_onto_snakemakes_co
     assert "action=tests.fake_notebooks:record" in module  # a module, not a file: unchanged
 
 
+def test_the_options_map_accepts_every_device_count_that_splits_the_minibatches_up_to_one_per_device():
+    n = plans.minibatch_envs("cpu")  # 16 environments per PPO minibatch at the cpu preset
+    divisors = [d for d in range(1, n + 1) if n % d == 0]
+    assert divisors[-1] == n and [pipeline.checked_devices("cpu", d) for d in divisors] == divisors
+    for bad in (n + 1, 2 * n, 3):
+        with pytest.raises(ValueError, match=f"--devices {bad}: the cpu preset"):
+            pipeline.checked_devices("cpu", bad)
+    assert pipeline.checked_devices("cpu", 0) == 0  # all the devices there are
+
+
 def test_dependencies_point_at_pretraining_runs():
     """Figs. 4 and 5 at CPU scale: every seed fine-tunes for 8 batches from the 96-batch ULEE and DIAYN
     checkpoints (after the task that trained them there), evaluated at batches 0, 1, 2, 4 and 8; tiny starts
