@@ -11,7 +11,7 @@ set -euo pipefail
 [ $# -eq 2 ] || { sed -n 2,9p "$0"; exit 2; }
 repo=$(cd "$(dirname "$0")/.." && pwd)
 py=$repo/.venv/bin/python
-work=$(mktemp -d /tmp/plan-time.XXXX)
+work=$(mktemp -d -t plan-time.XXXX)  # under $TMPDIR (default /tmp)
 wall() {  # wall seconds of the tiny plan at a commit, in a fresh worktree, from an empty compilation cache
   local commit=$1 dir=$work/$2-$3
   git -C "$repo" worktree add --detach -q "$dir" "$commit"
@@ -21,7 +21,7 @@ wall() {  # wall seconds of the tiny plan at a commit, in a fresh worktree, from
   python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$t0" "$(date +%s.%N)"
   git -C "$repo" worktree remove --force "$dir"
 }
-echo "new $(git -C "$repo" rev-parse --short "$2"), old $(git -C "$repo" rev-parse --short "$1"), $(date -u +%FT%TZ), logs in $work"
+echo "new $(git -C "$repo" rev-parse --short "$2"), old $(git -C "$repo" rev-parse --short "$1"), $(date -u +%FT%TZ), logs in $(basename "$work") under \$TMPDIR"
 n1=$(wall "$2" new 1); echo "new: ${n1} s"
 o=$(wall "$1" old 1); echo "old: ${o} s"
 if [ "${REPEAT:-0}" = 1 ]; then
